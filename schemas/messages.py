@@ -1,0 +1,199 @@
+"""Every message on the bus, as a versioned dataclass.
+
+Dialog messages carry the compact `DialogState` (DESIGN.md, principle 1) so no
+service keeps per-dialog memory: any instance can take any turn.
+Each message class names its `KIND` (the MCAP channel) and its `VERSION`;
+`key(ns)` gives the Zenoh key it is published on.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+
+@dataclass
+class Query:
+    """An active-learning question the system asked (or may ask), and its answer."""
+
+    kind: str  # "label" | "example"
+    predicate: str
+    on_topic: bool
+    object_id: Optional[int] = None  # label queries ask about one object
+    label: Optional[bool] = None  # answer to a label query
+    example: Optional[int] = None  # answer to an example query: an object id
+    none_of_these: bool = False  # answer to an example query: no object fits
+
+
+@dataclass
+class DialogState:
+    session: str
+    agent: str
+    round: int
+    training: bool  # training round (inquisitive agents ask extra questions)
+    test_objects: list[int]  # the objects the target is among
+    train_objects: list[int]  # the objects the system may ask about
+    turn: int = 0
+    description: list[str] = field(default_factory=list)  # predicates of the user's description
+    asked: list[Query] = field(default_factory=list)  # answered queries, in order
+    pending: Optional[Query] = None  # the query awaiting the user's answer
+
+
+@dataclass
+class UserTurn:
+    KIND = "UserTurn"
+    VERSION = 1
+    state: DialogState
+    text: str
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "user")
+
+
+@dataclass
+class Understanding:
+    """What nlu made of a user turn: description predicates, or an answer to `state.pending`."""
+
+    KIND = "Understanding"
+    VERSION = 1
+    state: DialogState
+    intent: str  # "describe" | "answer" | "unclear"
+    predicates: list[str] = field(default_factory=list)
+    answer: Optional[Query] = None  # the answered query (also appended to state.asked)
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "nlu")
+
+
+@dataclass
+class PredicateInfo:
+    """What grounding knows of one predicate, for selection."""
+
+    predicate: str
+    positives: int
+    negatives: int
+    kappa: float  # C(p): Cohen's kappa by cross-validation, 0 without a classifier
+    has_classifier: bool
+    train_confidence: list[float]  # kappa(p, o) for each of state.train_objects
+
+
+@dataclass
+class Grounding:
+    KIND = "Grounding"
+    VERSION = 1
+    state: DialogState
+    intent: str
+    scores: list[float]  # sum_p d(p, o) * C(p) for each of state.test_objects
+    guess: int  # the best test object
+    predicates: list[PredicateInfo]  # every predicate the agent has heard
+    model_versions: dict[str, int] = field(default_factory=dict)
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "grounding")
+
+
+@dataclass
+class CandidateQuery:
+    kind: str  # "label" | "example"
+    predicate: str
+    on_topic: bool
+    object_id: Optional[int] = None
+    probability: float = 0.0  # the selection distribution (Eq. 4.1 for label queries)
+    features: list[float] = field(default_factory=list)
+
+
+@dataclass
+class Candidates:
+    KIND = "Candidates"
+    VERSION = 1
+    state: DialogState
+    guess: int
+    scores: list[float]
+    queries: list[CandidateQuery]
+    model_versions: dict[str, int] = field(default_factory=dict)
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "candidates")
+
+
+@dataclass
+class SystemAct:
+    KIND = "SystemAct"
+    VERSION = 1
+    state: DialogState
+    act: str  # "label_query" | "example_query" | "guess"
+    text: str
+    query: Optional[Query] = None
+    guess: Optional[int] = None
+    model_versions: dict[str, int] = field(default_factory=dict)
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "system")
+
+
+@dataclass
+class Outcome:
+    KIND = "Outcome"
+    VERSION = 1
+    state: DialogState
+    target: int
+    guess: int
+    success: bool
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "outcome")
+
+
+@dataclass
+class Label:
+    KIND = "Label"
+    VERSION = 1
+    label_id: str  # unique: session/turn/object, so a replayed label deduplicates
+    agent: str
+    predicate: str
+    object_id: int
+    value: bool
+    session: str
+    turn: int
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/labels"
+
+
+@dataclass
+class ModelVersion:
+    KIND = "ModelVersion"
+    VERSION = 1
+    name: str  # scoped by agent: "<agent>.classifiers"
+    version: int
+    content_hash: str
+    path: str
+    metrics: dict[str, float] = field(default_factory=dict)
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/models/{self.name}"
+
+
+@dataclass
+class BusError:
+    KIND = "BusError"
+    VERSION = 1
+    service: str
+    instance: str
+    source_key: str  # where the offending message arrived
+    error: str
+    count: int  # errors this instance has reported so far
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/errors"
+
+
+MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, BusError)
+MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
+NESTED = (DialogState, Query, PredicateInfo, CandidateQuery)
+
+DIALOG_STAGES = {"user": UserTurn, "nlu": Understanding, "grounding": Grounding,
+                 "candidates": Candidates, "system": SystemAct, "outcome": Outcome}
+
+
+def dialog_key(ns: str, session: str, stage: str) -> str:
+    return f"opal/{ns}/dialog/{session}/{stage}"

@@ -1,0 +1,64 @@
+"""grounding on the bus: Understanding -> Grounding, with per-agent classifier banks
+swapped atomically when the trainer announces a new ModelVersion."""
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.messages import Grounding, ModelVersion, PredicateInfo, Understanding
+from services.grounding.classifiers import ClassifierBank
+from services.runtime.seeding import turn_rng
+from services.runtime.service import Service
+from services.trainer.model_store import ModelStore, agent_of, classifiers_model
+from services.worlds.context import world_and_features
+
+
+def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndarray,
+           model_versions: dict[str, int]) -> Grounding:
+    state = understanding.state
+    test = features[state.test_objects]
+    scores = bank.scores(state.description, test)
+    best = np.flatnonzero(scores == scores.max())
+    guess = state.test_objects[int(turn_rng(state.session, state.turn, "guess").choice(best))]
+    train = features[state.train_objects]
+    heard = bank.predicates + [p for p in state.description if p not in bank]
+    infos = []
+    for predicate in heard:
+        model = bank.models.get(predicate)
+        infos.append(PredicateInfo(
+            predicate=predicate, positives=model.positives if model else 0,
+            negatives=model.negatives if model else 0, kappa=bank.kappa(predicate),
+            has_classifier=bool(model and model.has_classifier),
+            train_confidence=[round(float(c), 6) for c in bank.confidence(predicate, train)]))
+    return Grounding(state=state, intent=understanding.intent, scores=[float(s) for s in scores],
+                     guess=guess, predicates=infos, model_versions=model_versions)
+
+
+class GroundingService(Service):
+    name = "grounding"
+
+    def setup(self) -> None:
+        _, self.features = world_and_features(self.settings)
+        self.store = ModelStore(self.settings.run_dir / "models")
+        self.banks: dict[str, ClassifierBank] = {}
+        for name in self.store.names():  # warm start after a restart: latest version on disk
+            version = self.store.latest(name)
+            if version is not None:
+                self._swap(name, version, self.store.load(name, version))
+        self.on_models(self._on_model)
+        self.on("dialog/*/nlu", Understanding, self._on_understanding)
+
+    def _swap(self, name: str, version: int, bank: ClassifierBank) -> None:
+        self.banks[agent_of(name)] = bank
+        self.models[name] = version
+
+    def _on_model(self, announced: ModelVersion) -> None:
+        if not announced.name.endswith(".classifiers") or announced.version <= self.models.get(announced.name, 0):
+            return
+        self._swap(announced.name, announced.version, ClassifierBank.load(announced.path))
+
+    def _on_understanding(self, understanding: Understanding, key: str) -> None:
+        agent = understanding.state.agent
+        bank = self.banks.get(agent) or ClassifierBank({}, self.features.shape[1])
+        name = classifiers_model(agent)
+        versions = {name: self.models[name]} if name in self.models else {}
+        self.emit(ground(understanding, bank, self.features, versions))

@@ -1,0 +1,31 @@
+"""Predicate extraction for descriptions (section 4.3): every token that is not a
+stop word is a perceptual predicate, identified by its stem."""
+from __future__ import annotations
+
+import re
+
+import snowballstemmer
+from sklearn.feature_extraction.text import ENGLISH_STOP_WORDS
+
+_stemmer = snowballstemmer.stemmer("english")
+_TOKEN = re.compile(r"[a-z]+")
+
+
+def tokenize(text: str) -> list[str]:
+    return _TOKEN.findall(text.lower())
+
+
+def stem(word: str) -> str:
+    return _stemmer.stemWord(word.lower())
+
+
+def extract_predicates(text: str) -> list[str]:
+    """Stems of the non-stop-word tokens, first occurrence order, no repeats."""
+    predicates: list[str] = []
+    for token in tokenize(text):
+        if token in ENGLISH_STOP_WORDS or len(token) < 2:
+            continue
+        predicate = stem(token)
+        if predicate not in predicates:
+            predicates.append(predicate)
+    return predicates

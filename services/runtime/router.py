@@ -1,0 +1,28 @@
+"""The Zenoh hub `opal up` starts: a router session every service connects to as a client."""
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+import zenoh
+
+from services.runtime.config import zenoh_config
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="opal run router", description="Run the Zenoh router session.")
+    parser.add_argument("--config", default=None)
+    parser.add_argument("--endpoint", default=None)
+    args, _ = parser.parse_known_args(argv)
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    with zenoh.open(zenoh_config(args.config, "router", args.endpoint)):
+        print("router listening", flush=True)
+        while not stop.wait(0.5):
+            pass
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,211 @@
+"""The service base: liveliness, health, a worker thread, error events, clean shutdown.
+
+Zenoh callbacks only enqueue `(key, bytes)`; one worker thread per service decodes,
+validates and handles messages in arrival order, so a model swap (a ModelVersion
+message) always lands between two turns. Bad input is answered with a `BusError`
+on `opal/<ns>/errors` and counted; the service never dies of it.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from schemas.codec import DecodeError, decode_envelope, encode
+from schemas.messages import BusError, ModelVersion
+from services.runtime.bus import Bus
+
+log = logging.getLogger("opal")
+
+Handler = Callable[[Any, str], None]
+RAW = object()  # route marker: the handler gets the undecoded bytes (the recorder keeps even bad input)
+
+
+@dataclass
+class Settings:
+    """What every service of one deployment must agree on."""
+
+    ns: str = "default"
+    config: str | None = None  # zenoh json5 file; None = deploy/local.json5
+    endpoint: str | None = None  # overrides the file's endpoints
+    run_dir: Path = field(default_factory=lambda: Path("runs/default"))  # models, labels, logs
+    cache_dir: Path = field(default_factory=lambda: Path("runs/cache"))  # image features
+    world: str = "tabletop"
+    n_objects: int = 3000
+    seed: int = 0
+    extractor: str = "efficientnet"
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--ns", default=os.environ.get("OPAL_NS", "default"), help="key namespace (default: default)")
+        parser.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
+        parser.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
+        parser.add_argument("--run-dir", type=Path, default=None, help="models, labels and MCAP logs (default: runs/<ns>)")
+        parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"), help="feature cache (default: runs/cache)")
+        parser.add_argument("--world", default="tabletop", choices=["tabletop"], help="world (default: tabletop)")
+        parser.add_argument("--n-objects", type=int, default=3000, help="objects in the world (default: 3000)")
+        parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
+        parser.add_argument("--extractor", default="efficientnet", choices=["efficientnet", "handcrafted"],
+                            help="image features (default: efficientnet)")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "Settings":
+        return cls(ns=args.ns, config=args.config, endpoint=args.endpoint,
+                   run_dir=args.run_dir or Path("runs") / args.ns, cache_dir=args.cache_dir,
+                   world=args.world, n_objects=args.n_objects, seed=args.seed, extractor=args.extractor)
+
+    def to_argv(self) -> list[str]:
+        argv = ["--ns", self.ns, "--run-dir", str(self.run_dir), "--cache-dir", str(self.cache_dir),
+                "--world", self.world, "--n-objects", str(self.n_objects), "--seed", str(self.seed),
+                "--extractor", self.extractor]
+        if self.config:
+            argv += ["--config", self.config]
+        if self.endpoint:
+            argv += ["--endpoint", self.endpoint]
+        return argv
+
+
+class Service:
+    """Subclasses set `name`, register handlers with `on(...)` in `setup()`, and publish with `emit`."""
+
+    name = "service"
+
+    def __init__(self, bus: Bus, settings: Settings, instance: str | None = None):
+        self.bus = bus
+        self.settings = settings
+        self.ns = settings.ns
+        self.instance = instance or f"{socket.gethostname()}-{os.getpid()}"
+        self.started = time.time()
+        self.errors = 0
+        self.handled = 0
+        self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
+        self._routes: list[tuple[str, type | None, Handler]] = []
+        self._inbox: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._undeclare: list[Callable[[], None]] = []
+        self._worker = threading.Thread(target=self._work, name=f"{self.name}-worker", daemon=True)
+
+    # -- for subclasses -------------------------------------------------------
+    def setup(self) -> None:
+        """Load models/data and register routes; runs before the service is announced live."""
+
+    def on(self, key_suffix: str, message_type: Any, handler: Handler) -> None:
+        """Route `opal/<ns>/<key_suffix>` messages of `message_type` (None: any type; RAW: bytes) to handler."""
+        self._routes.append((f"opal/{self.ns}/{key_suffix}", message_type, handler))
+
+    def on_models(self, handler: Callable[[ModelVersion], None]) -> None:
+        self.on("models/**", ModelVersion, lambda msg, key: handler(msg))
+
+    def emit(self, message: Any) -> None:
+        self.bus.publish(message.key(self.ns), encode(message), reliable=True)
+
+    def health(self) -> dict:
+        return {"service": self.name, "instance": self.instance, "pid": os.getpid(),
+                "host": socket.gethostname(), "uptime_s": round(time.time() - self.started, 3),
+                "models": dict(self.models), "handled": self.handled, "errors": self.errors}
+
+    # -- lifecycle ------------------------------------------------------------
+    def start(self) -> None:
+        self.setup()
+        self._worker.start()
+        for key_expr, message_type, handler in self._routes:
+            self._undeclare.append(self.bus.subscribe(
+                key_expr, lambda key, payload, t=message_type, h=handler: self._inbox.put((key, payload, t, h))))
+        self._undeclare.append(self.bus.declare_queryable(
+            f"opal/{self.ns}/health/{self.name}/{self.instance}", self._answer_health))
+        # announced last: live means subscribed, warm and answering health
+        self._undeclare.append(self.bus.declare_liveliness(f"opal/{self.ns}/alive/{self.name}/{self.instance}"))
+        log.info("%s %s live in ns %s", self.name, self.instance, self.ns)
+
+    def stop(self) -> None:
+        for undeclare in reversed(self._undeclare):
+            undeclare()
+        self._undeclare.clear()
+        self._stop.set()
+        if self._worker.is_alive():
+            self._worker.join(timeout=10)
+        self.teardown()
+
+    def teardown(self) -> None:
+        """Release resources after the worker stopped (e.g. finish files)."""
+
+    def idle(self) -> None:
+        """Called by the worker about every 0.2 s when no message is waiting."""
+
+    def _answer_health(self, key: str, payload: bytes) -> bytes:
+        return msgpack.packb(self.health())
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                key, payload, message_type, handler = self._inbox.get(timeout=0.2)
+            except queue.Empty:
+                self._guarded("idle", self.idle)
+                continue
+            if message_type is RAW:
+                self.handled += 1
+                self._guarded(key, lambda: handler(payload, key))
+                continue
+            try:
+                message = decode_envelope(payload).message
+                if message_type is not None and not isinstance(message, message_type):
+                    raise DecodeError("type", f"expected {message_type.KIND} on {key}, got {type(message).KIND}")
+            except DecodeError as exc:
+                self.report_error(key, f"rejected: {exc}")
+                continue
+            self.handled += 1
+            self._guarded(key, lambda: handler(message, key))
+
+    def _guarded(self, key: str, work: Callable[[], None]) -> None:
+        try:
+            work()
+        except Exception as exc:  # a bug or bad data in one message must not stop the service
+            log.exception("%s failed on %s", self.name, key)
+            self.report_error(key, f"failed: {type(exc).__name__}: {exc}")
+
+    def report_error(self, key: str, error: str) -> None:
+        self.errors += 1
+        log.warning("%s: %s: %s", self.name, key, error)
+        try:
+            self.emit(BusError(service=self.name, instance=self.instance, source_key=key,
+                               error=error[:2000], count=self.errors))
+        except Exception:
+            log.exception("could not publish BusError")
+
+
+def run_service(service_class: type[Service], argv: list[str] | None = None) -> None:
+    """Entry point of a service process: parse settings, open Zenoh, serve until SIGTERM/SIGINT."""
+    from services.runtime.zenoh_bus import ZenohBus
+
+    parser = argparse.ArgumentParser(prog=f"opal run {service_class.name}",
+                                     description=f"Run the {service_class.name} service in the foreground.")
+    Settings.add_arguments(parser)
+    parser.add_argument("--instance", default=None, help="instance id (default: <host>-<pid>)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"),
+                        format=f"%(asctime)s {service_class.name} %(levelname)s %(message)s")
+    settings = Settings.from_args(args)
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    bus = ZenohBus(settings.config, "client", settings.endpoint)
+    service = service_class(bus, settings, args.instance)
+    try:
+        service.start()
+        while not stop.wait(0.5):
+            pass
+    finally:
+        service.stop()
+        bus.close()
+        log.info("%s %s stopped", service.name, service.instance)

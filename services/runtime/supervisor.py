@@ -1,0 +1,142 @@
+"""Keeps one OS process per service running; restarts crashed ones with exponential backoff.
+
+Never imports zenoh: it only starts (fork+exec, i.e. fresh interpreters) and watches
+processes. `opal up` launches it detached; `opal down` sends it SIGTERM, and it stops
+its children cleanly (SIGTERM, then SIGKILL after a grace period).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.runtime.service import Settings
+
+SERVICES = ("recorder", "nlu", "grounding", "selection", "policy", "trainer")
+MAX_BACKOFF_S = 30.0
+HEALTHY_AFTER_S = 30.0  # a run this long resets the backoff
+GRACE_S = 10.0
+
+
+def opal_home() -> Path:
+    return Path(os.environ.get("OPAL_HOME", Path.home() / ".opal"))
+
+
+def registry_path(ns: str) -> Path:
+    return opal_home() / "supervisors" / f"{ns}.json"
+
+
+def endpoint_in_use(endpoint: str) -> bool:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    with socket.socket() as probe:
+        probe.settimeout(0.5)
+        return probe.connect_ex((host, int(port))) == 0
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    process: subprocess.Popen | None = None
+    started: float = 0.0
+    restarts: int = 0
+    failures: int = 0  # consecutive short-lived runs
+    restart_at: float = 0.0
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "ab") as log_file:
+            self.process = subprocess.Popen(self.argv, stdout=log_file, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL)
+        self.started = time.time()
+
+
+def service_argv(name: str, settings: Settings) -> list[str]:
+    if name == "router":
+        return [sys.executable, "-m", "services.runtime.router", *settings.to_argv()]
+    return [sys.executable, "-m", "services.cli", "run", name, *settings.to_argv()]
+
+
+def supervise(settings: Settings, names: list[str]) -> None:
+    stopping = False
+
+    def request_stop(*_):
+        nonlocal stopping
+        stopping = True
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, request_stop)
+
+    logs = settings.run_dir / "logs"
+    children = [Child(n, service_argv(n, settings), logs / f"{n}.log") for n in names]
+    # the CLI resolves the endpoint from the config before launching us (supervisor never imports zenoh)
+    if settings.endpoint and not endpoint_in_use(settings.endpoint):
+        children.insert(0, Child("router", service_argv("router", settings), logs / "router.log"))
+    registry = registry_path(settings.ns)
+    registry.parent.mkdir(parents=True, exist_ok=True)
+
+    def write_registry():
+        state = {"pid": os.getpid(), "ns": settings.ns, "run_dir": str(settings.run_dir),
+                 "settings": settings.to_argv(),
+                 "children": {c.name: {"pid": c.process.pid if c.process else None, "restarts": c.restarts}
+                              for c in children}}
+        tmp = registry.with_suffix(".tmp")
+        tmp.write_text(json.dumps(state, indent=2))
+        os.replace(tmp, registry)
+
+    for child in children:
+        child.start()
+        if child.name == "router":
+            time.sleep(0.3)  # let the hub bind before clients connect
+    write_registry()
+    while not stopping:
+        time.sleep(0.2)
+        changed = False
+        for child in children:
+            if child.process is None:
+                if time.time() >= child.restart_at:
+                    child.start()
+                    child.restarts += 1
+                    changed = True
+            elif child.process.poll() is not None:
+                lived = time.time() - child.started
+                child.failures = 0 if lived > HEALTHY_AFTER_S else child.failures + 1
+                delay = min(MAX_BACKOFF_S, 0.5 * 2 ** max(0, child.failures - 1))
+                print(f"{child.name} exited with {child.process.returncode} after {lived:.1f}s; "
+                      f"restarting in {delay:.1f}s", flush=True)
+                child.process = None
+                child.restart_at = time.time() + delay
+        if changed:
+            write_registry()
+    # stop services before the router so their sessions close cleanly
+    for group in ([c for c in children if c.name != "router"], [c for c in children if c.name == "router"]):
+        running = [c.process for c in group if c.process and c.process.poll() is None]
+        for process in running:
+            process.terminate()
+        deadline = time.time() + GRACE_S
+        for process in running:
+            try:
+                process.wait(timeout=max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+    registry.unlink(missing_ok=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="opal-supervisor", description="Supervise opal services.")
+    Settings.add_arguments(parser)
+    parser.add_argument("--services", default=",".join(SERVICES))
+    args = parser.parse_args(argv)
+    supervise(Settings.from_args(args), [s for s in args.services.split(",") if s])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,84 @@
+"""The Zenoh transport of the `Bus` (with `config.py`, the only code that imports zenoh)."""
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import zenoh
+
+from services.runtime.bus import Bus, LivelinessHandler, QueryHandler, SampleHandler
+from services.runtime.config import zenoh_config
+
+
+class ZenohBus(Bus):
+    def __init__(self, config_path: str | None = None, role: str = "client", endpoint: str | None = None):
+        self.session = zenoh.open(zenoh_config(config_path, role, endpoint))
+        self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
+        self._lock = threading.Lock()
+        self._undeclare: list[Callable[[], None]] = []
+        self._closed = False
+
+    def _publisher(self, key: str, reliable: bool) -> zenoh.Publisher:
+        with self._lock:
+            publisher = self._publishers.get((key, reliable))
+            if publisher is None:
+                congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+                publisher = self.session.declare_publisher(key, congestion_control=congestion)
+                if len(self._publishers) > 1024:  # per-session keys: don't grow without bound
+                    for old in self._publishers.values():
+                        old.undeclare()
+                    self._publishers.clear()
+                self._publishers[(key, reliable)] = publisher
+            return publisher
+
+    def publish(self, key: str, payload: bytes, reliable: bool = True) -> None:
+        self._publisher(key, reliable).put(payload)
+
+    def _track(self, entity) -> Callable[[], None]:
+        done = threading.Event()
+
+        def undeclare():
+            if not done.is_set() and not self._closed:
+                done.set()
+                entity.undeclare()
+        self._undeclare.append(undeclare)
+        return undeclare
+
+    def subscribe(self, key_expr: str, handler: SampleHandler) -> Callable[[], None]:
+        subscriber = self.session.declare_subscriber(
+            key_expr, lambda sample: handler(str(sample.key_expr), sample.payload.to_bytes()))
+        return self._track(subscriber)
+
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Callable[[], None]:
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            query.reply(key, handler(key, payload))
+        return self._track(self.session.declare_queryable(key, on_query))
+
+    def query(self, key_expr: str, payload: bytes = b"", timeout: float = 2.0) -> list[tuple[str, bytes]]:
+        replies = self.session.get(key_expr, payload=payload or None, timeout=timeout)
+        return [(str(r.ok.key_expr), r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+
+    def declare_liveliness(self, key: str) -> Callable[[], None]:
+        return self._track(self.session.liveliness().declare_token(key))
+
+    def alive(self, key_expr: str, timeout: float = 2.0) -> list[str]:
+        replies = self.session.liveliness().get(key_expr, timeout=timeout)
+        return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+
+    def subscribe_liveliness(self, key_expr: str, handler: LivelinessHandler) -> Callable[[], None]:
+        subscriber = self.session.liveliness().declare_subscriber(
+            key_expr, lambda s: handler(str(s.key_expr), s.kind == zenoh.SampleKind.PUT), history=True)
+        return self._track(subscriber)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        for undeclare in reversed(self._undeclare):
+            undeclare()
+        with self._lock:
+            for publisher in self._publishers.values():
+                publisher.undeclare()
+            self._publishers.clear()
+        self._closed = True
+        self.session.close()

@@ -1,0 +1,145 @@
+"""The chapter 4 experiment (section 4.5, Table 4.1): agents learn over rounds of dialogs.
+
+Round r (1..R): active training set = fold r, active test set = fold r-1. Each dialog
+draws `test_size` objects of the test fold (the target is one of them) and `train_size`
+objects of the training fold (what the agent may ask about); the user describes the
+target from its annotations. Every agent sees the same dialogs (a paired design), each
+agent learning only from its own answers. The last round is the test round.
+"""
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from schemas.messages import DialogState, Outcome
+from services.simulator.client import DialogClient, DialogTimeout
+from services.simulator.users import SimulatedUser
+
+MAX_TURNS = 30
+
+
+@dataclass(frozen=True)
+class RoundsConfig:
+    rounds: int = 3
+    dialogs_per_round: int = 40
+    test_size: int = 4
+    train_size: int = 8
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class DialogPlan:
+    round: int
+    index: int
+    test_objects: list[int]
+    train_objects: list[int]
+    target: int
+    description: str
+
+
+def plan_dialogs(world, config: RoundsConfig) -> list[DialogPlan]:
+    folds = world.folds(config.rounds + 1)
+    plans = []
+    for r in range(1, config.rounds + 1):
+        train_fold, test_fold = folds[r], folds[r - 1]
+        for i in range(config.dialogs_per_round):
+            rng = np.random.default_rng((config.seed, r, i))
+            test = [int(o) for o in rng.choice(test_fold, config.test_size, replace=False)]
+            train = [int(o) for o in rng.choice(train_fold, config.train_size, replace=False)]
+            target = int(rng.choice(test))
+            plans.append(DialogPlan(r, i, test, train, target, world.describe(target, rng)))
+    return plans
+
+
+def run_dialog(client: DialogClient, user: SimulatedUser, agent: str, plan: DialogPlan, session: str,
+               training: bool, turn_timeout: float = 5.0, retries: int = 8) -> Outcome:
+    """One dialog through the bus. A turn lost to a crashed service is re-sent (services are
+    stateless and labels deduplicate, so a re-sent turn is harmless)."""
+    rng = np.random.default_rng(plan.index)
+    state = DialogState(session=session, agent=agent, round=plan.round, training=training,
+                        test_objects=plan.test_objects, train_objects=plan.train_objects)
+    text = plan.description
+    client.open(session)
+    try:
+        while True:
+            act = _exchange(client, state, text, turn_timeout, retries)
+            if act.act == "guess" or act.state.turn >= MAX_TURNS:
+                guess = act.guess if act.guess is not None else -1
+                outcome = Outcome(state=act.state, target=plan.target, guess=guess, success=guess == plan.target)
+                client.report(outcome)
+                return outcome
+            if act.act == "request":
+                text = plan.description
+            elif act.query.kind == "label":
+                text = user.answer_label(act.query.predicate, act.query.object_id)
+            else:
+                text = user.answer_example(act.query.predicate, act.state.train_objects, rng)
+            state = dataclasses.replace(act.state, turn=act.state.turn + 1)
+    finally:
+        client.close(session)
+
+
+def _exchange(client, state, text, timeout, retries):
+    for _ in range(retries):
+        client.say(state, text)
+        try:
+            while True:
+                act = client.wait_act(state.session, timeout)
+                if act.state.turn == state.turn:  # drop late answers to an earlier attempt
+                    return act
+        except DialogTimeout:
+            continue
+    raise DialogTimeout(f"session {state.session} turn {state.turn}: no answer after {retries} attempts")
+
+
+def run_experiment(client: DialogClient, world, agents: dict[str, str], config: RoundsConfig, run_id: str,
+                   on_dialog: Callable[[str, int], None] = lambda kind, r: None) -> dict[str, list[Outcome]]:
+    """agents: kind (baseline / inquisitive) -> agent name (models are scoped by that name).
+    Agents run side by side, each on its own thread; dialogs of one agent run in order."""
+    user = SimulatedUser(world)
+    plans = plan_dialogs(world, config)
+    results: dict[str, list[Outcome]] = {kind: [] for kind in agents}
+    failures: list[BaseException] = []
+
+    def run_agent(kind: str, name: str) -> None:
+        try:
+            for plan in plans:
+                session = f"{run_id}-{kind}-r{plan.round}-d{plan.index:03d}"
+                outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds)
+                results[kind].append(outcome)
+                on_dialog(kind, plan.round)
+        except BaseException as exc:
+            failures.append(exc)
+    threads = [threading.Thread(target=run_agent, args=item, daemon=True) for item in agents.items()]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    if failures:
+        raise failures[0]
+    return results
+
+
+def summarize(results: dict[str, list[Outcome]], rounds: int) -> list[dict]:
+    rows = []
+    for kind, outcomes in results.items():
+        for r in range(1, rounds + 1):
+            successes = [o.success for o in outcomes if o.state.round == r]
+            questions = [len(o.state.asked) for o in outcomes if o.state.round == r]
+            rows.append({"agent": kind, "round": r, "success_rate": float(np.mean(successes)) if successes else 0.0,
+                         "dialogs": len(successes), "mean_questions": float(np.mean(questions)) if questions else 0.0})
+    return rows
+
+
+def welch_last_round(results: dict[str, list[Outcome]], rounds: int, a: str, b: str) -> float:
+    """Welch's t-test p-value of per-dialog success, agent b vs a, in the last round."""
+    xs = [float(o.success) for o in results[a] if o.state.round == rounds]
+    ys = [float(o.success) for o in results[b] if o.state.round == rounds]
+    if np.var(xs) == 0 and np.var(ys) == 0:
+        return 1.0 if np.mean(xs) == np.mean(ys) else 0.0
+    return float(stats.ttest_ind(ys, xs, equal_var=False).pvalue)

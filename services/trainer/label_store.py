@@ -1,0 +1,65 @@
+"""Durable label store: SQLite in WAL mode, each label committed before it is acknowledged,
+deduplicated by label id, so no answer a user gave is lost even if the trainer is killed."""
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+from schemas.messages import Label
+
+
+class LabelStore:
+    def __init__(self, path: Path):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.db = sqlite3.connect(str(path), check_same_thread=False)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=FULL")
+        self.db.execute("""CREATE TABLE IF NOT EXISTS labels (
+            label_id TEXT PRIMARY KEY, agent TEXT NOT NULL, predicate TEXT NOT NULL,
+            object_id INTEGER NOT NULL, value INTEGER NOT NULL, session TEXT NOT NULL, turn INTEGER NOT NULL,
+            seq INTEGER NOT NULL)""")
+        self.db.execute("CREATE TABLE IF NOT EXISTS heard (agent TEXT, predicate TEXT, PRIMARY KEY (agent, predicate))")
+        self.db.commit()
+
+    def add(self, labels: list[Label]) -> list[Label]:
+        """Store labels; returns the ones that were new (already-stored ids are ignored)."""
+        new = []
+        with self.db:
+            for label in labels:
+                seq = self.db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM labels").fetchone()[0]
+                cursor = self.db.execute(
+                    "INSERT OR IGNORE INTO labels VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    (label.label_id, label.agent, label.predicate, label.object_id, int(label.value),
+                     label.session, label.turn, seq))
+                if cursor.rowcount:
+                    new.append(label)
+        return new
+
+    def hear(self, agent: str, predicates: list[str]) -> list[str]:
+        """Remember predicates an agent heard; returns the ones heard for the first time."""
+        new = []
+        with self.db:
+            for predicate in predicates:
+                if self.db.execute("INSERT OR IGNORE INTO heard VALUES (?, ?)", (agent, predicate)).rowcount:
+                    new.append(predicate)
+        return new
+
+    def heard(self, agent: str) -> list[str]:
+        return [r[0] for r in self.db.execute("SELECT predicate FROM heard WHERE agent = ? ORDER BY predicate", (agent,))]
+
+    def labels(self, agent: str, predicate: str) -> dict[int, bool]:
+        """object id -> label; a later answer about the same object overrides an earlier one."""
+        rows = self.db.execute("SELECT object_id, value FROM labels WHERE agent = ? AND predicate = ? ORDER BY seq",
+                               (agent, predicate))
+        return {obj: bool(value) for obj, value in rows}
+
+    def count(self, agent: str | None = None) -> int:
+        if agent is None:
+            return self.db.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
+        return self.db.execute("SELECT COUNT(*) FROM labels WHERE agent = ?", (agent,)).fetchone()[0]
+
+    def agents(self) -> list[str]:
+        return [r[0] for r in self.db.execute("SELECT DISTINCT agent FROM heard UNION SELECT DISTINCT agent FROM labels")]
+
+    def close(self) -> None:
+        self.db.close()
