@@ -31,9 +31,9 @@ def _settings(args) -> Settings:
     return settings
 
 
-def _bus(settings: Settings):
+def _bus(settings: Settings, connect_timeout: float = 30.0):
     from services.runtime.zenoh_bus import ZenohBus
-    return ZenohBus(settings.config, "client", settings.endpoint)
+    return ZenohBus(settings.config, "client", settings.endpoint, connect_timeout)
 
 
 def cmd_run(args) -> int:
@@ -78,7 +78,7 @@ def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
 
     from services.runtime.launch import live_services
     rows = []
-    with _bus(settings) as bus:
+    with _bus(settings, connect_timeout=timeout) as bus:
         for name, instances in sorted(live_services(bus, settings.ns).items()):
             for instance in instances:
                 replies = bus.query(f"opal/{settings.ns}/health/{name}/{instance}", timeout=timeout)
@@ -175,7 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     demo.set_defaults(func=cmd_demo)
 
     args = parser.parse_args(argv)
-    return args.func(args)
+    from services.runtime.zenoh_bus import BusUnreachable
+    try:
+        return args.func(args)
+    except (BusUnreachable, TimeoutError, FileNotFoundError, RuntimeError) as exc:
+        print(f"opal {args.command}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

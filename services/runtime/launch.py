@@ -92,3 +92,14 @@ def stop_supervisor(ns: str, timeout: float = 30.0) -> bool:
     if pid_alive(state["pid"]):
         raise TimeoutError(f"supervisor {state['pid']} of ns {ns} did not stop within {timeout:.0f}s")
     return True
+
+
+def start_in_process(bus: Bus, settings: Settings, services: tuple[str, ...] = SERVICES) -> list:
+    """Every service in this process on one bus (the in-memory path of tests and benchmarks)."""
+    from services.cli import service_class
+    started = []
+    for name in services:
+        service = service_class(name)(bus, settings, instance=f"{name}-inproc")
+        service.start()
+        started.append(service)
+    return started

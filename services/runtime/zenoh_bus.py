@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 
 import zenoh
@@ -10,9 +11,27 @@ from services.runtime.bus import Bus, LivelinessHandler, QueryHandler, SampleHan
 from services.runtime.config import zenoh_config
 
 
+class BusUnreachable(ConnectionError):
+    pass
+
+
+def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
+    """Clients retry until the router is up (it may still be starting, or restarting)."""
+    deadline = time.monotonic() + connect_timeout
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                raise BusUnreachable(f"cannot reach the zenoh router ({exc}); is `opal up` running "
+                                     f"with the same --config/--endpoint?") from None
+            time.sleep(0.2)
+
+
 class ZenohBus(Bus):
-    def __init__(self, config_path: str | None = None, role: str = "client", endpoint: str | None = None):
-        self.session = zenoh.open(zenoh_config(config_path, role, endpoint))
+    def __init__(self, config_path: str | None = None, role: str = "client", endpoint: str | None = None,
+                 connect_timeout: float = 30.0):
+        self.session = open_session(zenoh_config(config_path, role, endpoint), connect_timeout)
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._lock = threading.Lock()
         self._undeclare: list[Callable[[], None]] = []
