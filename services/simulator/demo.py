@@ -36,7 +36,7 @@ def run_demo(args) -> int:
     else:
         bring_up(settings, args.timeout)
     world, _ = world_and_features(settings)
-    console = Console()
+    console = Console(width=max(100, Console().width))
     try:
         with _bus(settings) as bus:
             wait_live(bus, settings.ns, timeout=args.timeout)
@@ -59,26 +59,21 @@ def run_demo(args) -> int:
     rows = summarize(results, config.rounds)
     p_value = welch_last_round(results, config.rounds, "baseline", "inquisitive")
     wall_s = time.time() - started
-    messages = None
-    if log_file and not running:
-        from replay.reader import log_info
-        messages = log_info([Path(log_file).parent])["messages"]
+    from replay.reader import log_info
+    messages = log_info([settings.run_dir])["messages"] if list(settings.run_dir.glob("*.mcap")) else None
 
-    table = Table(title=f"Opportunistic active learning, {settings.world} world ({settings.extractor} features) "
-                        f"— success rate per round (Table 4.1 analogue)")
-    table.add_column("agent")
-    for r in range(1, config.rounds + 1):
-        table.add_column(f"round {r}" + (" (test)" if r == config.rounds else ""), justify="right")
-    table.add_column("questions/dialog", justify="right")
-    table.add_column("thesis round 3", justify="right")
-    for kind in ("baseline", "inquisitive"):
-        mine = [row for row in rows if row["agent"] == kind]
-        table.add_row(kind, *[f"{row['success_rate']:.3f} (n={row['dialogs']})" for row in mine],
-                      f"{sum(r['mean_questions'] * r['dialogs'] for r in mine) / max(1, sum(r['dialogs'] for r in mine)):.2f}",
-                      f"{THESIS_ROUND3[kind]:.3f}")
+    table = Table(title=f"Opportunistic active learning, {settings.world} world, {settings.extractor} features "
+                        f"(Table 4.1 analogue)")
+    for column in ("agent", "round", "success rate", "dialogs", "questions / dialog", "thesis"):
+        table.add_column(column, justify="left" if column == "agent" else "right")
+    for row in rows:
+        last = row["round"] == config.rounds
+        table.add_row(row["agent"], f"{row['round']}{' (test)' if last else ''}", f"{row['success_rate']:.3f}",
+                      str(row["dialogs"]), f"{row['mean_questions']:.2f}",
+                      f"{THESIS_ROUND3[row['agent']]:.3f}" if last and config.rounds == 3 else "")
     console.print(table)
     console.print(f"Welch t-test, round {config.rounds}, inquisitive vs baseline: p = {p_value:.4f}")
-    console.print(f"wall time {wall_s:.1f} s; log {log_file} ({messages} messages)")
+    console.print(f"wall time {wall_s:.1f} s; {messages} messages logged in {settings.run_dir}")
 
     document = {"experiment": "oal-rounds", "rows": rows, "log": log_file, "p_value_last_round": p_value,
                 "wall_time_s": wall_s, "messages": messages, "ns": settings.ns,

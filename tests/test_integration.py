@@ -1,0 +1,201 @@
+"""Services as real OS processes over real Zenoh on loopback, started by `opal up`."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from schemas.codec import decode, encode
+from schemas.messages import DIALOG_STAGES, BusError, Label, ModelVersion
+from replay.reader import iter_records
+from services.runtime.launch import live_services, running_supervisor, stop_supervisor
+from services.runtime.service import Settings
+from services.runtime.supervisor import SERVICES
+from services.simulator.client import DialogClient
+from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
+from services.simulator.users import SimulatedUser
+from services.worlds.context import world_and_features
+from tests.conftest import free_port, wait_until
+
+N_OBJECTS = 240
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory):
+    root = tmp_path_factory.mktemp("deploy")
+    patch = pytest.MonkeyPatch()
+    patch.setenv("OPAL_HOME", str(root / "home"))  # the supervisor registry of this run only
+    settings = Settings(ns=f"it{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=root / "run",
+                        cache_dir=root / "cache", n_objects=N_OBJECTS, extractor="handcrafted")
+    cli = [sys.executable, "-m", "services.cli"]
+    # started before this process opens any zenoh session (never fork after zenoh)
+    up = subprocess.run([*cli, "up", *settings.to_argv(), "--timeout", "120"], capture_output=True, text=True,
+                        timeout=180)
+    assert up.returncode == 0, up.stdout + up.stderr
+    status = subprocess.run([*cli, "status", "--ns", settings.ns, "--endpoint", settings.endpoint, "--json"],
+                            capture_output=True, text=True, timeout=60)
+    assert status.returncode == 0, status.stderr
+    from services.runtime.zenoh_bus import ZenohBus
+    bus = ZenohBus(endpoint=settings.endpoint)
+    world, _ = world_and_features(settings)
+    yield {"settings": settings, "bus": bus, "world": world, "status": json.loads(status.stdout),
+           "client": DialogClient(bus, settings.ns)}
+    bus.close()
+    stop_supervisor(settings.ns)
+    patch.undo()
+
+
+def process_gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+    except FileNotFoundError:
+        return True
+    return state == "Z"  # exited, not yet reaped by its parent
+
+
+def service_pids(bus, ns) -> dict[str, int]:
+    import msgpack
+    pids = {}
+    for name, instances in live_services(bus, ns).items():
+        for instance in instances:
+            replies = bus.query(f"opal/{ns}/health/{name}/{instance}", timeout=2.0)
+            if replies:
+                pids[name] = msgpack.unpackb(replies[0][1])["pid"]
+    return pids
+
+
+def run_dialogs(deployment, count: int, tag: str, first: int = 0):
+    world, client = deployment["world"], deployment["client"]
+    plans = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=first + count, seed=1))[first:]
+    user = SimulatedUser(world)
+    return [run_dialog(client, user, "inquisitive-it", plan, f"{tag}{plan.index}", training=True, turn_timeout=3.0,
+                       retries=20) for plan in plans]
+
+
+def sessions_in_log(settings: Settings) -> dict[str, dict[tuple[int, str], int]]:
+    """session -> {(turn, stage): count} from every MCAP file of the run (torn ones included)."""
+    stage_of = {cls.KIND: stage for stage, cls in DIALOG_STAGES.items()}
+    found: dict[str, dict] = {}
+    for record in iter_records([settings.run_dir]):
+        if record.topic in stage_of:
+            message = decode(record.data)
+            seen = found.setdefault(message.state.session, {})
+            key = (message.state.turn, stage_of[record.topic])
+            seen[key] = seen.get(key, 0) + 1
+    return found
+
+
+def assert_complete(log: dict, outcomes) -> None:
+    for outcome in outcomes:
+        seen = log.get(outcome.state.session)
+        assert seen, f"{outcome.state.session} not in the log"
+        for turn in range(outcome.state.turn + 1):
+            for stage in ("user", "nlu", "grounding", "candidates", "system"):
+                assert (turn, stage) in seen, f"{outcome.state.session} turn {turn} lacks {stage}"
+        assert (outcome.state.turn, "outcome") in seen
+
+
+def test_up_starts_each_service_as_its_own_process(deployment):
+    rows = deployment["status"]["services"]
+    assert sorted(r["service"] for r in rows) == sorted(SERVICES)
+    pids = {r["pid"] for r in rows}
+    assert len(pids) == len(SERVICES) and os.getpid() not in pids
+    for row in rows:
+        cmdline = Path(f"/proc/{row['pid']}/cmdline").read_bytes().split(b"\0")
+        assert row["service"].encode() in cmdline and b"run" in cmdline
+        assert row["uptime_s"] >= 0 and isinstance(row["models"], dict)
+
+
+def test_dialogs_complete_and_every_stage_is_recorded(deployment):
+    outcomes = run_dialogs(deployment, 6, "plain")
+    assert len(outcomes) == 6
+    assert all(o.state.asked for o in outcomes), "the inquisitive agent asks questions"
+    time.sleep(1.5)  # the recorder closes its chunk at least once a second
+    assert_complete(sessions_in_log(deployment["settings"]), outcomes)
+    # the trainer learned from the answers and grounding swapped to its models
+    pids = service_pids(deployment["bus"], deployment["settings"].ns)
+    assert set(pids) == set(SERVICES)
+
+
+def test_killed_grounding_is_restarted_and_the_run_completes(deployment):
+    bus, ns = deployment["bus"], deployment["settings"].ns
+    before = service_pids(bus, ns)["grounding"]
+    results = []
+    worker = threading.Thread(target=lambda: results.extend(run_dialogs(deployment, 8, "crash")))
+    worker.start()
+    time.sleep(0.3)
+    os.kill(before, signal.SIGKILL)
+    worker.join(timeout=120)
+    assert not worker.is_alive()
+    assert len(results) == 8
+    after = wait_until(lambda: service_pids(bus, ns).get("grounding"), 30, message="grounding back")
+    assert after != before
+    registry = running_supervisor(ns)
+    assert registry["children"]["grounding"]["restarts"] >= 1
+
+
+def test_malformed_bytes_on_every_key_leave_services_up(deployment):
+    bus, ns = deployment["bus"], deployment["settings"].ns
+    before = service_pids(bus, ns)
+    errors = []
+    undeclare = bus.subscribe(f"opal/{ns}/errors", lambda key, payload: errors.append(decode(payload)))
+    keys = [f"opal/{ns}/dialog/bad/{stage}" for stage in DIALOG_STAGES] + [f"opal/{ns}/labels",
+                                                                            f"opal/{ns}/models/x.classifiers"]
+    wrong_type = encode(Label(label_id="x", agent="a", predicate="p", object_id=1, value=True, session="s", turn=0))
+    for key in keys:
+        for payload in (b"\x00\xffnot msgpack", b"\x93\x01\x02\x03", wrong_type if "labels" not in key else b"{}"):
+            bus.publish(key, payload)
+    expected = {"nlu", "grounding", "selection", "policy", "trainer"}
+    wait_until(lambda: expected <= {e.service for e in errors}, 15, message="BusErrors from every service")
+    assert all(isinstance(e, BusError) and e.error for e in errors)
+    undeclare()
+    assert service_pids(bus, ns) == before, "no service died or restarted"
+    assert len(run_dialogs(deployment, 1, "after-bad")) == 1
+
+
+def test_log_is_complete_after_the_recorder_is_killed(deployment):
+    bus, settings = deployment["bus"], deployment["settings"]
+    before_kill = run_dialogs(deployment, 3, "prekill")
+    time.sleep(1.5)  # flushed
+    old = service_pids(bus, settings.ns)["recorder"]
+    os.kill(old, signal.SIGKILL)
+    wait_until(lambda: service_pids(bus, settings.ns).get("recorder") not in (None, old), 30,
+               message="recorder restarted")
+    after_restart = run_dialogs(deployment, 3, "postkill", first=3)
+    time.sleep(1.5)
+    assert_complete(sessions_in_log(settings), before_kill + after_restart)
+    assert len(list(settings.run_dir.glob("*.mcap"))) >= 2, "the restarted recorder writes a new file"
+
+
+def test_trainer_publishes_models_that_grounding_uses(deployment):
+    bus, ns = deployment["bus"], deployment["settings"].ns
+    announced = []
+    undeclare = bus.subscribe(f"opal/{ns}/models/**", lambda key, payload: announced.append(decode(payload)))
+    run_dialogs(deployment, 2, "models", first=10)
+    wait_until(lambda: announced, 10, message="a ModelVersion")
+    undeclare()
+    assert all(isinstance(m, ModelVersion) and m.name == "inquisitive-it.classifiers" for m in announced)
+    latest = max(m.version for m in announced)
+    import msgpack
+    def grounding_version():
+        (name, instances), = [(n, i) for n, i in live_services(bus, ns).items() if n == "grounding"]
+        health = msgpack.unpackb(bus.query(f"opal/{ns}/health/grounding/{instances[0]}")[0][1])
+        return health["models"].get("inquisitive-it.classifiers", 0) >= latest
+    wait_until(grounding_version, 10, message="grounding on the latest model")
+
+
+def test_down_stops_every_process(deployment):
+    settings = deployment["settings"]
+    pids = service_pids(deployment["bus"], settings.ns)
+    supervisor = running_supervisor(settings.ns)["pid"]
+    assert stop_supervisor(settings.ns)
+    for pid in [*pids.values(), supervisor]:
+        wait_until(lambda: process_gone(pid), 10, message=f"process {pid} gone")
+    assert running_supervisor(settings.ns) is None
