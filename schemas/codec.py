@@ -59,8 +59,10 @@ def decode_envelope(data: bytes) -> Envelope:
     if len(data) > MAX_MESSAGE_BYTES:
         raise DecodeError("$", f"message of {len(data)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte limit")
     try:
-        raw = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, max_str_len=MAX_STR_LEN,
-                              max_bin_len=MAX_STR_LEN, max_array_len=MAX_LIST_LEN, max_map_len=MAX_LIST_LEN)
+        # msgpack's own limits only bound memory; the field limits are checked below, where the field has a name
+        raw = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, max_str_len=MAX_MESSAGE_BYTES,
+                              max_bin_len=MAX_MESSAGE_BYTES, max_array_len=MAX_MESSAGE_BYTES,
+                              max_map_len=MAX_MESSAGE_BYTES)
     except Exception as exc:  # msgpack raises several unrelated exception types
         raise DecodeError("$", f"not valid msgpack ({type(exc).__name__}: {exc})") from None
     if not isinstance(raw, dict):
@@ -114,15 +116,21 @@ def _from_wire(tp: Any, value: Any, path: str) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise DecodeError(path, f"expected str, got {type(value).__name__}")
+        if len(value) > MAX_STR_LEN:
+            raise DecodeError(path, f"string of {len(value)} characters exceeds the {MAX_STR_LEN} limit")
         return value
     if origin is list:
         if not isinstance(value, list):
             raise DecodeError(path, f"expected a list, got {type(value).__name__}")
+        if len(value) > MAX_LIST_LEN:
+            raise DecodeError(path, f"list of {len(value)} items exceeds the {MAX_LIST_LEN} limit")
         (item,) = typing.get_args(tp)
         return [_from_wire(item, v, f"{path}[{i}]") for i, v in enumerate(value)]
     if origin is dict:
         if not isinstance(value, dict):
             raise DecodeError(path, f"expected a map, got {type(value).__name__}")
+        if len(value) > MAX_LIST_LEN:
+            raise DecodeError(path, f"map of {len(value)} entries exceeds the {MAX_LIST_LEN} limit")
         key_tp, value_tp = typing.get_args(tp)
         return {_from_wire(key_tp, k, f"{path}.<key>"): _from_wire(value_tp, v, f"{path}.{k}") for k, v in value.items()}
     if dataclasses.is_dataclass(tp):

@@ -87,7 +87,7 @@ class ClassifierBank:
 
     def kappa(self, predicate: str) -> float:
         model = self.models.get(predicate)
-        return model.kappa if model is not None else 0.0
+        return model.kappa if model is not None and model.has_classifier else 0.0
 
     def confidence(self, predicate: str, X: np.ndarray) -> np.ndarray:
         """kappa(p, o) = C(p) * min(1, |f(p, o)|)."""

@@ -22,7 +22,7 @@ def parse_yes_no(text: str) -> bool | None:
 def parse_example(text: str, offered: list[int]) -> int | str | None:
     """An object id among `offered`, "none" for "none of these", or None if unclear."""
     lowered = text.lower()
-    ids = [int(m) for m in NUMBER.findall(lowered) if int(m) in offered]
+    ids = list(dict.fromkeys(int(m) for m in NUMBER.findall(lowered) if int(m) in offered))
     if len(ids) == 1:
         return ids[0]
     if not ids and NONE_OF_THESE.search(lowered):

@@ -29,6 +29,7 @@ class RoundsConfig:
     dialogs_per_round: int = 40
     test_size: int = 4
     train_size: int = 8
+    fold_size: int | None = 16  # objects per fold used (None: the whole fold); small folds, as in the thesis
     seed: int = 0
 
 
@@ -43,7 +44,7 @@ class DialogPlan:
 
 
 def plan_dialogs(world, config: RoundsConfig) -> list[DialogPlan]:
-    folds = world.folds(config.rounds + 1)
+    folds = [fold[:config.fold_size] for fold in world.folds(config.rounds + 1)]
     plans = []
     for r in range(1, config.rounds + 1):
         train_fold, test_fold = folds[r], folds[r - 1]

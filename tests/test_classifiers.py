@@ -1,0 +1,140 @@
+"""services/grounding/classifiers.py: per-predicate SVMs, C(p), kappa(p, o), the guess scores, persistence."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.grounding import classifiers
+from services.grounding.classifiers import MIN_PER_CLASS, ClassifierBank, PredicateModel, fit_predicate
+
+
+def blobs(n_per_class=20, dim=4, distance=10.0, seed=0):
+    rng = np.random.default_rng(seed)
+    centre = np.zeros(dim)
+    centre[0] = distance / 2
+    X = np.vstack([rng.normal(centre, 1.0, (n_per_class, dim)), rng.normal(-centre, 1.0, (n_per_class, dim))])
+    y = np.array([1] * n_per_class + [0] * n_per_class)
+    return X, y
+
+
+def test_too_few_labels_per_class_gives_no_classifier():
+    X, y = blobs()
+    few = np.r_[np.flatnonzero(y == 1)[:MIN_PER_CLASS - 1], np.flatnonzero(y == 0)]
+    model = fit_predicate("red", X[few], y[few])
+    assert not model.has_classifier and model.kappa == 0.0
+    assert (model.positives, model.negatives) == (MIN_PER_CLASS - 1, 20)
+    assert not fit_predicate("red", X[:0], y[:0]).has_classifier
+
+
+def test_minimum_labels_give_a_classifier():
+    X, y = blobs()
+    idx = np.r_[np.flatnonzero(y == 1)[:MIN_PER_CLASS], np.flatnonzero(y == 0)[:MIN_PER_CLASS]]
+    assert fit_predicate("red", X[idx], y[idx]).has_classifier
+
+
+def test_separable_data_gives_kappa_near_one():
+    X, y = blobs()
+    model = fit_predicate("red", X, y)
+    assert model.has_classifier and model.weights.shape == (4,)
+    assert model.kappa > 0.9
+    bank = ClassifierBank({"red": model}, 4)
+    assert np.array_equal(bank.predict("red", X), np.where(y == 1, 1, -1))
+
+
+def test_random_labels_give_kappa_near_zero():
+    kappas = []
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        X = rng.normal(size=(40, 4))
+        y = rng.permutation(np.r_[np.ones(20), np.zeros(20)]).astype(int)
+        kappas.append(fit_predicate("red", X, y, seed=seed).kappa)
+    assert all(k >= 0.0 for k in kappas)
+    assert np.mean(kappas) < 0.25
+
+
+def test_negative_agreement_is_clipped_to_zero(monkeypatch):
+    monkeypatch.setattr(classifiers, "cohen_kappa_score", lambda y, pred: -0.4)
+    X, y = blobs()
+    model = fit_predicate("red", X, y)
+    assert model.has_classifier and model.kappa == 0.0
+
+
+def hand_bank() -> ClassifierBank:
+    return ClassifierBank({
+        "red": PredicateModel("red", 5, 5, kappa=0.5, weights=np.array([1.0, 0.0]), bias=-0.5),
+        "mug": PredicateModel("mug", 4, 6, kappa=0.25, weights=np.array([0.0, 1.0]), bias=0.0),
+        "new": PredicateModel("new", 1, 0),  # too few labels: no classifier
+        "chance": PredicateModel("chance", 5, 5, kappa=0.0, weights=np.array([-3.0, -3.0]), bias=0.0),
+    }, dim=2)
+
+
+OBJECTS = np.array([[1.0, 1.0], [1.0, -1.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+def test_predict_is_the_sign_of_the_margin():
+    bank = hand_bank()
+    assert bank.predict("red", OBJECTS).tolist() == [1, 1, -1, -1]
+    assert bank.predict("mug", OBJECTS).tolist() == [1, -1, 1, -1]
+    assert set(bank.predict("unheard", OBJECTS).tolist()) <= {-1, 1}
+
+
+def test_confidence_is_kappa_times_clipped_margin():
+    bank = hand_bank()
+    X = np.array([[0.6, 0.0], [1.0, 0.0], [-3.0, 0.0], [2.0, 9.0]])  # red margins 0.1, 0.5, -3.5, 1.5
+    assert bank.confidence("red", X) == pytest.approx([0.05, 0.25, 0.5, 0.5])
+    assert bank.confidence("new", X).tolist() == [0.0] * 4
+    assert bank.confidence("unheard", X).tolist() == [0.0] * 4
+
+
+def test_fitted_confidence_is_bounded_and_lower_near_the_boundary():
+    X, y = blobs(distance=6.0)
+    bank = ClassifierBank({"red": fit_predicate("red", X, y)}, 4)
+    kappa = bank.kappa("red")
+    confidence = bank.confidence("red", X)
+    assert np.all(confidence >= 0) and np.all(confidence <= kappa + 1e-12)
+    margin = bank.decision_function("red", X)
+    assert confidence == pytest.approx(kappa * np.minimum(1.0, np.abs(margin)))
+    far, near = np.zeros((1, 4)), np.zeros((1, 4))
+    far[0, 0] = 3.0  # a blob centre
+    near[0, 0] = -bank.models["red"].bias / bank.models["red"].weights[0]  # on the boundary along axis 0
+    assert bank.confidence("red", near)[0] < 0.05 < bank.confidence("red", far)[0]
+
+
+def test_scores_sum_decisions_weighted_by_kappa():
+    bank = hand_bank()
+    scores = bank.scores(["red", "mug", "new", "chance", "unheard"], OBJECTS)
+    # red: 0.5 * [1, 1, -1, -1]; mug: 0.25 * [1, -1, 1, -1]; the rest have C(p) = 0
+    assert scores == pytest.approx([0.75, 0.25, -0.25, -0.75])
+    assert int(np.argmax(scores)) == 0
+    assert bank.scores(["new", "chance", "unheard"], OBJECTS).tolist() == [0.0] * 4
+    assert int(np.argmax(bank.scores(["mug"], OBJECTS[1:]))) == 1  # object [0, 1]
+
+
+def test_save_load_round_trip_without_pickle(tmp_path):
+    X, y = blobs()
+    bank = ClassifierBank({"red": fit_predicate("red", X, y), "new": PredicateModel("new", 1, 0)}, 4)
+    path = tmp_path / "model.npz"
+    bank.save(path)
+    assert [p.name for p in tmp_path.iterdir()] == ["model.npz"]  # no temporary file left
+    with np.load(path, allow_pickle=False) as data:
+        assert sorted(data["predicates"].tolist()) == ["new", "red"]
+    loaded = ClassifierBank.load(path)
+    assert loaded.dim == 4 and sorted(loaded.predicates) == ["new", "red"]
+    red, original = loaded.models["red"], bank.models["red"]
+    assert (red.positives, red.negatives, red.kappa, red.bias) == (
+        original.positives, original.negatives, original.kappa, original.bias)
+    assert np.array_equal(red.weights, original.weights)
+    assert not loaded.models["new"].has_classifier
+    assert np.array_equal(loaded.predict("red", X), bank.predict("red", X))
+    assert loaded.content_hash() == bank.content_hash()
+
+
+def test_content_hash_changes_with_weights_and_bias():
+    bank = hand_bank()
+    before = bank.content_hash()
+    assert hand_bank().content_hash() == before
+    bank.models["red"].weights = np.array([1.0, 0.001])
+    assert bank.content_hash() != before
+    other = hand_bank()
+    other.models["mug"].bias = 0.1
+    assert other.content_hash() != before

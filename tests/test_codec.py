@@ -1,0 +1,248 @@
+"""schemas/: message dataclasses, the validating msgpack codec and the generated JSON Schemas."""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+
+import jsonschema
+import msgpack
+import pytest
+
+from schemas.codec import MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, decode_envelope, encode
+from schemas.jsonschema import SCHEMA_DIR, message_schema, write_all
+from schemas.messages import (
+    MESSAGES, BusError, CandidateQuery, Candidates, DialogState, Grounding, Label, ModelVersion, Outcome,
+    PredicateInfo, Query, SystemAct, Understanding, UserTurn,
+)
+
+
+def make_state(**changes) -> DialogState:
+    state = DialogState(
+        session="s-42", agent="inquisitive-c1", round=2, training=True, test_objects=[3, 7, 11],
+        train_objects=[20, 21, 22, 23], turn=4, description=["red", "mug"],
+        asked=[Query("label", "red", True, object_id=21, label=False),
+               Query("example", "shini", False, example=22),
+               Query("example", "tall", False, none_of_these=True)],
+        pending=Query("label", "mug", True, object_id=23))
+    return dataclasses.replace(state, **changes)
+
+
+def instances() -> list:
+    state = make_state()
+    answer = Query("label", "mug", True, object_id=23, label=True)
+    return [
+        UserTurn(state=state, text="yes, it is"),
+        Understanding(state=make_state(pending=None), intent="answer", answer=answer),
+        Understanding(state=make_state(asked=[], pending=None), intent="describe", predicates=["red", "mug"]),
+        Grounding(state=state, intent="describe", scores=[0.5, -1.25, 0.0], guess=3,
+                  predicates=[PredicateInfo("red", 3, 5, 0.625, True, [0.125, 0.9, 1.0, 0.0]),
+                              PredicateInfo("mug", 0, 0, 0.0, False, [0.0, 0.0, 0.0, 0.0])],
+                  model_versions={"inquisitive-c1.classifiers": 7}),
+        Candidates(state=state, guess=3, scores=[0.5, -1.25, 0.0],
+                   queries=[CandidateQuery("label", "red", True, object_id=20, probability=0.75,
+                                           features=[0.75, 1.0, 0.625, 0.125, 1.386, 1.792, 1.0]),
+                            CandidateQuery("example", "shini", False)]),
+        SystemAct(state=state, act="label_query", text="Would you use the word 'mug' to describe object 23?",
+                  query=Query("label", "mug", True, object_id=23), model_versions={"x.classifiers": 1}),
+        SystemAct(state=make_state(pending=None), act="guess", text="I think you mean object 3.", guess=3),
+        Outcome(state=make_state(pending=None), target=7, guess=3, success=False),
+        Label(label_id="s-42/4/mug/23", agent="inquisitive-c1", predicate="mug", object_id=23, value=True,
+              session="s-42", turn=4),
+        ModelVersion(name="inquisitive-c1.classifiers", version=7, content_hash="ab" * 32,
+                     path="/runs/t/models/inquisitive-c1.classifiers/7/model.npz",
+                     metrics={"mean_kappa": 0.4, "labels": 12.0}),
+        BusError(service="nlu", instance="host-1", source_key="opal/t/dialog/s-42/user",
+                 error="rejected: type: unknown", count=3),
+    ]
+
+
+def test_instances_cover_every_message_class():
+    assert {type(m) for m in instances()} == set(MESSAGES)
+
+
+@pytest.mark.parametrize("message", instances(), ids=lambda m: type(m).KIND)
+def test_round_trip(message):
+    envelope = decode_envelope(encode(message, sent_ns=1_700_000_000_123_456_789))
+    assert envelope.message == message  # dataclass equality also checks the nested classes
+    assert envelope.sent_ns == 1_700_000_000_123_456_789
+    assert decode(encode(message)) == message
+
+
+def test_round_trip_keeps_nested_types_and_optionals():
+    turn = decode(encode(instances()[0]))
+    assert isinstance(turn.state, DialogState) and isinstance(turn.state.pending, Query)
+    assert [type(q) for q in turn.state.asked] == [Query] * 3
+    assert turn.state.asked[1].label is None and turn.state.asked[1].example == 22
+    assert decode(encode(UserTurn(make_state(pending=None), "hi"))).state.pending is None
+
+
+# -- rejections ---------------------------------------------------------------
+
+def packed(body, kind="UserTurn", v=1, ts=1) -> bytes:
+    return msgpack.packb({"type": kind, "v": v, "ts": ts, "body": body}, use_bin_type=True)
+
+
+def body_of(message) -> dict:
+    return copy.deepcopy(dataclasses.asdict(message))
+
+
+def rejected(data) -> DecodeError:
+    with pytest.raises(DecodeError) as info:
+        decode(data)
+    return info.value
+
+
+def turn_body() -> dict:
+    return body_of(instances()[0])
+
+
+def test_rejects_bytes_that_are_not_msgpack():
+    assert rejected(b"\xc1\xc1\xc1").field == "$"  # 0xc1 is never used by msgpack
+    assert rejected(packed(turn_body())[:-5]).field == "$"  # truncated
+    assert rejected("not bytes").field == "$"
+
+
+def test_rejects_envelope_that_is_not_a_map():
+    assert rejected(msgpack.packb(["UserTurn", 1, 1, {}])).field == "$"
+    assert rejected(msgpack.packb({"type": "UserTurn", "v": 1, "body": turn_body()})).field == "$"  # no ts
+
+
+def test_rejects_unknown_type_and_unsupported_version():
+    assert rejected(packed(turn_body(), kind="DialogState")).field == "type"
+    assert rejected(packed(turn_body(), kind=7)).field == "type"
+    assert rejected(packed(turn_body(), v=2)).field == "v"
+    assert rejected(packed(turn_body(), v=True)).field == "v"
+    assert rejected(packed(turn_body(), ts="now")).field == "ts"
+
+
+@pytest.mark.parametrize("where, value, field", [
+    (("state", "test_objects", 1), "7", "UserTurn.state.test_objects[1]"),
+    (("state", "asked", 0, "label"), "no", "UserTurn.state.asked[0].label"),
+    (("state", "pending", "object_id"), 2.5, "UserTurn.state.pending.object_id"),
+    (("state", "round"), True, "UserTurn.state.round"),  # bool is not an int
+    (("state", "training"), 1, "UserTurn.state.training"),  # nor an int a bool
+    (("state", "asked"), {"0": None}, "UserTurn.state.asked"),
+    (("text",), None, "UserTurn.text"),  # not Optional
+    (("text",), b"bytes", "UserTurn.text"),
+])
+def test_rejects_wrong_type_naming_the_field(where, value, field):
+    body = turn_body()
+    target = body
+    for step in where[:-1]:
+        target = target[step]
+    target[where[-1]] = value
+    assert rejected(packed(body)).field == field
+
+
+def test_rejects_nan_and_bool_in_deep_number_fields():
+    body = body_of(instances()[3])
+    body["predicates"][1]["train_confidence"][2] = float("nan")
+    assert rejected(packed(body, kind="Grounding")).field == "Grounding.predicates[1].train_confidence[2]"
+    body = body_of(instances()[3])
+    body["model_versions"]["inquisitive-c1.classifiers"] = False
+    assert rejected(packed(body, kind="Grounding")).field == "Grounding.model_versions.inquisitive-c1.classifiers"
+
+
+def test_rejects_missing_required_field_but_defaults_optional_ones():
+    body = turn_body()
+    del body["text"]
+    assert rejected(packed(body)).field == "UserTurn.text"
+    body = turn_body()
+    del body["state"]["session"]
+    assert rejected(packed(body)).field == "UserTurn.state.session"
+    body = turn_body()
+    del body["state"]["pending"], body["state"]["asked"]
+    state = decode(packed(body)).state
+    assert state.pending is None and state.asked == []
+
+
+def test_rejects_unknown_fields():
+    body = turn_body()
+    body["mood"] = "happy"
+    assert rejected(packed(body)).field == "UserTurn.mood"
+    body = turn_body()
+    body["state"]["asked"][2]["confidence"] = 1.0
+    assert rejected(packed(body)).field == "UserTurn.state.asked[2].confidence"
+
+
+def test_rejects_message_over_size_limit():
+    error = rejected(b"\x00" * (MAX_MESSAGE_BYTES + 1))
+    assert error.field == "$" and "limit" in error.problem
+
+
+def test_string_length_limit():
+    body = turn_body()
+    body["text"] = "a" * MAX_STR_LEN
+    assert decode(packed(body)).text == body["text"]  # the limit itself is allowed
+    body["text"] = "a" * (MAX_STR_LEN + 1)
+    rejected(packed(body))
+
+
+def test_string_over_limit_names_the_field():
+    body = turn_body()
+    body["text"] = "a" * (MAX_STR_LEN + 1)
+    assert rejected(packed(body)).field == "UserTurn.text"
+
+
+def test_schema_valid_multibyte_string_is_accepted():
+    message = UserTurn(make_state(), "é" * MAX_STR_LEN)
+    jsonschema.validate(msgpack.unpackb(encode(message)), message_schema(UserTurn))  # valid per the contract
+    assert decode(encode(message)) == message
+
+
+def test_encode_refuses_non_messages():
+    for thing in (make_state(), Query("label", "red", True), {"type": "UserTurn"}, "text"):
+        with pytest.raises(TypeError):
+            encode(thing)
+
+
+# -- JSON Schema --------------------------------------------------------------
+
+def test_checked_in_schemas_match_the_code(tmp_path):
+    written = write_all(tmp_path)
+    assert sorted(p.name for p in written) == sorted(p.name for p in SCHEMA_DIR.glob("*.schema.json"))
+    for path in written:
+        assert path.read_bytes() == (SCHEMA_DIR / path.name).read_bytes(), f"{path.name} drifted: regenerate"
+
+
+def test_every_message_class_has_a_checked_in_schema():
+    for cls in MESSAGES:
+        schema = json.loads((SCHEMA_DIR / f"{cls.KIND}.schema.json").read_text())
+        assert schema["title"] == cls.KIND
+        assert schema["properties"]["v"] == {"const": cls.VERSION}
+
+
+def checked_in_validator(kind: str) -> jsonschema.Draft202012Validator:
+    schema = json.loads((SCHEMA_DIR / f"{kind}.schema.json").read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema)
+
+
+@pytest.mark.parametrize("message", instances(), ids=lambda m: type(m).KIND)
+def test_encoded_messages_validate_against_their_schema(message):
+    checked_in_validator(message.KIND).validate(msgpack.unpackb(encode(message)))
+
+
+@pytest.mark.parametrize("message", instances(), ids=lambda m: type(m).KIND)
+def test_tampered_messages_fail_schema_and_decode(message):
+    validator = checked_in_validator(message.KIND)
+    wire = msgpack.unpackb(encode(message))
+    first_field = dataclasses.fields(message)[0].name  # state, label_id, name or service: never an int
+    for tamper in ({"body": {**wire["body"], first_field: 12345}},
+                   {"body": {**wire["body"], "bogus": 1}},
+                   {"type": "Other"},
+                   {"v": 99}):
+        bad = {**wire, **tamper}
+        assert not validator.is_valid(bad), tamper
+        with pytest.raises(DecodeError):
+            decode(msgpack.packb(bad))
+
+
+def test_deep_tamper_fails_schema():
+    wire = msgpack.unpackb(encode(instances()[3]))
+    wire["body"]["predicates"][0]["kappa"] = "high"
+    assert not checked_in_validator("Grounding").is_valid(wire)
+    wire = msgpack.unpackb(encode(instances()[0]))
+    wire["body"]["state"]["asked"][0]["object_id"] = "21"
+    assert not checked_in_validator("UserTurn").is_valid(wire)

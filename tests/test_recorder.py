@@ -1,0 +1,143 @@
+"""services/recorder/mcap_log.py (writing) and replay/reader.py (reading, also torn and foreign files)."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import msgpack
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from replay.reader import iter_records, log_info
+from schemas.codec import encode
+from schemas.jsonschema import schema_text
+from schemas.messages import BusError, DialogState, Label, UserTurn
+from services.recorder.mcap_log import INVALID_TOPIC, McapLog
+
+
+def label(i: int) -> Label:
+    return Label(label_id=f"s/{i}/red/{i}", agent="a", predicate="red", object_id=i, value=i % 2 == 0,
+                 session="s", turn=i)
+
+
+def turn(i: int) -> UserTurn:
+    state = DialogState(session=f"s{i}", agent="a", round=0, training=True, test_objects=[1, 2],
+                        train_objects=[3, 4], turn=i)
+    return UserTurn(state=state, text=f"the red mug number {i}")
+
+
+def error() -> BusError:
+    return BusError(service="nlu", instance="i", source_key="opal/t/dialog/s/user", error="bad", count=1)
+
+
+def only_file(directory):
+    (path,) = directory.glob("*.mcap")
+    return path
+
+
+def test_one_channel_per_kind_with_jsonschema_records(tmp_path):
+    log = McapLog(tmp_path)
+    sent = [turn(1), label(1), label(2), error()]
+    payloads = [encode(m, sent_ns=1000 + i) for i, m in enumerate(sent)]
+    for i, (message, payload) in enumerate(zip(sent, payloads)):
+        assert log.write(message.key("t"), payload, log_time_ns=2000 + i) == message.KIND
+    log.close()
+    with open(only_file(tmp_path), "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        assert set(schemas) == {"UserTurn", "Label", "BusError"}
+        assert {s.encoding for s in schemas.values()} == {"jsonschema"}
+        assert schemas["Label"].data == schema_text(Label).encode()
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert set(channels) == {"UserTurn", "Label", "BusError"}
+        assert {c.message_encoding for c in channels.values()} == {"msgpack"}
+        assert all(schemas[c.topic].id == c.schema_id for c in channels.values())
+        read = [(channel.topic, message.data, message.publish_time, message.log_time)
+                for _, channel, message in reader.iter_messages(log_time_order=True)]
+    expected = [(m.KIND, p, 1000 + i, 2000 + i) for i, (m, p) in enumerate(zip(sent, payloads))]
+    assert read == expected  # the bytes exactly as they travelled
+
+
+def test_undecodable_payload_goes_to_the_invalid_channel(tmp_path):
+    log = McapLog(tmp_path)
+    bad = [b"\xc1 not msgpack", msgpack.packb({"type": "Label", "v": 99, "ts": 1, "body": {}})]
+    assert [log.write("opal/t/labels", payload) for payload in bad] == [INVALID_TOPIC] * 2
+    log.close()
+    records = list(iter_records([tmp_path]))
+    assert [(r.topic, r.message_encoding, r.schema_name) for r in records] == [(INVALID_TOPIC, "msgpack", None)] * 2
+    assert [msgpack.unpackb(r.data) for r in records] == [{"key": "opal/t/labels", "payload": p} for p in bad]
+
+
+def test_split_by_size_keeps_every_message(tmp_path):
+    log = McapLog(tmp_path, max_bytes=2_000, chunk_size=500)
+    for i in range(60):
+        log.write("opal/t/labels", encode(label(i)))
+    log.write("opal/t/dialog/s/user", encode(turn(0)))
+    log.close()
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) > 1 and log.files == files
+    info = log_info([tmp_path])
+    assert info["messages"] == 61 and info["channels"] == {"Label": 60, "UserTurn": 1}
+    assert info["files"] == [str(f) for f in files]
+    object_ids = [msgpack.unpackb(r.data)["body"]["object_id"] for r in iter_records([tmp_path], topics=["Label"])]
+    assert object_ids == list(range(60))
+
+
+def test_flushed_messages_survive_a_killed_writer(tmp_path):
+    log = McapLog(tmp_path / "run", flush_interval_s=0)
+    for i in range(25):
+        log.write("opal/t/labels", encode(label(i)), log_time_ns=1_000 + i)
+        log.tick()
+    copy = tmp_path / "killed.mcap"
+    shutil.copy(log.current, copy)  # the writer is still open: no summary, no footer
+    info = log_info([copy])
+    assert info["messages"] == 25 and info["channels"] == {"Label": 25}
+    assert (info["start_ns"], info["end_ns"]) == (1_000, 1_024)
+    log.close()
+
+
+def test_file_torn_inside_its_last_chunk_yields_the_earlier_chunks(tmp_path):
+    log = McapLog(tmp_path / "run", flush_interval_s=0)
+    for i in range(10):
+        log.write("opal/t/labels", encode(label(i)))
+    log.tick()
+    first_chunks_end = log.current.stat().st_size
+    for i in range(10):
+        log.write("opal/t/dialog/s/user", encode(turn(i)))
+    log.tick()
+    second_chunk_end = log.current.stat().st_size
+    data = log.current.read_bytes()
+    log.close()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: (first_chunks_end + second_chunk_end) // 2])
+    info = log_info([torn])
+    assert info["messages"] == 10 and info["channels"] == {"Label": 10}
+
+
+def test_reads_a_foreign_mcap_file(tmp_path):
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="someone else")
+        schema = writer.register_schema("acme.Pose", "jsonschema", b'{"type": "object"}')
+        poses = writer.register_channel("/robot/pose", "json", schema)
+        notes = writer.register_channel("/notes", "json", 0)
+        for i in range(3):
+            writer.add_message(poses, log_time=100 + i, publish_time=100 + i, data=json.dumps({"x": i}).encode())
+        writer.add_message(notes, log_time=50, publish_time=50, data=b'"hello"')
+        writer.finish()
+    records = list(iter_records([path]))
+    assert [(r.topic, r.message_encoding, r.schema_name, r.schema_encoding) for r in records] == (
+        [("/notes", "json", None, None)] + [("/robot/pose", "json", "acme.Pose", "jsonschema")] * 3)
+    assert [json.loads(r.data) for r in records[1:]] == [{"x": 0}, {"x": 1}, {"x": 2}]
+    assert [r.topic for r in iter_records([path], topics=["/notes"])] == ["/notes"]
+    info = log_info([path])
+    assert info["messages"] == 4 and info["channels"] == {"/notes": 1, "/robot/pose": 3}
+    assert (info["start_ns"], info["end_ns"]) == (50, 102)
+
+
+def test_missing_log_is_an_error(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        log_info([tmp_path / "nope.mcap"])

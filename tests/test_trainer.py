@@ -1,0 +1,153 @@
+"""services/trainer: answers -> labels, the durable LabelStore, the versioned ModelStore, `train_bank`."""
+from __future__ import annotations
+
+import sqlite3
+
+import numpy as np
+import pytest
+
+from schemas.messages import DialogState, Label, Query
+from services.grounding.classifiers import ClassifierBank, PredicateModel
+from services.trainer.label_store import LabelStore
+from services.trainer.labels import labels_from_answer
+from services.trainer.model_store import ModelStore, agent_of, classifiers_model
+from services.trainer.service import train_bank
+
+STATE = DialogState(session="s9", agent="baseline-a", round=1, training=True, test_objects=[1, 2],
+                    train_objects=[10, 11, 12], turn=4)
+
+
+def label(predicate="red", object_id=10, value=True, session="s1", turn=1, agent="a") -> Label:
+    return Label(label_id=f"{session}/{turn}/{predicate}/{object_id}", agent=agent, predicate=predicate,
+                 object_id=object_id, value=value, session=session, turn=turn)
+
+
+# -- labels_from_answer -------------------------------------------------------
+
+def test_label_answer_gives_one_label():
+    labels = labels_from_answer(STATE, Query("label", "red", True, object_id=11, label=False))
+    assert labels == [Label("s9/4/red/11", "baseline-a", "red", 11, False, "s9", 4)]
+
+
+def test_example_answer_gives_one_positive():
+    labels = labels_from_answer(STATE, Query("example", "tall", False, example=12))
+    assert [(l.predicate, l.object_id, l.value) for l in labels] == [("tall", 12, True)]
+
+
+def test_none_of_these_gives_a_negative_for_every_training_object():
+    labels = labels_from_answer(STATE, Query("example", "tall", False, none_of_these=True))
+    assert [(l.object_id, l.value) for l in labels] == [(10, False), (11, False), (12, False)]
+    assert len({l.label_id for l in labels}) == 3
+
+
+@pytest.mark.parametrize("query", [Query("label", "red", True, object_id=11), Query("example", "tall", False)])
+def test_unanswered_query_gives_no_labels(query):
+    assert labels_from_answer(STATE, query) == []
+
+
+# -- LabelStore ---------------------------------------------------------------
+
+def test_label_store_uses_wal(tmp_path):
+    store = LabelStore(tmp_path / "db" / "labels.sqlite")
+    assert store.db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    store.close()
+    other = sqlite3.connect(tmp_path / "db" / "labels.sqlite")  # WAL is a property of the file
+    assert other.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    other.close()
+
+
+def test_label_store_dedupes_by_label_id(tmp_path):
+    store = LabelStore(tmp_path / "labels.sqlite")
+    first = label()
+    assert store.add([first, label(), label(object_id=11)]) == [first, label(object_id=11)]
+    assert store.add([first]) == []
+    assert store.count() == 2 and store.count("a") == 2 and store.count("b") == 0
+
+
+def test_later_label_overrides_and_replay_does_not_undo_it(tmp_path):
+    store = LabelStore(tmp_path / "labels.sqlite")
+    store.add([label(value=True, turn=1), label(object_id=11, value=False, turn=1)])
+    store.add([label(value=False, turn=3)])
+    assert store.labels("a", "red") == {10: False, 11: False}
+    store.add([label(value=True, turn=1)])  # the earlier answer replayed: a duplicate id, ignored
+    assert store.labels("a", "red") == {10: False, 11: False}
+    assert store.labels("b", "red") == {} and store.labels("a", "mug") == {}
+
+
+def test_heard_bookkeeping(tmp_path):
+    store = LabelStore(tmp_path / "labels.sqlite")
+    assert store.hear("a", ["red", "mug", "red"]) == ["red", "mug"]
+    assert store.hear("a", ["mug", "tall"]) == ["tall"]
+    assert store.hear("b", ["red"]) == ["red"]
+    assert store.heard("a") == ["mug", "red", "tall"]
+    assert store.heard("nobody") == []
+    store.add([label(agent="c")])
+    assert sorted(store.agents()) == ["a", "b", "c"]
+
+
+def test_label_store_persists_across_reopen(tmp_path):
+    path = tmp_path / "labels.sqlite"
+    store = LabelStore(path)
+    store.hear("a", ["red"])
+    store.add([label(), label(object_id=11, value=False)])
+    store.close()
+    reopened = LabelStore(path)
+    assert reopened.heard("a") == ["red"]
+    assert reopened.labels("a", "red") == {10: True, 11: False}
+    assert reopened.add([label()]) == []  # still known after the restart
+    reopened.close()
+
+
+# -- ModelStore ---------------------------------------------------------------
+
+def small_bank(bias: float) -> ClassifierBank:
+    return ClassifierBank({"red": PredicateModel("red", 3, 3, 0.5, np.array([1.0, -1.0], dtype=np.float32), bias),
+                           "new": PredicateModel("new", 1, 0)}, dim=2)
+
+
+def test_model_store_versions(tmp_path):
+    store = ModelStore(tmp_path / "models")
+    name = classifiers_model("baseline-a")
+    assert agent_of(name) == "baseline-a"
+    assert store.latest(name) is None and store.versions(name) == [] and store.names() == []
+    first, second = small_bank(0.0), small_bank(0.25)
+    assert store.save(name, first)[0] == 1
+    version, path = store.save(name, second)
+    assert version == 2 and path.exists()
+    assert store.versions(name) == [1, 2] and store.latest(name) == 2 and store.names() == [name]
+    assert store.load(name, 1).content_hash() == first.content_hash()
+    assert store.load(name, 2).content_hash() == second.content_hash() != first.content_hash()
+
+
+# -- train_bank ---------------------------------------------------------------
+
+def features(n=30, dim=3, seed=0) -> np.ndarray:
+    """Objects 0..n/2-1 lie around +3 on axis 0, the rest around -3."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, dim))
+    X[: n // 2, 0] += 3
+    X[n // 2:, 0] -= 3
+    return X
+
+
+def test_train_bank_refits_only_changed_predicates(tmp_path):
+    store = LabelStore(tmp_path / "labels.sqlite")
+    store.hear("a", ["red", "mug"])
+    store.add([label("red", o, o < 15) for o in (0, 1, 2, 20, 21, 22)])
+    store.add([label("mug", o, o < 15) for o in (3, 4, 16, 17)])
+    X = features()
+    previous = train_bank(store, "a", X, None, None, seed=0)
+    assert previous.models["red"].has_classifier and previous.models["mug"].has_classifier
+    assert previous.dim == 3
+
+    store.add([label("red", o, o < 15, turn=2) for o in (5, 25)])
+    store.hear("a", ["tall"])  # new, not in `previous`: fitted even though not listed as changed
+    bank = train_bank(store, "a", X, previous, {"red"}, seed=0)
+    assert bank.models["mug"] is previous.models["mug"]
+    assert bank.models["red"] is not previous.models["red"]
+    assert (bank.models["red"].positives, bank.models["red"].negatives) == (4, 4)
+    assert not bank.models["tall"].has_classifier and bank.models["tall"].positives == 0
+
+    refit_all = train_bank(store, "a", X, previous, None, seed=0)
+    assert refit_all.models["mug"] is not previous.models["mug"]
+    assert refit_all.models["mug"].positives == previous.models["mug"].positives
