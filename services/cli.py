@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--quick", action="store_true", help="a small version (fewer dialogs)")
     demo.add_argument("--json", type=Path, default=None, help="also write results.json here")
     demo.add_argument("--rounds", type=int, default=3)
-    demo.add_argument("--dialogs", type=int, default=None, help="dialogs per agent per round (default 40; quick 12)")
+    demo.add_argument("--dialogs", type=int, default=None, help="dialogs per agent per round (default 80; quick 12)")
     demo.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for services")
     demo.set_defaults(func=cmd_demo)
 

@@ -9,7 +9,7 @@ import pytest
 from scipy.stats import chisquare
 
 from schemas.messages import CandidateQuery, Candidates, DialogState, Grounding, PredicateInfo, Query
-from services.policy.static import AGENTS, StaticAgent, agent_for, choose_query, decide
+from services.policy.static import MAX_REQUESTS, AGENTS, StaticAgent, agent_for, choose_query, decide
 from services.selection.active_learning import example_queries, label_queries, label_query_distribution
 from services.selection.service import select
 
@@ -172,9 +172,13 @@ def test_pending_query_not_understood_is_asked_again():
     assert "tall" in act.text
 
 
-def test_no_description_requests_one():
-    act = decide(AGENTS["inquisitive"], candidates_for(make_state(description=[])), np.random.default_rng(0))
+def test_no_description_requests_one_then_gives_up():
+    act = decide(AGENTS["inquisitive"], candidates_for(make_state(description=[], turn=0)), np.random.default_rng(0))
     assert act.act == "request" and act.query is None and act.guess is None
+    # after MAX_REQUESTS turns without a usable description the agent stops asking for one
+    later = decide(AGENTS["baseline"], candidates_for(make_state(description=[], turn=MAX_REQUESTS)),
+                   np.random.default_rng(0))
+    assert later.act != "request"
 
 
 def test_agent_for_names():

@@ -61,11 +61,17 @@ def test_negative_agreement_is_clipped_to_zero(monkeypatch):
 
 def hand_bank() -> ClassifierBank:
     return ClassifierBank({
-        "red": PredicateModel("red", 5, 5, kappa=0.5, weights=np.array([1.0, 0.0]), bias=-0.5),
-        "mug": PredicateModel("mug", 4, 6, kappa=0.25, weights=np.array([0.0, 1.0]), bias=0.0),
+        "red": single("red", 0.5, [1.0, 0.0], -0.5),
+        "mug": single("mug", 0.25, [0.0, 1.0], 0.0),
         "new": PredicateModel("new", 1, 0),  # too few labels: no classifier
-        "chance": PredicateModel("chance", 5, 5, kappa=0.0, weights=np.array([-3.0, -3.0]), bias=0.0),
+        "chance": single("chance", 0.0, [-3.0, -3.0], 0.0),
     }, dim=2)
+
+
+def single(predicate, kappa, weights, bias) -> PredicateModel:
+    """A classifier with one context, so m(p, o) is the clipped SVM margin."""
+    return PredicateModel(predicate, 5, 5, kappa=kappa, weights=np.array(weights), biases=np.array([bias]),
+                          context_kappa=np.array([1.0]))
 
 
 OBJECTS = np.array([[1.0, 1.0], [1.0, -1.0], [0.0, 1.0], [0.0, -1.0]])
@@ -92,11 +98,12 @@ def test_fitted_confidence_is_bounded_and_lower_near_the_boundary():
     kappa = bank.kappa("red")
     confidence = bank.confidence("red", X)
     assert np.all(confidence >= 0) and np.all(confidence <= kappa + 1e-12)
-    margin = bank.decision_function("red", X)
-    assert confidence == pytest.approx(kappa * np.minimum(1.0, np.abs(margin)))
+    vote = bank.decision_function("red", X)
+    assert np.all(np.abs(vote) <= 1.0)
+    assert confidence == pytest.approx(kappa * np.abs(vote))
     far, near = np.zeros((1, 4)), np.zeros((1, 4))
     far[0, 0] = 3.0  # a blob centre
-    near[0, 0] = -bank.models["red"].bias / bank.models["red"].weights[0]  # on the boundary along axis 0
+    near[0, 0] = -bank.models["red"].biases[0] / bank.models["red"].weights[0]  # on the boundary along axis 0
     assert bank.confidence("red", near)[0] < 0.05 < bank.confidence("red", far)[0]
 
 
@@ -121,9 +128,9 @@ def test_save_load_round_trip_without_pickle(tmp_path):
     loaded = ClassifierBank.load(path)
     assert loaded.dim == 4 and sorted(loaded.predicates) == ["new", "red"]
     red, original = loaded.models["red"], bank.models["red"]
-    assert (red.positives, red.negatives, red.kappa, red.bias) == (
-        original.positives, original.negatives, original.kappa, original.bias)
-    assert np.array_equal(red.weights, original.weights)
+    assert (red.positives, red.negatives, red.kappa) == (original.positives, original.negatives, original.kappa)
+    assert np.array_equal(red.weights, original.weights) and np.array_equal(red.biases, original.biases)
+    assert np.array_equal(red.context_kappa, original.context_kappa)
     assert not loaded.models["new"].has_classifier
     assert np.array_equal(loaded.predict("red", X), bank.predict("red", X))
     assert loaded.content_hash() == bank.content_hash()
@@ -136,5 +143,20 @@ def test_content_hash_changes_with_weights_and_bias():
     bank.models["red"].weights = np.array([1.0, 0.001])
     assert bank.content_hash() != before
     other = hand_bank()
-    other.models["mug"].bias = 0.1
+    other.models["mug"].biases = np.array([0.1])
     assert other.content_hash() != before
+
+
+def test_contexts_are_weighted_by_their_kappa():
+    """An informative context and a noise context: the vote follows the informative one."""
+    X, y = blobs(dim=2)
+    noise = np.random.default_rng(3).normal(size=(len(X), 3))
+    contexts = {"visual": (0, 2), "haptic": (2, 5)}
+    model = fit_predicate("red", np.hstack([X, noise]), y, contexts)
+    informative, noisy = model.context_kappa
+    assert informative > 0.9 and noisy < informative
+    bank = ClassifierBank({"red": model}, 5, contexts)
+    assert bank.context_margins("red", np.hstack([X, noise])).shape == (len(X), 2)
+    assert np.array_equal(bank.predict("red", np.hstack([X, noise])), np.where(y == 1, 1, -1))
+    loaded_path_free = ClassifierBank(dict(bank.models), 5, contexts)
+    assert loaded_path_free.content_hash() == bank.content_hash()

@@ -130,24 +130,27 @@ def features(n=30, dim=3, seed=0) -> np.ndarray:
     return X
 
 
+CONTEXTS = {"visual": (0, 2), "haptic": (2, 3)}
+
+
 def test_train_bank_refits_only_changed_predicates(tmp_path):
     store = LabelStore(tmp_path / "labels.sqlite")
     store.hear("a", ["red", "mug"])
     store.add([label("red", o, o < 15) for o in (0, 1, 2, 20, 21, 22)])
     store.add([label("mug", o, o < 15) for o in (3, 4, 16, 17)])
     X = features()
-    previous = train_bank(store, "a", X, None, None, seed=0)
+    previous = train_bank(store, "a", X, CONTEXTS, None, None, seed=0)
     assert previous.models["red"].has_classifier and previous.models["mug"].has_classifier
     assert previous.dim == 3
 
     store.add([label("red", o, o < 15, turn=2) for o in (5, 25)])
     store.hear("a", ["tall"])  # new, not in `previous`: fitted even though not listed as changed
-    bank = train_bank(store, "a", X, previous, {"red"}, seed=0)
+    bank = train_bank(store, "a", X, CONTEXTS, previous, {"red"}, seed=0)
     assert bank.models["mug"] is previous.models["mug"]
     assert bank.models["red"] is not previous.models["red"]
     assert (bank.models["red"].positives, bank.models["red"].negatives) == (4, 4)
     assert not bank.models["tall"].has_classifier and bank.models["tall"].positives == 0
 
-    refit_all = train_bank(store, "a", X, previous, None, seed=0)
+    refit_all = train_bank(store, "a", X, CONTEXTS, previous, None, seed=0)
     assert refit_all.models["mug"] is not previous.models["mug"]
     assert refit_all.models["mug"].positives == previous.models["mug"].positives

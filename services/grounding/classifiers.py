@@ -1,12 +1,16 @@
 """One binary classifier per predicate (chapter 4, section 4.4; guess rule of section 5.4.1).
 
-For predicate p and object o:
-  d(p, o) in {-1, 1}        the SVM's decision,
-  C(p)                      Cohen's kappa of cross-validated predictions on the labels so far
-                            (0 when the classifier is no better than chance, or does not exist),
-  kappa(p, o) = C(p) * min(1, |f(p, o)|)
-                            the confidence on one object, f the SVM margin: objects inside the
-                            margin are the ones the classifier is unsure of (used by Eq. 4.1),
+As on the thesis' robot, a predicate's classifier is an ensemble of linear SVMs, one per
+feature context (here: the CNN's view, the haptic channel), each weighted by its Cohen's
+kappa from cross-validation on the labels acquired so far. For predicate p and object o:
+
+  f_c(p, o)                 the margin of the SVM of context c, clipped to [-1, 1],
+  m(p, o)  = sum_c k_c f_c(p, o) / sum_c k_c      the kappa-weighted vote, in [-1, 1],
+  d(p, o)  = sign m(p, o)   in {-1, 1},
+  C(p)                      Cohen's kappa of the ensemble's cross-validated decisions
+                            (0 when no better than chance, or without a classifier),
+  kappa(p, o) = C(p) * |m(p, o)|   the confidence on one object (objects inside the
+                            margins are those the classifier is unsure of; used by Eq. 4.1),
   best guess = argmax_o sum_p d(p, o) * C(p).
 A predicate with fewer than `min_per_class` positive or negative labels has no classifier yet.
 """
@@ -25,6 +29,8 @@ from sklearn.svm import SVC
 MIN_PER_CLASS = 2
 CV_FOLDS = 3
 
+Contexts = dict[str, tuple[int, int]]  # context name -> column range of the feature matrix
+
 
 @dataclass
 class PredicateModel:
@@ -32,8 +38,9 @@ class PredicateModel:
     positives: int
     negatives: int
     kappa: float = 0.0  # C(p)
-    weights: np.ndarray | None = None  # linear SVM: f(p, o) = w . x_o + b
-    bias: float = 0.0
+    weights: np.ndarray | None = None  # (d,): each context's SVM weights in its own columns
+    biases: np.ndarray | None = None  # (contexts,)
+    context_kappa: np.ndarray | None = None  # (contexts,): k_c
 
     @property
     def has_classifier(self) -> bool:
@@ -45,27 +52,46 @@ def _svm() -> SVC:
     return SVC(kernel="linear", C=1.0, class_weight="balanced")
 
 
-def fit_predicate(predicate: str, X: np.ndarray, y: np.ndarray, seed: int = 0,
+def _vote(margins: np.ndarray, context_kappa: np.ndarray) -> np.ndarray:
+    """m(p, o): (objects, contexts) clipped margins -> kappa-weighted vote in [-1, 1]."""
+    total = context_kappa.sum()
+    if total <= 0:
+        return np.zeros(len(margins))
+    return np.clip(margins, -1.0, 1.0) @ context_kappa / total
+
+
+def fit_predicate(predicate: str, X: np.ndarray, y: np.ndarray, contexts: Contexts | None = None, seed: int = 0,
                   min_per_class: int = MIN_PER_CLASS) -> PredicateModel:
-    """Fit the SVM for one predicate from labelled objects X (n, d), y in {0, 1}."""
+    """Fit the per-context SVMs for one predicate from labelled objects X (n, d), y in {0, 1}."""
     y = np.asarray(y, dtype=int)
     positives, negatives = int(y.sum()), int(len(y) - y.sum())
     if min(positives, negatives) < min_per_class:
         return PredicateModel(predicate, positives, negatives)
+    contexts = contexts or {"all": (0, X.shape[1])}
     folds = StratifiedKFold(n_splits=min(CV_FOLDS, positives, negatives), shuffle=True, random_state=seed)
-    held_out = cross_val_predict(_svm(), X, y, cv=folds)
-    kappa = max(0.0, float(cohen_kappa_score(y, held_out)))  # C(p): negative agreement is no confidence
-    svm = _svm().fit(X, y)
-    return PredicateModel(predicate, positives, negatives, kappa,
-                          svm.coef_[0].astype(np.float32), float(svm.intercept_[0]))
+    weights = np.zeros(X.shape[1], dtype=np.float32)
+    biases, context_kappa, held_out_margins = [], [], []
+    for start, end in contexts.values():
+        block = X[:, start:end]
+        held_out = cross_val_predict(_svm(), block, y, cv=folds, method="decision_function")
+        context_kappa.append(max(0.0, float(cohen_kappa_score(y, held_out >= 0))))  # k_c
+        held_out_margins.append(held_out)
+        svm = _svm().fit(block, y)
+        weights[start:end] = svm.coef_[0]
+        biases.append(float(svm.intercept_[0]))
+    context_kappa = np.array(context_kappa)
+    ensemble = _vote(np.stack(held_out_margins, axis=1), context_kappa)
+    kappa = max(0.0, float(cohen_kappa_score(y, ensemble > 0))) if context_kappa.sum() > 0 else 0.0  # C(p)
+    return PredicateModel(predicate, positives, negatives, kappa, weights, np.array(biases), context_kappa)
 
 
 class ClassifierBank:
     """The classifiers of one agent, over every predicate it has heard."""
 
-    def __init__(self, models: dict[str, PredicateModel], dim: int):
+    def __init__(self, models: dict[str, PredicateModel], dim: int, contexts: Contexts | None = None):
         self.models = models
         self.dim = dim
+        self.contexts = contexts or {"all": (0, dim)}
 
     def __contains__(self, predicate: str) -> bool:
         return predicate in self.models
@@ -74,12 +100,18 @@ class ClassifierBank:
     def predicates(self) -> list[str]:
         return list(self.models)
 
+    def context_margins(self, predicate: str, X: np.ndarray) -> np.ndarray:
+        """f_c(p, o) for each object and context."""
+        model = self.models[predicate]
+        return np.stack([X[:, s:e] @ model.weights[s:e] + b
+                         for (s, e), b in zip(self.contexts.values(), model.biases)], axis=1)
+
     def decision_function(self, predicate: str, X: np.ndarray) -> np.ndarray:
-        """The margin f(p, o); 0 for a predicate without a classifier."""
+        """m(p, o) in [-1, 1]; 0 for a predicate without a classifier."""
         model = self.models.get(predicate)
         if model is None or not model.has_classifier:
             return np.zeros(len(X))
-        return X @ model.weights + model.bias
+        return _vote(self.context_margins(predicate, X), model.context_kappa)
 
     def predict(self, predicate: str, X: np.ndarray) -> np.ndarray:
         """d(p, o) in {-1, 1}."""
@@ -90,8 +122,8 @@ class ClassifierBank:
         return model.kappa if model is not None and model.has_classifier else 0.0
 
     def confidence(self, predicate: str, X: np.ndarray) -> np.ndarray:
-        """kappa(p, o) = C(p) * min(1, |f(p, o)|)."""
-        return self.kappa(predicate) * np.minimum(1.0, np.abs(self.decision_function(predicate, X)))
+        """kappa(p, o) = C(p) * |m(p, o)|."""
+        return self.kappa(predicate) * np.abs(self.decision_function(predicate, X))
 
     def scores(self, predicates: list[str], X: np.ndarray) -> np.ndarray:
         """sum_p d(p, o) * C(p) for each object (section 5.4.1)."""
@@ -104,17 +136,21 @@ class ClassifierBank:
     # -- persistence: .npz, no pickle ----------------------------------------
     def arrays(self) -> dict[str, np.ndarray]:
         models = [self.models[p] for p in sorted(self.models)]
+        n_contexts = len(self.contexts)
         weights = np.zeros((len(models), self.dim), dtype=np.float32)
+        biases = np.zeros((len(models), n_contexts))
+        context_kappa = np.zeros((len(models), n_contexts))
         for i, model in enumerate(models):
             if model.has_classifier:
-                weights[i] = model.weights
+                weights[i], biases[i], context_kappa[i] = model.weights, model.biases, model.context_kappa
         return {"predicates": np.array([m.predicate for m in models], dtype=str),
                 "positives": np.array([m.positives for m in models], dtype=np.int64),
                 "negatives": np.array([m.negatives for m in models], dtype=np.int64),
                 "kappa": np.array([m.kappa for m in models], dtype=np.float64),
                 "has_classifier": np.array([m.has_classifier for m in models], dtype=bool),
-                "weights": weights,
-                "bias": np.array([m.bias for m in models], dtype=np.float64),
+                "weights": weights, "biases": biases, "context_kappa": context_kappa,
+                "context_names": np.array(list(self.contexts), dtype=str),
+                "context_ranges": np.array(list(self.contexts.values()), dtype=np.int64).reshape(-1, 2),
                 "dim": np.array(self.dim, dtype=np.int64)}
 
     def content_hash(self) -> str:
@@ -133,9 +169,12 @@ class ClassifierBank:
     @classmethod
     def load(cls, path: Path) -> "ClassifierBank":
         with np.load(path, allow_pickle=False) as data:
+            contexts = {str(n): (int(s), int(e)) for n, (s, e) in zip(data["context_names"], data["context_ranges"])}
             models = {}
             for i, predicate in enumerate(data["predicates"].tolist()):
+                trained = bool(data["has_classifier"][i])
                 models[predicate] = PredicateModel(
                     predicate, int(data["positives"][i]), int(data["negatives"][i]), float(data["kappa"][i]),
-                    data["weights"][i].copy() if data["has_classifier"][i] else None, float(data["bias"][i]))
-            return cls(models, int(data["dim"]))
+                    data["weights"][i].copy() if trained else None, data["biases"][i].copy() if trained else None,
+                    data["context_kappa"][i].copy() if trained else None)
+            return cls(models, int(data["dim"]), contexts)

@@ -9,7 +9,7 @@ from services.grounding.classifiers import ClassifierBank
 from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
 from services.trainer.model_store import ModelStore, agent_of, classifiers_model
-from services.worlds.context import world_and_features
+from services.worlds.context import feature_contexts, world_and_features
 
 
 def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndarray,
@@ -38,6 +38,7 @@ class GroundingService(Service):
 
     def setup(self) -> None:
         _, self.features = world_and_features(self.settings)
+        self.contexts = feature_contexts(self.settings)
         self.store = ModelStore(self.settings.run_dir / "models")
         self.banks: dict[str, ClassifierBank] = {}
         for name in self.store.names():  # warm start after a restart: latest version on disk
@@ -58,7 +59,7 @@ class GroundingService(Service):
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:
         agent = understanding.state.agent
-        bank = self.banks.get(agent) or ClassifierBank({}, self.features.shape[1])
+        bank = self.banks.get(agent) or ClassifierBank({}, self.features.shape[1], self.contexts)
         name = classifiers_model(agent)
         versions = {name: self.models[name]} if name in self.models else {}
         self.emit(ground(understanding, bank, self.features, versions))

@@ -1,5 +1,5 @@
 """Predicate extraction for descriptions (section 4.3): every token that is not a
-stop word is a perceptual predicate, identified by its stem."""
+stop word (sklearn's list plus dialog fillers) is a perceptual predicate, identified by its stem."""
 from __future__ import annotations
 
 import re
@@ -8,6 +8,12 @@ import snowballstemmer
 from sklearn.feature_extraction.text import ENGLISH_STOP_WORDS
 
 _stemmer = snowballstemmer.stemmer("english")
+# Spoken-dialog fillers and generic nouns, on top of sklearn's written-English stop words:
+# they describe nothing, and as predicates they would soak up the agent's questions.
+DIALOG_FILLERS = frozenset({
+    "um", "uh", "hmm", "er", "okay", "ok", "guess", "think", "say", "please", "like", "really", "pretty",
+    "quite", "kind", "sort", "thing", "things", "object", "objects", "item", "items", "table", "look", "looks"})
+STOP_WORDS = ENGLISH_STOP_WORDS | DIALOG_FILLERS
 _TOKEN = re.compile(r"[a-z]+")
 
 
@@ -23,7 +29,7 @@ def extract_predicates(text: str) -> list[str]:
     """Stems of the non-stop-word tokens, first occurrence order, no repeats."""
     predicates: list[str] = []
     for token in tokenize(text):
-        if token in ENGLISH_STOP_WORDS or len(token) < 2:
+        if token in STOP_WORDS or len(token) < 2:
             continue
         predicate = stem(token)
         if predicate not in predicates:

@@ -17,6 +17,9 @@ import numpy as np
 from schemas.messages import CandidateQuery, Candidates, Query, SystemAct
 
 
+MAX_REQUESTS = 2  # after this many turns without a usable description, guess
+
+
 @dataclass(frozen=True)
 class StaticAgent:
     name: str
@@ -71,7 +74,7 @@ def decide(agent: StaticAgent, candidates: Candidates, rng: np.random.Generator)
     if state.pending is not None:  # the answer was not understood: ask again
         return SystemAct(state=state, act=f"{state.pending.kind}_query", query=state.pending,
                          text="Sorry, I did not understand. " + question_text(state.pending), model_versions=versions)
-    if not state.description:
+    if not state.description and state.turn < MAX_REQUESTS:
         return SystemAct(state=state, act="request", text="Please describe the object you have in mind.",
                          model_versions=versions)
     chosen = None

@@ -26,7 +26,7 @@ def run_demo(args) -> int:
     if args.run_dir is None:
         args.run_dir = Path("runs") / stamp
     settings = _settings(args)
-    config = RoundsConfig(rounds=args.rounds, dialogs_per_round=args.dialogs or (12 if args.quick else 40),
+    config = RoundsConfig(rounds=args.rounds, dialogs_per_round=args.dialogs or (12 if args.quick else 80),
                           seed=args.seed)
     started = time.time()
     running = running_supervisor(settings.ns)

@@ -9,16 +9,16 @@ from __future__ import annotations
 import numpy as np
 
 from schemas.messages import Label, ModelVersion, Outcome, Understanding
-from services.grounding.classifiers import ClassifierBank, fit_predicate
+from services.grounding.classifiers import ClassifierBank, Contexts, fit_predicate
 from services.runtime.service import Service
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer
 from services.trainer.model_store import ModelStore, classifiers_model
-from services.worlds.context import world_and_features
+from services.worlds.context import feature_contexts, world_and_features
 
 
-def train_bank(store: LabelStore, agent: str, features: np.ndarray, previous: ClassifierBank | None,
-               changed: set[str] | None, seed: int) -> ClassifierBank:
+def train_bank(store: LabelStore, agent: str, features: np.ndarray, contexts: Contexts,
+               previous: ClassifierBank | None, changed: set[str] | None, seed: int) -> ClassifierBank:
     """Refit the predicates in `changed` (all when None); keep the others from `previous`."""
     models = {}
     for predicate in store.heard(agent):
@@ -28,8 +28,8 @@ def train_bank(store: LabelStore, agent: str, features: np.ndarray, previous: Cl
         labels = store.labels(agent, predicate)
         objects = np.array(sorted(labels), dtype=int)
         y = np.array([labels[o] for o in objects], dtype=int)
-        models[predicate] = fit_predicate(predicate, features[objects] if len(objects) else features[:0], y, seed)
-    return ClassifierBank(models, features.shape[1])
+        models[predicate] = fit_predicate(predicate, features[objects], y, contexts, seed)
+    return ClassifierBank(models, features.shape[1], contexts)
 
 
 class TrainerService(Service):
@@ -37,6 +37,7 @@ class TrainerService(Service):
 
     def setup(self) -> None:
         _, self.features = world_and_features(self.settings)
+        self.contexts = feature_contexts(self.settings)
         self.labels = LabelStore(self.settings.run_dir / "labels.sqlite")
         self.store = ModelStore(self.settings.run_dir / "models")
         self.banks: dict[str, ClassifierBank] = {}
@@ -47,7 +48,8 @@ class TrainerService(Service):
             if version is not None:
                 self.banks[agent] = self.store.load(name, version)
                 self.models[name] = version
-            self.changed[agent] = set(self.labels.heard(agent)) - set(self.banks.get(agent, ClassifierBank({}, 0)).predicates)
+            # labels may have been stored after the last saved version: refit everything once
+            self.changed[agent] = set(self.labels.heard(agent))
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
         self.on("dialog/*/outcome", Outcome, self._on_outcome)
         self.on("labels", Label, self._on_label)
@@ -75,7 +77,8 @@ class TrainerService(Service):
         changed = self.changed.pop(agent, set())
         if not changed:
             return None
-        bank = train_bank(self.labels, agent, self.features, self.banks.get(agent), changed, self.settings.seed)
+        bank = train_bank(self.labels, agent, self.features, self.contexts, self.banks.get(agent), changed,
+                          self.settings.seed)
         name = classifiers_model(agent)
         version, path = self.store.save(name, bank)
         self.banks[agent] = bank

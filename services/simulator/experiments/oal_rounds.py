@@ -29,7 +29,7 @@ class RoundsConfig:
     dialogs_per_round: int = 40
     test_size: int = 4
     train_size: int = 8
-    fold_size: int | None = 16  # objects per fold used (None: the whole fold); small folds, as in the thesis
+    fold_size: int | None = 8  # objects per fold used (None: the whole fold); folds of 8, as in the thesis
     seed: int = 0
 
 
@@ -74,8 +74,8 @@ def run_dialog(client: DialogClient, user: SimulatedUser, agent: str, plan: Dial
                 outcome = Outcome(state=act.state, target=plan.target, guess=guess, success=guess == plan.target)
                 client.report(outcome)
                 return outcome
-            if act.act == "request":
-                text = plan.description
+            if act.act == "request":  # say it again, in other words
+                text = user.describe(plan.target, rng)
             elif act.query.kind == "label":
                 text = user.answer_label(act.query.predicate, act.query.object_id)
             else:

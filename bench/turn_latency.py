@@ -1,0 +1,252 @@
+"""Turn latency of the dialog chain, measured side by side in one run (a benchmark, not a test).
+
+One turn = a UserTurn in, through nlu -> grounding -> selection -> policy, to the SystemAct
+back, with 1,000 candidate objects. Measured three ways:
+  inmem   every service in one process on the in-memory bus,
+  zenoh   every service its own OS process over Zenoh on loopback (recorder off, then on),
+  ping    a bare Zenoh ping-pong between two processes (the transport's floor).
+overhead_ratio = (zenoh p50 - inmem p50) / (4 x one-way ping), one-way = ping RTT / 2:
+how the bus costs compare with four bare hops. Also the recorder's throughput into MCAP.
+
+Each phase runs in its own child process (no zenoh session is ever forked), so phases do
+not disturb each other; the parent only collects their JSON.
+
+  python bench/turn_latency.py [--turns 300] [--candidates 1000] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from schemas.messages import DialogState  # noqa: E402
+from services.runtime.service import Settings  # noqa: E402
+
+AGENT = "inquisitive-bench"
+DESCRIPTION = "the big red striped mug that rattles"
+
+
+def free_port() -> int:
+    import socket
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def percentiles(samples_ms: list[float]) -> dict:
+    return {"p50_ms": float(np.percentile(samples_ms, 50)), "p99_ms": float(np.percentile(samples_ms, 99)),
+            "n": len(samples_ms)}
+
+
+def seed_models(settings: Settings) -> None:
+    """A realistic bank: every attribute word of the world learned from 40 oracle labels."""
+    from services.grounding.classifiers import ClassifierBank, fit_predicate
+    from services.nlu.predicates import stem
+    from services.trainer.model_store import ModelStore, classifiers_model
+    from services.worlds.context import feature_contexts, world_and_features
+    world, features = world_and_features(settings, progress=True)
+    contexts = feature_contexts(settings)
+    rng = np.random.default_rng(0)
+    models = {}
+    for attribute in world.attributes:
+        objects = rng.choice(world.n_objects, 40, replace=False)
+        y = np.array([world.has(int(o), attribute) for o in objects], dtype=int)
+        models[stem(attribute)] = fit_predicate(stem(attribute), features[objects], y, contexts)
+    ModelStore(settings.run_dir / "models").save(classifiers_model(AGENT), ClassifierBank(models, features.shape[1], contexts))
+
+
+def measure_turns(bus, settings: Settings, turns: int, candidates: int, warmup: int = 20) -> list[float]:
+    from services.simulator.client import DialogClient
+    client = DialogClient(bus, settings.ns)
+    rng = np.random.default_rng(1)
+    samples = []
+    for i in range(warmup + turns):
+        objects = rng.choice(settings.n_objects, candidates + 8, replace=False).tolist()
+        state = DialogState(session=f"bench{i}", agent=AGENT, round=1, training=True,
+                            test_objects=objects[:candidates], train_objects=objects[candidates:])
+        client.open(state.session)
+        start = time.perf_counter()
+        client.say(state, DESCRIPTION)
+        client.wait_act(state.session, timeout=30)
+        elapsed = (time.perf_counter() - start) * 1000
+        client.close(state.session)
+        if i >= warmup:
+            samples.append(elapsed)
+    client.shutdown()
+    return samples
+
+
+def phase_inmem(args, settings: Settings) -> dict:
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.launch import start_in_process
+    bus = InMemoryBus()
+    services = start_in_process(bus, settings, ("nlu", "grounding", "selection", "policy"))
+    try:
+        return percentiles(measure_turns(bus, settings, args.turns, args.candidates))
+    finally:
+        for service in services:
+            service.stop()
+
+
+def phase_zenoh(args, settings: Settings) -> dict:
+    from services.runtime.launch import start_supervisor, stop_supervisor, wait_live
+    from services.runtime.zenoh_bus import ZenohBus
+    names = ("nlu", "grounding", "selection", "policy") + (("recorder",) if args.recorder == "on" else ())
+    pid = start_supervisor(settings, names)  # before this process opens zenoh
+    try:
+        with ZenohBus(endpoint=settings.endpoint) as bus:
+            wait_live(bus, settings.ns, names, timeout=120, supervisor_pid=pid)
+            result = percentiles(measure_turns(bus, settings, args.turns, args.candidates))
+            if args.recorder == "on":
+                result["recorder_msgs_per_s"] = recorder_throughput(bus, settings)
+            return result
+    finally:
+        stop_supervisor(settings.ns)
+
+
+def recorder_throughput(bus, settings: Settings, count: int = 20000) -> float:
+    """Publish `count` Labels as fast as BLOCK congestion allows; time until the recorder has them all."""
+    import msgpack
+
+    from schemas.codec import encode
+    from schemas.messages import Label
+    from services.runtime.launch import live_services
+
+    (instance,) = live_services(bus, settings.ns)["recorder"]
+
+    def recorded() -> int:
+        replies = bus.query(f"opal/{settings.ns}/health/recorder/{instance}", timeout=5)
+        return msgpack.unpackb(replies[0][1])["recorded"]
+    before = recorded()
+    payloads = [encode(Label(label_id=f"t{i}", agent="throughput", predicate="red", object_id=i % 1000,
+                             value=bool(i % 2), session="throughput", turn=i)) for i in range(count)]
+    key = f"opal/{settings.ns}/bench/throughput"
+    start = time.perf_counter()
+    for payload in payloads:
+        bus.publish(key, payload)
+    while recorded() < before + count:
+        time.sleep(0.01)
+    return count / (time.perf_counter() - start)
+
+
+def phase_ping(args, settings: Settings) -> dict:
+    import queue
+
+    from services.runtime.zenoh_bus import ZenohBus
+    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", settings.endpoint])
+    pong = subprocess.Popen([sys.executable, __file__, "--phase", "pong", "--endpoint", settings.endpoint,
+                             "--ns", settings.ns])
+    try:
+        with ZenohBus(endpoint=settings.endpoint) as bus:
+            replies: queue.Queue = queue.Queue()
+            bus.subscribe(f"opal/{settings.ns}/pong", lambda key, payload: replies.put(payload))
+            payload = b"x" * 512
+            deadline = time.time() + 60
+            while time.time() < deadline:  # until the pong process is subscribed
+                bus.publish(f"opal/{settings.ns}/ping", payload)
+                try:
+                    replies.get(timeout=0.2)
+                    break
+                except queue.Empty:
+                    continue
+            samples = []
+            for i in range(100 + args.turns * 3):
+                start = time.perf_counter()
+                bus.publish(f"opal/{settings.ns}/ping", payload)
+                replies.get(timeout=10)
+                if i >= 100:
+                    samples.append((time.perf_counter() - start) * 1000)
+            return percentiles(samples)
+    finally:
+        for process in (pong, router):
+            process.terminate()
+            process.wait(timeout=10)
+
+
+def phase_pong(args) -> None:
+    import queue
+    import signal
+
+    from services.runtime.zenoh_bus import ZenohBus
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    with ZenohBus(endpoint=args.endpoint) as bus:
+        inbox: queue.Queue = queue.Queue()
+        bus.subscribe(f"opal/{args.ns}/ping", lambda key, payload: inbox.put(payload))
+        while True:
+            bus.publish(f"opal/{args.ns}/pong", inbox.get())
+
+
+def child(phase: str, args, extra: list[str] = ()) -> dict:
+    command = [sys.executable, __file__, "--phase", phase, "--turns", str(args.turns), "--candidates",
+               str(args.candidates), "--run-dir", str(args.run_dir), "--cache-dir", str(args.cache_dir),
+               "--extractor", args.extractor, *extra]
+    output = subprocess.run(command, capture_output=True, text=True, timeout=1800)
+    if output.returncode != 0:
+        raise RuntimeError(f"phase {phase} failed:\n{output.stderr[-3000:]}")
+    return json.loads(output.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--turns", type=int, default=300)
+    parser.add_argument("--candidates", type=int, default=1000)
+    parser.add_argument("--extractor", default="handcrafted", choices=["handcrafted", "efficientnet"])
+    parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
+    parser.add_argument("--json", action="store_true", help="print only the summary JSON")
+    parser.add_argument("--phase", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--recorder", default="off", help=argparse.SUPPRESS)
+    parser.add_argument("--run-dir", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--ns", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+
+    if args.phase == "pong":
+        return phase_pong(args)
+    if args.phase:
+        os.environ.setdefault("OPAL_HOME", str(args.run_dir / "home"))
+        settings = Settings(ns=f"bench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
+                            run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor)
+        phases = {"inmem": phase_inmem, "zenoh": phase_zenoh, "ping": phase_ping}
+        print(json.dumps(phases[args.phase](args, settings)))
+        return
+
+    with tempfile.TemporaryDirectory(prefix="opal-bench-") as tmp:
+        args.run_dir = Path(tmp)
+        seed_models(Settings(run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor))
+        results = {"inmem": child("inmem", args), "ping": child("ping", args),
+                   "zenoh": child("zenoh", args, ["--recorder", "off"]),
+                   "zenoh_recorder": child("zenoh", args, ["--recorder", "on"])}
+    one_way = results["ping"]["p50_ms"] / 2
+    summary = {"inmem_p50_ms": results["inmem"]["p50_ms"], "inmem_p99_ms": results["inmem"]["p99_ms"],
+               "zenoh_p50_ms": results["zenoh"]["p50_ms"], "zenoh_p99_ms": results["zenoh"]["p99_ms"],
+               "zenoh_recorder_p50_ms": results["zenoh_recorder"]["p50_ms"],
+               "zenoh_recorder_p99_ms": results["zenoh_recorder"]["p99_ms"],
+               "ping_rtt_p50_ms": results["ping"]["p50_ms"], "ping_rtt_p99_ms": results["ping"]["p99_ms"],
+               "overhead_ratio": (results["zenoh"]["p50_ms"] - results["inmem"]["p50_ms"]) / (4 * one_way),
+               "recorder_on_off_ratio": results["zenoh_recorder"]["p50_ms"] / results["zenoh"]["p50_ms"],
+               "recorder_msgs_per_s": results["zenoh_recorder"]["recorder_msgs_per_s"],
+               "candidates": args.candidates, "turns": args.turns}
+    if args.json:
+        print(json.dumps(summary))
+        return
+    print(f"one turn, {args.candidates} candidate objects, {args.turns} turns each (p50 / p99 ms)")
+    for name, key in (("in-memory bus", "inmem"), ("zenoh, recorder off", "zenoh"),
+                      ("zenoh, recorder on", "zenoh_recorder"), ("bare zenoh ping RTT", "ping")):
+        print(f"  {name:22s} {results[key]['p50_ms']:8.3f} / {results[key]['p99_ms']:8.3f}")
+    print(f"  overhead ratio (zenoh - inmem) / (4 x one-way ping): {summary['overhead_ratio']:.2f}")
+    print(f"  recorder on / off, p50: {summary['recorder_on_off_ratio']:.2f}")
+    print(f"  recorder throughput: {summary['recorder_msgs_per_s']:.0f} messages/s into MCAP")
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

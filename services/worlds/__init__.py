@@ -1,0 +1,6 @@
+"""Simulated worlds that dialog agents can talk about and perceive."""
+
+from services.worlds.features import EXTRACTORS, load_features
+from services.worlds.tabletop import TabletopWorld, WorldObject
+
+__all__ = ["EXTRACTORS", "TabletopWorld", "WorldObject", "load_features"]
