@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from services.runtime.service import Settings
+from services.runtime.supervisor import SERVICES
 
 SERVICE_CLASSES = {
     "recorder": "services.recorder.service:RecorderService",
@@ -49,14 +50,22 @@ def _cache_features(settings: Settings) -> None:
     world_and_features(settings, progress=True)
 
 
-def bring_up(settings: Settings, timeout: float) -> tuple[int, dict]:
+def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SERVICES) -> tuple[int, dict]:
     """Start a supervised deployment (features cached first, so services start warm)."""
     from services.runtime.launch import start_supervisor, wait_live
     _cache_features(settings)
-    pid = start_supervisor(settings)
+    pid = start_supervisor(settings, services)
     with _bus(settings) as bus:
-        live = wait_live(bus, settings.ns, timeout=timeout, supervisor_pid=pid)
+        live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid)
     return pid, live
+
+
+def _service_list(text: str) -> tuple[str, ...]:
+    names = tuple(n for n in text.split(",") if n)
+    unknown = [n for n in names if n not in SERVICE_CLASSES]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown services {unknown}; choose from {', '.join(SERVICES)}")
+    return names
 
 
 def cmd_up(args) -> int:
@@ -66,7 +75,7 @@ def cmd_up(args) -> int:
     if running:
         print(f"ns {settings.ns} is already up (supervisor pid {running['pid']})")
         return 0
-    pid, live = bring_up(settings, args.timeout)
+    pid, live = bring_up(settings, args.timeout, args.services)
     print(f"ns {settings.ns} up: supervisor pid {pid}; run dir {settings.run_dir}")
     for name, instances in sorted(live.items()):
         print(f"  {name:10s} {', '.join(instances)}")
@@ -140,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     up = sub.add_parser("up", help="start every service as its own process under a supervisor")
     Settings.add_arguments(up)
     up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for all services to be live")
+    up.add_argument("--services", type=_service_list, default=SERVICES,
+                    help=f"comma-separated services to run here (default: {','.join(SERVICES)})")
     up.set_defaults(func=cmd_up)
 
     st = sub.add_parser("status", help="list live services (from liveliness) with their health")
@@ -153,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     down.set_defaults(func=cmd_down)
 
     run = sub.add_parser("run", help="run one service in the foreground (what the supervisor starts)",
-                         add_help=False)
+                         description="Run one service in the foreground; `opal run SERVICE --help` lists its options.")
     run.add_argument("service", choices=sorted(SERVICE_CLASSES))
     run.add_argument("rest", nargs=argparse.REMAINDER, help="service options (see opal run SERVICE --help)")
     run.set_defaults(func=cmd_run)

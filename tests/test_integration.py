@@ -199,3 +199,19 @@ def test_down_stops_every_process(deployment):
     for pid in [*pids.values(), supervisor]:
         wait_until(lambda: process_gone(pid), 10, message=f"process {pid} gone")
     assert running_supervisor(settings.ns) is None
+
+
+def test_services_exit_when_their_supervisor_is_killed(tmp_path, opal_home):
+    settings = Settings(ns=f"orphan{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=tmp_path / "run",
+                        cache_dir=tmp_path / "cache", n_objects=N_OBJECTS, extractor="handcrafted")
+    up = subprocess.run([sys.executable, "-m", "services.cli", "up", *settings.to_argv(), "--services", "nlu,policy"],
+                        capture_output=True, text=True, timeout=180)
+    assert up.returncode == 0, up.stderr
+    registry = running_supervisor(settings.ns)
+    children = {name: child["pid"] for name, child in registry["children"].items()}
+    assert set(children) == {"router", "nlu", "policy"}
+    os.kill(registry["pid"], signal.SIGKILL)
+    for name in ("nlu", "policy"):  # --exit-with-parent: nothing is left running without its supervisor
+        wait_until(lambda: process_gone(children[name]), 15, message=f"{name} gone")
+    assert stop_supervisor(settings.ns)  # the orphaned router is found from the registry and stopped
+    wait_until(lambda: process_gone(children["router"]), 15, message="router gone")

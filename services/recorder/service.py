@@ -9,7 +9,8 @@ class RecorderService(Service):
     name = "recorder"
 
     def setup(self) -> None:
-        self.log = McapLog(self.settings.run_dir, metadata={"ns": self.ns})
+        self.log = McapLog(self.settings.run_dir, max_bytes=int(self.settings.log_max_mb * 1024 * 1024),
+                           max_duration_s=self.settings.log_max_s, metadata={"ns": self.ns})
         self.on("**", RAW, self._record)
 
     def _record(self, payload: bytes, key: str) -> None:

@@ -18,13 +18,18 @@ from services.runtime.supervisor import SERVICES, registry_path
 
 
 def pid_alive(pid: int) -> bool:
+    """True for a running process; an exited one not yet reaped (a zombie) counts as gone."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/status") as status:
+            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in status)
+    except FileNotFoundError:
+        return False
 
 
 def running_supervisor(ns: str) -> dict | None:
@@ -76,11 +81,30 @@ def wait_live(bus: Bus, ns: str, services: tuple[str, ...] = SERVICES, timeout: 
         time.sleep(0.2)
 
 
+def _stop_orphans(state: dict) -> bool:
+    """The supervisor died without stopping its services (e.g. SIGKILL): stop them directly."""
+    stopped = False
+    for child in state.get("children", {}).values():
+        pid = child.get("pid")
+        try:
+            cmdline = open(f"/proc/{pid}/cmdline", "rb").read()
+        except (OSError, TypeError):
+            continue
+        if b"services." in cmdline and state["ns"].encode() in cmdline:  # still ours, not a reused pid
+            os.kill(pid, signal.SIGTERM)
+            stopped = True
+    return stopped
+
+
 def stop_supervisor(ns: str, timeout: float = 30.0) -> bool:
-    """SIGTERM the supervisor of ns and wait for it; False if none was running."""
+    """SIGTERM the supervisor of ns and wait for it; False if nothing was running."""
+    try:
+        recorded = json.loads(registry_path(ns).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        recorded = None
     state = running_supervisor(ns)
     if state is None:
-        return False
+        return bool(recorded) and _stop_orphans(recorded)
     os.kill(state["pid"], signal.SIGTERM)
     deadline = time.time() + timeout
     while pid_alive(state["pid"]) and time.time() < deadline:
@@ -91,6 +115,7 @@ def stop_supervisor(ns: str, timeout: float = 30.0) -> bool:
         time.sleep(0.1)
     if pid_alive(state["pid"]):
         raise TimeoutError(f"supervisor {state['pid']} of ns {ns} did not stop within {timeout:.0f}s")
+    _stop_orphans(state)  # anything it could not stop
     return True
 
 

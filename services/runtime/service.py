@@ -45,6 +45,8 @@ class Settings:
     n_objects: int = 3000
     seed: int = 0
     extractor: str = "efficientnet"
+    log_max_mb: float = 512.0  # the recorder starts a new MCAP file after this size ...
+    log_max_s: float = 3600.0  # ... or this duration
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -58,17 +60,27 @@ class Settings:
         parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
         parser.add_argument("--extractor", default="efficientnet", choices=["efficientnet", "handcrafted"],
                             help="image features (default: efficientnet)")
+        parser.add_argument("--log-max-mb", type=float, default=512.0, help="split MCAP logs at this size (default: 512)")
+        parser.add_argument("--log-max-s", type=float, default=3600.0,
+                            help="split MCAP logs after this many seconds (default: 3600)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Settings":
         return cls(ns=args.ns, config=args.config, endpoint=args.endpoint,
                    run_dir=args.run_dir or Path("runs") / args.ns, cache_dir=args.cache_dir,
-                   world=args.world, n_objects=args.n_objects, seed=args.seed, extractor=args.extractor)
+                   world=args.world, n_objects=args.n_objects, seed=args.seed, extractor=args.extractor,
+                   log_max_mb=args.log_max_mb, log_max_s=args.log_max_s)
+
+    @classmethod
+    def from_argv(cls, argv: list[str]) -> "Settings":
+        parser = argparse.ArgumentParser()
+        cls.add_arguments(parser)
+        return cls.from_args(parser.parse_args(argv))
 
     def to_argv(self) -> list[str]:
         argv = ["--ns", self.ns, "--run-dir", str(self.run_dir), "--cache-dir", str(self.cache_dir),
                 "--world", self.world, "--n-objects", str(self.n_objects), "--seed", str(self.seed),
-                "--extractor", self.extractor]
+                "--extractor", self.extractor, "--log-max-mb", str(self.log_max_mb), "--log-max-s", str(self.log_max_s)]
         if self.config:
             argv += ["--config", self.config]
         if self.endpoint:
@@ -192,6 +204,8 @@ def run_service(service_class: type[Service], argv: list[str] | None = None) -> 
                                      description=f"Run the {service_class.name} service in the foreground.")
     Settings.add_arguments(parser)
     parser.add_argument("--instance", default=None, help="instance id (default: <host>-<pid>)")
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="stop when the parent process (the supervisor) goes away")
     args = parser.parse_args(argv)
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"),
                         format=f"%(asctime)s {service_class.name} %(levelname)s %(message)s")
@@ -199,12 +213,15 @@ def run_service(service_class: type[Service], argv: list[str] | None = None) -> 
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
+    parent = os.getppid()
     bus = ZenohBus(settings.config, "client", settings.endpoint)
     service = service_class(bus, settings, args.instance)
     try:
         service.start()
         while not stop.wait(0.5):
-            pass
+            if args.exit_with_parent and os.getppid() != parent:
+                log.warning("parent %d went away: stopping", parent)
+                break
     finally:
         service.stop()
         bus.close()

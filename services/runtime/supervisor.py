@@ -62,7 +62,7 @@ class Child:
 def service_argv(name: str, settings: Settings) -> list[str]:
     if name == "router":
         return [sys.executable, "-m", "services.runtime.router", *settings.to_argv()]
-    return [sys.executable, "-m", "services.cli", "run", name, *settings.to_argv()]
+    return [sys.executable, "-m", "services.cli", "run", name, *settings.to_argv(), "--exit-with-parent"]
 
 
 def supervise(settings: Settings, names: list[str]) -> None:

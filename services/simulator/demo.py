@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 from tqdm import tqdm
 
+from services.runtime.service import Settings
 from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment, summarize, welch_last_round
 
 THESIS_ROUND3 = {"baseline": 0.175, "inquisitive": 0.325}  # Table 4.1
@@ -21,19 +22,21 @@ def run_demo(args) -> int:
     from services.worlds.context import world_and_features
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    if args.ns == "default":
-        args.ns = f"demo-{stamp}"
-    if args.run_dir is None:
-        args.run_dir = Path("runs") / stamp
-    settings = _settings(args)
+    results_dir = args.run_dir or Path("runs") / stamp
+    running = running_supervisor(args.ns)
+    if running:  # use that deployment, with its world and features
+        settings = Settings.from_argv(running["settings"])
+        print(f"using the services already running in ns {settings.ns} (run dir {settings.run_dir})",
+              file=sys.stderr)
+    else:
+        if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
+            args.ns = f"demo-{stamp}"
+        args.run_dir = results_dir
+        settings = _settings(args)
     config = RoundsConfig(rounds=args.rounds, dialogs_per_round=args.dialogs or (12 if args.quick else 80),
                           seed=args.seed)
     started = time.time()
-    running = running_supervisor(settings.ns)
-    if running:
-        print(f"using the services already running in ns {settings.ns}", file=sys.stderr)
-        settings.run_dir = Path(running["run_dir"])
-    else:
+    if not running:
         bring_up(settings, args.timeout)
     world, _ = world_and_features(settings)
     console = Console(width=max(100, Console().width))
@@ -60,7 +63,7 @@ def run_demo(args) -> int:
     p_value = welch_last_round(results, config.rounds, "baseline", "inquisitive")
     wall_s = time.time() - started
     from replay.reader import log_info
-    messages = log_info([settings.run_dir])["messages"] if list(settings.run_dir.glob("*.mcap")) else None
+    messages = log_info([Path(log_file).parent])["messages"] if log_file else None
 
     table = Table(title=f"Opportunistic active learning, {settings.world} world, {settings.extractor} features "
                         f"(Table 4.1 analogue)")
@@ -73,15 +76,15 @@ def run_demo(args) -> int:
                       f"{THESIS_ROUND3[row['agent']]:.3f}" if last and config.rounds == 3 else "")
     console.print(table)
     console.print(f"Welch t-test, round {config.rounds}, inquisitive vs baseline: p = {p_value:.4f}")
-    console.print(f"wall time {wall_s:.1f} s; {messages} messages logged in {settings.run_dir}")
+    console.print(f"wall time {wall_s:.1f} s; {messages} messages logged in {log_file}")
 
     document = {"experiment": "oal-rounds", "rows": rows, "log": log_file, "p_value_last_round": p_value,
                 "wall_time_s": wall_s, "messages": messages, "ns": settings.ns,
                 "config": {"rounds": config.rounds, "dialogs_per_round": config.dialogs_per_round,
                            "test_size": config.test_size, "train_size": config.train_size, "seed": config.seed,
                            "world": settings.world, "n_objects": settings.n_objects, "extractor": settings.extractor}}
-    settings.run_dir.mkdir(parents=True, exist_ok=True)
-    targets = [settings.run_dir / "results.json"] + ([args.json] if args.json else [])
+    results_dir.mkdir(parents=True, exist_ok=True)
+    targets = [results_dir / "results.json"] + ([args.json] if args.json else [])
     for target in targets:
         Path(target).parent.mkdir(parents=True, exist_ok=True)
         Path(target).write_text(json.dumps(document, indent=2))
