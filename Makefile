@@ -6,6 +6,8 @@ STAMP := .venv/.installed
 setup: $(STAMP)
 
 $(STAMP): requirements.txt pyproject.toml
+	@# a bare Debian python3 lacks venv/ensurepip: install them from Debian's packages
+	python3 -c "import ensurepip, venv" 2>/dev/null || (apt-get update -qq && apt-get install -y -qq python3-venv)
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
