@@ -33,6 +33,7 @@ class DialogState:
     test_objects: list[int]  # the objects the target is among
     train_objects: list[int]  # the objects the system may ask about
     turn: int = 0
+    seed: int = 0  # the dialog's random seed: every service draws from (seed, turn), so replays repeat
     description: list[str] = field(default_factory=list)  # predicates of the user's description
     asked: list[Query] = field(default_factory=list)  # answered queries, in order
     pending: Optional[Query] = None  # the query awaiting the user's answer
@@ -166,11 +167,27 @@ class ModelVersion:
     name: str  # scoped by agent: "<agent>.classifiers"
     version: int
     content_hash: str
-    path: str
+    path: str  # on the trainer's host; elsewhere fetch opal/<ns>/artifacts/<name>/<version>
     metrics: dict[str, float] = field(default_factory=dict)
+    barrier: Optional[str] = None  # the TrainBarrier batch this version answers
 
     def key(self, ns: str) -> str:
         return f"opal/{ns}/models/{self.name}"
+
+
+@dataclass
+class TrainBarrier:
+    """Experiments (barrier schedule): the batch of dialogs `sessions` is over; retrain the
+    agent's models on everything so far and announce the version with `barrier` = batch."""
+
+    KIND = "TrainBarrier"
+    VERSION = 1
+    agent: str
+    batch: str
+    sessions: list[str]
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/trainer/barrier"
 
 
 @dataclass
@@ -187,7 +204,8 @@ class BusError:
         return f"opal/{ns}/errors"
 
 
-MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, BusError)
+MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
+            BusError)
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
 NESTED = (DialogState, Query, PredicateInfo, CandidateQuery)
 
@@ -197,3 +215,7 @@ DIALOG_STAGES = {"user": UserTurn, "nlu": Understanding, "grounding": Grounding,
 
 def dialog_key(ns: str, session: str, stage: str) -> str:
     return f"opal/{ns}/dialog/{session}/{stage}"
+
+
+def artifact_key(ns: str, name: str, version: int) -> str:
+    return f"opal/{ns}/artifacts/{name}/{version}"

@@ -182,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--json", type=Path, default=None, help="also write results.json here")
     demo.add_argument("--rounds", type=int, default=3)
     demo.add_argument("--dialogs", type=int, default=None, help="dialogs per agent per round (default 80; quick 12)")
+    demo.add_argument("--batch-size", type=int, default=1,
+                      help="dialogs run together between retrains (default: 1, retrain after every dialog)")
     demo.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for services")
     demo.set_defaults(func=cmd_demo)
 

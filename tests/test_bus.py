@@ -64,8 +64,10 @@ def test_queryable_and_query():
     bus = InMemoryBus()
     undeclare = bus.declare_queryable("opal/t/health/a", lambda key, payload: key.encode() + b":" + payload)
     bus.declare_queryable("opal/t/health/b", lambda key, payload: b"b")
-    assert sorted(bus.query("opal/t/health/**", b"hi")) == [("opal/t/health/a", b"opal/t/health/a:hi"),
+    # the handler sees the query's key expression; a wildcard query gets replies named by the queryables
+    assert sorted(bus.query("opal/t/health/**", b"hi")) == [("opal/t/health/a", b"opal/t/health/**:hi"),
                                                           ("opal/t/health/b", b"b")]
+    assert bus.query("opal/t/health/a", b"x") == [("opal/t/health/a", b"opal/t/health/a:x")]
     assert bus.query("opal/u/**") == []
     undeclare()
     assert bus.query("opal/t/health/*") == [("opal/t/health/b", b"b")]

@@ -13,14 +13,14 @@ from schemas.codec import MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, d
 from schemas.jsonschema import SCHEMA_DIR, message_schema, write_all
 from schemas.messages import (
     MESSAGES, BusError, CandidateQuery, Candidates, DialogState, Grounding, Label, ModelVersion, Outcome,
-    PredicateInfo, Query, SystemAct, Understanding, UserTurn,
+    PredicateInfo, Query, SystemAct, TrainBarrier, Understanding, UserTurn,
 )
 
 
 def make_state(**changes) -> DialogState:
     state = DialogState(
         session="s-42", agent="inquisitive-c1", round=2, training=True, test_objects=[3, 7, 11],
-        train_objects=[20, 21, 22, 23], turn=4, description=["red", "mug"],
+        train_objects=[20, 21, 22, 23], turn=4, seed=987654, description=["red", "mug"],
         asked=[Query("label", "red", True, object_id=21, label=False),
                Query("example", "shini", False, example=22),
                Query("example", "tall", False, none_of_these=True)],
@@ -52,6 +52,9 @@ def instances() -> list:
         ModelVersion(name="inquisitive-c1.classifiers", version=7, content_hash="ab" * 32,
                      path="/runs/t/models/inquisitive-c1.classifiers/7/model.npz",
                      metrics={"mean_kappa": 0.4, "labels": 12.0}),
+        ModelVersion(name="baseline.classifiers", version=2, content_hash="cd" * 32, path="/x/model.npz",
+                     barrier="run1-baseline-b0003"),
+        TrainBarrier(agent="baseline", batch="run1-baseline-b0003", sessions=["s-41", "s-42"]),
         BusError(service="nlu", instance="host-1", source_key="opal/t/dialog/s-42/user",
                  error="rejected: type: unknown", count=3),
     ]

@@ -2,9 +2,12 @@
 swapped atomically when the trainer announces a new ModelVersion."""
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 
-from schemas.messages import Grounding, ModelVersion, PredicateInfo, Understanding
+from schemas.messages import Grounding, ModelVersion, PredicateInfo, Understanding, artifact_key
 from services.grounding.classifiers import ClassifierBank
 from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
@@ -18,7 +21,7 @@ def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndar
     test = features[state.test_objects]
     scores = bank.scores(state.description, test)
     best = np.flatnonzero(scores == scores.max())
-    guess = state.test_objects[int(turn_rng(state.session, state.turn, "guess").choice(best))]
+    guess = state.test_objects[int(turn_rng(state.seed, state.turn, "guess").choice(best))]
     train = features[state.train_objects]
     heard = bank.predicates + [p for p in state.description if p not in bank]
     infos = []
@@ -55,7 +58,27 @@ class GroundingService(Service):
     def _on_model(self, announced: ModelVersion) -> None:
         if not announced.name.endswith(".classifiers") or announced.version <= self.models.get(announced.name, 0):
             return
-        self._swap(announced.name, announced.version, ClassifierBank.load(announced.path))
+        bank = self._fetch(announced)
+        if bank.content_hash() != announced.content_hash:
+            raise ValueError(f"{announced.name} v{announced.version}: content hash mismatch; keeping "
+                             f"v{self.models.get(announced.name)}")
+        self._swap(announced.name, announced.version, bank)
+
+    def _fetch(self, announced: ModelVersion) -> ClassifierBank:
+        """The announced file if this host sees it, else its bytes over the bus, kept in the local store."""
+        local = self.store.path(announced.name, announced.version)
+        for candidate in (Path(announced.path), local):
+            if candidate.is_file():
+                return ClassifierBank.load(candidate)
+        replies = self.bus.query(artifact_key(self.ns, announced.name, announced.version), timeout=10.0)
+        data = next((payload for _, payload in replies if payload), None)
+        if data is None:
+            raise FileNotFoundError(f"no trainer serves {announced.name} v{announced.version}")
+        local.parent.mkdir(parents=True, exist_ok=True)
+        tmp = local.with_suffix(".part")
+        tmp.write_bytes(data)
+        os.replace(tmp, local)
+        return ClassifierBank.load(local)
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:
         agent = understanding.state.agent

@@ -15,4 +15,4 @@ class PolicyService(Service):
 
     def _on_candidates(self, candidates: Candidates, key: str) -> None:
         state = candidates.state
-        self.emit(decide(agent_for(state.agent), candidates, turn_rng(state.session, state.turn, "policy")))
+        self.emit(decide(agent_for(state.agent), candidates, turn_rng(state.seed, state.turn, "policy")))

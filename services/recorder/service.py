@@ -1,6 +1,8 @@
 """recorder on the bus: everything under opal/<ns>/** into MCAP files in <run_dir>."""
 from __future__ import annotations
 
+import json
+
 from services.recorder.mcap_log import McapLog
 from services.runtime.service import RAW, Service
 
@@ -10,7 +12,8 @@ class RecorderService(Service):
 
     def setup(self) -> None:
         self.log = McapLog(self.settings.run_dir, max_bytes=int(self.settings.log_max_mb * 1024 * 1024),
-                           max_duration_s=self.settings.log_max_s, metadata={"ns": self.ns})
+                           max_duration_s=self.settings.log_max_s,
+                           metadata={"ns": self.ns, "settings": json.dumps(self.settings.to_argv())})
         self.on("**", RAW, self._record)
 
     def _record(self, payload: bytes, key: str) -> None:

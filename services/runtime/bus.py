@@ -11,13 +11,18 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 
 SampleHandler = Callable[[str, bytes], None]
-QueryHandler = Callable[[str, bytes], bytes]
+QueryHandler = Callable[[str, bytes], bytes]  # (the query's key expression, payload) -> reply
 LivelinessHandler = Callable[[str, bool], None]
 
 
 def key_matches(expr: str, key: str) -> bool:
     """Zenoh key-expression matching for concrete keys: `*` is one chunk, `**` any number."""
     return _match(expr.split("/"), key.split("/"))
+
+
+def keys_intersect(a: str, b: str) -> bool:
+    """Whether two key expressions may name a common key (enough for a query against a queryable)."""
+    return key_matches(a, b) or key_matches(b, a)
 
 
 def _match(pattern: list[str], chunks: list[str]) -> bool:
@@ -103,8 +108,8 @@ class InMemoryBus(Bus):
 
     def query(self, key_expr: str, payload: bytes = b"", timeout: float = 2.0) -> list[tuple[str, bytes]]:
         with self._lock:
-            targets = [(k, h) for k, h in self._queryables.values() if key_matches(key_expr, k)]
-        return [(k, h(k, payload)) for k, h in targets]
+            targets = [(k, h) for k, h in self._queryables.values() if keys_intersect(key_expr, k)]
+        return [(key_expr if "*" not in key_expr else k, h(key_expr, payload)) for k, h in targets]
 
     def declare_liveliness(self, key: str) -> Callable[[], None]:
         remove = self._add(self._tokens, key)

@@ -1,4 +1,5 @@
-"""Per-turn random generators: a replayed turn draws the same numbers, whichever instance handles it."""
+"""Per-turn random generators from the dialog's seed and turn: a replayed turn draws the same
+numbers, whichever instance handles it."""
 from __future__ import annotations
 
 import zlib

@@ -47,6 +47,9 @@ class Settings:
     extractor: str = "efficientnet"
     log_max_mb: float = 512.0  # the recorder starts a new MCAP file after this size ...
     log_max_s: float = 3600.0  # ... or this duration
+    train_schedule: str = "continuous"  # or "barrier": retrain only when an experiment says a batch is over
+    train_min_labels: int = 5  # continuous: retrain once this many new labels arrived ...
+    train_interval_s: float = 2.0  # ... and at most this often
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -63,13 +66,20 @@ class Settings:
         parser.add_argument("--log-max-mb", type=float, default=512.0, help="split MCAP logs at this size (default: 512)")
         parser.add_argument("--log-max-s", type=float, default=3600.0,
                             help="split MCAP logs after this many seconds (default: 3600)")
+        parser.add_argument("--train-schedule", default="continuous", choices=["continuous", "barrier"],
+                            help="trainer: retrain as labels arrive, or only at experiment barriers (default: continuous)")
+        parser.add_argument("--train-min-labels", type=int, default=5,
+                            help="continuous schedule: new labels that trigger a retrain (default: 5)")
+        parser.add_argument("--train-interval-s", type=float, default=2.0,
+                            help="continuous schedule: at most one retrain per agent this often (default: 2)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Settings":
         return cls(ns=args.ns, config=args.config, endpoint=args.endpoint,
                    run_dir=args.run_dir or Path("runs") / args.ns, cache_dir=args.cache_dir,
                    world=args.world, n_objects=args.n_objects, seed=args.seed, extractor=args.extractor,
-                   log_max_mb=args.log_max_mb, log_max_s=args.log_max_s)
+                   log_max_mb=args.log_max_mb, log_max_s=args.log_max_s, train_schedule=args.train_schedule,
+                   train_min_labels=args.train_min_labels, train_interval_s=args.train_interval_s)
 
     @classmethod
     def from_argv(cls, argv: list[str]) -> "Settings":
@@ -80,7 +90,9 @@ class Settings:
     def to_argv(self) -> list[str]:
         argv = ["--ns", self.ns, "--run-dir", str(self.run_dir), "--cache-dir", str(self.cache_dir),
                 "--world", self.world, "--n-objects", str(self.n_objects), "--seed", str(self.seed),
-                "--extractor", self.extractor, "--log-max-mb", str(self.log_max_mb), "--log-max-s", str(self.log_max_s)]
+                "--extractor", self.extractor, "--log-max-mb", str(self.log_max_mb), "--log-max-s", str(self.log_max_s),
+                "--train-schedule", self.train_schedule, "--train-min-labels", str(self.train_min_labels),
+                "--train-interval-s", str(self.train_interval_s)]
         if self.config:
             argv += ["--config", self.config]
         if self.endpoint:
@@ -103,6 +115,7 @@ class Service:
         self.handled = 0
         self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
         self._routes: list[tuple[str, type | None, Handler]] = []
+        self._queryables: list[tuple[str, Callable[[str, bytes], bytes]]] = []
         self._inbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._undeclare: list[Callable[[], None]] = []
@@ -115,6 +128,11 @@ class Service:
     def on(self, key_suffix: str, message_type: Any, handler: Handler) -> None:
         """Route `opal/<ns>/<key_suffix>` messages of `message_type` (None: any type; RAW: bytes) to handler."""
         self._routes.append((f"opal/{self.ns}/{key_suffix}", message_type, handler))
+
+    def serve(self, key_suffix: str, handler: Callable[[str, bytes], bytes]) -> None:
+        """Answer queries on `opal/<ns>/<key_suffix>`: handler(query key, payload) -> reply bytes.
+        It runs on the transport's thread: keep it short (no bus calls)."""
+        self._queryables.append((f"opal/{self.ns}/{key_suffix}", handler))
 
     def on_models(self, handler: Callable[[ModelVersion], None]) -> None:
         self.on("models/**", ModelVersion, lambda msg, key: handler(msg))
@@ -136,6 +154,8 @@ class Service:
                 key_expr, lambda key, payload, t=message_type, h=handler: self._inbox.put((key, payload, t, h))))
         self._undeclare.append(self.bus.declare_queryable(
             f"opal/{self.ns}/health/{self.name}/{self.instance}", self._answer_health))
+        for key, handler in self._queryables:
+            self._undeclare.append(self.bus.declare_queryable(key, handler))
         # announced last: live means subscribed, warm and answering health
         self._undeclare.append(self.bus.declare_liveliness(f"opal/{self.ns}/alive/{self.name}/{self.instance}"))
         log.info("%s %s live in ns %s", self.name, self.instance, self.ns)

@@ -71,7 +71,9 @@ class ZenohBus(Bus):
     def declare_queryable(self, key: str, handler: QueryHandler) -> Callable[[], None]:
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            query.reply(key, handler(key, payload))
+            asked = str(query.key_expr)
+            reply_key = asked if "*" not in asked else key  # a reply names one concrete key
+            query.reply(reply_key, handler(asked, payload))
         return self._track(self.session.declare_queryable(key, on_query))
 
     def query(self, key_expr: str, payload: bytes = b"", timeout: float = 2.0) -> list[tuple[str, bytes]]:

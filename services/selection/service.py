@@ -22,7 +22,7 @@ def query_features(candidate: QueryCandidate, info, train_objects: list[int]) ->
 
 def select(grounding: Grounding) -> Candidates:
     state = grounding.state
-    rng = turn_rng(state.session, state.turn, "selection")
+    rng = turn_rng(state.seed, state.turn, "selection")
     infos = {info.predicate: info for info in grounding.predicates}
     predicates = list(infos)
     asked_labels = {(q.predicate, q.object_id) for q in state.asked if q.kind == "label"}

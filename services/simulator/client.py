@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
+
+import msgpack
 
 from schemas.codec import DecodeError, decode, encode
-from schemas.messages import DialogState, Outcome, SystemAct, UserTurn
+from schemas.messages import DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, UserTurn
 from services.runtime.bus import Bus
 
 
@@ -21,7 +24,21 @@ class DialogClient:
         self._lock = threading.Lock()
         self._inboxes: dict[str, queue.Queue] = {}
         self.rejected = 0
-        self._undeclare = bus.subscribe(f"opal/{ns}/dialog/*/system", self._on_act)
+        self._versions: dict[str, ModelVersion] = {}  # barrier batch -> the version answering it
+        self._versions_changed = threading.Condition(self._lock)
+        self._undeclare = [bus.subscribe(f"opal/{ns}/dialog/*/system", self._on_act),
+                           bus.subscribe(f"opal/{ns}/models/**", self._on_model)]
+
+    def _on_model(self, key: str, payload: bytes) -> None:
+        try:
+            announced = decode(payload)
+        except DecodeError:
+            self.rejected += 1
+            return
+        if isinstance(announced, ModelVersion) and announced.barrier is not None:
+            with self._versions_changed:
+                self._versions[announced.barrier] = announced
+                self._versions_changed.notify_all()
 
     def _on_act(self, key: str, payload: bytes) -> None:
         session = key.split("/")[-2]
@@ -60,5 +77,28 @@ class DialogClient:
     def report(self, outcome: Outcome) -> None:
         self.bus.publish(outcome.key(self.ns), encode(outcome))
 
+    def barrier(self, agent: str, batch: str, sessions: list[str], timeout: float = 60.0) -> ModelVersion:
+        """Barrier schedule: ask the trainer to retrain on the finished batch and wait until the
+        new version is announced and every live grounding instance uses it."""
+        request = TrainBarrier(agent=agent, batch=batch, sessions=sessions)
+        self.bus.publish(request.key(self.ns), encode(request))
+        deadline = time.monotonic() + timeout
+        with self._versions_changed:
+            while batch not in self._versions:
+                if not self._versions_changed.wait(timeout=max(0.0, deadline - time.monotonic())):
+                    raise DialogTimeout(f"no model version for barrier {batch} within {timeout:.0f}s")
+            announced = self._versions.pop(batch)
+        while not self._grounding_uses(announced):
+            if time.monotonic() > deadline:
+                raise DialogTimeout(f"grounding did not switch to {announced.name} v{announced.version}")
+            time.sleep(0.005)
+        return announced
+
+    def _grounding_uses(self, announced: ModelVersion) -> bool:
+        replies = self.bus.query(f"opal/{self.ns}/health/grounding/*", timeout=2.0)
+        versions = [msgpack.unpackb(payload).get("models", {}).get(announced.name, 0) for _, payload in replies]
+        return bool(versions) and min(versions) >= announced.version
+
     def shutdown(self) -> None:
-        self._undeclare()
+        for undeclare in self._undeclare:
+            undeclare()

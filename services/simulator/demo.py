@@ -32,9 +32,10 @@ def run_demo(args) -> int:
         if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
             args.ns = f"demo-{stamp}"
         args.run_dir = results_dir
+        args.train_schedule = "barrier"  # experiments retrain after each batch and wait for it
         settings = _settings(args)
     config = RoundsConfig(rounds=args.rounds, dialogs_per_round=args.dialogs or (12 if args.quick else 80),
-                          seed=args.seed)
+                          seed=args.seed, batch_size=args.batch_size)
     started = time.time()
     if not running:
         bring_up(settings, args.timeout)

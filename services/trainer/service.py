@@ -1,14 +1,21 @@
 """trainer on the bus: answers -> durable labels -> retrained classifiers -> ModelVersion.
 
-Labels are stored as they arrive; the classifiers of the predicates that got new labels
-(or were heard for the first time) are retrained when the dialog ends (its Outcome), and
-the new bank is announced. Runs in its own process, so it never blocks a dialog.
+Labels are stored (committed to SQLite) as they arrive. The classifiers of the predicates
+that got new labels, or were heard for the first time, are refit on a schedule:
+continuous (deployment: once `train_min_labels` new labels arrived, at most every
+`train_interval_s`) or barrier (experiments: when a TrainBarrier says a batch of dialogs is
+over; the simulator waits for the version that answers it). Model files are also served
+on opal/<ns>/artifacts/<name>/<version>, for services on other hosts. Runs in its own
+process, so it never blocks a dialog.
 """
 from __future__ import annotations
 
+import dataclasses
+import time
+
 import numpy as np
 
-from schemas.messages import Label, ModelVersion, Outcome, Understanding
+from schemas.messages import Label, ModelVersion, Outcome, TrainBarrier, Understanding
 from services.grounding.classifiers import ClassifierBank, Contexts, fit_predicate
 from services.runtime.service import Service
 from services.trainer.label_store import LabelStore
@@ -34,6 +41,7 @@ def train_bank(store: LabelStore, agent: str, features: np.ndarray, contexts: Co
 
 class TrainerService(Service):
     name = "trainer"
+    BARRIER_WAIT_S = 10.0  # a barrier whose outcomes have not all arrived by then is served anyway
 
     def setup(self) -> None:
         _, self.features = world_and_features(self.settings)
@@ -41,7 +49,12 @@ class TrainerService(Service):
         self.labels = LabelStore(self.settings.run_dir / "labels.sqlite")
         self.store = ModelStore(self.settings.run_dir / "models")
         self.banks: dict[str, ClassifierBank] = {}
+        self.announced: dict[str, ModelVersion] = {}  # model name -> latest announcement
         self.changed: dict[str, set[str]] = {}  # agent -> predicates to refit
+        self.new_labels: dict[str, int] = {}  # agent -> labels since its last retrain
+        self.last_trained: dict[str, float] = {}
+        self.outcomes_seen: set[str] = set()
+        self.barriers: list[tuple[float, TrainBarrier]] = []  # waiting for their dialogs' outcomes
         for agent in self.labels.agents():  # resume after a restart
             name = classifiers_model(agent)
             version = self.store.latest(name)
@@ -53,33 +66,85 @@ class TrainerService(Service):
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
         self.on("dialog/*/outcome", Outcome, self._on_outcome)
         self.on("labels", Label, self._on_label)
+        self.on("trainer/barrier", TrainBarrier, lambda barrier, key: self._on_barrier(barrier))
+        self.serve("artifacts/**", self._serve_artifact)
+
+    # -- labels ---------------------------------------------------------------
+    def _learn(self, labels: list[Label], publish: bool) -> None:
+        """Store labels (committed before anything else happens); remember what to refit."""
+        for label in self.labels.add(labels):
+            self.labels.hear(label.agent, [label.predicate])
+            self.changed.setdefault(label.agent, set()).add(label.predicate)
+            self.new_labels[label.agent] = self.new_labels.get(label.agent, 0) + 1
+            if publish:
+                self.emit(label)
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:
         agent = understanding.state.agent
         if understanding.intent == "describe":
             self.changed.setdefault(agent, set()).update(self.labels.hear(agent, understanding.predicates))
         elif understanding.intent == "answer" and understanding.answer is not None:
-            for label in self.labels.add(labels_from_answer(understanding.state, understanding.answer)):
-                self.changed.setdefault(agent, set()).add(label.predicate)
-                self.labels.hear(agent, [label.predicate])
-                self.emit(label)
+            self._learn(labels_from_answer(understanding.state, understanding.answer), publish=True)
+        self._maybe_retrain(agent)
 
     def _on_label(self, label: Label, key: str) -> None:
         """Labels from elsewhere (another trainer, a replay, a tool) join the store too."""
-        if self.labels.add([label]):
-            self.labels.hear(label.agent, [label.predicate])
-            self.changed.setdefault(label.agent, set()).add(label.predicate)
+        self._learn([label], publish=False)
+        self._maybe_retrain(label.agent)
 
     def _on_outcome(self, outcome: Outcome, key: str) -> None:
-        self.retrain(outcome.state.agent)
+        state = outcome.state
+        # the outcome carries every answer of the dialog: nothing is lost if an answer's
+        # Understanding was missed (labels deduplicate by id)
+        self.labels.hear(state.agent, state.description)
+        self._learn([label for answer in state.asked for label in labels_from_answer(state, answer)], publish=True)
+        self.outcomes_seen.add(state.session)
+        self._serve_barriers()
+        self._maybe_retrain(state.agent)
 
-    def retrain(self, agent: str) -> ModelVersion | None:
+    # -- schedules --------------------------------------------------------------
+    def _maybe_retrain(self, agent: str) -> None:
+        """Continuous schedule: enough new labels, and not too soon after the last retrain."""
+        if self.settings.train_schedule != "continuous":
+            return
+        due = time.monotonic() - self.last_trained.get(agent, 0.0) >= self.settings.train_interval_s
+        if due and self.new_labels.get(agent, 0) >= self.settings.train_min_labels:
+            self.retrain(agent)
+
+    def _on_barrier(self, barrier: TrainBarrier) -> None:
+        self.barriers.append((time.monotonic(), barrier))
+        self._serve_barriers()
+
+    def _serve_barriers(self) -> None:
+        waiting = []
+        for since, barrier in self.barriers:
+            complete = all(session in self.outcomes_seen for session in barrier.sessions)
+            if complete or time.monotonic() - since > self.BARRIER_WAIT_S:
+                self.retrain(barrier.agent, barrier=barrier.batch)
+            else:
+                waiting.append((since, barrier))
+        self.barriers = waiting
+
+    def idle(self) -> None:
+        self._serve_barriers()
+        for agent in list(self.new_labels):
+            self._maybe_retrain(agent)
+
+    # -- training and publishing ---------------------------------------------
+    def retrain(self, agent: str, barrier: str | None = None) -> ModelVersion | None:
+        """Refit what changed and announce it; at a barrier, announce even if nothing changed."""
+        name = classifiers_model(agent)
         changed = self.changed.pop(agent, set())
-        if not changed:
-            return None
+        self.new_labels[agent] = 0
+        self.last_trained[agent] = time.monotonic()
+        if not changed and name in self.announced:
+            if barrier is None:
+                return None
+            announced = dataclasses.replace(self.announced[name], barrier=barrier)
+            self.emit(announced)
+            return announced
         bank = train_bank(self.labels, agent, self.features, self.contexts, self.banks.get(agent), changed,
                           self.settings.seed)
-        name = classifiers_model(agent)
         version, path = self.store.save(name, bank)
         self.banks[agent] = bank
         self.models[name] = version
@@ -88,9 +153,18 @@ class TrainerService(Service):
                    "labels": float(self.labels.count(agent)),
                    "mean_kappa": float(np.mean([m.kappa for m in with_classifier])) if with_classifier else 0.0}
         announced = ModelVersion(name=name, version=version, content_hash=bank.content_hash(),
-                                 path=str(path.resolve()), metrics=metrics)
+                                 path=str(path.resolve()), metrics=metrics, barrier=barrier)
+        self.announced[name] = announced
         self.emit(announced)
         return announced
+
+    def _serve_artifact(self, key: str, payload: bytes) -> bytes:
+        """opal/<ns>/artifacts/<name>/<version> -> the model file's bytes (b"" if unknown)."""
+        parts = key.split("/")
+        if len(parts) != 5 or not parts[4].isdigit():
+            return b""
+        path = self.store.path(parts[3], int(parts[4]))
+        return path.read_bytes() if path.is_file() and path.resolve().is_relative_to(self.store.root.resolve()) else b""
 
     def teardown(self) -> None:
         self.labels.close()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,8 @@ class RoundsConfig:
     train_size: int = 8
     fold_size: int | None = 8  # objects per fold used (None: the whole fold); folds of 8, as in the thesis
     seed: int = 0
+    batch_size: int = 1  # dialogs run together on the same models
+    barrier: bool = True  # after each batch, wait until the models trained on it are in use
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,7 @@ class DialogPlan:
     train_objects: list[int]
     target: int
     description: str
+    seed: int  # the dialog's seed, carried in its state
 
 
 def plan_dialogs(world, config: RoundsConfig) -> list[DialogPlan]:
@@ -53,7 +57,8 @@ def plan_dialogs(world, config: RoundsConfig) -> list[DialogPlan]:
             test = [int(o) for o in rng.choice(test_fold, config.test_size, replace=False)]
             train = [int(o) for o in rng.choice(train_fold, config.train_size, replace=False)]
             target = int(rng.choice(test))
-            plans.append(DialogPlan(r, i, test, train, target, world.describe(target, rng)))
+            plans.append(DialogPlan(r, i, test, train, target, world.describe(target, rng),
+                                    int(rng.integers(2**31))))
     return plans
 
 
@@ -63,7 +68,7 @@ def run_dialog(client: DialogClient, user: SimulatedUser, agent: str, plan: Dial
     stateless and labels deduplicate, so a re-sent turn is harmless)."""
     rng = np.random.default_rng(plan.index)
     state = DialogState(session=session, agent=agent, round=plan.round, training=training,
-                        test_objects=plan.test_objects, train_objects=plan.train_objects)
+                        test_objects=plan.test_objects, train_objects=plan.train_objects, seed=plan.seed)
     text = plan.description
     client.open(session)
     try:
@@ -101,19 +106,28 @@ def _exchange(client, state, text, timeout, retries):
 def run_experiment(client: DialogClient, world, agents: dict[str, str], config: RoundsConfig, run_id: str,
                    on_dialog: Callable[[str, int], None] = lambda kind, r: None) -> dict[str, list[Outcome]]:
     """agents: kind (baseline / inquisitive) -> agent name (models are scoped by that name).
-    Agents run side by side, each on its own thread; dialogs of one agent run in order."""
+    Agents run side by side, each on its own thread. An agent's dialogs run in batches of
+    `batch_size` concurrent dialogs; with `barrier`, the next batch starts only once the models
+    retrained on the previous one are in use (deterministic learning, as in the thesis' batches)."""
     user = SimulatedUser(world)
     plans = plan_dialogs(world, config)
     results: dict[str, list[Outcome]] = {kind: [] for kind in agents}
     failures: list[BaseException] = []
 
     def run_agent(kind: str, name: str) -> None:
+        def one(plan: DialogPlan) -> Outcome:
+            session = f"{run_id}-{kind}-r{plan.round}-d{plan.index:03d}"
+            outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds)
+            on_dialog(kind, plan.round)
+            return outcome
         try:
-            for plan in plans:
-                session = f"{run_id}-{kind}-r{plan.round}-d{plan.index:03d}"
-                outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds)
-                results[kind].append(outcome)
-                on_dialog(kind, plan.round)
+            with ThreadPoolExecutor(config.batch_size) as pool:
+                for start in range(0, len(plans), config.batch_size):
+                    batch = list(pool.map(one, plans[start:start + config.batch_size]))
+                    results[kind].extend(batch)
+                    if config.barrier:
+                        client.barrier(name, f"{run_id}-{kind}-b{start // config.batch_size:04d}",
+                                       [o.state.session for o in batch])
         except BaseException as exc:
             failures.append(exc)
     threads = [threading.Thread(target=run_agent, args=item, daemon=True) for item in agents.items()]

@@ -1,0 +1,210 @@
+"""`opal replay play`: republish recorded messages with their original timing.
+
+Also the record classification every replay command shares: a record is an opal message
+(an opal kind's channel, msgpack, decodes as that kind), a well-formed `opal.invalid`
+record (the recorder's copy of bad bus input: its key and payload), an undecodable record
+on an opal channel name, or a foreign record (another tool's channel). Only the first two
+are ever used; the others are counted and skipped.
+
+`schedule` is the pure timing logic: records in, `(delay_s, key, payload)` out; `run`
+waits and publishes. Neither knows about zenoh.
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+from mcap.reader import NonSeekingReader, make_reader
+
+from replay.reader import Record, iter_records, log_files
+from schemas.codec import DecodeError, Envelope, decode_envelope
+from schemas.messages import MESSAGE_TYPES
+from services.recorder.mcap_log import INVALID_TOPIC
+
+OPAL, INVALID, UNDECODABLE, FOREIGN = "opal", "invalid", "undecodable", "foreign"
+SKIP_LABELS = {INVALID: "opal.invalid records", UNDECODABLE: "undecodable records on opal channels",
+               FOREIGN: "foreign records", "unroutable": "opal.invalid records without an opal/<ns>/... key",
+               "window": "records outside --start/--end", "topics": "records of other topics"}
+
+
+class ReplayError(RuntimeError):
+    """A replay command cannot do what was asked; the message says why (printed by `opal`)."""
+
+
+@dataclass
+class Classified:
+    kind: str  # OPAL | INVALID | UNDECODABLE | FOREIGN
+    record: Record
+    envelope: Envelope | None = None  # OPAL
+    key: str | None = None  # INVALID: the key the bad payload arrived on
+    payload: bytes | None = None  # INVALID: the bad payload itself
+
+    @property
+    def message(self) -> Any:
+        return self.envelope.message if self.envelope else None
+
+
+def classify(record: Record) -> Classified:
+    if record.message_encoding == "msgpack" and record.topic == INVALID_TOPIC:
+        try:
+            raw = msgpack.unpackb(record.data, raw=False)
+        except Exception:  # msgpack raises several unrelated exception types
+            return Classified(UNDECODABLE, record)
+        if isinstance(raw, dict) and isinstance(raw.get("key"), str) and isinstance(raw.get("payload"), bytes):
+            return Classified(INVALID, record, key=raw["key"], payload=raw["payload"])
+        return Classified(UNDECODABLE, record)
+    if record.message_encoding == "msgpack" and record.topic in MESSAGE_TYPES:
+        try:
+            envelope = decode_envelope(record.data)
+        except DecodeError:
+            return Classified(UNDECODABLE, record)
+        if type(envelope.message).KIND != record.topic:
+            return Classified(UNDECODABLE, record)
+        return Classified(OPAL, record, envelope)
+    return Classified(FOREIGN, record)
+
+
+def merged_records(paths: list) -> Iterator[Record]:
+    """Every record of every log (files and directories, as `replay.reader.log_files`),
+    merged by log time across files; within a file in the reader's order (log time for a
+    complete file, file order, which is arrival order, for a torn one)."""
+    files = log_files(paths)
+    return heapq.merge(*(iter_records([path]) for path in files), key=lambda r: r.log_time)
+
+
+def classified(records: Iterable[Record], counts: Counter | None = None) -> Iterator[Classified]:
+    """Only opal messages and well-formed invalid records; the rest is counted in `counts`."""
+    for record in records:
+        item = classify(record)
+        if item.kind in (UNDECODABLE, FOREIGN):
+            if counts is not None:
+                counts[item.kind] += 1
+            continue
+        yield item
+
+
+def renamespace(key: str, ns: str) -> str | None:
+    """opal/<old>/rest -> opal/<ns>/rest; None for a key that is not of that shape."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != "opal" or not parts[1] or not all(parts[2:]):
+        return None
+    return "/".join(["opal", ns, *parts[2:]])
+
+
+def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Iterable[str] | None = None,
+             start_s: float | None = None, end_s: float | None = None,
+             published: Counter | None = None, skipped: Counter | None = None) -> Iterator[tuple[float, str, bytes]]:
+    """(delay_s, key, payload) for each record to republish into `ns`, in the given order.
+
+    `delay_s` is the wait after the previous published message: the log-time gap divided by
+    `speed` (0 for the first one, and for every one when speed is infinite; never negative).
+    `start_s`/`end_s` are seconds after the log start (the first record's log time), both
+    inclusive; `topics` keeps only those channels (opal kinds or "opal.invalid").
+    An opal message goes to `message.key(ns)` with its recorded bytes; an opal.invalid record
+    to its recorded key with the namespace segment replaced. `published` counts per channel,
+    `skipped` per reason (keys of SKIP_LABELS).
+    """
+    if not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    topics = None if topics is None else set(topics)
+    published = Counter() if published is None else published
+    skipped = Counter() if skipped is None else skipped
+    origin = previous = None
+    for record in records:
+        if origin is None:
+            origin = record.log_time
+        offset_s = (record.log_time - origin) / 1e9
+        if (start_s is not None and offset_s < start_s) or (end_s is not None and offset_s > end_s):
+            skipped["window"] += 1
+            continue
+        if topics is not None and record.topic not in topics:
+            skipped["topics"] += 1
+            continue
+        item = classify(record)
+        if item.kind == OPAL:
+            key, payload = item.message.key(ns), record.data
+        elif item.kind == INVALID:
+            key, payload = renamespace(item.key, ns), item.payload
+            if key is None:
+                skipped["unroutable"] += 1
+                continue
+        else:
+            skipped[item.kind] += 1
+            continue
+        if previous is None or math.isinf(speed):
+            delay = 0.0
+        else:
+            delay = max(0, record.log_time - previous) / 1e9 / speed
+        previous = record.log_time if previous is None else max(previous, record.log_time)
+        published[record.topic] += 1
+        yield delay, key, payload
+
+
+def run(plan: Iterable[tuple[float, str, bytes]], publish: Callable[[str, bytes], None],
+        sleep: Callable[[float], None] = time.sleep, clock: Callable[[], float] = time.monotonic) -> int:
+    """Publish each planned message once its delay has passed. Deadlines accumulate, so the
+    schedule does not drift by the time publishing takes; a late message goes at once."""
+    count = 0
+    due = clock()
+    for delay, key, payload in plan:
+        due += delay
+        wait = due - clock()
+        if wait > 0:
+            sleep(wait)
+        publish(key, payload)
+        count += 1
+    return count
+
+
+def record_count_hint(paths: list) -> int | None:
+    """Messages in the logs from their summaries (cheap); None when a file has none (torn, foreign)."""
+    total = 0
+    for path in log_files(paths):
+        try:
+            with open(path, "rb") as stream:
+                summary = make_reader(stream).get_summary()
+        except Exception:  # a torn or foreign file: no cheap count
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        total += summary.statistics.message_count
+    return total
+
+
+def log_metadata_records(paths: list) -> list[tuple[str, dict[str, str]]]:
+    """Every distinct metadata record of the logs, in file order; torn and foreign files
+    give what can be read of theirs."""
+    found: list[tuple[str, dict[str, str]]] = []
+    for path in log_files(paths):
+        records = []
+        try:
+            with open(path, "rb") as stream:
+                reader = make_reader(stream)
+                if reader.get_summary() is not None:
+                    records = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+                else:
+                    raise ValueError("no summary")
+        except Exception:  # a torn or foreign file: scan it from the start until it ends or tears
+            try:
+                with open(path, "rb") as stream:
+                    for m in NonSeekingReader(stream).iter_metadata():
+                        records.append((m.name, dict(m.metadata)))
+            except Exception:
+                pass
+        for record in records:
+            if record not in found:
+                found.append(record)
+    return found
+
+
+def format_summary(published: Counter, skipped: Counter, ns: str) -> str:
+    lines = [f"published {sum(published.values())} messages into ns {ns}"]
+    lines += [f"  {kind:16s} {count}" for kind, count in sorted(published.items())]
+    lines += [f"skipped {count} {SKIP_LABELS.get(reason, reason)}" for reason, count in sorted(skipped.items())]
+    return "\n".join(lines)

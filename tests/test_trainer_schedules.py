@@ -1,0 +1,146 @@
+"""The trainer's schedules, barriers and artifact serving, on the in-memory bus (no zenoh)."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from schemas.codec import decode, encode
+from schemas.messages import BusError, DialogState, ModelVersion, Outcome, Query, TrainBarrier, Understanding
+from services.grounding.service import GroundingService
+from services.runtime.bus import InMemoryBus
+from services.runtime.service import Settings
+from services.simulator.client import DialogClient
+from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment
+from services.trainer.service import TrainerService
+from services.worlds.context import world_and_features
+from tests.conftest import wait_until
+
+
+def settings(tmp_path: Path, name: str, **changes) -> Settings:
+    return Settings(ns="t", run_dir=tmp_path / name, cache_dir=tmp_path / "cache", n_objects=200,
+                    extractor="handcrafted", **changes)
+
+
+def answered_dialog(session: str, agent: str = "baseline") -> Outcome:
+    """A finished dialog whose answers make positives and negatives for 'red'."""
+    asked = [Query("label", "red", True, object_id=o, label=o % 2 == 0) for o in range(6)]
+    state = DialogState(session=session, agent=agent, round=1, training=True, test_objects=[10, 11],
+                        train_objects=list(range(6)), turn=6, description=["red"], asked=asked)
+    return Outcome(state=state, target=10, guess=11, success=False)
+
+
+def collect(bus: InMemoryBus, key: str) -> list:
+    received = []
+    bus.subscribe(key, lambda k, payload: received.append(decode(payload)))
+    return received
+
+
+def publish(bus: InMemoryBus, message) -> None:
+    bus.publish(message.key("t"), encode(message))
+
+
+@pytest.fixture
+def bus():
+    bus = InMemoryBus()
+    yield bus
+    bus.close()
+
+
+def started(service):
+    service.start()
+    return service
+
+
+def test_barrier_schedule_retrains_only_at_barriers_and_waits_for_their_outcomes(tmp_path, bus):
+    trainer = started(TrainerService(bus, settings(tmp_path, "run", train_schedule="barrier")))
+    versions = collect(bus, "opal/t/models/**")
+    try:
+        publish(bus, TrainBarrier(agent="baseline", batch="b1", sessions=["s1", "s2"]))
+        publish(bus, answered_dialog("s1"))
+        wait_until(lambda: trainer.labels.count("baseline") == 6, message="labels stored from the outcome")
+        assert versions == [], "s2 has not ended: the barrier waits, and barrier mode never retrains on its own"
+        publish(bus, answered_dialog("s2"))
+        wait_until(lambda: versions, message="the version answering the barrier")
+        (announced,) = versions
+        assert isinstance(announced, ModelVersion) and announced.barrier == "b1"
+        assert announced.name == "baseline.classifiers" and announced.version == 1
+        assert trainer.banks["baseline"].models["red"].has_classifier
+        # a barrier with nothing new re-announces the same version
+        publish(bus, TrainBarrier(agent="baseline", batch="b2", sessions=["s2"]))
+        wait_until(lambda: len(versions) == 2, message="second barrier")
+        assert versions[1].version == 1 and versions[1].barrier == "b2"
+        assert versions[1].content_hash == announced.content_hash
+    finally:
+        trainer.stop()
+
+
+def test_continuous_schedule_waits_for_enough_labels_and_the_interval(tmp_path, bus):
+    trainer = started(TrainerService(bus, settings(tmp_path, "run", train_min_labels=8, train_interval_s=0.0)))
+    versions = collect(bus, "opal/t/models/**")
+    try:
+        publish(bus, answered_dialog("s1"))  # 6 labels: below the threshold
+        wait_until(lambda: trainer.labels.count("baseline") == 6, message="labels stored")
+        assert versions == []
+        second = answered_dialog("s2")
+        publish(bus, dataclasses.replace(second, state=dataclasses.replace(
+            second.state, train_objects=[6, 7], asked=[Query("label", "red", True, object_id=o, label=o == 6)
+                                                       for o in (6, 7)])))
+        wait_until(lambda: versions, message="a retrain once 8 labels arrived")
+        assert versions[0].barrier is None and versions[0].metrics["labels"] == 8.0
+    finally:
+        trainer.stop()
+
+
+def test_grounding_on_another_host_fetches_the_model_over_the_bus(tmp_path, bus):
+    trainer = started(TrainerService(bus, settings(tmp_path, "trainer-host", train_schedule="barrier")))
+    grounding = started(GroundingService(bus, settings(tmp_path, "grounding-host")))
+    errors = collect(bus, "opal/t/errors")
+    versions = collect(bus, "opal/t/models/**")
+    try:
+        publish(bus, answered_dialog("s1"))
+        publish(bus, TrainBarrier(agent="baseline", batch="b1", sessions=["s1"]))
+        wait_until(lambda: grounding.models.get("baseline.classifiers") == 1, message="grounding on v1")
+        # v2 announced with a path that does not exist on this host: fetched from the trainer's queryable
+        trainer.banks["baseline"].models.pop("red")
+        version, _ = trainer.store.save("baseline.classifiers", trainer.banks["baseline"])
+        elsewhere = dataclasses.replace(versions[0], version=version, path="/other-host/model.npz", barrier=None,
+                                        content_hash=trainer.banks["baseline"].content_hash())
+        publish(bus, elsewhere)
+        wait_until(lambda: grounding.models.get("baseline.classifiers") == 2, message="grounding on v2")
+        fetched = tmp_path / "grounding-host" / "models" / "baseline.classifiers" / "2" / "model.npz"
+        assert fetched.is_file() and grounding.banks["baseline"].content_hash() == elsewhere.content_hash
+        # a version whose bytes do not match its announced hash is refused; the one in use stays
+        trainer.store.save("baseline.classifiers", trainer.banks["baseline"])
+        publish(bus, dataclasses.replace(elsewhere, version=3, content_hash="0" * 64))
+        wait_until(lambda: any(isinstance(e, BusError) and "hash mismatch" in e.error for e in errors),
+                   message="a BusError for the forged version")
+        assert grounding.models["baseline.classifiers"] == 2
+        # an unknown artifact is an empty reply, not an error
+        assert bus.query("opal/t/artifacts/baseline.classifiers/99") == [("opal/t/artifacts/baseline.classifiers/99", b"")]
+    finally:
+        grounding.stop()
+        trainer.stop()
+
+
+def test_barrier_experiments_are_deterministic(tmp_path):
+    def run(name: str) -> list[tuple]:
+        bus = InMemoryBus()
+        config = settings(tmp_path, name, train_schedule="barrier")
+        services = [started(cls(bus, config)) for cls in (TrainerService, GroundingService)]
+        from services.runtime.launch import start_in_process
+        services += start_in_process(bus, config, ("nlu", "selection", "policy"))
+        client = DialogClient(bus, "t")
+        world, _ = world_and_features(config)
+        try:
+            results = run_experiment(client, world, {"baseline": "baseline", "inquisitive": "inquisitive"},
+                                     RoundsConfig(rounds=2, dialogs_per_round=4, batch_size=2), run_id=name)
+        finally:
+            client.shutdown()
+            for service in services:
+                service.stop()
+        return [(kind, o.state.round, o.guess, len(o.state.asked), tuple(q.predicate for q in o.state.asked))
+                for kind, outcomes in sorted(results.items()) for o in outcomes]
+    first, second = run("first"), run("second")
+    assert len(first) == 16 and first == second
