@@ -1,6 +1,7 @@
 """msgpack codec with validation on decode; never eval or pickle.
 
-Wire format: a msgpack map ``{"type": KIND, "v": VERSION, "ts": ns, "body": {...}}``.
+Wire format: a msgpack map ``{"type": KIND, "v": VERSION, "ts": ns, "src": publisher, "body": {...}}``
+("src", "<service>/<instance>", is optional).
 Decoding checks the envelope, the message type and version, every field's type
 (recursively, from the dataclass type hints), required fields, unknown fields
 and size limits, and raises `DecodeError` naming the offending field.
@@ -38,14 +39,17 @@ class DecodeError(ValueError):
 class Envelope:
     message: Any
     sent_ns: int
+    source: str = ""  # "<service>/<instance>" that published it, when known
 
 
-def encode(message: Any, sent_ns: int | None = None) -> bytes:
+def encode(message: Any, sent_ns: int | None = None, source: str = "") -> bytes:
     cls = type(message)
     if MESSAGE_TYPES.get(getattr(cls, "KIND", None)) is not cls:
         raise TypeError(f"{cls.__name__} is not a bus message")
     envelope = {"type": cls.KIND, "v": cls.VERSION, "ts": time.time_ns() if sent_ns is None else sent_ns,
                 "body": dataclasses.asdict(message)}
+    if source:
+        envelope["src"] = source
     return msgpack.packb(envelope, use_bin_type=True)
 
 
@@ -78,7 +82,13 @@ def decode_envelope(data: bytes) -> Envelope:
         raise DecodeError("v", f"{kind} version {raw['v']!r} is not supported (expected {cls.VERSION})")
     if not isinstance(raw["ts"], int) or isinstance(raw["ts"], bool):
         raise DecodeError("ts", "expected an integer timestamp in ns")
-    return Envelope(_from_wire(cls, raw["body"], kind), raw["ts"])
+    source = raw.get("src", "")
+    if not isinstance(source, str) or len(source) > 256:
+        raise DecodeError("src", "expected the publisher as a short string")
+    unknown = raw.keys() - {"type", "v", "ts", "src", "body"}
+    if unknown:
+        raise DecodeError(sorted(unknown)[0], "unknown envelope field")
+    return Envelope(_from_wire(cls, raw["body"], kind), raw["ts"], source)
 
 
 def to_plain(message: Any) -> dict:

@@ -63,6 +63,8 @@ def message_schema(cls: type) -> dict:
             "type": "object", "additionalProperties": False, "required": ["type", "v", "ts", "body"],
             "properties": {"type": {"const": cls.KIND}, "v": {"const": cls.VERSION},
                            "ts": {"type": "integer", "description": "publish time, ns since the epoch"},
+                           "src": {"type": "string", "maxLength": 256,
+                                   "description": "the publishing <service>/<instance>, when known"},
                            "body": {"$ref": f"#/$defs/{cls.KIND}"}},
             "$defs": dict(sorted(defs.items()))}
 

@@ -191,6 +191,23 @@ class TrainBarrier:
 
 
 @dataclass
+class Handoff:
+    """Live swap, make-before-break: each message of `service` is handled by exactly one
+    instance, chosen by its publish time: before `at_ns` by `old_instance`, from `at_ns` on by
+    `new_instance` (every instance sees every publication; the publish time decides)."""
+
+    KIND = "Handoff"
+    VERSION = 1
+    service: str
+    old_instance: str
+    new_instance: str
+    at_ns: int
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/control/{self.service}"
+
+
+@dataclass
 class BusError:
     KIND = "BusError"
     VERSION = 1
@@ -205,7 +222,7 @@ class BusError:
 
 
 MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
-            BusError)
+            Handoff, BusError)
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
 NESTED = (DialogState, Query, PredicateInfo, CandidateQuery)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from schemas.codec import decode, encode
+from schemas.codec import decode, decode_envelope, encode
 from schemas.messages import DIALOG_STAGES, BusError, Label, ModelVersion
 from replay.reader import iter_records
 from services.runtime.launch import live_services, running_supervisor, stop_supervisor
@@ -189,6 +189,45 @@ def test_trainer_publishes_models_that_grounding_uses(deployment):
         health = msgpack.unpackb(bus.query(f"opal/{ns}/health/grounding/{instances[0]}")[0][1])
         return health["models"].get("inquisitive-it.classifiers", 0) >= latest
     wait_until(grounding_version, 10, message="grounding on the latest model")
+
+
+def test_live_swap_loses_and_duplicates_no_turn(deployment):
+    from services.runtime.swap import swap
+    bus, ns = deployment["bus"], deployment["settings"].ns
+    seen: dict[tuple, int] = {}
+    publishers = set()
+
+    def count(key, payload):
+        envelope = decode_envelope(payload)
+        turn = (envelope.message.state.session, envelope.message.state.turn, key.rsplit("/", 1)[1])
+        seen[turn] = seen.get(turn, 0) + 1
+        publishers.add(envelope.source)
+    undeclare = [bus.subscribe(f"opal/{ns}/dialog/*/{stage}", count) for stage in ("grounding", "system")]
+    results, done = [], threading.Event()
+
+    def keep_talking(worker: int):  # dialogs before, during and after the swap
+        index = 0
+        while not done.is_set():
+            results.extend(run_dialogs(deployment, 1, f"swap{worker}-{index}-", first=20 + index % 10))
+            index += 1
+    workers = [threading.Thread(target=keep_talking, args=(i,)) for i in range(4)]
+    old = service_pids(bus, ns)["grounding"]
+    for worker in workers:
+        worker.start()
+    time.sleep(0.3)
+    result = swap(bus, ns, "grounding", margin_s=0.5)
+    time.sleep(0.5)
+    done.set()
+    for worker in workers:
+        worker.join(timeout=120)
+    for stop in undeclare:
+        stop()
+    assert len(results) >= 8 and all(o.state.asked for o in results)
+    assert result["old"]["pid"] == old and result["new"]["pid"] == service_pids(bus, ns)["grounding"] != old
+    assert process_gone(old)
+    assert all(count == 1 for count in seen.values()), {k: v for k, v in seen.items() if v > 1}
+    assert len({p for p in publishers if p.startswith("grounding/")}) == 2, "both instances took turns"
+    assert running_supervisor(ns)["children"]["grounding"]["pid"] == result["new"]["pid"]
 
 
 def test_down_stops_every_process(deployment):

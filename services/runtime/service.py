@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import queue
 import signal
@@ -23,7 +24,7 @@ from typing import Any
 import msgpack
 
 from schemas.codec import DecodeError, decode_envelope, encode
-from schemas.messages import BusError, ModelVersion
+from schemas.messages import BusError, Handoff, ModelVersion
 from services.runtime.bus import Bus
 
 log = logging.getLogger("opal")
@@ -105,7 +106,7 @@ class Service:
 
     name = "service"
 
-    def __init__(self, bus: Bus, settings: Settings, instance: str | None = None):
+    def __init__(self, bus: Bus, settings: Settings, instance: str | None = None, standby: bool = False):
         self.bus = bus
         self.settings = settings
         self.ns = settings.ns
@@ -114,7 +115,11 @@ class Service:
         self.errors = 0
         self.handled = 0
         self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
-        self._routes: list[tuple[str, type | None, Handler]] = []
+        self.skipped = 0  # messages left to the other instance during a live swap
+        # live swap: this instance handles owned messages published in [active_from, active_until)
+        self.active_from_ns = math.inf if standby else -math.inf
+        self.active_until_ns = math.inf
+        self._routes: list[tuple[str, Any, Handler, bool]] = []
         self._queryables: list[tuple[str, Callable[[str, bytes], bytes]]] = []
         self._inbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -125,9 +130,12 @@ class Service:
     def setup(self) -> None:
         """Load models/data and register routes; runs before the service is announced live."""
 
-    def on(self, key_suffix: str, message_type: Any, handler: Handler) -> None:
-        """Route `opal/<ns>/<key_suffix>` messages of `message_type` (None: any type; RAW: bytes) to handler."""
-        self._routes.append((f"opal/{self.ns}/{key_suffix}", message_type, handler))
+    def on(self, key_suffix: str, message_type: Any, handler: Handler, shared: bool = False) -> None:
+        """Route `opal/<ns>/<key_suffix>` messages of `message_type` (None: any type; RAW: bytes) to handler.
+
+        A shared route is handled by every instance (model updates); the others by the one
+        instance that owns the message's publish time during a live swap."""
+        self._routes.append((f"opal/{self.ns}/{key_suffix}", message_type, handler, shared))
 
     def serve(self, key_suffix: str, handler: Callable[[str, bytes], bytes]) -> None:
         """Answer queries on `opal/<ns>/<key_suffix>`: handler(query key, payload) -> reply bytes.
@@ -135,23 +143,33 @@ class Service:
         self._queryables.append((f"opal/{self.ns}/{key_suffix}", handler))
 
     def on_models(self, handler: Callable[[ModelVersion], None]) -> None:
-        self.on("models/**", ModelVersion, lambda msg, key: handler(msg))
+        self.on("models/**", ModelVersion, lambda msg, key: handler(msg), shared=True)
 
     def emit(self, message: Any) -> None:
-        self.bus.publish(message.key(self.ns), encode(message), reliable=True)
+        self.bus.publish(message.key(self.ns), encode(message, source=f"{self.name}/{self.instance}"), reliable=True)
+
+    def owns(self, published_ns: float) -> bool:
+        return self.active_from_ns <= published_ns < self.active_until_ns
 
     def health(self) -> dict:
+        def stamp(value: float) -> int | None:
+            return None if math.isinf(value) else int(value)
         return {"service": self.name, "instance": self.instance, "pid": os.getpid(),
                 "host": socket.gethostname(), "uptime_s": round(time.time() - self.started, 3),
-                "models": dict(self.models), "handled": self.handled, "errors": self.errors}
+                "models": dict(self.models), "handled": self.handled, "errors": self.errors,
+                "skipped": self.skipped, "inbox": self._inbox.qsize(), "standby": self.active_from_ns == math.inf,
+                "active_from_ns": stamp(self.active_from_ns), "active_until_ns": stamp(self.active_until_ns)}
 
     # -- lifecycle ------------------------------------------------------------
     def start(self) -> None:
         self.setup()
         self._worker.start()
-        for key_expr, message_type, handler in self._routes:
+        for key_expr, message_type, handler, shared in self._routes:
             self._undeclare.append(self.bus.subscribe(
-                key_expr, lambda key, payload, t=message_type, h=handler: self._inbox.put((key, payload, t, h))))
+                key_expr, lambda key, payload, t=message_type, h=handler, s=shared: self._inbox.put(
+                    (key, payload, t, h, s, time.time_ns()))))
+        # applied at once, not queued: the handoff must be in force before its time comes
+        self._undeclare.append(self.bus.subscribe(f"opal/{self.ns}/control/{self.name}", self._on_handoff))
         self._undeclare.append(self.bus.declare_queryable(
             f"opal/{self.ns}/health/{self.name}/{self.instance}", self._answer_health))
         for key, handler in self._queryables:
@@ -160,10 +178,27 @@ class Service:
         self._undeclare.append(self.bus.declare_liveliness(f"opal/{self.ns}/alive/{self.name}/{self.instance}"))
         log.info("%s %s live in ns %s", self.name, self.instance, self.ns)
 
+    def _on_handoff(self, key: str, payload: bytes) -> None:
+        try:
+            handoff = decode_envelope(payload).message
+        except DecodeError:
+            return  # counted and reported by no one: control keys carry only Handoffs
+        if not isinstance(handoff, Handoff) or handoff.service != self.name:
+            return
+        if handoff.new_instance == self.instance:
+            self.active_from_ns = handoff.at_ns
+        elif handoff.old_instance == self.instance:
+            self.active_until_ns = handoff.at_ns
+        log.info("%s %s: handoff at %d (%s -> %s)", self.name, self.instance, handoff.at_ns,
+                 handoff.old_instance, handoff.new_instance)
+
     def stop(self) -> None:
         for undeclare in reversed(self._undeclare):
             undeclare()
         self._undeclare.clear()
+        deadline = time.monotonic() + 5.0  # finish what was already received
+        while not self._inbox.empty() and time.monotonic() < deadline and self._worker.is_alive():
+            time.sleep(0.01)
         self._stop.set()
         if self._worker.is_alive():
             self._worker.join(timeout=10)
@@ -181,20 +216,28 @@ class Service:
     def _work(self) -> None:
         while not self._stop.is_set():
             try:
-                key, payload, message_type, handler = self._inbox.get(timeout=0.2)
+                key, payload, message_type, handler, shared, received_ns = self._inbox.get(timeout=0.2)
             except queue.Empty:
                 self._guarded("idle", self.idle)
+                continue
+            try:
+                envelope = decode_envelope(payload)
+            except DecodeError as exc:
+                envelope = exc
+            published_ns = envelope.sent_ns if not isinstance(envelope, DecodeError) else received_ns
+            if not shared and not self.owns(published_ns):
+                self.skipped += 1
                 continue
             if message_type is RAW:
                 self.handled += 1
                 self._guarded(key, lambda: handler(payload, key))
                 continue
-            try:
-                message = decode_envelope(payload).message
-                if message_type is not None and not isinstance(message, message_type):
-                    raise DecodeError("type", f"expected {message_type.KIND} on {key}, got {type(message).KIND}")
-            except DecodeError as exc:
-                self.report_error(key, f"rejected: {exc}")
+            if isinstance(envelope, DecodeError):
+                self.report_error(key, f"rejected: {envelope}")
+                continue
+            message = envelope.message
+            if message_type is not None and not isinstance(message, message_type):
+                self.report_error(key, f"rejected: type: expected {message_type.KIND} on {key}, got {type(message).KIND}")
                 continue
             self.handled += 1
             self._guarded(key, lambda: handler(message, key))
@@ -226,6 +269,8 @@ def run_service(service_class: type[Service], argv: list[str] | None = None) -> 
     parser.add_argument("--instance", default=None, help="instance id (default: <host>-<pid>)")
     parser.add_argument("--exit-with-parent", action="store_true",
                         help="stop when the parent process (the supervisor) goes away")
+    parser.add_argument("--standby", action="store_true",
+                        help="start warm but handle nothing until a Handoff names this instance (live swap)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"),
                         format=f"%(asctime)s {service_class.name} %(levelname)s %(message)s")
@@ -235,7 +280,7 @@ def run_service(service_class: type[Service], argv: list[str] | None = None) -> 
         signal.signal(signum, lambda *_: stop.set())
     parent = os.getppid()
     bus = ZenohBus(settings.config, "client", settings.endpoint)
-    service = service_class(bus, settings, args.instance)
+    service = service_class(bus, settings, args.instance, standby=args.standby)
     try:
         service.start()
         while not stop.wait(0.5):

@@ -3,6 +3,10 @@
 Never imports zenoh: it only starts (fork+exec, i.e. fresh interpreters) and watches
 processes. `opal up` launches it detached; `opal down` sends it SIGTERM, and it stops
 its children cleanly (SIGTERM, then SIGKILL after a grace period).
+
+`opal swap` drives it through command files in `<registry>.control/` (no bus needed):
+"standby" starts a second, standby instance of a service; "promote" makes that instance
+the supervised one and retires the old one; "abort" stops a standby instance.
 """
 from __future__ import annotations
 
@@ -33,6 +37,16 @@ def registry_path(ns: str) -> Path:
     return opal_home() / "supervisors" / f"{ns}.json"
 
 
+def control_dir(ns: str) -> Path:
+    return opal_home() / "supervisors" / f"{ns}.control"
+
+
+def _write_json(path: Path, value: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(value, indent=2))
+    os.replace(tmp, path)
+
+
 def endpoint_in_use(endpoint: str) -> bool:
     host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
     with socket.socket() as probe:
@@ -51,12 +65,71 @@ class Child:
     failures: int = 0  # consecutive short-lived runs
     restart_at: float = 0.0
 
-    def start(self) -> None:
+    def start(self, extra: tuple[str, ...] = ()) -> subprocess.Popen:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log_file:
-            self.process = subprocess.Popen(self.argv, stdout=log_file, stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL)
-        self.started = time.time()
+            process = subprocess.Popen([*self.argv, *extra], stdout=log_file, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL)
+        if not extra:
+            self.process, self.started = process, time.time()
+        return process
+
+
+class Retiring:
+    """Processes told to stop (a swapped-out instance): SIGKILL if they outstay the grace period."""
+
+    def __init__(self):
+        self.processes: list[tuple[subprocess.Popen, float]] = []
+
+    def add(self, process: subprocess.Popen) -> None:
+        if process.poll() is None:
+            process.terminate()
+            self.processes.append((process, time.time() + GRACE_S))
+
+    def poll(self) -> None:
+        waiting = []
+        for process, deadline in self.processes:
+            if process.poll() is None:
+                if time.time() > deadline:
+                    process.kill()
+                waiting.append((process, deadline))
+        self.processes = [(p, d) for p, d in waiting if p.poll() is None]
+
+
+def handle_commands(ns: str, children: list[Child], standby: dict[str, subprocess.Popen],
+                    retiring: Retiring) -> bool:
+    """Carry out `opal swap`'s command files; each gets a `.done` (or `.failed`) answer."""
+    folder = control_dir(ns)
+    changed = False
+    for request in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            command = json.loads(request.read_text())
+            slot = next(c for c in children if c.name == command["service"])
+            if command["op"] == "standby":
+                if command["service"] in standby:
+                    raise RuntimeError(f"a swap of {command['service']} is already under way")
+                standby[slot.name] = slot.start(("--standby",))
+                answer = {"pid": standby[slot.name].pid}
+            elif command["op"] == "promote":
+                new = standby.pop(slot.name)
+                if new.poll() is not None:
+                    raise RuntimeError(f"the new {slot.name} instance exited with {new.returncode}")
+                old, slot.process, slot.started = slot.process, new, time.time()
+                if old is not None:
+                    retiring.add(old)
+                answer = {"pid": new.pid, "retired": old.pid if old else None}
+            elif command["op"] == "abort":
+                if slot.name in standby:
+                    retiring.add(standby.pop(slot.name))
+                answer = {}
+            else:
+                raise ValueError(f"unknown command {command['op']!r}")
+            _write_json(request.with_suffix(".done"), answer)
+        except (StopIteration, KeyError, ValueError, RuntimeError, json.JSONDecodeError) as exc:
+            _write_json(request.with_suffix(".failed"), {"error": f"{type(exc).__name__}: {exc}"})
+        request.unlink(missing_ok=True)
+        changed = True
+    return changed
 
 
 def service_argv(name: str, settings: Settings) -> list[str]:
@@ -82,14 +155,15 @@ def supervise(settings: Settings, names: list[str]) -> None:
     registry = registry_path(settings.ns)
     registry.parent.mkdir(parents=True, exist_ok=True)
 
+    standby: dict[str, subprocess.Popen] = {}
+    retiring = Retiring()
+
     def write_registry():
-        state = {"pid": os.getpid(), "ns": settings.ns, "run_dir": str(settings.run_dir),
-                 "settings": settings.to_argv(),
-                 "children": {c.name: {"pid": c.process.pid if c.process else None, "restarts": c.restarts}
-                              for c in children}}
-        tmp = registry.with_suffix(".tmp")
-        tmp.write_text(json.dumps(state, indent=2))
-        os.replace(tmp, registry)
+        _write_json(registry, {
+            "pid": os.getpid(), "ns": settings.ns, "run_dir": str(settings.run_dir), "settings": settings.to_argv(),
+            "children": {c.name: {"pid": c.process.pid if c.process else None, "restarts": c.restarts}
+                         for c in children},
+            "standby": {name: {"pid": process.pid} for name, process in standby.items()}})
 
     for child in children:
         child.start()
@@ -97,8 +171,9 @@ def supervise(settings: Settings, names: list[str]) -> None:
             time.sleep(0.3)  # let the hub bind before clients connect
     write_registry()
     while not stopping:
-        time.sleep(0.2)
-        changed = False
+        time.sleep(0.1)
+        changed = handle_commands(settings.ns, children, standby, retiring)
+        retiring.poll()
         for child in children:
             if child.process is None:
                 if time.time() >= child.restart_at:
@@ -116,8 +191,10 @@ def supervise(settings: Settings, names: list[str]) -> None:
         if changed:
             write_registry()
     # stop services before the router so their sessions close cleanly
-    for group in ([c for c in children if c.name != "router"], [c for c in children if c.name == "router"]):
-        running = [c.process for c in group if c.process and c.process.poll() is None]
+    services = [c.process for c in children if c.name != "router"] + list(standby.values()) + \
+        [p for p, _ in retiring.processes]
+    for group in (services, [c.process for c in children if c.name == "router"]):
+        running = [p for p in group if p and p.poll() is None]
         for process in running:
             process.terminate()
         deadline = time.time() + GRACE_S
