@@ -24,7 +24,6 @@ from replay.play import INVALID, OPAL, ReplayError, classify, log_metadata_recor
 from replay.reader import Record, log_files
 from schemas.codec import to_plain
 from schemas.jsonschema import message_schema
-from schemas.messages import MESSAGE_TYPES
 
 
 @dataclass
@@ -33,9 +32,9 @@ class ExportStats:
     skipped: Counter = field(default_factory=Counter)  # "invalid", "undecodable", "foreign", "non-finite"
 
 
-def envelope_json(kind: str, version: int, sent_ns: int, message) -> bytes:
+def envelope_json(kind: str, version: int, sent_ns: int, message, extra: dict | None = None) -> bytes:
     """The decoded envelope as JSON; ValueError for a non-finite number (JSON has none)."""
-    return json.dumps({"type": kind, "v": version, "ts": sent_ns, "body": to_plain(message)},
+    return json.dumps({"type": kind, "v": version, "ts": sent_ns, "body": to_plain(message), **(extra or {})},
                       allow_nan=False, separators=(",", ":")).encode()
 
 
@@ -52,6 +51,7 @@ def export(records: Iterable[Record], out: Path, metadata: list[tuple[str, dict[
             for name, values in metadata:
                 writer.add_metadata(name, values)
             channels: dict[str, int] = {}
+            properties: dict[str, set[str]] = {}
             sequence = 0
             for record in records:
                 item = classify(record)
@@ -59,14 +59,19 @@ def export(records: Iterable[Record], out: Path, metadata: list[tuple[str, dict[
                     stats.skipped[item.kind] += 1
                     continue
                 cls = type(item.message)
+                if cls.KIND not in channels:
+                    schema = message_schema(cls)
+                    schema_id = writer.register_schema(cls.KIND, "jsonschema", json.dumps(schema).encode())
+                    channels[cls.KIND] = writer.register_channel(cls.KIND, "json", schema_id)
+                    properties[cls.KIND] = set(schema.get("properties", {}))
+                # the envelope's optional fields (e.g. its publisher) only where the schema has them
+                extra = {name: value for name, value in (("src", getattr(item.envelope, "source", "")),)
+                         if value and name in properties[cls.KIND]}
                 try:
-                    data = envelope_json(cls.KIND, cls.VERSION, item.envelope.sent_ns, item.message)
+                    data = envelope_json(cls.KIND, cls.VERSION, item.envelope.sent_ns, item.message, extra)
                 except ValueError:
                     stats.skipped["non-finite"] += 1
                     continue
-                if cls.KIND not in channels:
-                    schema = writer.register_schema(cls.KIND, "jsonschema", json.dumps(message_schema(MESSAGE_TYPES[cls.KIND])).encode())
-                    channels[cls.KIND] = writer.register_channel(cls.KIND, "json", schema)
                 writer.add_message(channels[cls.KIND], log_time=record.log_time, publish_time=record.publish_time,
                                    data=data, sequence=sequence)
                 sequence += 1

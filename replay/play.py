@@ -142,8 +142,8 @@ def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Ite
         else:
             delay = max(0, record.log_time - previous) / 1e9 / speed
         previous = record.log_time if previous is None else max(previous, record.log_time)
-        published[record.topic] += 1
         yield delay, key, payload
+        published[record.topic] += 1  # counted once the consumer is back for more: it was published
 
 
 def run(plan: Iterable[tuple[float, str, bytes]], publish: Callable[[str, bytes], None],

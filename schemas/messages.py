@@ -148,13 +148,13 @@ class Outcome:
 class Label:
     KIND = "Label"
     VERSION = 1
-    label_id: str  # unique: session/turn/object, so a replayed label deduplicates
+    label_id: str  # unique: session/answer/predicate/object, so a label seen twice deduplicates
     agent: str
     predicate: str
     object_id: int
     value: bool
     session: str
-    turn: int
+    turn: int  # the answer's position in the dialog (1 = first answer)
 
     def key(self, ns: str) -> str:
         return f"opal/{ns}/labels"

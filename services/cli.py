@@ -137,9 +137,88 @@ def cmd_log_info(args) -> int:
     return 0
 
 
+def cmd_swap(args) -> int:
+    from services.runtime.swap import SwapError, swap
+    settings = _settings(args)
+    try:
+        with _bus(settings) as bus:
+            result = swap(bus, settings.ns, args.service, timeout=args.timeout, margin_s=args.margin_s)
+    except SwapError as exc:
+        print(f"opal swap: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{args.service}: {result['old']['instance']} (pid {result['old']['pid']}) -> "
+              f"{result['new']['instance']} (pid {result['new']['pid']}), handoff at {result['handoff_at_ns']}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from services.simulator.demo import run_demo
     return run_demo(args)
+
+
+def cmd_replay_play(args) -> int:
+    import math
+    from collections import Counter
+
+    from tqdm import tqdm
+
+    from replay.play import format_summary, merged_records, record_count_hint, run, schedule
+    from replay.reader import log_files
+    from services.runtime.zenoh_bus import ZenohBus
+    files = log_files(args.logs)  # a missing log fails before the bus is opened
+    speed = math.inf if args.max_speed else args.speed
+    if not speed > 0:
+        print(f"opal replay play: --speed must be positive, got {args.speed}", file=sys.stderr)
+        return 2
+    published, skipped = Counter(), Counter()
+    records = tqdm(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg", file=sys.stderr)
+    interrupted = False
+    with ZenohBus(args.config, "client", args.endpoint) as bus:
+        try:
+            run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped), bus.publish)
+        except KeyboardInterrupt:
+            interrupted = True
+    records.close()
+    print(format_summary(published, skipped, args.ns) + ("\ninterrupted" if interrupted else ""))
+    return 130 if interrupted else 0
+
+
+def cmd_replay_train(args) -> int:
+    from replay.train import format_table, train_logs
+    result = train_logs(args.logs, out=args.out, seed=args.seed, progress=True, world=args.world,
+                        n_objects=args.n_objects, extractor=args.extractor, world_seed=args.world_seed,
+                        cache_dir=args.cache_dir)
+    print(json.dumps({"hash": result["hash"], "models": result["models"]}) if args.json else format_table(result))
+    return 0
+
+
+def cmd_replay_export(args) -> int:
+    from replay.export import export_logs, format_summary
+    print(format_summary(export_logs(args.logs, args.out, progress=True), args.out))
+    return 0
+
+
+def cmd_replay_dialogs(args) -> int:
+    from collections import Counter
+
+    from replay.dialogs import transcripts
+    from replay.play import classified, merged_records
+    skipped = Counter()
+
+    def messages():
+        for item in classified(merged_records(args.logs), skipped):
+            if item.message is None:
+                skipped["opal.invalid"] += 1
+            else:
+                yield item.message
+    blocks = transcripts(messages(), args.session, args.limit)
+    for block in blocks:
+        print(block, end="\n\n")
+    print(f"{len(blocks)} dialog(s)" + "".join(f"; skipped {n} {kind} record(s)" for kind, n in sorted(skipped.items())))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -176,6 +255,14 @@ def main(argv: list[str] | None = None) -> int:
     info.add_argument("--json", action="store_true")
     info.set_defaults(func=cmd_log_info)
 
+    swap = sub.add_parser("swap", help="replace one service's instance live (make-before-break)")
+    swap.add_argument("service", choices=sorted(SERVICE_CLASSES))
+    Settings.add_arguments(swap)
+    swap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the new instance")
+    swap.add_argument("--margin-s", type=float, default=1.0, help="how far ahead the handoff time is set")
+    swap.add_argument("--json", action="store_true")
+    swap.set_defaults(func=cmd_swap)
+
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_arguments(demo)
     demo.add_argument("--quick", action="store_true", help="a small version (fewer dialogs)")
@@ -186,6 +273,55 @@ def main(argv: list[str] | None = None) -> int:
                       help="dialogs run together between retrains (default: 1, retrain after every dialog)")
     demo.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for services")
     demo.set_defaults(func=cmd_demo)
+
+    from schemas.messages import MESSAGE_TYPES
+    from services.recorder.mcap_log import INVALID_TOPIC
+    replay = sub.add_parser("replay", help="replay, retrain from, export and read recorded MCAP logs")
+    replay_sub = replay.add_subparsers(dest="replay_command", required=True)
+    logs_help = "MCAP logs: files or directories of them (torn and foreign files too)"
+    play_help = "republish a log's opal messages into a namespace with their original timing"
+    play = replay_sub.add_parser("play", help=play_help, description=play_help + ".")
+    play.add_argument("logs", nargs="+", metavar="LOG", help=logs_help)
+    pace = play.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="play X times as fast as recorded (default: 1)")
+    pace.add_argument("--max-speed", action="store_true", help="publish without waiting")
+    play.add_argument("--topics", nargs="+", metavar="KIND", choices=[*MESSAGE_TYPES, INVALID_TOPIC],
+                      help="only these channels (message kinds, or opal.invalid)")
+    play.add_argument("--start", type=float, default=None, metavar="T", help="from T seconds after the log start")
+    play.add_argument("--end", type=float, default=None, metavar="T", help="up to T seconds after the log start")
+    play.add_argument("--ns", default="replay", help="namespace to publish into (default: replay)")
+    play.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
+    play.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
+    play.set_defaults(func=cmd_replay_play)
+
+    train_help = "rebuild every agent's classifiers offline from a log's labels and answers"
+    train = replay_sub.add_parser("train", help=train_help, description=train_help + ".")
+    train.add_argument("logs", nargs="+", metavar="LOG", help=logs_help)
+    train.add_argument("--out", type=Path, default=None,
+                       help="keep labels.sqlite and models/ in this new directory (default: a temporary one)")
+    train.add_argument("--json", action="store_true", help='print {"hash": .., "models": {name: hash}}')
+    train.add_argument("--seed", type=int, default=None, help="training seed (default: the deployment's seed)")
+    train.add_argument("--cache-dir", type=Path, default=None, help="feature cache (default: the deployment's)")
+    train.add_argument("--world", default=None, choices=["tabletop"], help="world (default: the deployment's)")
+    train.add_argument("--n-objects", type=int, default=None, help="objects in the world (default: the deployment's)")
+    train.add_argument("--extractor", default=None, choices=["efficientnet", "handcrafted"],
+                       help="image features (default: the deployment's)")
+    train.add_argument("--world-seed", type=int, default=None, help="world seed (default: the deployment's seed)")
+    train.set_defaults(func=cmd_replay_train)
+
+    export_help = "write a log's opal messages as JSON with JSON Schemas, for Foxglove"
+    export = replay_sub.add_parser("export", help=export_help, description=export_help + ".")
+    export.add_argument("logs", nargs="+", metavar="LOG", help=logs_help)
+    export.add_argument("--out", type=Path, required=True, metavar="OUT.mcap", help="the MCAP file to write")
+    export.set_defaults(func=cmd_replay_export)
+
+    dialogs_help = "print readable transcripts of a log's dialogs, per session"
+    dialogs = replay_sub.add_parser("dialogs", help=dialogs_help, description=dialogs_help + ".")
+    dialogs.add_argument("logs", nargs="+", metavar="LOG", help=logs_help)
+    dialogs.add_argument("--session", action="append", default=None, metavar="S",
+                         help="only this session (repeatable)")
+    dialogs.add_argument("--limit", type=int, default=None, metavar="N", help="at most N dialogs")
+    dialogs.set_defaults(func=cmd_replay_dialogs)
 
     args = parser.parse_args(argv)
     from services.runtime.zenoh_bus import BusUnreachable

@@ -1,6 +1,7 @@
 """services/trainer: answers -> labels, the durable LabelStore, the versioned ModelStore, `train_bank`."""
 from __future__ import annotations
 
+import dataclasses
 import sqlite3
 
 import numpy as np
@@ -25,8 +26,10 @@ def label(predicate="red", object_id=10, value=True, session="s1", turn=1, agent
 # -- labels_from_answer -------------------------------------------------------
 
 def test_label_answer_gives_one_label():
-    labels = labels_from_answer(STATE, Query("label", "red", True, object_id=11, label=False))
-    assert labels == [Label("s9/4/red/11", "baseline-a", "red", 11, False, "s9", 4)]
+    answer = Query("label", "red", True, object_id=11, label=False)
+    state = dataclasses.replace(STATE, asked=[Query("example", "tall", False, example=12), answer])
+    # the id names the answer's position in the dialog (2nd answer), not the turn
+    assert labels_from_answer(state, answer) == [Label("s9/2/red/11", "baseline-a", "red", 11, False, "s9", 2)]
 
 
 def test_example_answer_gives_one_positive():
@@ -154,3 +157,14 @@ def test_train_bank_refits_only_changed_predicates(tmp_path):
     refit_all = train_bank(store, "a", X, CONTEXTS, previous, None, seed=0)
     assert refit_all.models["mug"] is not previous.models["mug"]
     assert refit_all.models["mug"].positives == previous.models["mug"].positives
+
+
+def test_an_answer_seen_in_its_understanding_and_in_the_outcome_is_one_label():
+    from services.trainer.labels import labels_from_dialog
+    first = Query("label", "red", True, object_id=11, label=True)
+    second = Query("example", "tall", False, none_of_these=True)
+    after_first = dataclasses.replace(STATE, asked=[first], turn=1)
+    at_the_end = dataclasses.replace(STATE, asked=[first, second], turn=5)
+    live = labels_from_answer(after_first, first) + labels_from_answer(at_the_end, second)
+    assert sorted(l.label_id for l in labels_from_dialog(at_the_end)) == sorted(l.label_id for l in live)
+    assert len({l.label_id for l in live}) == 1 + len(STATE.train_objects)

@@ -16,8 +16,8 @@ class LabelStore:
         self.db.execute("PRAGMA synchronous=FULL")
         self.db.execute("""CREATE TABLE IF NOT EXISTS labels (
             label_id TEXT PRIMARY KEY, agent TEXT NOT NULL, predicate TEXT NOT NULL,
-            object_id INTEGER NOT NULL, value INTEGER NOT NULL, session TEXT NOT NULL, turn INTEGER NOT NULL,
-            seq INTEGER NOT NULL)""")
+            object_id INTEGER NOT NULL, value INTEGER NOT NULL, session TEXT NOT NULL, turn INTEGER NOT NULL)""")
+        self.db.execute("CREATE INDEX IF NOT EXISTS by_predicate ON labels (agent, predicate)")
         self.db.execute("CREATE TABLE IF NOT EXISTS heard (agent TEXT, predicate TEXT, PRIMARY KEY (agent, predicate))")
         self.db.commit()
 
@@ -26,11 +26,10 @@ class LabelStore:
         new = []
         with self.db:
             for label in labels:
-                seq = self.db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM labels").fetchone()[0]
                 cursor = self.db.execute(
-                    "INSERT OR IGNORE INTO labels VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    "INSERT OR IGNORE INTO labels VALUES (?, ?, ?, ?, ?, ?, ?)",
                     (label.label_id, label.agent, label.predicate, label.object_id, int(label.value),
-                     label.session, label.turn, seq))
+                     label.session, label.turn))
                 if cursor.rowcount:
                     new.append(label)
         return new
@@ -49,7 +48,8 @@ class LabelStore:
 
     def labels(self, agent: str, predicate: str) -> dict[int, bool]:
         """object id -> label; a later answer about the same object overrides an earlier one."""
-        rows = self.db.execute("SELECT object_id, value FROM labels WHERE agent = ? AND predicate = ? ORDER BY seq",
+        # rowid grows with every insert: arrival order
+        rows = self.db.execute("SELECT object_id, value FROM labels WHERE agent = ? AND predicate = ? ORDER BY rowid",
                                (agent, predicate))
         return {obj: bool(value) for obj, value in rows}
 

@@ -19,7 +19,7 @@ from schemas.messages import Label, ModelVersion, Outcome, TrainBarrier, Underst
 from services.grounding.classifiers import ClassifierBank, Contexts, fit_predicate
 from services.runtime.service import Service
 from services.trainer.label_store import LabelStore
-from services.trainer.labels import labels_from_answer
+from services.trainer.labels import labels_from_answer, labels_from_dialog
 from services.trainer.model_store import ModelStore, classifiers_model
 from services.worlds.context import feature_contexts, world_and_features
 
@@ -97,7 +97,7 @@ class TrainerService(Service):
         # the outcome carries every answer of the dialog: nothing is lost if an answer's
         # Understanding was missed (labels deduplicate by id)
         self.labels.hear(state.agent, state.description)
-        self._learn([label for answer in state.asked for label in labels_from_answer(state, answer)], publish=True)
+        self._learn(labels_from_dialog(state), publish=True)
         self.outcomes_seen.add(state.session)
         self._serve_barriers()
         self._maybe_retrain(state.agent)

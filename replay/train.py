@@ -1,0 +1,222 @@
+"""`opal replay train`: rebuild every agent's classifier bank offline from a log.
+
+Labels come from the log's `Label` messages and, as the trainer derives them, from the
+answers in it: each answering `Understanding` and every answered query in an `Outcome`'s
+state (`services.trainer.labels.labels_from_answer`), so a log whose Label channel is
+missing still trains. They are deduplicated by label id (a Label message wins over a
+derived copy) and stored in label order (session, turn, label id), which does not depend
+on the order of the files or of the messages in them. Heard predicates come from
+describing Understandings, Outcomes' descriptions and the labels' predicates.
+
+The world and its features are the deployment's, from the log's "opal" metadata record
+(its settings argv), each part overridable; every bank is fit from scratch with
+`train_bank(store, agent, features, contexts, None, None, seed)`, so the same log and seed
+give the same content hashes.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import sys
+import tempfile
+from collections import Counter, defaultdict
+from collections.abc import Iterable
+from dataclasses import astuple, dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from replay.play import ReplayError, classified, log_metadata_records
+from schemas.messages import Label, Outcome, Understanding
+from services.runtime.service import Settings
+from services.trainer.label_store import LabelStore
+from services.trainer.labels import labels_from_answer
+from services.trainer.model_store import ModelStore, classifiers_model
+from services.trainer.service import train_bank
+
+SOURCES = ("label", "answer", "outcome")  # priority when two copies share a label id
+
+
+@dataclass
+class TrainingData:
+    labels: list[Label] = field(default_factory=list)  # deduplicated, in label order
+    heard: dict[str, set[str]] = field(default_factory=dict)  # agent -> predicates
+    sources: Counter = field(default_factory=Counter)  # kept labels per source
+    skipped: Counter = field(default_factory=Counter)  # records that are not opal messages
+
+
+def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
+    """Labels and heard predicates from log records (any order)."""
+    skipped = Counter() if skipped is None else skipped
+    candidates: list[tuple[int, Label]] = []
+    heard: dict[str, set[str]] = defaultdict(set)
+    for item in classified(records, skipped):
+        message = item.message
+        if message is None:
+            skipped["invalid"] += 1
+        elif isinstance(message, Label):
+            candidates.append((0, message))
+        elif isinstance(message, Understanding):
+            if message.intent == "describe":
+                heard[message.state.agent].update(message.predicates)
+            elif message.intent == "answer" and message.answer is not None:
+                candidates += [(1, label) for label in labels_from_answer(message.state, message.answer)]
+        elif isinstance(message, Outcome):
+            heard[message.state.agent].update(message.state.description)
+            candidates += [(2, label) for answer in message.state.asked
+                           for label in labels_from_answer(message.state, answer)]
+    candidates.sort(key=lambda c: (c[1].session, c[1].turn, c[1].label_id, c[0], astuple(c[1])))
+    data = TrainingData(skipped=skipped)
+    ids: set[str] = set()
+    for source, label in candidates:
+        if label.label_id in ids:
+            continue
+        ids.add(label.label_id)
+        data.labels.append(label)
+        data.sources[SOURCES[source]] += 1
+        heard[label.agent].add(label.predicate)
+    data.heard = dict(heard)
+    return data
+
+
+# -- which world ---------------------------------------------------------------
+
+def deployment_settings(metadata: list[tuple[str, dict[str, str]]]) -> Settings | None:
+    """The settings of the first "opal" metadata record that has them (None without one)."""
+    for name, values in metadata:
+        if name != "opal" or "settings" not in values:
+            continue
+        try:
+            argv = json.loads(values["settings"])
+            if not isinstance(argv, list) or not all(isinstance(a, str) for a in argv):
+                continue
+        except ValueError:
+            continue
+        parser = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+        Settings.add_arguments(parser)
+        try:  # options this version does not know (an older or newer deployment) are ignored
+            known, _ = parser.parse_known_args(argv)
+        except (argparse.ArgumentError, SystemExit):
+            continue
+        return Settings.from_args(known)
+    return None
+
+
+def resolve_settings(metadata: list[tuple[str, dict[str, str]]], world: str | None = None,
+                     n_objects: int | None = None, extractor: str | None = None, world_seed: int | None = None,
+                     cache_dir: Path | None = None) -> Settings:
+    settings = deployment_settings(metadata)
+    if settings is None:
+        if world is None and n_objects is None and extractor is None:
+            raise ReplayError("the log has no readable opal metadata record with the deployment's settings, so its world "
+                              "is unknown: pass --world, --n-objects and --extractor (and --world-seed) as the "
+                              "deployment had them")
+        settings = Settings()
+    if world is not None:
+        settings.world = world
+    if n_objects is not None:
+        settings.n_objects = n_objects
+    if extractor is not None:
+        settings.extractor = extractor
+    if world_seed is not None:
+        settings.seed = world_seed
+    if cache_dir is not None:
+        settings.cache_dir = Path(cache_dir)
+    return settings
+
+
+# -- training ------------------------------------------------------------------
+
+def combined_hash(models: dict[str, str]) -> str:
+    """sha256 over the JSON list of sorted [name, content hash] pairs."""
+    return hashlib.sha256(json.dumps(sorted(models.items())).encode()).hexdigest()
+
+
+def train(data: TrainingData, settings: Settings, out: Path, seed: int, progress: bool = False) -> dict:
+    """Store the labels in out/labels.sqlite, fit a bank per agent, save each to out/models.
+
+    Returns {"hash", "models": {name: hash}, "details": {name: {...}}}."""
+    from services.worlds.context import feature_contexts, world_and_features
+    out = Path(out)
+    if (out / "labels.sqlite").exists() or any((out / "models").glob("*")):
+        raise ReplayError(f"{out} already holds labels or models; give an empty or new --out directory")
+    try:
+        _, features = world_and_features(settings, progress=progress)
+        contexts = feature_contexts(settings)
+    except ValueError as exc:
+        raise ReplayError(f"cannot load the world: {exc}") from None
+    outside = [l for l in data.labels if not 0 <= l.object_id < len(features)]
+    if outside:
+        raise ReplayError(f"label {outside[0].label_id} names object {outside[0].object_id}, outside the world of "
+                          f"{len(features)} objects: the log is of another world (see --world/--n-objects)")
+    store = LabelStore(out / "labels.sqlite")
+    models = ModelStore(out / "models")
+    try:
+        store.add(data.labels)
+        for agent, predicates in sorted(data.heard.items()):
+            store.hear(agent, sorted(predicates))
+        agents = sorted(store.agents())
+        bar = tqdm(total=sum(len(store.heard(a)) for a in agents), desc="training", unit="predicate",
+                   file=sys.stderr, disable=not progress)
+        hashes, details = {}, {}
+        for agent in agents:
+            bar.set_postfix_str(agent)
+            bank = train_bank(store, agent, features, contexts, None, None, seed)
+            name = classifiers_model(agent)
+            version, path = models.save(name, bank)
+            hashes[name] = bank.content_hash()
+            trained = [m for m in bank.models.values() if m.has_classifier]
+            details[name] = {"agent": agent, "labels": store.count(agent), "predicates": len(bank.models),
+                             "classifiers": len(trained),
+                             "mean_kappa": sum(m.kappa for m in trained) / len(trained) if trained else 0.0,
+                             "version": version, "path": str(path)}
+            bar.update(len(bank.models))
+        bar.close()
+    finally:
+        store.close()
+    return {"hash": combined_hash(hashes), "models": hashes, "details": details}
+
+
+def train_logs(paths: list, out: Path | None = None, seed: int | None = None, progress: bool = False,
+               **world) -> dict:
+    """collect + resolve_settings + train; without `out` the models go to a temporary
+    directory that is removed afterwards. `world`: resolve_settings' overrides."""
+    from replay.play import merged_records
+    skipped: Counter = Counter()
+    data = collect(merged_records(paths), skipped)
+    settings = resolve_settings(log_metadata_records(paths), **world)
+    seed = settings.seed if seed is None else seed
+    scratch = None if out is not None else Path(tempfile.mkdtemp(prefix="opal-replay-train-"))
+    try:
+        result = train(data, settings, out if out is not None else scratch, seed, progress)
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+    result.update(data=data, settings=settings, seed=seed, out=None if out is None else Path(out))
+    return result
+
+
+def format_table(result: dict) -> str:
+    data, settings = result["data"], result["settings"]
+    sources = ", ".join(f"{data.sources[s]} from {name}" for s, name in
+                        (("label", "Label messages"), ("answer", "answers"), ("outcome", "outcomes")) if data.sources[s])
+    lines = [f"world {settings.world}: {settings.n_objects} objects, world seed {settings.seed}, "
+             f"{settings.extractor} features; training seed {result['seed']}",
+             f"{len(data.labels)} labels" + (f" ({sources})" if sources else "")]
+    if data.skipped:
+        lines.append("skipped: " + ", ".join(f"{n} {k}" for k, n in sorted(data.skipped.items())))
+    lines.append("")
+    if not result["models"]:
+        lines.append("no labels or heard predicates in the log: nothing to train")
+    else:
+        lines.append(f"{'model':28s} {'labels':>7s} {'predicates':>10s} {'classifiers':>11s} {'mean C(p)':>9s}  hash")
+        for name, digest in sorted(result["models"].items()):
+            d = result["details"][name]
+            lines.append(f"{name:28s} {d['labels']:>7d} {d['predicates']:>10d} {d['classifiers']:>11d} "
+                         f"{d['mean_kappa']:>9.3f}  {digest[:16]}")
+    lines.append(f"combined hash {result['hash']}")
+    if result["out"] is not None:
+        lines.append(f"models saved under {result['out'] / 'models'}, labels in {result['out'] / 'labels.sqlite'}")
+    return "\n".join(lines)
