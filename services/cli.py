@@ -26,15 +26,16 @@ def service_class(name: str):
 
 
 def _settings(args) -> Settings:
-    from services.runtime.config import listen_endpoint
+    from services.runtime.config import local_hub_endpoint
     settings = Settings.from_args(args)
-    settings.endpoint = listen_endpoint(settings.config, settings.endpoint)  # the supervisor never parses json5
+    # single host: the loopback hub the supervisor starts; several hosts: the config's router
+    settings.endpoint = local_hub_endpoint(settings.config, settings.endpoint) or settings.endpoint
     return settings
 
 
 def _bus(settings: Settings, connect_timeout: float = 30.0):
     from services.runtime.zenoh_bus import ZenohBus
-    return ZenohBus(settings.config, "client", settings.endpoint, connect_timeout)
+    return ZenohBus(settings.config, "client", settings.endpoint, connect_timeout, identity="simulator")
 
 
 def cmd_run(args) -> int:
@@ -137,6 +138,13 @@ def cmd_log_info(args) -> int:
     return 0
 
 
+def cmd_router(args) -> int:
+    from services.runtime.router import main as router_main
+    router_main([*(["--config", args.config] if args.config else []),
+                 *(["--endpoint", args.endpoint] if args.endpoint else [])])
+    return 0
+
+
 def cmd_swap(args) -> int:
     from services.runtime.swap import SwapError, swap
     settings = _settings(args)
@@ -228,8 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     up = sub.add_parser("up", help="start every service as its own process under a supervisor")
     Settings.add_arguments(up)
     up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for all services to be live")
-    up.add_argument("--services", type=_service_list, default=SERVICES,
-                    help=f"comma-separated services to run here (default: {','.join(SERVICES)})")
+    up.add_argument("--services", "--only", type=_service_list, default=SERVICES,
+                    help=f"comma-separated services to run on this host (default: {','.join(SERVICES)})")
     up.set_defaults(func=cmd_up)
 
     st = sub.add_parser("status", help="list live services (from liveliness) with their health")
@@ -254,6 +262,13 @@ def main(argv: list[str] | None = None) -> int:
     info.add_argument("files", nargs="+", help="MCAP files or directories of them")
     info.add_argument("--json", action="store_true")
     info.set_defaults(func=cmd_log_info)
+
+    router = sub.add_parser("router", help="run a Zenoh router session in the foreground (multi-host hub)",
+                            description="Run a Zenoh session in router mode; services on other hosts connect to it. "
+                                        "In production, zenohd (the Rust router) can take its place.")
+    router.add_argument("--config", default=None, help="zenoh json5 config, or a folder with router.json5")
+    router.add_argument("--endpoint", default=None, help="listen endpoint replacing the config's")
+    router.set_defaults(func=cmd_router)
 
     swap = sub.add_parser("swap", help="replace one service's instance live (make-before-break)")
     swap.add_argument("service", choices=sorted(SERVICE_CLASSES))

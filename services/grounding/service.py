@@ -60,24 +60,24 @@ class GroundingService(Service):
             return
         bank = self._fetch(announced)
         if bank.content_hash() != announced.content_hash:
+            self.store.path(announced.name, announced.version).unlink(missing_ok=True)
             raise ValueError(f"{announced.name} v{announced.version}: content hash mismatch; keeping "
                              f"v{self.models.get(announced.name)}")
         self._swap(announced.name, announced.version, bank)
 
     def _fetch(self, announced: ModelVersion) -> ClassifierBank:
-        """The announced file if this host sees it, else its bytes over the bus, kept in the local store."""
+        """From this service's own model store (the trainer's, on the same run dir), else its
+        bytes over the bus from the trainer's queryable, kept in the local store."""
         local = self.store.path(announced.name, announced.version)
-        for candidate in (Path(announced.path), local):
-            if candidate.is_file():
-                return ClassifierBank.load(candidate)
-        replies = self.bus.query(artifact_key(self.ns, announced.name, announced.version), timeout=10.0)
-        data = next((payload for _, payload in replies if payload), None)
-        if data is None:
-            raise FileNotFoundError(f"no trainer serves {announced.name} v{announced.version}")
-        local.parent.mkdir(parents=True, exist_ok=True)
-        tmp = local.with_suffix(".part")
-        tmp.write_bytes(data)
-        os.replace(tmp, local)
+        if not local.is_file():
+            replies = self.bus.query(artifact_key(self.ns, announced.name, announced.version), timeout=10.0)
+            data = next((payload for _, payload in replies if payload), None)
+            if data is None:
+                raise FileNotFoundError(f"no trainer serves {announced.name} v{announced.version}")
+            local.parent.mkdir(parents=True, exist_ok=True)
+            tmp = local.with_suffix(".part")
+            tmp.write_bytes(data)
+            os.replace(tmp, local)
         return ClassifierBank.load(local)
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:

@@ -279,7 +279,7 @@ def run_service(service_class: type[Service], argv: list[str] | None = None) -> 
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
     parent = os.getppid()
-    bus = ZenohBus(settings.config, "client", settings.endpoint)
+    bus = ZenohBus(settings.config, "client", settings.endpoint, identity=service_class.name)
     service = service_class(bus, settings, args.instance, standby=args.standby)
     try:
         service.start()

@@ -11,6 +11,7 @@ the supervised one and retires the old one; "abort" stops a standby instance.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import os
 import signal
@@ -47,8 +48,21 @@ def _write_json(path: Path, value: dict) -> None:
     os.replace(tmp, path)
 
 
+def endpoint_host_port(endpoint: str) -> tuple[str, int]:
+    host, port = endpoint.split("/", 1)[-1].rsplit(":", 1)
+    return host.strip("[]"), int(port)
+
+
+def is_loopback(endpoint: str) -> bool:
+    host, _ = endpoint_host_port(endpoint)
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def endpoint_in_use(endpoint: str) -> bool:
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    host, port = endpoint_host_port(endpoint)
     with socket.socket() as probe:
         probe.settimeout(0.5)
         return probe.connect_ex((host, int(port))) == 0
@@ -149,8 +163,8 @@ def supervise(settings: Settings, names: list[str]) -> None:
 
     logs = settings.run_dir / "logs"
     children = [Child(n, service_argv(n, settings), logs / f"{n}.log") for n in names]
-    # the CLI resolves the endpoint from the config before launching us (supervisor never imports zenoh)
-    if settings.endpoint and not endpoint_in_use(settings.endpoint):
+    # the CLI sets the endpoint only for a single-host (loopback) hub; the supervisor never parses json5
+    if settings.endpoint and is_loopback(settings.endpoint) and not endpoint_in_use(settings.endpoint):
         children.insert(0, Child("router", service_argv("router", settings), logs / "router.log"))
     registry = registry_path(settings.ns)
     registry.parent.mkdir(parents=True, exist_ok=True)

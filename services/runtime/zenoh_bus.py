@@ -30,8 +30,8 @@ def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
 
 class ZenohBus(Bus):
     def __init__(self, config_path: str | None = None, role: str = "client", endpoint: str | None = None,
-                 connect_timeout: float = 30.0):
-        self.session = open_session(zenoh_config(config_path, role, endpoint), connect_timeout)
+                 connect_timeout: float = 30.0, identity: str | None = None):
+        self.session = open_session(zenoh_config(config_path, role, endpoint, identity), connect_timeout)
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._lock = threading.Lock()
         self._undeclare: list[Callable[[], None]] = []
