@@ -191,6 +191,20 @@ class TrainBarrier:
 
 
 @dataclass
+class Committed:
+    """The trainer stored every label of a finished dialog (acknowledges its Outcome): the edge
+    re-sends an Outcome until it sees this, so no answer is lost while a trainer restarts."""
+
+    KIND = "Committed"
+    VERSION = 1
+    session: str
+    labels: int  # labels the dialog's answers give (already-stored ones included)
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/trainer/committed/{self.session}"
+
+
+@dataclass
 class Handoff:
     """Live swap, make-before-break: each message of `service` is handled by exactly one
     instance, chosen by its publish time: before `at_ns` by `old_instance`, from `at_ns` on by
@@ -222,7 +236,7 @@ class BusError:
 
 
 MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
-            Handoff, BusError)
+            Committed, Handoff, BusError)
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
 NESTED = (DialogState, Query, PredicateInfo, CandidateQuery)
 

@@ -13,7 +13,7 @@ from schemas.codec import MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, d
 from schemas.jsonschema import SCHEMA_DIR, message_schema, write_all
 from schemas.messages import (
     MESSAGES, BusError, CandidateQuery, Candidates, DialogState, Grounding, Label, ModelVersion, Outcome,
-    Handoff, PredicateInfo, Query, SystemAct, TrainBarrier, Understanding, UserTurn,
+    Committed, Handoff, PredicateInfo, Query, SystemAct, TrainBarrier, Understanding, UserTurn,
 )
 
 
@@ -55,6 +55,7 @@ def instances() -> list:
         ModelVersion(name="baseline.classifiers", version=2, content_hash="cd" * 32, path="/x/model.npz",
                      barrier="run1-baseline-b0003"),
         TrainBarrier(agent="baseline", batch="run1-baseline-b0003", sessions=["s-41", "s-42"]),
+        Committed(session="s-42", labels=5),
         Handoff(service="grounding", old_instance="host-1", new_instance="host-2", at_ns=1_797_000_000_000_000_000),
         BusError(service="nlu", instance="host-1", source_key="opal/t/dialog/s-42/user",
                  error="rejected: type: unknown", count=3),

@@ -203,12 +203,16 @@ def test_live_swap_loses_and_duplicates_no_turn(deployment):
         seen[turn] = seen.get(turn, 0) + 1
         publishers.add(envelope.source)
     undeclare = [bus.subscribe(f"opal/{ns}/dialog/*/{stage}", count) for stage in ("grounding", "system")]
-    results, done = [], threading.Event()
+    results, failures, done = [], [], threading.Event()
 
     def keep_talking(worker: int):  # dialogs before, during and after the swap
         index = 0
         while not done.is_set():
-            results.extend(run_dialogs(deployment, 1, f"swap{worker}-{index}-", first=20 + index % 10))
+            try:
+                results.extend(run_dialogs(deployment, 1, f"swap{worker}-{index}-", first=20 + index % 10))
+            except Exception as exc:
+                failures.append(repr(exc))
+                return
             index += 1
     workers = [threading.Thread(target=keep_talking, args=(i,)) for i in range(4)]
     old = service_pids(bus, ns)["grounding"]
@@ -222,6 +226,7 @@ def test_live_swap_loses_and_duplicates_no_turn(deployment):
         worker.join(timeout=120)
     for stop in undeclare:
         stop()
+    assert not failures
     assert len(results) >= 8 and all(o.state.asked for o in results)
     assert result["old"]["pid"] == old and result["new"]["pid"] == service_pids(bus, ns)["grounding"] != old
     assert process_gone(old)

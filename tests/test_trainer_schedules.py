@@ -144,3 +144,26 @@ def test_barrier_experiments_are_deterministic(tmp_path):
                 for kind, outcomes in sorted(results.items()) for o in outcomes]
     first, second = run("first"), run("second")
     assert len(first) == 16 and first == second
+
+
+def test_an_outcome_is_resent_until_a_trainer_commits_it(tmp_path, bus):
+    """No trainer runs when the dialog ends (it is restarting): the edge keeps re-sending the
+    outcome, and the labels are stored once one comes up."""
+    import threading
+    client = DialogClient(bus, "t")
+    done = threading.Event()
+    sender = threading.Thread(target=lambda: (client.report(answered_dialog("late"), resend_s=0.1), done.set()))
+    sender.start()
+    assert not done.wait(0.5), "report() must wait for the trainer's commit"
+    trainer = started(TrainerService(bus, settings(tmp_path, "run", train_schedule="barrier")))
+    try:
+        assert done.wait(10)
+        assert trainer.labels.count("baseline") == 6 and trainer.labels.finished(["late"])
+    finally:
+        sender.join()
+        client.shutdown()
+        trainer.stop()
+    reopened = TrainerService(InMemoryBus(), settings(tmp_path, "run"))
+    reopened.setup()  # a restarted trainer still knows the dialog ended: barriers do not wait for it
+    assert reopened.labels.finished(["late"]) and not reopened.labels.finished(["late", "other"])
+    reopened.teardown()

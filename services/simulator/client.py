@@ -9,7 +9,7 @@ import time
 import msgpack
 
 from schemas.codec import DecodeError, decode, encode
-from schemas.messages import DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, UserTurn
+from schemas.messages import Committed, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, UserTurn
 from services.runtime.bus import Bus
 
 
@@ -26,8 +26,21 @@ class DialogClient:
         self.rejected = 0
         self._versions: dict[str, ModelVersion] = {}  # barrier batch -> the version answering it
         self._versions_changed = threading.Condition(self._lock)
+        self._committed: set[str] = set()  # sessions whose labels the trainer stored
         self._undeclare = [bus.subscribe(f"opal/{ns}/dialog/*/system", self._on_act),
-                           bus.subscribe(f"opal/{ns}/models/**", self._on_model)]
+                           bus.subscribe(f"opal/{ns}/models/**", self._on_model),
+                           bus.subscribe(f"opal/{ns}/trainer/committed/*", self._on_committed)]
+
+    def _on_committed(self, key: str, payload: bytes) -> None:
+        try:
+            committed = decode(payload)
+        except DecodeError:
+            self.rejected += 1
+            return
+        if isinstance(committed, Committed):
+            with self._versions_changed:
+                self._committed.add(committed.session)
+                self._versions_changed.notify_all()
 
     def _on_model(self, key: str, payload: bytes) -> None:
         try:
@@ -74,19 +87,30 @@ class DialogClient:
             raise DecodeError("type", f"expected SystemAct, got {type(act).__name__}")
         return act
 
-    def report(self, outcome: Outcome) -> None:
-        self.bus.publish(outcome.key(self.ns), encode(outcome))
+    def report(self, outcome: Outcome, timeout: float = 60.0, resend_s: float = 2.0) -> None:
+        """Publish the outcome and wait until the trainer has committed its labels, re-sending
+        it (labels deduplicate) while no trainer answers, e.g. during a restart."""
+        session = outcome.state.session
+        deadline = time.monotonic() + timeout
+        with self._versions_changed:
+            while session not in self._committed:
+                if time.monotonic() > deadline:
+                    raise DialogTimeout(f"no trainer committed the labels of {session} within {timeout:.0f}s")
+                self.bus.publish(outcome.key(self.ns), encode(outcome))
+                self._versions_changed.wait(timeout=resend_s)
+            self._committed.discard(session)
 
     def barrier(self, agent: str, batch: str, sessions: list[str], timeout: float = 60.0) -> ModelVersion:
         """Barrier schedule: ask the trainer to retrain on the finished batch and wait until the
         new version is announced and every live grounding instance uses it."""
         request = TrainBarrier(agent=agent, batch=batch, sessions=sessions)
-        self.bus.publish(request.key(self.ns), encode(request))
         deadline = time.monotonic() + timeout
         with self._versions_changed:
             while batch not in self._versions:
-                if not self._versions_changed.wait(timeout=max(0.0, deadline - time.monotonic())):
+                if time.monotonic() > deadline:
                     raise DialogTimeout(f"no model version for barrier {batch} within {timeout:.0f}s")
+                self.bus.publish(request.key(self.ns), encode(request))  # again, if a trainer restarted
+                self._versions_changed.wait(timeout=5.0)
             announced = self._versions.pop(batch)
         while not self._grounding_uses(announced):
             if time.monotonic() > deadline:

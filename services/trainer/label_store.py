@@ -19,6 +19,7 @@ class LabelStore:
             object_id INTEGER NOT NULL, value INTEGER NOT NULL, session TEXT NOT NULL, turn INTEGER NOT NULL)""")
         self.db.execute("CREATE INDEX IF NOT EXISTS by_predicate ON labels (agent, predicate)")
         self.db.execute("CREATE TABLE IF NOT EXISTS heard (agent TEXT, predicate TEXT, PRIMARY KEY (agent, predicate))")
+        self.db.execute("CREATE TABLE IF NOT EXISTS dialogs (session TEXT PRIMARY KEY)")  # outcomes committed
         self.db.commit()
 
     def add(self, labels: list[Label]) -> list[Label]:
@@ -52,6 +53,18 @@ class LabelStore:
         rows = self.db.execute("SELECT object_id, value FROM labels WHERE agent = ? AND predicate = ? ORDER BY rowid",
                                (agent, predicate))
         return {obj: bool(value) for obj, value in rows}
+
+    def finish(self, session: str) -> None:
+        with self.db:
+            self.db.execute("INSERT OR IGNORE INTO dialogs VALUES (?)", (session,))
+
+    def finished(self, sessions: list[str]) -> bool:
+        """Whether every one of these dialogs' outcomes has been committed (survives restarts)."""
+        unique = set(sessions)
+        marks = ",".join("?" * len(unique))
+        found = self.db.execute(f"SELECT COUNT(*) FROM dialogs WHERE session IN ({marks})", tuple(unique)).fetchone()[0] \
+            if unique else 0
+        return found == len(unique)
 
     def count(self, agent: str | None = None) -> int:
         if agent is None:

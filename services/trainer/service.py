@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from schemas.messages import Label, ModelVersion, Outcome, TrainBarrier, Understanding
+from schemas.messages import Committed, Label, ModelVersion, Outcome, TrainBarrier, Understanding
 from services.grounding.classifiers import ClassifierBank, Contexts, fit_predicate
 from services.runtime.service import Service
 from services.trainer.label_store import LabelStore
@@ -53,7 +53,6 @@ class TrainerService(Service):
         self.changed: dict[str, set[str]] = {}  # agent -> predicates to refit
         self.new_labels: dict[str, int] = {}  # agent -> labels since its last retrain
         self.last_trained: dict[str, float] = {}
-        self.outcomes_seen: set[str] = set()
         self.barriers: list[tuple[float, TrainBarrier]] = []  # waiting for their dialogs' outcomes
         for agent in self.labels.agents():  # resume after a restart
             name = classifiers_model(agent)
@@ -97,8 +96,10 @@ class TrainerService(Service):
         # the outcome carries every answer of the dialog: nothing is lost if an answer's
         # Understanding was missed (labels deduplicate by id)
         self.labels.hear(state.agent, state.description)
-        self._learn(labels_from_dialog(state), publish=True)
-        self.outcomes_seen.add(state.session)
+        labels = labels_from_dialog(state)
+        self._learn(labels, publish=True)
+        self.labels.finish(state.session)
+        self.emit(Committed(session=state.session, labels=len(labels)))  # only after the commit
         self._serve_barriers()
         self._maybe_retrain(state.agent)
 
@@ -118,7 +119,7 @@ class TrainerService(Service):
     def _serve_barriers(self) -> None:
         waiting = []
         for since, barrier in self.barriers:
-            complete = all(session in self.outcomes_seen for session in barrier.sessions)
+            complete = self.labels.finished(barrier.sessions)
             if complete or time.monotonic() - since > self.BARRIER_WAIT_S:
                 self.retrain(barrier.agent, barrier=barrier.batch)
             else:
