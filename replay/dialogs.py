@@ -18,11 +18,12 @@ def _models(versions: dict[str, int]) -> str:
     return ", ".join(f"{name}@{version}" for name, version in sorted(versions.items())) or "none"
 
 
-def format_line(message) -> str:
+def format_line(message, source: str = "") -> str:
     if isinstance(message, UserTurn):
         return f"user: {message.text}"
     if isinstance(message, SystemAct):
-        return f"system [{message.act}] {message.text} (models: {_models(message.model_versions)})"
+        by = f"; by {source}" if source else ""
+        return f"system [{message.act}] {message.text} (models: {_models(message.model_versions)}{by})"
     if isinstance(message, Outcome):
         verdict = "success" if message.success else "failure"
         return f"outcome: target {message.target}, guess {message.guess}, {verdict}"
@@ -31,7 +32,8 @@ def format_line(message) -> str:
 
 def transcripts(messages: Iterable, sessions: Iterable[str] | None = None, limit: int | None = None) -> list[str]:
     """One text block per session from messages in time order (any kinds; only user turns,
-    system acts and outcomes are shown), sessions in the order they began.
+    system acts and outcomes are shown), sessions in the order they began. Items may be
+    envelopes (schemas.codec.Envelope): a system act then names the instance that made it.
 
     `sessions` keeps only those sessions; `limit` keeps the first N of them."""
     wanted = None if sessions is None else set(sessions)
@@ -41,7 +43,8 @@ def transcripts(messages: Iterable, sessions: Iterable[str] | None = None, limit
     seen: dict[str, set] = {}
     repeated: dict[str, int] = {}
     ended: set[str] = set()
-    for message in messages:
+    for item in messages:
+        message, source = getattr(item, "message", item), getattr(item, "source", "")
         state = getattr(message, "state", None)
         if state is None or (wanted is not None and state.session not in wanted):
             continue
@@ -60,7 +63,7 @@ def transcripts(messages: Iterable, sessions: Iterable[str] | None = None, limit
             repeated[session] += 1
             continue
         seen[session].add(identity)
-        lines[session].append(format_line(message))
+        lines[session].append(format_line(message, source))
         if isinstance(message, Outcome):
             ended.add(session)
     blocks = []

@@ -221,7 +221,7 @@ def cmd_replay_dialogs(args) -> int:
             if item.message is None:
                 skipped["opal.invalid"] += 1
             else:
-                yield item.message
+                yield item.envelope  # with its publisher: which instance made each act
     blocks = transcripts(messages(), args.session, args.limit)
     for block in blocks:
         print(block, end="\n\n")

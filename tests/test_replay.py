@@ -507,3 +507,13 @@ def test_help(command, capsys):
     assert exit_.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith(f"usage: opal replay {command}") and "LOG" in out
+
+
+def test_transcripts_name_the_instance_that_made_each_act():
+    from schemas.codec import decode_envelope, encode
+    from schemas.messages import DialogState, SystemAct
+    from replay.dialogs import transcripts
+    state = DialogState(session="s1", agent="a", round=1, training=True, test_objects=[1], train_objects=[2])
+    act = SystemAct(state=state, act="guess", text="I think you mean object 1.", guess=1)
+    (block,) = transcripts([decode_envelope(encode(act, source="policy/host-7"))])
+    assert "by policy/host-7" in block
