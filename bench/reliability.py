@@ -46,7 +46,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from schemas.codec import DecodeError, decode, decode_envelope, encode  # noqa: E402
+from schemas.codec import DecodeError, decode, encode  # noqa: E402
 from schemas.messages import (BusError, Candidates, DialogState, Grounding, Handoff, Label,  # noqa: E402
                               ModelVersion, Outcome, Query, SystemAct, TrainBarrier, Understanding, UserTurn)
 from services.runtime.launch import (live_services, running_supervisor, start_supervisor,  # noqa: E402

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from schemas.codec import decode, encode
-from schemas.messages import BusError, DialogState, ModelVersion, Outcome, Query, TrainBarrier, Understanding
+from schemas.messages import BusError, DialogState, ModelVersion, Outcome, Query, TrainBarrier
 from services.grounding.service import GroundingService
 from services.runtime.bus import InMemoryBus
 from services.runtime.service import Settings

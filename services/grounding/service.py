@@ -3,7 +3,6 @@ swapped atomically when the trainer announces a new ModelVersion."""
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
