@@ -33,6 +33,14 @@ def _settings(args) -> Settings:
     return settings
 
 
+def _deployment_settings(args) -> Settings:
+    """The settings of the deployment running ns on this host (its config and endpoint),
+    unless the command names a config or endpoint itself."""
+    from services.runtime.launch import running_supervisor
+    running = running_supervisor(args.ns) if args.config is None and args.endpoint is None else None
+    return Settings.from_argv(running["settings"]) if running else _settings(args)
+
+
 def _bus(settings: Settings, connect_timeout: float = 30.0):
     from services.runtime.zenoh_bus import ZenohBus
     return ZenohBus(settings.config, "client", settings.endpoint, connect_timeout, identity="simulator")
@@ -100,7 +108,7 @@ def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
 
 
 def cmd_status(args) -> int:
-    rows = status(_settings(args))
+    rows = status(_deployment_settings(args))
     if args.json:
         print(json.dumps({"services": rows}))
         return 0
@@ -147,7 +155,7 @@ def cmd_router(args) -> int:
 
 def cmd_swap(args) -> int:
     from services.runtime.swap import SwapError, swap
-    settings = _settings(args)
+    settings = _deployment_settings(args)
     try:
         with _bus(settings) as bus:
             result = swap(bus, settings.ns, args.service, timeout=args.timeout, margin_s=args.margin_s)

@@ -60,20 +60,32 @@ def in_host(host: str, home, *argv: str, **kwargs) -> subprocess.CompletedProces
     return subprocess.run(command, capture_output=True, text=True, timeout=240, **kwargs)
 
 
-def test_an_experiment_runs_across_three_hosts(hosts, tmp_path):
+@pytest.mark.parametrize("transport", ["tcp", "tls"])
+def test_an_experiment_runs_across_three_hosts(hosts, tmp_path, transport):
     h0, h1, h2 = hosts
     port = free_port()
-    router_config = tmp_path / "router.json5"
-    router_config.write_text(json.dumps({
-        "mode": "router", "listen": {"endpoints": [f"tcp/10.77.1.1:{port}", f"tcp/10.77.2.1:{port}"]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
+    if transport == "tls":  # mutual TLS and the ACL; the router listens on both of h0's links
+        from services.runtime.certs import make_certs
+        config = make_certs(tmp_path / "certs", port=port, listen_host="0.0.0.0", host="10.77.1.1",
+                            extra_ips=["10.77.1.1", "10.77.2.1"])
+        router_config = config / "router.json5"
+    else:
+        config = "deploy/multi-host/services.json5"
+        router_config = tmp_path / "router.json5"
+        router_config.write_text(json.dumps({
+            "mode": "router", "listen": {"endpoints": [f"tcp/10.77.1.1:{port}", f"tcp/10.77.2.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
     router = subprocess.Popen(["ip", "netns", "exec", h0, sys.executable, "-m", "services.cli", "router",
                                "--config", str(router_config)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    common = ["--config", "deploy/multi-host/services.json5", "--ns", "mh", "--cache-dir", str(tmp_path / "cache"),
+    common = ["--config", str(config), "--ns", "mh", "--cache-dir", str(tmp_path / "cache"),
               "--n-objects", "240", "--extractor", "handcrafted"]
     try:
+        if transport == "tls":  # a process with a certificate from another CA is refused
+            rogue = in_host(h1, tmp_path / "rogue", "status", "--config", str(config / "rogue.json5"), "--ns", "mh",
+                            "--endpoint", f"tls/10.77.1.1:{port}", "--json")
+            assert rogue.returncode == 2 and "cannot reach the zenoh router" in rogue.stderr
         for host, subnet, only in ((h1, 1, "nlu,grounding,selection"), (h2, 2, "policy,trainer,recorder")):
-            up = in_host(host, tmp_path / host, "up", *common, "--endpoint", f"tcp/10.77.{subnet}.1:{port}",
+            up = in_host(host, tmp_path / host, "up", *common, "--endpoint", f"{transport}/10.77.{subnet}.1:{port}",
                          "--only", only, "--run-dir", str(tmp_path / f"{host}-run"))
             assert up.returncode == 0, up.stdout + up.stderr
         demo = in_host(h2, tmp_path / h2, "demo", "--quick", "--ns", "mh", "--dialogs", "4", "--rounds", "2",
@@ -87,7 +99,7 @@ def test_an_experiment_runs_across_three_hosts(hosts, tmp_path):
         fetched = list((tmp_path / f"{h1}-run" / "models").glob("*.classifiers/*/model.npz"))
         trained = list((tmp_path / f"{h2}-run" / "models").glob("*.classifiers/*/model.npz"))
         assert fetched and trained
-        status = in_host(h1, tmp_path / h1, "status", *common, "--endpoint", f"tcp/10.77.1.1:{port}", "--json")
+        status = in_host(h1, tmp_path / h1, "status", *common, "--endpoint", f"{transport}/10.77.1.1:{port}", "--json")
         services = json.loads(status.stdout)["services"]
         assert sorted(s["service"] for s in services) == sorted(
             ["nlu", "grounding", "selection", "policy", "trainer", "recorder"])
