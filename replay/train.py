@@ -29,7 +29,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from replay.play import ReplayError, classified, log_metadata_records
-from schemas.messages import Label, Outcome, Understanding
+from schemas.messages import Candidates, Label, Outcome, SystemAct, Understanding
 from services.runtime.service import Settings
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer
@@ -45,6 +45,7 @@ class TrainingData:
     heard: dict[str, set[str]] = field(default_factory=dict)  # agent -> predicates
     sources: Counter = field(default_factory=Counter)  # kept labels per source
     skipped: Counter = field(default_factory=Counter)  # records that are not opal messages
+    dialog_messages: list = field(default_factory=list)  # Candidates, SystemActs, Outcomes: policy episodes
 
 
 def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
@@ -52,8 +53,11 @@ def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
     skipped = Counter() if skipped is None else skipped
     candidates: list[tuple[int, Label]] = []
     heard: dict[str, set[str]] = defaultdict(set)
+    dialog_messages = []
     for item in classified(records, skipped):
         message = item.message
+        if isinstance(message, (Candidates, SystemAct, Outcome)):
+            dialog_messages.append(message)
         if message is None:
             skipped["invalid"] += 1
         elif isinstance(message, Label):
@@ -68,7 +72,7 @@ def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
             candidates += [(2, label) for answer in message.state.asked
                            for label in labels_from_answer(message.state, answer)]
     candidates.sort(key=lambda c: (c[1].session, c[1].turn, c[1].label_id, c[0], astuple(c[1])))
-    data = TrainingData(skipped=skipped)
+    data = TrainingData(skipped=skipped, dialog_messages=dialog_messages)
     ids: set[str] = set()
     for source, label in candidates:
         if label.label_id in ids:
@@ -134,8 +138,10 @@ def combined_hash(models: dict[str, str]) -> str:
     return hashlib.sha256(json.dumps(sorted(models.items())).encode()).hexdigest()
 
 
-def train(data: TrainingData, settings: Settings, out: Path, seed: int, progress: bool = False) -> dict:
-    """Store the labels in out/labels.sqlite, fit a bank per agent, save each to out/models.
+def train(data: TrainingData, settings: Settings, out: Path, seed: int, progress: bool = False,
+          policy: str | None = None, policy_epochs: int = 20) -> dict:
+    """Store the labels in out/labels.sqlite, fit a bank per agent, save each to out/models;
+    with policy="reinforce", also learn a dialog policy from the logged episodes.
 
     Returns {"hash", "models": {name: hash}, "details": {name: {...}}}."""
     from services.worlds.context import feature_contexts, world_and_features
@@ -174,13 +180,42 @@ def train(data: TrainingData, settings: Settings, out: Path, seed: int, progress
                              "version": version, "path": str(path)}
             bar.update(len(bank.models))
         bar.close()
+        if policy is not None:
+            name, learned, detail = train_policy(data, policy, policy_epochs, progress)
+            models.save(name, learned)
+            hashes[name], details[name] = learned.content_hash(), detail
     finally:
         store.close()
     return {"hash": combined_hash(hashes), "models": hashes, "details": details}
 
 
+POLICY_BATCH = 100  # episodes per update, as the thesis' batches of dialogs
+
+
+def train_policy(data: TrainingData, policy: str, epochs: int, progress: bool) -> tuple[str, object, dict]:
+    """Off-policy: the learned policy updated from the logged (e.g. static-policy) dialogs, in
+    session order, batches of POLICY_BATCH episodes, `epochs` passes. Deterministic."""
+    from replay.episodes import episodes_from_messages
+    from services.policy.reinforce import ReinforcePolicy
+    if policy != "reinforce":
+        raise ReplayError(f"unknown policy learner {policy!r}; available: reinforce")
+    try:
+        episodes = episodes_from_messages(data.dialog_messages)
+    except ValueError as exc:
+        raise ReplayError(f"cannot learn a policy from this log: {exc}") from None
+    if not episodes:
+        raise ReplayError("the log holds no complete dialog (Candidates, SystemAct and Outcome) to learn a policy from")
+    learner = ReinforcePolicy()
+    mean_return = 0.0
+    for _ in tqdm(range(epochs), desc="policy", unit="epoch", file=sys.stderr, disable=not progress):
+        for start in range(0, len(episodes), POLICY_BATCH):
+            mean_return = learner.update(episodes[start:start + POLICY_BATCH])
+    return "policy.reinforce", learner, {"episodes": len(episodes), "steps": sum(len(e.steps) for e in episodes),
+                                         "epochs": epochs, "last_mean_return": mean_return}
+
+
 def train_logs(paths: list, out: Path | None = None, seed: int | None = None, progress: bool = False,
-               **world) -> dict:
+               policy: str | None = None, **world) -> dict:
     """collect + resolve_settings + train; without `out` the models go to a temporary
     directory that is removed afterwards. `world`: resolve_settings' overrides."""
     from replay.play import merged_records
@@ -190,7 +225,7 @@ def train_logs(paths: list, out: Path | None = None, seed: int | None = None, pr
     seed = settings.seed if seed is None else seed
     scratch = None if out is not None else Path(tempfile.mkdtemp(prefix="opal-replay-train-"))
     try:
-        result = train(data, settings, out if out is not None else scratch, seed, progress)
+        result = train(data, settings, out if out is not None else scratch, seed, progress, policy)
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -214,6 +249,10 @@ def format_table(result: dict) -> str:
         lines.append(f"{'model':28s} {'labels':>7s} {'predicates':>10s} {'classifiers':>11s} {'mean C(p)':>9s}  hash")
         for name, digest in sorted(result["models"].items()):
             d = result["details"][name]
+            if "episodes" in d:  # a dialog policy
+                lines.append(f"{name:28s} {d['episodes']} episodes, {d['steps']} decisions, {d['epochs']} epochs, "
+                             f"mean return {d['last_mean_return']:.1f}  {digest[:16]}")
+                continue
             lines.append(f"{name:28s} {d['labels']:>7d} {d['predicates']:>10d} {d['classifiers']:>11d} "
                          f"{d['mean_kappa']:>9.3f}  {digest[:16]}")
     lines.append(f"combined hash {result['hash']}")

@@ -111,6 +111,7 @@ class Candidates:
     scores: list[float]
     queries: list[CandidateQuery]
     model_versions: dict[str, int] = field(default_factory=dict)
+    guess_features: list[float] = field(default_factory=list)  # how likely the guess is right (section 5.4.6)
 
     def key(self, ns: str) -> str:
         return dialog_key(ns, self.state.session, "candidates")

@@ -204,7 +204,7 @@ def cmd_replay_play(args) -> int:
 
 def cmd_replay_train(args) -> int:
     from replay.train import format_table, train_logs
-    result = train_logs(args.logs, out=args.out, seed=args.seed, progress=True, world=args.world,
+    result = train_logs(args.logs, out=args.out, seed=args.seed, progress=True, policy=args.policy, world=args.world,
                         n_objects=args.n_objects, extractor=args.extractor, world_seed=args.world_seed,
                         cache_dir=args.cache_dir)
     print(json.dumps({"hash": result["hash"], "models": result["models"]}) if args.json else format_table(result))
@@ -330,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--extractor", default=None, choices=["efficientnet", "handcrafted"],
                        help="image features (default: the deployment's)")
     train.add_argument("--world-seed", type=int, default=None, help="world seed (default: the deployment's seed)")
+    train.add_argument("--policy", default=None, choices=["reinforce"],
+                       help="also learn a dialog policy off-policy from the logged dialogs (REINFORCE)")
     train.set_defaults(func=cmd_replay_train)
 
     export_help = "write a log's opal messages as JSON with JSON Schemas, for Foxglove"

@@ -54,7 +54,8 @@ def dialog(session, agent, train, test, target, text, predicates, questions, gue
         messages.append(Grounding(state=state, intent=intent, scores=[0.0] * len(test), guess=test[0],
                                   predicates=info, model_versions=versions))
         messages.append(Candidates(state=state, guess=test[0], scores=[0.0] * len(test), model_versions=versions,
-                                   queries=[CandidateQuery("label", predicates[0], True, train[0], 0.5, [0.1, 1.0])]))
+                                   queries=[CandidateQuery("label", predicates[0], True, train[0], 0.5,
+                                                           [0.5, 1.0, 0.0, 0.0, 0.7, 0.7, 0.0])]))
     intent = "describe"
     for pending, words, answered in questions:
         stages(intent)
@@ -517,3 +518,12 @@ def test_transcripts_name_the_instance_that_made_each_act():
     act = SystemAct(state=state, act="guess", text="I think you mean object 1.", guess=1)
     (block,) = transcripts([decode_envelope(encode(act, source="policy/host-7"))])
     assert "by policy/host-7" in block
+
+
+def test_train_learns_a_policy_from_the_logged_dialogs_deterministically(logs, capsys, tmp_path):
+    first = train_json(capsys, logs["full"], "--policy", "reinforce", "--out", tmp_path / "out")
+    assert "policy.reinforce" in first["models"]
+    assert train_json(capsys, logs["full"], "--policy", "reinforce") == first
+    from services.policy.reinforce import ReinforcePolicy
+    saved = ReinforcePolicy.load(tmp_path / "out" / "models" / "policy.reinforce" / "1" / "model.npz")
+    assert saved.content_hash() == first["models"]["policy.reinforce"] and saved.theta.any()

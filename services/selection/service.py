@@ -1,23 +1,13 @@
 """selection on the bus: Grounding -> Candidates (label and example queries with features)."""
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from schemas.messages import CandidateQuery, Candidates, Grounding
 from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
-from services.selection.active_learning import QueryCandidate, example_queries, label_queries
-
-
-def query_features(candidate: QueryCandidate, info, train_objects: list[int]) -> list[float]:
-    """Per-query features (chapter 5 learns from these): selection probability, confidence, data size."""
-    confidence = 0.0
-    if candidate.object_id is not None:
-        confidence = info.train_confidence[train_objects.index(candidate.object_id)]
-    return [candidate.probability, float(candidate.on_topic), info.kappa, confidence,
-            math.log1p(info.positives), math.log1p(info.negatives), float(info.has_classifier)]
+from services.selection.active_learning import example_queries, label_queries
+from services.selection.features import guess_features, query_features
 
 
 def select(grounding: Grounding) -> Candidates:
@@ -35,7 +25,7 @@ def select(grounding: Grounding) -> Candidates:
                               probability=c.probability, features=query_features(c, infos[c.predicate], state.train_objects))
                for c in found]
     return Candidates(state=state, guess=grounding.guess, scores=grounding.scores, queries=queries,
-                      model_versions=grounding.model_versions)
+                      model_versions=grounding.model_versions, guess_features=guess_features(grounding))
 
 
 class SelectionService(Service):
