@@ -16,8 +16,6 @@ A predicate with fewer than `min_per_class` positive or negative labels has no c
 """
 from __future__ import annotations
 
-import hashlib
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +23,8 @@ import numpy as np
 from sklearn.metrics import cohen_kappa_score
 from sklearn.model_selection import StratifiedKFold, cross_val_predict
 from sklearn.svm import SVC
+
+from services.artifacts import content_hash, save_npz
 
 MIN_PER_CLASS = 2
 CV_FOLDS = 3
@@ -154,17 +154,10 @@ class ClassifierBank:
                 "dim": np.array(self.dim, dtype=np.int64)}
 
     def content_hash(self) -> str:
-        digest = hashlib.sha256()
-        for name, array in sorted(self.arrays().items()):
-            digest.update(name.encode())
-            digest.update(np.ascontiguousarray(array).tobytes())
-        return digest.hexdigest()
+        return content_hash(self.arrays())
 
     def save(self, path: Path) -> None:
-        """Atomic: a reader never sees a half-written model."""
-        tmp = Path(f"{path}.tmp.npz")
-        np.savez(tmp, **self.arrays())
-        os.replace(tmp, path)
+        save_npz(path, self.arrays())
 
     @classmethod
     def load(cls, path: Path) -> "ClassifierBank":

@@ -10,14 +10,13 @@ are used as they are, without importance weights, as in the thesis.
 """
 from __future__ import annotations
 
-import hashlib
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from schemas.messages import Candidates
+from services.artifacts import content_hash, save_npz
 from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
 
 # f(s, a) = [is_guess, guess features (guess only), is_label, is_example, query features (queries only)]
@@ -116,16 +115,10 @@ class ReinforcePolicy:
                 "hyper": np.array([self.learning_rate, self.gamma, self.reward_scale])}
 
     def content_hash(self) -> str:
-        digest = hashlib.sha256()
-        for name, array in sorted(self.arrays().items()):
-            digest.update(name.encode())
-            digest.update(np.ascontiguousarray(array).tobytes())
-        return digest.hexdigest()
+        return content_hash(self.arrays())
 
     def save(self, path: Path) -> None:
-        tmp = Path(f"{path}.tmp.npz")
-        np.savez(tmp, **self.arrays())
-        os.replace(tmp, path)
+        save_npz(path, self.arrays())
 
     @classmethod
     def load(cls, path: Path) -> "ReinforcePolicy":
