@@ -1,0 +1,70 @@
+"""Q-learning and KTD-Q on a small MDP whose optimal Q is known."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.policy.ktdq import KTDQ
+from services.policy.q_learning import QLearning
+
+GAMMA = 0.9
+# s0 --a0--> end (+1);  s0 --a1--> s1 (0);  s1 --a0--> end (+2);  s1 --a1--> end (0)
+OPTIMAL = {(0, 0): 1.0, (0, 1): GAMMA * 2.0, (1, 0): 2.0, (1, 1): 0.0}
+
+
+def f(state: int, action: int) -> np.ndarray:
+    one_hot = np.zeros(4)
+    one_hot[2 * state + action] = 1.0
+    return one_hot
+
+
+def actions(state: int) -> np.ndarray:
+    return np.array([f(state, 0), f(state, 1)])
+
+
+def step(state: int, action: int) -> tuple[float, int | None]:
+    if state == 0:
+        return (1.0, None) if action == 0 else (0.0, 1)
+    return (2.0, None) if action == 0 else (0.0, None)
+
+
+def train(learner, episodes: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    for _ in range(episodes):
+        state = 0
+        while state is not None:
+            action = int(rng.integers(2))  # exploring behaviour: off-policy learning of the greedy Q
+            reward, following = step(state, action)
+            learner.update(f(state, action), reward, None if following is None else actions(following))
+            state = following
+    return learner
+
+
+@pytest.mark.parametrize("make", [lambda: QLearning(4, learning_rate=0.2, gamma=GAMMA),
+                                  lambda: KTDQ(4, gamma=GAMMA, process_noise=0.0, observation_noise=0.1)])
+def test_learns_the_optimal_q(make):
+    learner = train(make(), 300)
+    for (state, action), value in OPTIMAL.items():
+        assert learner.values(actions(state))[action] == pytest.approx(value, abs=0.05)
+    assert np.argmax(learner.values(actions(0))) == 1  # the greedy policy goes for the larger, later reward
+
+
+def test_ktdq_sigma_points_and_weights():
+    learner = KTDQ(3, kappa=1.0)
+    learner.P = np.diag([1.0, 4.0, 9.0])
+    points, weights = learner.sigma_points()
+    assert points.shape == (7, 3) and weights.sum() == pytest.approx(1.0)
+    assert weights[0] == pytest.approx(1.0 / 4.0) and weights[1:] == pytest.approx([1.0 / 8.0] * 6)
+    mean = weights @ points
+    covariance = (weights[:, None] * (points - mean)).T @ (points - mean)
+    assert mean == pytest.approx(learner.theta) and covariance == pytest.approx(learner.P)  # the transform is exact
+
+
+def test_ktdq_covariance_stays_symmetric_positive_definite_and_tracks_change():
+    learner = KTDQ(4, gamma=GAMMA, process_noise=1e-2, observation_noise=0.1)
+    train(learner, 200)
+    assert np.allclose(learner.P, learner.P.T) and np.linalg.eigvalsh(learner.P).min() > 0
+    # the reward of s0/a0 changes from 1 to 5: process noise keeps the filter able to follow
+    for _ in range(200):
+        learner.update(f(0, 0), 5.0, None)
+    assert learner.values(actions(0))[0] == pytest.approx(5.0, abs=0.2)
