@@ -8,6 +8,8 @@ setup: $(STAMP)
 $(STAMP): requirements.txt pyproject.toml
 	@# a bare Debian python3 lacks venv/ensurepip: install them from Debian's packages
 	python3 -c "import ensurepip, venv" 2>/dev/null || (apt-get update -qq && apt-get install -y -qq python3-venv)
+	@# the emoji world renders Noto's colour emoji font
+	test -f /usr/share/fonts/truetype/noto/NotoColorEmoji.ttf || (apt-get update -qq && apt-get install -y -qq fonts-noto-color-emoji)
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
