@@ -160,3 +160,15 @@ def test_contexts_are_weighted_by_their_kappa():
     assert np.array_equal(bank.predict("red", np.hstack([X, noise])), np.where(y == 1, 1, -1))
     loaded_path_free = ClassifierBank(dict(bank.models), 5, contexts)
     assert loaded_path_free.content_hash() == bank.content_hash()
+
+
+def test_chapter_5_confidence_is_f1_of_cross_validated_decisions():
+    X, y = blobs()
+    assert fit_predicate("red", X, y, confidence="f1").kappa > 0.9
+    rng = np.random.default_rng(4)
+    noise = rng.normal(size=(40, 4))
+    labels = rng.permutation(np.r_[np.ones(20), np.zeros(20)]).astype(int)
+    kappa, f1 = (fit_predicate("red", noise, labels, confidence=c).kappa for c in ("kappa", "f1"))
+    assert kappa < 0.3 and 0.0 <= f1 <= 1.0  # F1 is not chance-corrected: near 0.5 for random labels
+    with pytest.raises(ValueError, match="unknown confidence"):
+        fit_predicate("red", X, y, confidence="accuracy")

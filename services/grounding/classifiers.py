@@ -12,6 +12,8 @@ kappa from cross-validation on the labels acquired so far. For predicate p and o
   kappa(p, o) = C(p) * |m(p, o)|   the confidence on one object (objects inside the
                             margins are those the classifier is unsure of; used by Eq. 4.1),
   best guess = argmax_o sum_p d(p, o) * C(p).
+Chapter 5 (section 5.4.1) estimates the confidences with the F1 of the cross-validated
+decisions instead of kappa: `confidence="f1"`.
 A predicate with fewer than `min_per_class` positive or negative labels has no classifier yet.
 """
 from __future__ import annotations
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from sklearn.metrics import cohen_kappa_score
+from sklearn.metrics import cohen_kappa_score, f1_score
 from sklearn.model_selection import StratifiedKFold, cross_val_predict
 from sklearn.svm import SVC
 
@@ -60,8 +62,18 @@ def _vote(margins: np.ndarray, context_kappa: np.ndarray) -> np.ndarray:
     return np.clip(margins, -1.0, 1.0) @ context_kappa / total
 
 
+def agreement(y: np.ndarray, predicted: np.ndarray, confidence: str) -> float:
+    """How far cross-validated decisions agree with the labels: Cohen's kappa (ch. 4) or F1 (ch. 5),
+    0 at or below chance."""
+    if confidence == "kappa":
+        return max(0.0, float(cohen_kappa_score(y, predicted)))
+    if confidence == "f1":
+        return float(f1_score(y, predicted, zero_division=0.0))
+    raise ValueError(f"unknown confidence {confidence!r}; use 'kappa' or 'f1'")
+
+
 def fit_predicate(predicate: str, X: np.ndarray, y: np.ndarray, contexts: Contexts | None = None, seed: int = 0,
-                  min_per_class: int = MIN_PER_CLASS) -> PredicateModel:
+                  min_per_class: int = MIN_PER_CLASS, confidence: str = "kappa") -> PredicateModel:
     """Fit the per-context SVMs for one predicate from labelled objects X (n, d), y in {0, 1}."""
     y = np.asarray(y, dtype=int)
     positives, negatives = int(y.sum()), int(len(y) - y.sum())
@@ -74,14 +86,14 @@ def fit_predicate(predicate: str, X: np.ndarray, y: np.ndarray, contexts: Contex
     for start, end in contexts.values():
         block = X[:, start:end]
         held_out = cross_val_predict(_svm(), block, y, cv=folds, method="decision_function")
-        context_kappa.append(max(0.0, float(cohen_kappa_score(y, held_out >= 0))))  # k_c
+        context_kappa.append(agreement(y, (held_out >= 0).astype(int), confidence))  # k_c
         held_out_margins.append(held_out)
         svm = _svm().fit(block, y)
         weights[start:end] = svm.coef_[0]
         biases.append(float(svm.intercept_[0]))
     context_kappa = np.array(context_kappa)
     ensemble = _vote(np.stack(held_out_margins, axis=1), context_kappa)
-    kappa = max(0.0, float(cohen_kappa_score(y, ensemble > 0))) if context_kappa.sum() > 0 else 0.0  # C(p)
+    kappa = agreement(y, (ensemble > 0).astype(int), confidence) if context_kappa.sum() > 0 else 0.0  # C(p)
     return PredicateModel(predicate, positives, negatives, kappa, weights, np.array(biases), context_kappa)
 
 
