@@ -1,0 +1,33 @@
+"""Neighbourhood features of a label query's object (section 5.4.6), with faiss.
+
+  density(o)            = average cosine distance from o to every object of the world
+                        = 1 - x_o . mean_j x_j   for L2-normalised features x,
+  unlabeled_fraction(o) = fraction of o's k nearest neighbours (cosine) that have no label
+                          for the predicate yet.
+Cosine similarity is the inner product of L2-normalised vectors (faiss IndexFlatIP).
+"""
+from __future__ import annotations
+
+import faiss
+import numpy as np
+
+
+class ObjectIndex:
+    def __init__(self, features: np.ndarray, threads: int = 1):
+        faiss.omp_set_num_threads(threads)  # single queries are faster on one thread here
+        self.unit = np.ascontiguousarray(features, dtype=np.float32).copy()
+        faiss.normalize_L2(self.unit)
+        self.index = faiss.IndexFlatIP(self.unit.shape[1])
+        self.index.add(self.unit)
+        self.centroid = self.unit.mean(axis=0)
+
+    def density(self, object_ids: list[int]) -> np.ndarray:
+        return 1.0 - self.unit[object_ids] @ self.centroid
+
+    def neighbours(self, object_ids: list[int], k: int) -> np.ndarray:
+        """(len(object_ids), k) nearest other objects, closest first."""
+        _, found = self.index.search(self.unit[object_ids], k + 1)
+        return np.array([[n for n in row if n != o][:k] for o, row in zip(object_ids, found)])
+
+    def unlabeled_fraction(self, object_ids: list[int], labeled: set[int], k: int = 10) -> np.ndarray:
+        return np.array([np.mean([n not in labeled for n in row]) for row in self.neighbours(object_ids, k)])
