@@ -170,6 +170,11 @@ def cmd_swap(args) -> int:
     return 0
 
 
+def cmd_experiment(args) -> int:
+    from services.simulator.experiments.oal_policy import run_cli
+    return run_cli(args)
+
+
 def cmd_demo(args) -> int:
     from services.simulator.demo import run_demo
     return run_demo(args)
@@ -285,6 +290,27 @@ def main(argv: list[str] | None = None) -> int:
     swap.add_argument("--margin-s", type=float, default=1.0, help="how far ahead the handoff time is set")
     swap.add_argument("--json", action="store_true")
     swap.set_defaults(func=cmd_swap)
+
+    experiment = sub.add_parser("experiment", help="thesis experiments run in one process")
+    experiment_sub = experiment.add_subparsers(dest="experiment", required=True)
+    policy = experiment_sub.add_parser(
+        "oal-policy", help="chapter 5: a learned dialog policy for opportunistic active learning vs static",
+        description="Chapter 5 (section 5.5): initialisation, training and testing phases; prints the Table 5.1 "
+                    "analogue (with --ablate all also every single-feature ablation, Table 5.2).")
+    policy.add_argument("--learner", default="reinforce", choices=["reinforce", "static"])
+    policy.add_argument("--world", default="tabletop", choices=["tabletop"])
+    policy.add_argument("--n-objects", type=int, default=3000)
+    policy.add_argument("--extractor", default="efficientnet", choices=["efficientnet", "handcrafted"])
+    policy.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
+    policy.add_argument("--batches", type=int, nargs=3, default=[2, 4, 2], metavar=("INIT", "TRAIN", "TEST"),
+                        help="batches per phase (default: 2 4 2)")
+    policy.add_argument("--batch-size", type=int, default=100, help="dialogs per batch (default: 100)")
+    policy.add_argument("--ablate", default=None, help="guess, query, a feature name, or all")
+    policy.add_argument("--seeds", type=int, default=1, help="seeds, pooled (default: 1)")
+    policy.add_argument("--seed", type=int, default=0)
+    policy.add_argument("--quick", action="store_true", help="batches of 20 dialogs")
+    policy.add_argument("--json", type=Path, default=None, help="write results.json here")
+    policy.set_defaults(func=cmd_experiment)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_arguments(demo)

@@ -1,0 +1,75 @@
+"""Chapter 5's in-process experiment: the split, the MDP's episodes and the phases."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.policy.reinforce import FEATURE_NAMES
+from services.runtime.service import Settings
+from services.simulator.experiments.oal_policy import (Knowledge, LearnedPolicy, PolicyExperiment, StaticPolicy,
+                                                       conditions_for, run_dialog, run_experiment,
+                                                       split_by_predicates)
+from services.simulator.users import SimulatedUser
+from services.worlds.context import feature_contexts, world_and_features
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    settings = Settings(n_objects=300, extractor="handcrafted", cache_dir=tmp_path_factory.mktemp("cache"))
+    world, features = world_and_features(settings)
+    return world, features, feature_contexts(settings)
+
+
+def test_split_by_predicates_gives_disjoint_pools_on_both_sides(world):
+    world, _, _ = world
+    split = split_by_predicates(world, PolicyExperiment())
+    pools = [set(p.tolist()) for side in split.values() for p in side.values()]
+    assert all(pools) and sum(map(len, pools)) == world.n_objects == len(set().union(*pools))
+    train_side = split["policy-train"]
+    assert len(train_side["classifier-train"]) == int(0.6 * (len(train_side["classifier-train"]) +
+                                                             len(train_side["classifier-test"])))
+
+
+def test_a_static_dialog_asks_its_questions_then_guesses(world):
+    world, features, contexts = world
+    config = PolicyExperiment(max_turns=20)
+    knowledge = Knowledge(features, contexts)
+    knowledge.retrain(0)
+    pools = split_by_predicates(world, config)["policy-train"]
+    success, turns, episode, labels = run_dialog(world, SimulatedUser(world), knowledge, StaticPolicy(3), pools,
+                                                 config, np.random.default_rng(0))
+    assert turns == 4 and [s.reward for s in episode.steps[:3]] == [-1.0] * 3
+    assert episode.steps[-1].chosen == 0 and episode.steps[-1].reward == (200.0 if success else -100.0)
+    assert labels and all(isinstance(value, bool) for _, _, value in labels)
+    assert all(step.action_features.shape[1] == len(FEATURE_NAMES) for step in episode.steps)
+
+
+def test_the_last_turn_forces_a_guess(world):
+    world, features, contexts = world
+    config = PolicyExperiment(max_turns=2)
+    knowledge = Knowledge(features, contexts)
+    knowledge.retrain(0)
+    never_guesses = StaticPolicy(queries=100)
+    _, turns, episode, _ = run_dialog(world, SimulatedUser(world), knowledge, never_guesses,
+                                      split_by_predicates(world, config)["policy-train"], config,
+                                      np.random.default_rng(1))
+    assert turns == 3 and [s.chosen == 0 for s in episode.steps] == [False, False, True]
+
+
+def test_ablation_masks_the_feature_group():
+    policy = LearnedPolicy("guess")
+    features = np.ones((3, len(FEATURE_NAMES)))
+    masked = policy.masked(features)
+    assert masked[:, FEATURE_NAMES.index("top_score")].sum() == 0 and masked[:, FEATURE_NAMES.index("C")].all()
+    assert "-top_score" in conditions_for("all") and conditions_for(None) == ["learned", "-guess", "-query", "static"]
+
+
+def test_phases_give_test_rows_per_condition(world):
+    world, features, contexts = world
+    config = PolicyExperiment(batch_size=5, init_batches=1, train_batches=1, test_batches=2)
+    rows = run_experiment(world, features, contexts, config, ["learned", "static"], seeds=[0, 1])
+    by_policy = {row["policy"]: row for row in rows}
+    assert by_policy["static"]["dialogs"] == by_policy["learned"]["dialogs"] == 2 * 2 * 5
+    assert by_policy["static"]["p_vs_static"] is None
+    assert by_policy["static"]["avg_dialog_length"] == pytest.approx(config.static_queries + 1)
+    assert 0.0 <= by_policy["learned"]["success_rate"] <= 1.0
