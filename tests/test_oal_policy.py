@@ -73,3 +73,15 @@ def test_phases_give_test_rows_per_condition(world):
     assert by_policy["static"]["p_vs_static"] is None
     assert by_policy["static"]["avg_dialog_length"] == pytest.approx(config.static_queries + 1)
     assert 0.0 <= by_policy["learned"]["success_rate"] <= 1.0
+
+
+@pytest.mark.parametrize("learner", ["q", "ktdq", "actor-critic"])
+def test_every_learner_runs_the_phases(world, learner):
+    world, features, contexts = world
+    config = PolicyExperiment(batch_size=4, init_batches=1, train_batches=1, test_batches=1)
+    (row,) = run_experiment(world, features, contexts, config, ["learned"], seeds=[0], learner=learner)
+    assert row["dialogs"] == 4 and 1 <= row["avg_dialog_length"] <= config.max_turns + 1
+    policy = LearnedPolicy(learner=learner)
+    assert policy.kind == learner
+    with pytest.raises(ValueError, match="unknown learner"):
+        LearnedPolicy(learner="sarsa")

@@ -27,11 +27,17 @@ from schemas.messages import CandidateQuery, Candidates, DialogState, Understand
 from services.grounding.classifiers import ClassifierBank, PredicateModel, fit_predicate
 from services.grounding.service import ground
 from services.nlu.predicates import extract_predicates
-from services.policy.reinforce import FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step, action_features
+from services.policy.actor_critic import ActorCritic
+from services.policy.ktdq import KTDQ
+from services.policy.q_learning import QLearning
+from services.policy.reinforce import DIM, FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step, action_features
 from services.selection.active_learning import QueryCandidate
 from services.selection.beam import BeamSettings, f1_weight, sample_beam
 from services.selection.features import GUESS_FEATURES, QUERY_FEATURES, guess_features, query_features
 from services.simulator.users import SimulatedUser
+
+
+LEARNERS = ("reinforce", "q", "ktdq", "actor-critic")
 
 
 @dataclass(frozen=True)
@@ -111,10 +117,24 @@ class StaticPolicy:
 
 
 class LearnedPolicy:
-    """REINFORCE over f(s, a); `ablate` zeroes a feature group ("guess", "query") or one feature."""
+    """A learner over f(s, a): REINFORCE (default), Q-learning, KTD-Q or actor-critic, updated
+    from each batch's episodes. `ablate` zeroes a feature group ("guess", "query") or one feature.
+    Value learners see rewards scaled by REWARD_SCALE (+-200 would swamp linear estimates)."""
 
-    def __init__(self, ablate: str | None = None, learning_rate: float = 0.02):
-        self.learner = ReinforcePolicy(learning_rate=learning_rate)
+    REWARD_SCALE = 0.01
+
+    def __init__(self, ablate: str | None = None, learner: str = "reinforce", learning_rate: float = 0.02):
+        self.kind = learner
+        if learner == "reinforce":
+            self.learner = ReinforcePolicy(learning_rate=learning_rate)
+        elif learner == "q":
+            self.learner = QLearning(DIM, learning_rate=0.05, gamma=1.0)
+        elif learner == "ktdq":
+            self.learner = KTDQ(DIM, gamma=1.0, process_noise=1e-4, observation_noise=0.1)
+        elif learner == "actor-critic":
+            self.learner = ActorCritic(DIM, DIM, actor_rate=learning_rate, critic_rate=0.05, gamma=1.0)
+        else:
+            raise ValueError(f"unknown learner {learner!r}; choose from {', '.join(LEARNERS)}")
         if ablate == "guess":
             self.mask_out = [FEATURE_NAMES.index(n) for n in GUESS_FEATURES]
         elif ablate == "query":
@@ -133,8 +153,20 @@ class LearnedPolicy:
         return self.learner.act(self.masked(features), rng)
 
     def update(self, episodes: list[Episode]) -> None:
-        self.learner.update([Episode([dataclasses.replace(s, action_features=self.masked(s.action_features))
-                                      for s in e.steps]) for e in episodes])
+        masked = [Episode([dataclasses.replace(s, action_features=self.masked(s.action_features)) for s in e.steps])
+                  for e in episodes]
+        if self.kind == "reinforce":
+            self.learner.update(masked)
+            return
+        for episode in masked:  # value learners: one TD transition per step
+            for t, step in enumerate(episode.steps):
+                following = episode.steps[t + 1].action_features if t + 1 < len(episode.steps) else None
+                reward = step.reward * self.REWARD_SCALE
+                if self.kind == "actor-critic":  # the state's features: the guess row
+                    self.learner.update(step.action_features[0], step.action_features, step.chosen, reward,
+                                        None if following is None else following[0])
+                else:
+                    self.learner.update(step.action_features[step.chosen], reward, following)
 
 
 def candidates_now(knowledge: Knowledge, state: DialogState, asked: set, config: PolicyExperiment,
@@ -230,7 +262,7 @@ def summarise(outcomes: list[tuple[bool, int]]) -> dict:
 
 
 def run_experiment(world, features, contexts, config: PolicyExperiment, conditions: list[str],
-                   seeds: list[int]) -> list[dict]:
+                   seeds: list[int], learner: str = "reinforce") -> list[dict]:
     """Test-phase rows per condition ("static", "learned", "-guess", "-query", "-<feature>"),
     pooled over seeds, with Welch's t-test of success against the static policy."""
     split = split_by_predicates(world, config)
@@ -238,7 +270,7 @@ def run_experiment(world, features, contexts, config: PolicyExperiment, conditio
     for condition in conditions:
         for seed in seeds:
             policy = StaticPolicy(config.static_queries) if condition == "static" else \
-                LearnedPolicy(None if condition == "learned" else condition.lstrip("-"))
+                LearnedPolicy(None if condition == "learned" else condition.lstrip("-"), learner)
             pooled.setdefault(condition, []).extend(
                 run_condition(world, features, contexts, policy, config, split, seed)["testing"])
     static = [float(s) for s, _ in pooled.get("static", [])]
@@ -288,7 +320,8 @@ def run_cli(args) -> int:
     seeds = list(range(args.seed, args.seed + args.seeds))
     print(f"{len(conditions)} conditions x {len(seeds)} seed(s), batches {args.batches} of {config.batch_size} "
           f"dialogs, {settings.world} world", file=sys.stderr)
-    rows = run_experiment(world, features, contexts, config, conditions, seeds)
+    rows = run_experiment(world, features, contexts, config, conditions, seeds,
+                          args.learner if args.learner != "static" else "reinforce")
     table = Table(title="Learned OAL policy vs static, test phase (Table 5.1 analogue)")
     for column in ("policy", "success rate", "avg dialog length", "dialogs", "p vs static (Welch)"):
         table.add_column(column, justify="left" if column == "policy" else "right")
