@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         description="Chapter 5 (section 5.5): initialisation, training and testing phases; prints the Table 5.1 "
                     "analogue (with --ablate all also every single-feature ablation, Table 5.2).")
     policy.add_argument("--learner", default="reinforce", choices=["reinforce", "q", "ktdq", "actor-critic", "static"])
-    policy.add_argument("--world", default="tabletop", choices=["tabletop"])
+    policy.add_argument("--world", default="tabletop", choices=["tabletop", "emoji"])
     policy.add_argument("--n-objects", type=int, default=3000)
     policy.add_argument("--extractor", default="efficientnet", choices=["efficientnet", "handcrafted"])
     policy.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--json", action="store_true", help='print {"hash": .., "models": {name: hash}}')
     train.add_argument("--seed", type=int, default=None, help="training seed (default: the deployment's seed)")
     train.add_argument("--cache-dir", type=Path, default=None, help="feature cache (default: the deployment's)")
-    train.add_argument("--world", default=None, choices=["tabletop"], help="world (default: the deployment's)")
+    train.add_argument("--world", default=None, choices=["tabletop", "emoji"], help="world (default: the deployment's)")
     train.add_argument("--n-objects", type=int, default=None, help="objects in the world (default: the deployment's)")
     train.add_argument("--extractor", default=None, choices=["efficientnet", "handcrafted"],
                        help="image features (default: the deployment's)")

@@ -59,7 +59,7 @@ class Settings:
         parser.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
         parser.add_argument("--run-dir", type=Path, default=None, help="models, labels and MCAP logs (default: runs/<ns>)")
         parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"), help="feature cache (default: runs/cache)")
-        parser.add_argument("--world", default="tabletop", choices=["tabletop"], help="world (default: tabletop)")
+        parser.add_argument("--world", default="tabletop", choices=["tabletop", "emoji"], help="world (default: tabletop)")
         parser.add_argument("--n-objects", type=int, default=3000, help="objects in the world (default: 3000)")
         parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
         parser.add_argument("--extractor", default="efficientnet", choices=["efficientnet", "handcrafted"],

@@ -3,7 +3,9 @@
 Features are split into contexts, like the sensorimotor contexts of the thesis' robot:
 a visual context (the CNN's pooled features reduced by PCA to `CNN_DIMS` whitened
 components, which linear SVMs learn from with few labels; or the handcrafted colour,
-texture and shape features) and the haptic context (the last HAPTIC_DIMS columns).
+texture and shape features) and the haptic context (the last columns, as many as the
+world's haptic vectors have: HAPTIC_DIMS = 16 in the tabletop world).  A world without a
+haptic channel (empty haptic vectors, like the emoji world) has the visual context only.
 Both reductions are unsupervised, over all objects of the world.
 """
 from __future__ import annotations
@@ -14,11 +16,12 @@ from pathlib import Path
 import numpy as np
 from sklearn.decomposition import PCA
 
+from services.worlds.emoji import EmojiWorld
 from services.worlds.features import load_features
 from services.worlds.tabletop import TabletopWorld
 
-WORLDS = {"tabletop": TabletopWorld}
-HAPTIC_DIMS = 16
+WORLDS = {"tabletop": TabletopWorld, "emoji": EmojiWorld}
+HAPTIC_DIMS = 16  # the tabletop world's; each world's own width is haptic_dims(world)
 CNN_DIMS = 64
 
 
@@ -32,18 +35,28 @@ def _load(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str,
         raise ValueError(f"unknown world {world!r}; choose from {sorted(WORLDS)}")
     instance = WORLDS[world](n_objects=n_objects, seed=seed)
     raw = load_features(instance, extractor=extractor, cache_dir=cache_dir, progress=progress).astype(np.float64)
-    visual, haptic = raw[:, :-HAPTIC_DIMS], raw[:, -HAPTIC_DIMS:]
+    n_haptic = haptic_dims(instance)
+    # Not raw[:, -n_haptic:]: with n_haptic == 0 that would be every column.
+    split = raw.shape[1] - n_haptic
+    visual, haptic = raw[:, :split], raw[:, split:]
     if extractor == "efficientnet":
         components = min(CNN_DIMS, *visual.shape)
         visual = PCA(components, whiten=True, svd_solver="full", random_state=0).fit_transform(visual)
     else:
         visual = _zscore(visual)
     features = np.concatenate([visual, _zscore(haptic)], axis=1).astype(np.float32)
-    contexts = {"visual": (0, visual.shape[1]), "haptic": (visual.shape[1], features.shape[1])}
+    contexts = {"visual": (0, visual.shape[1])}
+    if n_haptic:
+        contexts["haptic"] = (visual.shape[1], features.shape[1])
     return instance, features, contexts
 
 
-def world_and_features(settings, progress: bool = False) -> tuple[TabletopWorld, np.ndarray]:
+def haptic_dims(world) -> int:
+    """Width of the world's haptic vectors (0: the world has no haptic channel)."""
+    return int(world.haptic(0).shape[0])
+
+
+def world_and_features(settings, progress: bool = False) -> tuple[TabletopWorld | EmojiWorld, np.ndarray]:
     world, features, _ = _load(settings.world, settings.n_objects, settings.seed, settings.extractor,
                                str(Path(settings.cache_dir).resolve()), progress)
     return world, features

@@ -7,7 +7,9 @@ sqrt(16 / its width).  Both blocks thus have the same expected squared norm
 (16), so the haptic dims are not drowned by the 1280 CNN dims in distances or
 dot products, and the haptic signal keeps its linear structure (no
 per-object normalisation).  The haptic block is always the last
-``HAPTIC_DIM`` (16) columns.
+``world.haptic(0).shape[0]`` columns (16 in the tabletop world; 0 in worlds
+without a haptic channel, whose features are the visual block alone, scaled
+the same way).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
-from services.worlds.tabletop import HAPTIC_DIM
+# Expected squared norm of the scaled visual block: the tabletop world's haptic width.
+_VISUAL_NORM2 = 16
 
 EXTRACTORS = ("efficientnet", "handcrafted")
 _CACHE_VERSION = "v1"
@@ -42,7 +45,7 @@ def load_features(world, extractor: str = "efficientnet", cache_dir: str | os.Pa
 
     visual = _VISUAL_EXTRACTORS[extractor](world, progress)
     haptic = np.stack([world.haptic(i) for i in range(world.n_objects)])
-    visual = _standardise(visual) * np.sqrt(HAPTIC_DIM / visual.shape[1])
+    visual = _standardise(visual) * np.sqrt(_VISUAL_NORM2 / visual.shape[1])
     features = np.concatenate([visual, _standardise(haptic)], axis=1).astype(np.float32)
 
     # Write to a temporary file in the same directory, then rename: a crash
