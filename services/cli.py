@@ -170,6 +170,37 @@ def cmd_swap(args) -> int:
     return 0
 
 
+def cmd_worlds(args) -> int:
+    """The worlds opal can run on, with their sizes (datasets only when a local copy is named)."""
+    from services.worlds.context import WORLDS
+    from services.worlds.datasets import DatasetError, IMaterialistWorld, VisualGenomeWorld
+    rows = []
+    for name, world_class in WORLDS.items():
+        world = world_class(seed=0)  # each world's default size
+        rows.append({"world": name, "objects": world.n_objects, "predicates": len(world.attributes),
+                     "source": "generated" if name == "tabletop" else "Noto colour emoji + CLDR names"})
+    for name, loader, directory in (("visual-genome", VisualGenomeWorld, args.visual_genome),
+                                    ("imaterialist", IMaterialistWorld, args.imaterialist)):
+        if directory is None:
+            rows.append({"world": name, "objects": None, "predicates": None,
+                         "source": f"a local copy (--{name} DIR)"})
+            continue
+        try:
+            world = loader(directory)
+        except DatasetError as exc:
+            print(f"opal worlds: {name}: {exc}", file=sys.stderr)
+            return 2
+        rows.append({"world": name, "objects": world.n_objects, "predicates": len(world.attributes),
+                     "source": str(directory)})
+    if args.json:
+        print(json.dumps({"worlds": rows}))
+        return 0
+    for row in rows:
+        size = f"{row['objects']} objects, {row['predicates']} predicates" if row["objects"] is not None else "-"
+        print(f"{row['world']:14s} {size:36s} {row['source']}")
+    return 0
+
+
 def cmd_experiment(args) -> int:
     from services.simulator.experiments.oal_policy import run_cli
     return run_cli(args)
@@ -290,6 +321,12 @@ def main(argv: list[str] | None = None) -> int:
     swap.add_argument("--margin-s", type=float, default=1.0, help="how far ahead the handoff time is set")
     swap.add_argument("--json", action="store_true")
     swap.set_defaults(func=cmd_swap)
+
+    worlds = sub.add_parser("worlds", help="list the worlds with their sizes")
+    worlds.add_argument("--visual-genome", type=Path, default=None, help="a local Visual Genome copy with features")
+    worlds.add_argument("--imaterialist", type=Path, default=None, help="a local iMaterialist copy with features")
+    worlds.add_argument("--json", action="store_true")
+    worlds.set_defaults(func=cmd_worlds)
 
     experiment = sub.add_parser("experiment", help="thesis experiments run in one process")
     experiment_sub = experiment.add_subparsers(dest="experiment", required=True)

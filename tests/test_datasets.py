@@ -70,3 +70,12 @@ def test_imaterialist_labels_by_name(tmp_path):
     assert set(world.predicates_of(first.id)) == {"floral", "dress", "blue"}
     assert world.attributes == ["blue", "dress", "floral"]
     assert not world.has(1 - first.id, "dress") and world.has(1 - first.id, "blue")
+
+
+def test_opal_worlds_lists_sizes(tmp_path, capsys):
+    from services.cli import main
+    write_vg(tmp_path)
+    assert main(["worlds", "--visual-genome", str(tmp_path), "--json"]) == 0
+    worlds = {w["world"]: w for w in json.loads(capsys.readouterr().out)["worlds"]}
+    assert worlds["visual-genome"]["objects"] == 3 and worlds["tabletop"]["predicates"] >= 40
+    assert worlds["emoji"]["objects"] == 2000 and worlds["imaterialist"]["objects"] is None

@@ -73,6 +73,8 @@ def test_phases_give_test_rows_per_condition(world):
     assert by_policy["static"]["p_vs_static"] is None
     assert by_policy["static"]["avg_dialog_length"] == pytest.approx(config.static_queries + 1)
     assert 0.0 <= by_policy["learned"]["success_rate"] <= 1.0
+    low, high = by_policy["static"]["success_ci95"]
+    assert 0.0 <= low <= by_policy["static"]["success_rate"] <= high <= 1.0
 
 
 @pytest.mark.parametrize("learner", ["q", "ktdq", "actor-critic"])

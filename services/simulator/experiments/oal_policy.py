@@ -257,7 +257,9 @@ def run_condition(world, features, contexts, policy, config: PolicyExperiment, s
 
 
 def summarise(outcomes: list[tuple[bool, int]]) -> dict:
-    return {"success_rate": float(np.mean([s for s, _ in outcomes])),
+    successes = int(sum(s for s, _ in outcomes))
+    interval = stats.binomtest(successes, len(outcomes)).proportion_ci(0.95, method="wilson")
+    return {"success_rate": successes / len(outcomes), "success_ci95": [float(interval.low), float(interval.high)],
             "avg_dialog_length": float(np.mean([t for _, t in outcomes])), "dialogs": len(outcomes)}
 
 
@@ -323,10 +325,11 @@ def run_cli(args) -> int:
     rows = run_experiment(world, features, contexts, config, conditions, seeds,
                           args.learner if args.learner != "static" else "reinforce")
     table = Table(title="Learned OAL policy vs static, test phase (Table 5.1 analogue)")
-    for column in ("policy", "success rate", "avg dialog length", "dialogs", "p vs static (Welch)"):
+    for column in ("policy", "success rate", "95% CI", "avg dialog length", "dialogs", "p vs static (Welch)"):
         table.add_column(column, justify="left" if column == "policy" else "right")
     for row in rows:
-        table.add_row(row["policy"], f"{row['success_rate']:.3f}", f"{row['avg_dialog_length']:.2f}",
+        low, high = row["success_ci95"]
+        table.add_row(row["policy"], f"{row['success_rate']:.3f}", f"{low:.3f}-{high:.3f}", f"{row['avg_dialog_length']:.2f}",
                       str(row["dialogs"]), "" if row["p_vs_static"] is None else f"{row['p_vs_static']:.4f}")
     Console(width=100).print(table)
     print("thesis: learned 0.44 success / 12.95 turns, static 0.29 / 16")
