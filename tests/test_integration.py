@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import traceback
 import signal
 import subprocess
 import sys
@@ -210,8 +211,8 @@ def test_live_swap_loses_and_duplicates_no_turn(deployment):
         while not done.is_set():
             try:
                 results.extend(run_dialogs(deployment, 1, f"swap{worker}-{index}-", first=20 + index % 10))
-            except Exception as exc:
-                failures.append(repr(exc))
+            except Exception:
+                failures.append(traceback.format_exc())
                 return
             index += 1
     workers = [threading.Thread(target=keep_talking, args=(i,)) for i in range(4)]

@@ -122,3 +122,17 @@ def test_unparseable_answer_is_unclear_and_keeps_pending(pending, text):
     result = understand(UserTurn(state(pending=pending), text))
     assert result.intent == "unclear" and result.answer is None
     assert result.state.pending == pending and result.state.asked == []
+
+
+def test_stemming_is_safe_from_several_threads():
+    import threading
+    words = ["rattling", "checkered", "lightweight", "squishy", "spotted", "tangerine"] * 200
+    expected = [stem(w) for w in words]
+    results, threads = {}, []
+    for t in range(8):
+        threads.append(threading.Thread(target=lambda t=t: results.__setitem__(t, [stem(w) for w in words])))
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert all(result == expected for result in results.values())

@@ -3,11 +3,12 @@ stop word (sklearn's list plus dialog fillers) is a perceptual predicate, identi
 from __future__ import annotations
 
 import re
+import threading
 
 import snowballstemmer
 from sklearn.feature_extraction.text import ENGLISH_STOP_WORDS
 
-_stemmer = snowballstemmer.stemmer("english")
+_local = threading.local()  # snowball stemmers keep state while stemming: one per thread
 # Spoken-dialog fillers and generic nouns, on top of sklearn's written-English stop words:
 # they describe nothing, and as predicates they would soak up the agent's questions.
 DIALOG_FILLERS = frozenset({
@@ -22,7 +23,10 @@ def tokenize(text: str) -> list[str]:
 
 
 def stem(word: str) -> str:
-    return _stemmer.stemWord(word.lower())
+    stemmer = getattr(_local, "stemmer", None)
+    if stemmer is None:
+        stemmer = _local.stemmer = snowballstemmer.stemmer("english")
+    return stemmer.stemWord(word.lower())
 
 
 def extract_predicates(text: str) -> list[str]:
