@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from services.nlu.predicates import extract_predicates, stem, tokenize
-from services.worlds.tabletop import _NORMAL_QUANTILES
+from services.worlds.tabletop import gaussian_noise, typo
 
 IMAGE_SIZE = 128
 HAPTIC_DIM = 0
@@ -196,7 +196,7 @@ class EmojiWorld:
             phrase = ("an " if phrase[0] in "aeiou" else "a ") + phrase
         elif r < 0.45:
             phrase = f"{_DETERMINERS[2 + rng.integers(2)]} {phrase}"
-        return re.sub(r"[a-z]{3,}", lambda m: _typo(m.group(), rng), phrase)
+        return re.sub(r"[a-z]{3,}", lambda m: typo(m.group(), rng, _TYPO_RATE), phrase)
 
     # ------------------------------------------------------------------ perception
     def render(self, object_id: int) -> np.ndarray:
@@ -218,7 +218,7 @@ class EmojiWorld:
 
         image = np.asarray(scene, np.float32)
         image *= np.float32(rng.uniform(0.85, 1.1))  # exposure
-        image += _gaussian_noise(rng, image.shape, sigma=rng.uniform(2, 8))
+        image += gaussian_noise(rng, image.shape, sigma=rng.uniform(2, 8))
         return np.clip(image, 0, 255, out=image).astype(np.uint8)
 
     def haptic(self, object_id: int) -> np.ndarray:
@@ -230,21 +230,6 @@ class EmojiWorld:
             raise ValueError(f"n_folds must be in [1, {self.n_objects}], got {n_folds}")
         order = np.random.default_rng((self.seed, self.n_objects, _FOLD_STREAM)).permutation(self.n_objects)
         return [np.sort(fold) for fold in np.array_split(order, n_folds)]
-
-
-def _typo(word: str, rng: np.random.Generator) -> str:
-    if rng.random() >= _TYPO_RATE:
-        return word
-    i = int(rng.integers(len(word) - 1))
-    if rng.random() < 0.5:
-        return word[:i] + word[i + 1] + word[i] + word[i + 2:]
-    return word[:i] + word[i + 1:]
-
-
-def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> np.ndarray:
-    # Quantised N(0, 1) through an inverse-CDF table, as in the tabletop world.
-    table = _NORMAL_QUANTILES * np.float32(sigma)
-    return table[np.frombuffer(rng.bytes(math.prod(shape)), np.uint8)].reshape(shape)
 
 
 _YY, _XX = np.mgrid[0:IMAGE_SIZE, 0:IMAGE_SIZE].astype(np.float32) / IMAGE_SIZE - 0.5

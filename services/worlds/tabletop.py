@@ -300,7 +300,7 @@ class TabletopWorld:
             text = f"{_STOP_PREFIXES[rng.integers(len(_STOP_PREFIXES))]} {text}"
         if rng.random() < 0.15:
             text = f"{text} {_STOP_SUFFIXES[rng.integers(len(_STOP_SUFFIXES))]}"
-        return re.sub(r"[a-z]{3,}", lambda m: _typo(m.group(), rng), text)
+        return re.sub(r"[a-z]{3,}", lambda m: typo(m.group(), rng), text)
 
     def _synonym(self, attribute: str, rng: np.random.Generator) -> str:
         words = self.synonyms[attribute]
@@ -378,7 +378,7 @@ class TabletopWorld:
         image = np.asarray(scene, np.float32)
         image *= brightness[..., None]
         image *= np.array([1 + temperature, 1, 1 - temperature], np.float32)
-        image += _gaussian_noise(rng, image.shape, sigma=rng.uniform(2, 7))
+        image += gaussian_noise(rng, image.shape, sigma=rng.uniform(2, 7))
         return np.clip(image, 0, 255, out=image).astype(np.uint8)
 
     def haptic(self, object_id: int) -> np.ndarray:
@@ -420,8 +420,9 @@ def _article(det: str, phrase: str) -> str:
     return f"{det} {phrase}"
 
 
-def _typo(word: str, rng: np.random.Generator) -> str:
-    if rng.random() >= 0.05:
+def typo(word: str, rng: np.random.Generator, rate: float = 0.05) -> str:
+    """With probability `rate`, swap two neighbouring letters or drop one (shared by the worlds)."""
+    if rng.random() >= rate:
         return word
     i = int(rng.integers(len(word) - 1))
     if rng.random() < 0.5:
@@ -429,7 +430,7 @@ def _typo(word: str, rng: np.random.Generator) -> str:
     return word[:i] + word[i + 1:]
 
 
-def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> np.ndarray:
+def gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> np.ndarray:
     # Random bytes through an inverse-CDF table: normal noise quantised to
     # 256 levels, several times cheaper than rng.normal.
     table = _NORMAL_QUANTILES * np.float32(sigma)
