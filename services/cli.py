@@ -346,6 +346,8 @@ def main(argv: list[str] | None = None) -> int:
     policy.add_argument("--seeds", type=int, default=1, help="seeds, pooled (default: 1)")
     policy.add_argument("--seed", type=int, default=0)
     policy.add_argument("--quick", action="store_true", help="batches of 20 dialogs")
+    policy.add_argument("--retrain-in-dialog", action="store_true",
+                        help="refit an asked predicate at once, so a query can help its own dialog's guess")
     policy.add_argument("--json", type=Path, default=None, help="write results.json here")
     policy.set_defaults(func=cmd_experiment)
 

@@ -87,3 +87,16 @@ def test_every_learner_runs_the_phases(world, learner):
     assert policy.kind == learner
     with pytest.raises(ValueError, match="unknown learner"):
         LearnedPolicy(learner="sarsa")
+
+
+def test_retraining_in_the_dialog_applies_answers_at_once(world):
+    world, features, contexts = world
+    for in_dialog in (False, True):
+        config = PolicyExperiment(retrain_in_dialog=in_dialog)
+        knowledge = Knowledge(features, contexts)
+        knowledge.retrain(0)
+        _, _, _, labels = run_dialog(world, SimulatedUser(world), knowledge, StaticPolicy(3),
+                                     split_by_predicates(world, config)["policy-train"], config,
+                                     np.random.default_rng(2))
+        stored = sum(len(v) for v in knowledge.labels.values())
+        assert stored == (len({(p, o) for p, o, _ in labels}) if in_dialog else 0)

@@ -54,6 +54,7 @@ class PolicyExperiment:
     rewards: Rewards = Rewards()
     beam: BeamSettings = BeamSettings()
     seed: int = 0
+    retrain_in_dialog: bool = False  # refit an asked predicate at once, so a query can help its own guess
 
 
 def split_by_predicates(world, config: PolicyExperiment) -> dict[str, dict[str, np.ndarray]]:
@@ -87,18 +88,26 @@ class Knowledge:
     heard: list[str] = field(default_factory=list)
     bank: ClassifierBank | None = None
 
+    def fit(self, predicate: str, seed: int) -> PredicateModel:
+        known = self.labels.get(predicate, {})
+        objects = np.array(sorted(known), dtype=int)
+        if not len(objects):
+            return PredicateModel(predicate, 0, 0)
+        y = np.array([known[o] for o in objects], dtype=int)
+        return fit_predicate(predicate, self.features[objects], y, self.contexts, seed, confidence="f1")
+
     def retrain(self, seed: int) -> None:
-        models = {}
-        for predicate in self.heard:
-            known = self.labels.get(predicate, {})
-            objects = np.array(sorted(known), dtype=int)
-            if len(objects):
-                y = np.array([known[o] for o in objects], dtype=int)
-                models[predicate] = fit_predicate(predicate, self.features[objects], y, self.contexts, seed,
-                                                  confidence="f1")
-            else:
-                models[predicate] = PredicateModel(predicate, 0, 0)
-        self.bank = ClassifierBank(models, self.features.shape[1], self.contexts)
+        self.bank = ClassifierBank({p: self.fit(p, seed) for p in self.heard}, self.features.shape[1], self.contexts)
+
+    def learn(self, labels: list[tuple[str, int, bool]], seed: int | None = None) -> None:
+        """Add labels; with a seed, refit their predicates now (retrain_in_dialog)."""
+        for predicate, obj, value in labels:
+            self.labels.setdefault(predicate, {})[obj] = value
+            if predicate not in self.heard:
+                self.heard.append(predicate)
+        if seed is not None:
+            for predicate in {p for p, _, _ in labels}:
+                self.bank.models[predicate] = self.fit(predicate, seed)
 
 
 class StaticPolicy:
@@ -214,11 +223,14 @@ def run_dialog(world, user: SimulatedUser, knowledge: Knowledge, policy, pools: 
         query = candidates.queries[choice - 1]
         asked.add((query.kind, query.predicate, query.object_id))
         if query.kind == "label":
-            labels.append((query.predicate, query.object_id, user.applies(query.predicate, query.object_id)))
+            answered = [(query.predicate, query.object_id, user.applies(query.predicate, query.object_id))]
         else:
             fitting = [o for o in train if user.applies(query.predicate, o)]
-            labels += [(query.predicate, int(rng.choice(fitting)), True)] if fitting else \
+            answered = [(query.predicate, int(rng.choice(fitting)), True)] if fitting else \
                 [(query.predicate, o, False) for o in train]
+        labels += answered
+        if config.retrain_in_dialog:
+            knowledge.learn(answered, seed=config.seed)
         episode.steps.append(Step(features, choice, config.rewards.query))
     raise AssertionError("unreachable: the last turn forces a guess")
 
@@ -245,10 +257,7 @@ def run_condition(world, features, contexts, policy, config: PolicyExperiment, s
                 success, turns, episode, labels = run_dialog(world, user, knowledge, acting, split[side], config, rng)
                 outcomes.append((success, turns))
                 episodes.append(episode)
-                for predicate, obj, value in labels:
-                    knowledge.labels.setdefault(predicate, {})[obj] = value
-                    if predicate not in knowledge.heard:
-                        knowledge.heard.append(predicate)
+                knowledge.learn(labels)
             knowledge.retrain(seed)
             if phase != "testing" and hasattr(policy, "update"):
                 policy.update(episodes)  # in initialisation: from the static policy's dialogs
@@ -313,7 +322,7 @@ def run_cli(args) -> int:
     contexts = feature_contexts(settings)
     config = PolicyExperiment(batch_size=20 if args.quick else args.batch_size, seed=args.seed,
                               init_batches=args.batches[0], train_batches=args.batches[1],
-                              test_batches=args.batches[2])
+                              test_batches=args.batches[2], retrain_in_dialog=args.retrain_in_dialog)
     conditions = ["static"] if args.learner == "static" else conditions_for(args.ablate)
     if args.ablate and args.ablate not in ("all", "guess", "query") and args.ablate not in FEATURE_NAMES:
         print(f"opal experiment: unknown feature {args.ablate!r}; features: {', '.join(FEATURE_NAMES)}",
