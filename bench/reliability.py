@@ -7,7 +7,7 @@ over Zenoh on loopback, started by the supervisor as `opal up` would.
      restart_s       SIGKILL -> a new instance of the service is live (liveliness),
      dialogs_failed  dialogs whose `run_dialog` raised,
      labels_lost     label ids expected from every completed dialog's Outcome
-                     (`labels_from_answer` over `outcome.state.asked`) that are not in
+                     (`labels_from_dialog` of each `outcome.state`) that are not in
                      <run_dir>/labels.sqlite once the trainer has stored everything.
    Target: 0 failed dialogs and 0 lost labels.
 2. the recorder SIGKILLed while Labels with unique ids are published at a steady rate on
@@ -49,11 +49,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from schemas.codec import DecodeError, decode, encode  # noqa: E402
 from schemas.messages import (BusError, Candidates, DialogState, Grounding, Handoff, Label,  # noqa: E402
                               ModelVersion, Outcome, Query, SystemAct, TrainBarrier, Understanding, UserTurn)
-from services.runtime.launch import (live_services, running_supervisor, start_supervisor,  # noqa: E402
+from services.runtime.launch import (free_port, live_services, running_supervisor, start_supervisor,  # noqa: E402
                                      stop_supervisor, wait_live)
 from services.runtime.service import Settings  # noqa: E402
 from services.runtime.supervisor import SERVICES  # noqa: E402
-from services.trainer.labels import labels_from_answer  # noqa: E402
+from services.trainer.labels import labels_from_dialog  # noqa: E402
 
 AGENT = "inquisitive-rel"
 KILL_ORDER = ("recorder", "nlu", "grounding", "selection", "policy", "trainer")
@@ -62,13 +62,6 @@ RECORDER_TOPIC_ID = "rec-"  # label ids of the recorder probe
 
 def progress(message: str) -> None:
     print(f"[reliability {time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
-
-
-def free_port() -> int:
-    import socket
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 # -- the deployment, seen from outside -----------------------------------------------
@@ -176,8 +169,7 @@ class DialogLoad:
 
 
 def expected_labels(outcomes: list[Outcome]) -> list[Label]:
-    return [label for outcome in outcomes for answer in outcome.state.asked
-            for label in labels_from_answer(outcome.state, answer)]
+    return [label for outcome in outcomes for label in labels_from_dialog(outcome.state)]
 
 
 def stored_labels(path: Path, agent: str) -> set[str]:
@@ -516,7 +508,7 @@ def print_table(summary: dict, args) -> None:
               f"{row['labels_expected']:7d} {row['labels_lost']:5d} "
               f"{row['dialogs_with_lost_labels']:22d} ({row['dialogs_with_all_labels_lost']})")
     print("   restart_s: SIGKILL -> a new instance announces liveliness (backoff 0.5 s + start + warm-up);")
-    print("   labels: label ids expected from the completed dialogs' Outcomes (labels_from_answer over")
+    print("   labels: label ids expected from the completed dialogs' Outcomes (labels_from_dialog of")
     print("   state.asked); lost: those not in labels.sqlite once the trainer is idle. Target 0 and 0.")
     if any(row["labels_lost"] for row in kill_rows.values()):
         print("   A dialog's labels are lost when its answers and its Outcome are all published while no trainer")

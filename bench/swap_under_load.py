@@ -24,19 +24,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.codec import decode_envelope  # noqa: E402
-from services.runtime.launch import start_supervisor, stop_supervisor, wait_live  # noqa: E402
+from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
 from services.runtime.service import Settings  # noqa: E402
 from services.runtime.supervisor import SERVICES  # noqa: E402
 from services.simulator.client import DialogClient, DialogTimeout  # noqa: E402
 from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs  # noqa: E402
 from services.simulator.users import SimulatedUser  # noqa: E402
-
-
-def free_port() -> int:
-    import socket
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 class TurnCounter:

@@ -29,17 +29,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.messages import DialogState  # noqa: E402
+from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.service import Settings  # noqa: E402
 
 AGENT = "inquisitive-bench"
 DESCRIPTION = "the big red striped mug that rattles"
-
-
-def free_port() -> int:
-    import socket
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def percentiles(samples_ms: list[float]) -> dict:

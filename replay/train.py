@@ -32,7 +32,7 @@ from replay.play import ReplayError, classified, log_metadata_records
 from schemas.messages import Candidates, Label, Outcome, SystemAct, Understanding
 from services.runtime.service import Settings
 from services.trainer.label_store import LabelStore
-from services.trainer.labels import labels_from_answer
+from services.trainer.labels import labels_from_answer, labels_from_dialog
 from services.trainer.model_store import ModelStore, classifiers_model
 from services.trainer.service import train_bank
 
@@ -69,8 +69,7 @@ def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
                 candidates += [(1, label) for label in labels_from_answer(message.state, message.answer)]
         elif isinstance(message, Outcome):
             heard[message.state.agent].update(message.state.description)
-            candidates += [(2, label) for answer in message.state.asked
-                           for label in labels_from_answer(message.state, answer)]
+            candidates += [(2, label) for label in labels_from_dialog(message.state)]
     candidates.sort(key=lambda c: (c[1].session, c[1].turn, c[1].label_id, c[0], astuple(c[1])))
     data = TrainingData(skipped=skipped, dialog_messages=dialog_messages)
     ids: set[str] = set()

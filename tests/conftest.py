@@ -1,16 +1,11 @@
 """Shared helpers: free loopback ports, an isolated OPAL_HOME, polling."""
 from __future__ import annotations
 
-import socket
 import time
 
 import pytest
 
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+from services.runtime.launch import free_port  # noqa: F401  (tests import it from here)
 
 
 def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05, message: str = "condition"):

@@ -18,27 +18,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.policy.q_learning import LinearQ
 
-class KTDQ:
+
+class KTDQ(LinearQ):
     def __init__(self, dim: int, gamma: float = 0.95, prior_variance: float = 10.0,
                  process_noise: float = 1e-3, observation_noise: float = 1.0, kappa: float = 0.0,
                  epsilon: float = 0.1, min_eigenvalue: float = 1e-9):
-        self.theta = np.zeros(dim)
+        super().__init__(dim, gamma, epsilon)  # theta is the mean theta_hat
         self.P = np.eye(dim) * prior_variance
-        self.gamma = gamma
         self.process_noise = process_noise
         self.observation_noise = observation_noise
         self.lam = kappa  # the unscented transform's lambda (kappa in Julier & Uhlmann)
-        self.epsilon = epsilon
         self.min_eigenvalue = min_eigenvalue
-
-    def values(self, features: np.ndarray) -> np.ndarray:
-        return features @ self.theta
-
-    def act(self, features: np.ndarray, rng: np.random.Generator) -> int:
-        if rng.random() < self.epsilon:
-            return int(rng.integers(len(features)))
-        return int(np.argmax(self.values(features)))
 
     def sigma_points(self) -> tuple[np.ndarray, np.ndarray]:
         n = len(self.theta)

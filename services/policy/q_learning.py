@@ -11,10 +11,11 @@ from __future__ import annotations
 import numpy as np
 
 
-class QLearning:
-    def __init__(self, dim: int, learning_rate: float = 0.1, gamma: float = 0.95, epsilon: float = 0.1):
+class LinearQ:
+    """Q(s, a) = theta^T f(s, a), acting epsilon-greedily (shared with KTD-Q)."""
+
+    def __init__(self, dim: int, gamma: float, epsilon: float):
         self.theta = np.zeros(dim)
-        self.learning_rate = learning_rate
         self.gamma = gamma
         self.epsilon = epsilon
 
@@ -25,6 +26,12 @@ class QLearning:
         if rng.random() < self.epsilon:
             return int(rng.integers(len(features)))
         return int(np.argmax(self.values(features)))
+
+
+class QLearning(LinearQ):
+    def __init__(self, dim: int, learning_rate: float = 0.1, gamma: float = 0.95, epsilon: float = 0.1):
+        super().__init__(dim, gamma, epsilon)
+        self.learning_rate = learning_rate
 
     def target(self, reward: float, next_features: np.ndarray | None) -> float:
         if next_features is None or len(next_features) == 0:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -15,6 +16,13 @@ import time
 from services.runtime.bus import Bus
 from services.runtime.service import Settings
 from services.runtime.supervisor import SERVICES, registry_path
+
+
+def free_port() -> int:
+    """A TCP port nothing listens on at 127.0.0.1 now (tests and benchmarks isolate runs by port)."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
 
 
 def pid_alive(pid: int) -> bool:

@@ -25,7 +25,7 @@ class DialogClient:
         self._inboxes: dict[str, queue.Queue] = {}
         self.rejected = 0
         self._versions: dict[str, ModelVersion] = {}  # barrier batch -> the version answering it
-        self._versions_changed = threading.Condition(self._lock)
+        self._changed = threading.Condition(self._lock)  # a model version or a commit arrived
         self._committed: set[str] = set()  # sessions whose labels the trainer stored
         self._undeclare = [bus.subscribe(f"opal/{ns}/dialog/*/system", self._on_act),
                            bus.subscribe(f"opal/{ns}/models/**", self._on_model),
@@ -38,9 +38,9 @@ class DialogClient:
             self.rejected += 1
             return
         if isinstance(committed, Committed):
-            with self._versions_changed:
+            with self._changed:
                 self._committed.add(committed.session)
-                self._versions_changed.notify_all()
+                self._changed.notify_all()
 
     def _on_model(self, key: str, payload: bytes) -> None:
         try:
@@ -49,9 +49,9 @@ class DialogClient:
             self.rejected += 1
             return
         if isinstance(announced, ModelVersion) and announced.barrier is not None:
-            with self._versions_changed:
+            with self._changed:
                 self._versions[announced.barrier] = announced
-                self._versions_changed.notify_all()
+                self._changed.notify_all()
 
     def _on_act(self, key: str, payload: bytes) -> None:
         session = key.split("/")[-2]
@@ -92,12 +92,12 @@ class DialogClient:
         it (labels deduplicate) while no trainer answers, e.g. during a restart."""
         session = outcome.state.session
         deadline = time.monotonic() + timeout
-        with self._versions_changed:
+        with self._changed:
             while session not in self._committed:
                 if time.monotonic() > deadline:
                     raise DialogTimeout(f"no trainer committed the labels of {session} within {timeout:.0f}s")
                 self.bus.publish(outcome.key(self.ns), encode(outcome))
-                self._versions_changed.wait(timeout=resend_s)
+                self._changed.wait(timeout=resend_s)
             self._committed.discard(session)
 
     def barrier(self, agent: str, batch: str, sessions: list[str], timeout: float = 60.0) -> ModelVersion:
@@ -105,12 +105,12 @@ class DialogClient:
         new version is announced and every live grounding instance uses it."""
         request = TrainBarrier(agent=agent, batch=batch, sessions=sessions)
         deadline = time.monotonic() + timeout
-        with self._versions_changed:
+        with self._changed:
             while batch not in self._versions:
                 if time.monotonic() > deadline:
                     raise DialogTimeout(f"no model version for barrier {batch} within {timeout:.0f}s")
                 self.bus.publish(request.key(self.ns), encode(request))  # again, if a trainer restarted
-                self._versions_changed.wait(timeout=5.0)
+                self._changed.wait(timeout=5.0)
             announced = self._versions.pop(batch)
         while not self._grounding_uses(announced):
             if time.monotonic() > deadline:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from services.nlu.predicates import STOP_WORDS, stem, tokenize
+from services.worlds.tabletop import seeded_folds
 
 
 class DatasetError(ValueError):
@@ -106,8 +107,7 @@ class DatasetWorld:
         return " ".join(chosen)
 
     def folds(self, n_folds: int) -> list[np.ndarray]:
-        order = np.random.default_rng(self.seed).permutation(self.n_objects)
-        return [np.sort(fold) for fold in np.array_split(order, n_folds)]
+        return seeded_folds(self.n_objects, n_folds, self.seed)
 
 
 def _read_json(path: Path):

@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from services.nlu.predicates import extract_predicates, stem, tokenize
-from services.worlds.tabletop import gaussian_noise, typo
+from services.worlds.tabletop import gaussian_noise, seeded_folds, typo
 
 IMAGE_SIZE = 128
 HAPTIC_DIM = 0
@@ -226,10 +226,7 @@ class EmojiWorld:
         return np.zeros(0, np.float32)
 
     def folds(self, n_folds: int) -> list[np.ndarray]:
-        if not 1 <= n_folds <= self.n_objects:
-            raise ValueError(f"n_folds must be in [1, {self.n_objects}], got {n_folds}")
-        order = np.random.default_rng((self.seed, self.n_objects, _FOLD_STREAM)).permutation(self.n_objects)
-        return [np.sort(fold) for fold in np.array_split(order, n_folds)]
+        return seeded_folds(self.n_objects, n_folds, (self.seed, self.n_objects, _FOLD_STREAM))
 
 
 _YY, _XX = np.mgrid[0:IMAGE_SIZE, 0:IMAGE_SIZE].astype(np.float32) / IMAGE_SIZE - 0.5

@@ -408,10 +408,15 @@ class TabletopWorld:
         return out
 
     def folds(self, n_folds: int) -> list[np.ndarray]:
-        if not 1 <= n_folds <= self.n_objects:
-            raise ValueError(f"n_folds must be in [1, {self.n_objects}], got {n_folds}")
-        order = np.random.default_rng((self.seed, self.n_objects, _FOLD_STREAM)).permutation(self.n_objects)
-        return [np.sort(fold) for fold in np.array_split(order, n_folds)]
+        return seeded_folds(self.n_objects, n_folds, (self.seed, self.n_objects, _FOLD_STREAM))
+
+
+def seeded_folds(n_objects: int, n_folds: int, key) -> list[np.ndarray]:
+    """Disjoint folds covering every object id, shuffled by `key` (shared by the worlds)."""
+    if not 1 <= n_folds <= n_objects:
+        raise ValueError(f"n_folds must be in [1, {n_objects}], got {n_folds}")
+    order = np.random.default_rng(key).permutation(n_objects)
+    return [np.sort(fold) for fold in np.array_split(order, n_folds)]
 
 
 def _article(det: str, phrase: str) -> str:
