@@ -1,0 +1,201 @@
+"""Probabilistic CKY parsing with perceptron weights (sections 2.6 and 3.4).
+
+A parse's score is w · φ(parse), where φ sums the features of the lexical entries it uses
+(the entries themselves, skipped words, candidate entries' `unknown` and `similar`). CKY fills
+the chart bottom-up: a span's items are its lexical entries and every combination of two
+adjacent spans by forward or backward application (β-reducing the meanings), a skipped word
+absorbed by its neighbour leaving the neighbour's category and meaning. Each cell keeps the
+best item per (category, meaning) and the `cell_size` best overall. The beam is the top-n
+complete parses (category S, NP or PP), with scores normalised by a softmax over the beam.
+
+Learning (structured perceptron, Zettlemoyer & Collins 2007): for a pair (utterance, logical
+form), if the best parse's meaning is wrong and some parse in the chart has the right one,
+  w <- w + φ(best parse with the right meaning) - φ(best parse).
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from services.artifacts import load_npz
+from services.nlu.ccg.categories import Category, category, combine
+from services.nlu.ccg.lexicon import CANDIDATES_PER_CATEGORY, MAX_PHRASE, SKIP, Entry, Lexicon, tokenize
+from services.nlu.ccg.logic import Term, apply
+from services.worlds.office import OfficeWorld
+
+ROOTS = (category("S"), category("NP"), category("PP"))
+INITIAL_WEIGHTS = {"unknown": -1.0, "similar": 2.0, "skip": -0.5}
+
+
+@dataclass(frozen=True)
+class Item:
+    category: Category
+    meaning: Term | None
+    leaves: tuple[Entry, ...]
+    score: float
+
+    @property
+    def logical_form(self) -> str:
+        return "" if self.meaning is None else self.meaning.text
+
+    def features(self) -> Counter:
+        total: Counter = Counter()
+        for entry in self.leaves:
+            for name, value in entry.features:
+                total[name] += value
+        return total
+
+
+@dataclass(frozen=True)
+class Parse:
+    logical_form: str
+    meaning: Term
+    category: str
+    score: float  # normalised over the beam
+    item: Item
+
+
+def _keep(cell: dict, item: Item) -> None:
+    """A cell keeps the best item per (category, meaning)."""
+    key = (item.category, item.meaning.text if item.meaning is not None else None)
+    if key not in cell or cell[key].score < item.score:
+        cell[key] = item
+
+
+class SemanticParser:
+    def __init__(self, world: OfficeWorld, weights: dict[str, float] | None = None, beam_size: int = 10,
+                 cell_size: int = 48):
+        self.world = world
+        self.lexicon = Lexicon(world)
+        self.weights = dict(INITIAL_WEIGHTS if weights is None else weights)
+        self.beam_size = beam_size
+        self.cell_size = cell_size
+        self._charts: dict[tuple[str, ...], list[Item]] = {}
+        self._candidates: dict[str, list[Entry]] = {}
+        self._applied: dict[tuple[str, str], Term] = {}  # β-reductions already done (meanings are immutable)
+
+    # --- scoring and parsing -------------------------------------------------------------
+
+    def entry_score(self, entry: Entry) -> float:
+        return sum(self.weights.get(name, 0.0) * value for name, value in entry.features)
+
+    def candidates(self, word: str) -> list[Entry]:
+        """An unknown word's best candidate entries of each category under the current weights
+        (the seed has many noun phrases and few entries of any other category)."""
+        if word not in self._candidates:
+            by_category: dict[Category, list[Entry]] = {}
+            for entry in sorted(self.lexicon.candidates(word), key=lambda entry: -self.entry_score(entry)):
+                by_category.setdefault(entry.category, []).append(entry)
+            self._candidates[word] = [e for group in by_category.values() for e in group[:CANDIDATES_PER_CATEGORY]]
+        return self._candidates[word]
+
+    def complete_parses(self, text: str) -> list[Item]:
+        """Every complete parse left in the chart, best first (cached until the weights change)."""
+        tokens = tokenize(text)
+        if tokens not in self._charts:
+            self._charts[tokens] = self._cky(tokens)
+        return self._charts[tokens]
+
+    def _cky(self, tokens: tuple[str, ...]) -> list[Item]:
+        n = len(tokens)
+        if n == 0:
+            return []
+        chart: dict[tuple[int, int], dict[Category, list[Item]]] = {}  # each cell grouped by category
+        for length in range(1, n + 1):
+            for start in range(n - length + 1):
+                end = start + length
+                best: dict[tuple[Category, str | None], Item] = {}
+                if length <= MAX_PHRASE:
+                    entries = self.lexicon.leaves(tokens, start, end)
+                    if length == 1 and tokens[start] not in self.lexicon.seed_words:
+                        entries += self.candidates(tokens[start])
+                    for entry in entries:
+                        _keep(best, Item(entry.category, entry.meaning, (entry,), self.entry_score(entry)))
+                for split in range(start + 1, end):
+                    for left_category, lefts in chart[(start, split)].items():
+                        for right_category, rights in chart[(split, end)].items():
+                            if not (left_category == SKIP or right_category == SKIP
+                                    or combine(left_category, right_category)):
+                                continue
+                            for left in lefts:
+                                for right in rights:
+                                    combined = self._combine(left, right)
+                                    if combined is not None:
+                                        _keep(best, combined)
+                cell = sorted(best.values(), key=lambda item: -item.score)
+                grouped: dict[Category, list[Item]] = {}
+                for item in cell if length == 1 else cell[:self.cell_size]:
+                    grouped.setdefault(item.category, []).append(item)
+                chart[(start, end)] = grouped
+        return sorted((item for cat in ROOTS for item in chart[(0, n)].get(cat, ())), key=lambda item: -item.score)
+
+    def _combine(self, left: Item, right: Item) -> Item | None:
+        leaves, score = left.leaves + right.leaves, left.score + right.score
+        if right.category == SKIP:
+            return Item(left.category, left.meaning, leaves, score)
+        if left.category == SKIP:
+            return Item(right.category, right.meaning, leaves, score)
+        rule = combine(left.category, right.category)
+        if rule is None:
+            return None
+        result, function = rule
+        func, arg = (left.meaning, right.meaning) if function == "left" else (right.meaning, left.meaning)
+        key = (func.text, arg.text)
+        if key not in self._applied:
+            self._applied[key] = apply(func, arg)
+        return Item(result, self._applied[key], leaves, score)
+
+    def parse(self, text: str, beam_size: int | None = None) -> list[Parse]:
+        """The top-n parses with softmax-normalised scores."""
+        items = self.complete_parses(text)[:beam_size or self.beam_size]
+        if not items:
+            return []
+        scores = np.array([item.score for item in items])
+        probabilities = np.exp(scores - scores.max())
+        probabilities /= probabilities.sum()
+        return [Parse(item.logical_form, item.meaning, str(item.category), float(p), item)
+                for item, p in zip(items, probabilities)]
+
+    # --- learning ------------------------------------------------------------------------
+
+    def update(self, text: str, logical_form: str) -> bool | None:
+        """One perceptron step; True if already right, False if updated, None if unreachable."""
+        items = self.complete_parses(text)
+        if not items:
+            return None
+        if items[0].logical_form == logical_form:
+            return True
+        gold = next((item for item in items if item.logical_form == logical_form), None)
+        if gold is None:
+            return None
+        for name, value in gold.features().items():
+            self.weights[name] = self.weights.get(name, 0.0) + value
+        for name, value in items[0].features().items():
+            self.weights[name] = self.weights.get(name, 0.0) - value
+        self._charts.clear()
+        self._candidates.clear()
+        return False
+
+    def fit(self, pairs: list[tuple[str, str]], epochs: int = 5, progress: bool = False) -> dict:
+        """Perceptron epochs over (utterance, logical form) pairs; stops early once all are right."""
+        outcome: Counter = Counter()
+        for _ in tqdm(range(epochs), desc="parser", disable=not progress, leave=False):
+            outcome = Counter(self.update(text, form) for text, form in pairs)
+            if not outcome[False]:
+                break
+        return {"pairs": len(pairs), "right": outcome[True], "unreachable": outcome[None]}
+
+    # --- artifacts -----------------------------------------------------------------------
+
+    def save(self, path: Path | str) -> None:
+        names = sorted(self.weights)
+        np.savez(path, names=np.array(names, dtype=str), values=np.array([self.weights[n] for n in names]))
+
+    @classmethod
+    def load(cls, world: OfficeWorld, path: Path | str, **kwargs) -> SemanticParser:
+        arrays = load_npz(path)
+        return cls(world, dict(zip(arrays["names"].tolist(), arrays["values"].tolist())), **kwargs)

@@ -1,0 +1,246 @@
+"""Chapter 3's experiment (sections 3.6-3.7): command dialogs in the office, learning the parser
+and the dialog policy from clarification dialogs.
+
+A dialog: the user gives a command; each response is parsed into a beam, grounded in the
+knowledge base and folded into the HIS belief; the policy picks a summary act on Table 3.1's
+features, mapped to a full act (repeat, confirm, request, execute); executing ends the dialog.
+
+Four agents meet the same users (paired draws: a dialog's goal and every user choice come from
+its seed): parser learning only, dialog learning only, both once after all training (*full*),
+and both after every batch (*batchwise*); an agent that never learns is the reference. After
+training in batches of dialogs, each is tested on dialogs whose (action, arguments)
+combinations never occurred in training (Table 3.2), its parser on held-out annotated commands
+(Recall@1 / Recall@10, Table 3.3), and its belief fed the top parse only instead of the beam
+(Table 3.4).
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from services.grounding.his_belief import Act, GoalSpace, initial_belief, update
+from services.grounding.knowledge_base import KnowledgeBase
+from services.nlu.ccg.parser import SemanticParser
+from services.nlu.ccg.training import induced_pairs, template_pairs
+from services.policy.command_ktdq import SUCCESS_REWARD, TURN_REWARD, CommandPolicy, Step
+from services.policy.command_summary import MAX_TURNS, SUMMARY_ACTS, full_act, static_act, summarise
+from services.runtime.seeding import turn_rng
+from services.simulator.command_users import CommandUser, Paraphraser
+from services.worlds.office import Goal, OfficeWorld
+
+# which models an agent updates, and when ("batch": after every batch, "end": once after all)
+AGENTS = {
+    "initial": {"parser": False, "policy": False, "when": "batch"},
+    "parser": {"parser": True, "policy": False, "when": "batch"},
+    "dialog": {"parser": False, "policy": True, "when": "batch"},
+    "full": {"parser": True, "policy": True, "when": "end"},
+    "batchwise": {"parser": True, "policy": True, "when": "batch"},
+}
+
+
+@dataclass
+class CommandDomain:
+    world: OfficeWorld
+    kb: KnowledgeBase = field(init=False)
+    space: GoalSpace = field(init=False)
+    paraphraser: Paraphraser = field(init=False)
+
+    def __post_init__(self):
+        self.kb = KnowledgeBase(self.world)
+        self.space = GoalSpace(self.world)
+        self.paraphraser = Paraphraser(self.world)
+
+
+@dataclass
+class CommandAgent:
+    parser: SemanticParser
+    policy: CommandPolicy
+    static: bool = False  # act by the hand-written policy instead of Q
+
+    def copy(self) -> CommandAgent:
+        return copy.deepcopy(self)
+
+
+@dataclass
+class CommandDialog:
+    goal: Goal
+    turns: list[tuple[Act, str]]  # the system act each user response answered, and the response
+    steps: list[Step]
+    executed: Goal | None
+    gave_up: bool
+
+    @property
+    def success(self) -> bool:
+        return self.executed == self.goal
+
+    @property
+    def length(self) -> int:
+        return len(self.steps)
+
+
+def run_dialog(domain: CommandDomain, agent: CommandAgent, goal: Goal, seed: str, explore: bool,
+               beam_size: int = 10) -> CommandDialog:
+    user = CommandUser(domain.paraphraser, goal, max_turns=MAX_TURNS)
+    user_rng, policy_rng = turn_rng("commands-user", seed), turn_rng("commands-policy", seed)
+    act, belief, previous_top = Act("repeat"), initial_belief(domain.space), None  # "What should I do?"
+    text = domain.paraphraser.command(goal, user_rng)
+    turns, steps = [], []
+    for turn in range(1, MAX_TURNS + 1):
+        turns.append((act, text))
+        beam = agent.parser.parse(text, beam_size)
+        hypotheses = domain.space.hypotheses([(domain.kb.ground(p.meaning), p.score) for p in beam], act)
+        belief = update(belief, hypotheses, act)
+        summary = summarise(domain.space, belief, previous_top, hypotheses, turn)
+        state = summary.vector()
+        kind = static_act(summary) if agent.static else agent.policy.choose(state, policy_rng, explore)
+        act = full_act(kind, domain.space, belief, summary)
+        steps.append(Step(state, SUMMARY_ACTS.index(kind), TURN_REWARD))
+        previous_top = belief[0].goals
+        if act.kind == "execute":
+            steps[-1].reward += SUCCESS_REWARD if act.goal == goal else -SUCCESS_REWARD
+            return CommandDialog(goal, turns, steps, act.goal, False)
+        text = user.respond(act, turn, user_rng)
+        if text is None:
+            break
+    steps[-1].reward -= SUCCESS_REWARD
+    return CommandDialog(goal, turns, steps, None, True)
+
+
+def split_goals(world: OfficeWorld, seed: int, test_fraction: float = 0.25) -> tuple[list[Goal], list[Goal]]:
+    """Training and test goals: no (action, arguments) combination is in both."""
+    goals = world.goals()
+    order = np.random.default_rng(seed).permutation(len(goals))
+    cut = round(len(goals) * test_fraction)
+    return [goals[n] for n in order[cut:]], [goals[n] for n in order[:cut]]
+
+
+def draw_goals(goals: list[Goal], count: int, seed: str) -> list[Goal]:
+    rng = turn_rng("commands-goals", seed)
+    return [goals[int(rng.integers(len(goals)))] for _ in range(count)]
+
+
+def initial_agent(domain: CommandDomain, train_goals: list[Goal], seed: int, imitation_dialogs: int = 100,
+                  progress: bool = False) -> tuple[CommandAgent, dict]:
+    """The seed parser trained on template pairs, and KTD-Q imitating the static policy on
+    dialogs of that parser."""
+    parser = SemanticParser(domain.world)
+    seed_pairs = template_pairs(parser, domain.kb, train_goals)
+    fit = parser.fit(seed_pairs, progress=progress)
+    static = CommandAgent(parser, CommandPolicy(), static=True)
+    dialogs = [run_dialog(domain, static, goal, f"{seed}/imitate/{n}", explore=False)
+               for n, goal in enumerate(draw_goals(train_goals, imitation_dialogs, f"{seed}/imitate"))]
+    policy = CommandPolicy()
+    agreement = policy.imitate([d.steps for d in dialogs])
+    return CommandAgent(parser, policy), {"seed_pairs": len(seed_pairs), "seed_fit": fit,
+                                          "static_success": float(np.mean([d.success for d in dialogs])),
+                                          "imitation_agreement": agreement, "seed_pair_list": seed_pairs}
+
+
+def learn(agent: CommandAgent, schedule: dict, domain: CommandDomain, initial: SemanticParser,
+          seed_pairs: list[tuple[str, str]], dialogs: list[CommandDialog], new: list[CommandDialog]) -> None:
+    """Retrain the parser from the seed pairs and every dialog's induced pairs; one KTD-Q pass
+    over the new dialogs."""
+    if schedule["parser"]:
+        pairs = list(seed_pairs)
+        for dialog in dialogs:
+            if dialog.success:  # the user agreed with the executed action
+                pairs += induced_pairs(agent.parser, domain.kb, dialog.turns, dialog.executed)
+        parser = SemanticParser(domain.world, weights=initial.weights)
+        parser.fit(pairs, epochs=3)
+        agent.parser = parser
+    if schedule["policy"]:
+        agent.policy.learn([d.steps for d in new])
+
+
+def recall(parser: SemanticParser, kb: KnowledgeBase, commands: list[tuple[str, Goal]], k: int) -> np.ndarray:
+    """Per command: 1 if a parse among the top k grounds to its goal."""
+    hits = []
+    for text, goal in commands:
+        grounded = [kb.ground(p.meaning) for p in parser.parse(text, k)]
+        hits.append(float(any(g is not None and g.goal == goal for g in grounded)))
+    return np.array(hits)
+
+
+def paired_p(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Two-sided paired t-test (scipy); None when the pairs never differ."""
+    if np.allclose(a, b):
+        return None
+    return float(stats.ttest_rel(a, b).pvalue)
+
+
+@dataclass
+class CommandExperiment:
+    batches: int = 4
+    batch_size: int = 50
+    test_dialogs: int = 100
+    heldout_commands: int = 200
+    seed: int = 0
+    agents: tuple[str, ...] = tuple(AGENTS)
+
+
+def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: None) -> dict:
+    domain = CommandDomain(world)
+    train_goals, test_goals = split_goals(world, config.seed)
+    start, setup = initial_agent(domain, train_goals, config.seed)
+    seed_pairs = setup.pop("seed_pair_list")
+    train_draws = [draw_goals(train_goals, config.batch_size, f"{config.seed}/train/{b}") for b in range(config.batches)]
+    test_draws = draw_goals(test_goals, config.test_dialogs, f"{config.seed}/test")
+    heldout_rng = turn_rng("commands-heldout", config.seed)
+    heldout = [(domain.paraphraser.command(goal, heldout_rng), goal)
+               for goal in draw_goals(test_goals, config.heldout_commands, f"{config.seed}/heldout")]
+    initial_recall = {k: recall(start.parser, domain.kb, heldout, k) for k in (1, 10)}
+    results = {"setup": {**setup, "train_goals": len(train_goals), "test_goals": len(test_goals)}, "agents": {}}
+    for name in config.agents:
+        schedule, agent = AGENTS[name], start.copy()
+        dialogs: list[CommandDialog] = []
+        per_batch = []
+        for b, goals in enumerate(train_draws):
+            new = []
+            for n, goal in enumerate(goals):
+                new.append(run_dialog(domain, agent, goal, f"{config.seed}/train/{b}/{n}", explore=schedule["policy"]))
+                tick()
+            dialogs += new
+            per_batch.append(float(np.mean([d.success for d in new])))
+            last = b == config.batches - 1
+            if schedule["when"] == "batch" or last:
+                learn(agent, schedule, domain, start.parser, seed_pairs, dialogs,
+                      new if schedule["when"] == "batch" else dialogs)
+        tested = {}
+        for beam_size in (10, 1):
+            runs = []
+            for n, goal in enumerate(test_draws):
+                runs.append(run_dialog(domain, agent, goal, f"{config.seed}/test/{n}", explore=False, beam_size=beam_size))
+                tick()
+            tested[beam_size] = runs
+        hits = {k: recall(agent.parser, domain.kb, heldout, k) for k in (1, 10)}
+        results["agents"][name] = {"train_success": per_batch, "test": tested, "recall": hits}
+    results["initial_recall"] = initial_recall
+    return results
+
+
+def summary_rows(results: dict) -> list[dict]:
+    """One row per agent: Table 3.2 (test success, length of successful dialogs), Table 3.3
+    (held-out recall, paired t-tests against the initial parser) and Table 3.4 (top-1 belief)."""
+    rows = []
+    initial = results["initial_recall"]
+    for name, measured in results["agents"].items():
+        beam, top1 = measured["test"][10], measured["test"][1]
+        successes = np.array([d.success for d in beam], dtype=float)
+        lengths = [d.length for d in beam if d.success]
+        rows.append({
+            "agent": name,
+            "success_rate": float(successes.mean()),
+            "avg_success_length": float(np.mean(lengths)) if lengths else None,
+            "recall_at_1": float(measured["recall"][1].mean()),
+            "recall_at_10": float(measured["recall"][10].mean()),
+            "recall_at_1_p": paired_p(measured["recall"][1], initial[1]),
+            "recall_at_10_p": paired_p(measured["recall"][10], initial[10]),
+            "top1_success_rate": float(np.mean([d.success for d in top1])),
+            "top1_success_p": paired_p(successes, np.array([d.success for d in top1], dtype=float)),
+            "gave_up": float(np.mean([d.gave_up for d in beam])),
+            "train_success_per_batch": measured["train_success"],
+        })
+    return rows
