@@ -19,6 +19,8 @@ SERVICE_CLASSES = {
     "policy": "services.policy.service:PolicyService",
     "trainer": "services.trainer.service:TrainerService",
 }
+# services.simulator.experiments.commands.AGENTS, named here so that `opal --help` imports no science stack
+COMMAND_AGENTS = ("initial", "parser", "dialog", "full", "batchwise")
 
 
 def service_class(name: str):
@@ -223,6 +225,37 @@ def cmd_experiment_hierarchical(args) -> int:
 def cmd_experiment_embedding_clarify(args) -> int:
     from services.simulator.experiments.embedding_clarify import run_cli
     return run_cli(args)
+
+
+def cmd_experiment_commands(args) -> int:
+    from services.simulator.experiments.commands import run_cli
+    return run_cli(args)
+
+
+def cmd_parse(args) -> int:
+    """The beam of the current parser (the trainer's latest for --agent, else the seed one)."""
+    from services.grounding.knowledge_base import KnowledgeBase
+    from services.nlu.command_parser import beam_json, current_parser
+    from services.worlds.office import OfficeError, OfficeWorld
+    settings = _settings(args)
+    try:
+        world = OfficeWorld.load(settings.office)
+    except OfficeError as exc:
+        print(f"opal parse: {exc}", file=sys.stderr)
+        return 2
+    parser, version = current_parser(world, settings.run_dir / "models", args.agent)
+    result = beam_json(parser.parse(args.text, args.beam), KnowledgeBase(world))
+    if args.json:
+        print(json.dumps(result, ensure_ascii=False))
+        return 0
+    print(f"parser: {'seed-initialised' if version == 0 else f'{args.agent}.parser v{version}'}")
+    if not result["beam"]:
+        print("no parse")
+    for row in result["beam"]:
+        grounded = (f"{row['action']}({', '.join(f'{k}={v}' for k, v in row['args'].items())})" if row["action"]
+                    else row.get("grounding", "does not ground"))
+        print(f"{row['score']:.3f}  {row['category']:3s} {row['logical_form']}  ->  {grounded}")
+    return 0
 
 
 def cmd_demo(args) -> int:
@@ -435,6 +468,32 @@ def main(argv: list[str] | None = None) -> int:
     clarify.add_argument("--plots", type=Path, default=None, help="write the Figure 8.2 analogues (PNG) here")
     clarify.add_argument("--json", type=Path, default=None, help="write results.json here")
     clarify.set_defaults(func=cmd_experiment_embedding_clarify)
+
+    commands = experiment_sub.add_parser(
+        "commands", help="chapter 3: command dialogs learning the parser and the dialog policy",
+        description="Chapter 3 (sections 3.6-3.7): training in batches, then test dialogs on unseen (action, "
+                    "arguments) combinations; prints the Table 3.2-3.4 analogues.")
+    commands.add_argument("--office", type=Path, default=None, help="the building (default: Figure 3.1's office)")
+    commands.add_argument("--seed", type=int, default=0, help="the goal split and every draw (default: 0)")
+    commands.add_argument("--batches", type=int, default=4, help="training batches (default: 4)")
+    commands.add_argument("--batch-size", type=int, default=None, help="dialogs per batch (default: 50; --quick 10)")
+    commands.add_argument("--test-dialogs", type=int, default=None, help="test dialogs (default: 100; --quick 30)")
+    commands.add_argument("--heldout", type=int, default=None,
+                          help="held-out annotated commands for parser recall (default: 200; --quick 60)")
+    commands.add_argument("--agents", nargs="+", default=list(COMMAND_AGENTS), choices=list(COMMAND_AGENTS),
+                          help="which agents (default: all; 'initial' never learns)")
+    commands.add_argument("--quick", action="store_true", help="small batches, for a look")
+    commands.add_argument("--json", type=Path, default=None, help="write results.json here")
+    commands.set_defaults(func=cmd_experiment_commands)
+
+    parse = sub.add_parser("parse", help="chapter 3: parse a command and show the beam with its groundings")
+    parse.add_argument("text")
+    Settings.add_arguments(parse)  # --run-dir (the model store) and --office
+    parse.add_argument("--agent", default="commands", help="whose trained parser (default: commands)")
+    parse.add_argument("--beam", type=int, default=10, help="parses in the beam (default: 10)")
+    parse.add_argument("--json", action="store_true",
+                       help='print {"beam": [{"logical_form", "score", "action", "args"}, ...]}')
+    parse.set_defaults(func=cmd_parse)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_arguments(demo)

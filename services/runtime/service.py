@@ -53,6 +53,7 @@ class Settings:
     train_interval_s: float = 2.0  # ... and at most this often
     confidence: str = "kappa"  # C(p): Cohen's kappa (chapter 4) or F1 (chapter 5) of cross-validated decisions
     grounding_backend: str = "classifier"  # chapter 4/5 dialogs: per-predicate SVMs, or chapter 8's joint embedding
+    office: Path | None = None  # chapter 3's building (command dialogs); None = the Figure 3.1 office
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -79,6 +80,9 @@ class Settings:
                             help="how grounding and the trainer ground chapter 4/5 dialogs' words: one classifier per "
                                  "predicate, or one joint embedding (chapter 8; chapter 6 dialogs always use the "
                                  "attribute-net) (default: classifier)")
+        parser.add_argument("--office", type=Path, default=None,
+                            help="command dialogs: the building, a JSON file of people, rooms and items "
+                                 "(default: the office of Figure 3.1)")
         parser.add_argument("--confidence", default="kappa", choices=["kappa", "f1"],
                             help="trainer: C(p) as kappa (chapter 4) or F1 (chapter 5) of cross-validation (default: kappa)")
 
@@ -89,7 +93,7 @@ class Settings:
                    world=args.world, n_objects=args.n_objects, seed=args.seed, extractor=args.extractor,
                    log_max_mb=args.log_max_mb, log_max_s=args.log_max_s, train_schedule=args.train_schedule,
                    train_min_labels=args.train_min_labels, train_interval_s=args.train_interval_s,
-                   confidence=args.confidence, grounding_backend=args.grounding_backend)
+                   confidence=args.confidence, grounding_backend=args.grounding_backend, office=args.office)
 
     @classmethod
     def from_argv(cls, argv: list[str]) -> "Settings":
@@ -108,6 +112,8 @@ class Settings:
             argv += ["--config", self.config]
         if self.endpoint:
             argv += ["--endpoint", self.endpoint]
+        if self.office:
+            argv += ["--office", str(self.office)]
         return argv
 
 

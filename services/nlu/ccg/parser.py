@@ -6,7 +6,8 @@ the chart bottom-up: a span's items are its lexical entries and every combinatio
 adjacent spans by forward or backward application (β-reducing the meanings), a skipped word
 absorbed by its neighbour leaving the neighbour's category and meaning. Each cell keeps the
 best item per (category, meaning) and the `cell_size` best overall. The beam is the top-n
-complete parses (category S, NP or PP), with scores normalised by a softmax over the beam.
+complete parses (category S, NP or PP; the best category per meaning), with scores normalised
+by a softmax over the beam.
 
 Learning (structured perceptron, Zettlemoyer & Collins 2007): for a pair (utterance, logical
 form), if the best parse's meaning is wrong and some parse in the chart has the right one,
@@ -131,7 +132,11 @@ class SemanticParser:
                 for item in cell if length == 1 else cell[:self.cell_size]:
                     grouped.setdefault(item.category, []).append(item)
                 chart[(start, end)] = grouped
-        return sorted((item for cat in ROOTS for item in chart[(0, n)].get(cat, ())), key=lambda item: -item.score)
+        complete = sorted((item for cat in ROOTS for item in chart[(0, n)].get(cat, ())), key=lambda item: -item.score)
+        best_per_meaning: dict[str, Item] = {}
+        for item in complete:
+            best_per_meaning.setdefault(item.logical_form, item)
+        return list(best_per_meaning.values())
 
     def _combine(self, left: Item, right: Item) -> Item | None:
         leaves, score = left.leaves + right.leaves, left.score + right.score

@@ -24,7 +24,8 @@ from scipy import stats
 from services.grounding.his_belief import Act, GoalSpace, initial_belief, update
 from services.grounding.knowledge_base import KnowledgeBase
 from services.nlu.ccg.parser import SemanticParser
-from services.nlu.ccg.training import induced_pairs, template_pairs
+from services.nlu.ccg.training import induced_pairs
+from services.nlu.command_parser import seed_parser
 from services.policy.command_ktdq import SUCCESS_REWARD, TURN_REWARD, CommandPolicy, Step
 from services.policy.command_summary import MAX_TURNS, SUMMARY_ACTS, full_act, static_act, summarise
 from services.runtime.seeding import turn_rng
@@ -122,21 +123,19 @@ def draw_goals(goals: list[Goal], count: int, seed: str) -> list[Goal]:
     return [goals[int(rng.integers(len(goals)))] for _ in range(count)]
 
 
-def initial_agent(domain: CommandDomain, train_goals: list[Goal], seed: int, imitation_dialogs: int = 100,
-                  progress: bool = False) -> tuple[CommandAgent, dict]:
+def initial_agent(domain: CommandDomain, train_goals: list[Goal], seed: int,
+                  imitation_dialogs: int = 100) -> tuple[CommandAgent, dict, list[tuple[str, str]]]:
     """The seed parser trained on template pairs, and KTD-Q imitating the static policy on
     dialogs of that parser."""
-    parser = SemanticParser(domain.world)
-    seed_pairs = template_pairs(parser, domain.kb, train_goals)
-    fit = parser.fit(seed_pairs, progress=progress)
+    parser, seed_pairs = seed_parser(domain.world, train_goals)
     static = CommandAgent(parser, CommandPolicy(), static=True)
     dialogs = [run_dialog(domain, static, goal, f"{seed}/imitate/{n}", explore=False)
                for n, goal in enumerate(draw_goals(train_goals, imitation_dialogs, f"{seed}/imitate"))]
     policy = CommandPolicy()
     agreement = policy.imitate([d.steps for d in dialogs])
-    return CommandAgent(parser, policy), {"seed_pairs": len(seed_pairs), "seed_fit": fit,
-                                          "static_success": float(np.mean([d.success for d in dialogs])),
-                                          "imitation_agreement": agreement, "seed_pair_list": seed_pairs}
+    setup = {"seed_pairs": len(seed_pairs), "static_success": float(np.mean([d.success for d in dialogs])),
+             "imitation_agreement": agreement}
+    return CommandAgent(parser, policy), setup, seed_pairs
 
 
 def learn(agent: CommandAgent, schedule: dict, domain: CommandDomain, initial: SemanticParser,
@@ -184,8 +183,7 @@ class CommandExperiment:
 def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: None) -> dict:
     domain = CommandDomain(world)
     train_goals, test_goals = split_goals(world, config.seed)
-    start, setup = initial_agent(domain, train_goals, config.seed)
-    seed_pairs = setup.pop("seed_pair_list")
+    start, setup, seed_pairs = initial_agent(domain, train_goals, config.seed)
     train_draws = [draw_goals(train_goals, config.batch_size, f"{config.seed}/train/{b}") for b in range(config.batches)]
     test_draws = draw_goals(test_goals, config.test_dialogs, f"{config.seed}/test")
     heldout_rng = turn_rng("commands-heldout", config.seed)
@@ -244,3 +242,70 @@ def summary_rows(results: dict) -> list[dict]:
             "train_success_per_batch": measured["train_success"],
         })
     return rows
+
+
+def dialog_rows(dialogs: list[CommandDialog]) -> list[dict]:
+    return [{"goal": {"action": d.goal.action, "args": d.goal.arguments}, "success": d.success, "turns": d.length,
+             "gave_up": d.gave_up, "dialog": [[act.kind, text] for act, text in d.turns]} for d in dialogs]
+
+
+def run_cli(args) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.table import Table
+    from tqdm import tqdm
+
+    from services.worlds.office import OfficeError
+
+    try:
+        world = OfficeWorld.load(args.office)
+    except OfficeError as exc:
+        print(f"opal experiment commands: {exc}", file=sys.stderr)
+        return 2
+    sizes = {"batch_size": 10, "test_dialogs": 30, "heldout": 60} if args.quick else \
+        {"batch_size": 50, "test_dialogs": 100, "heldout": 200}
+    sizes.update({k: getattr(args, k) for k in sizes if getattr(args, k) is not None})
+    config = CommandExperiment(batches=args.batches, batch_size=sizes["batch_size"], test_dialogs=sizes["test_dialogs"],
+                               heldout_commands=sizes["heldout"], seed=args.seed, agents=tuple(args.agents))
+    total = len(config.agents) * (config.batches * config.batch_size + 2 * config.test_dialogs)
+    with tqdm(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
+        results = run_experiment(world, config, lambda: bar.update(1))
+    rows = summary_rows(results)
+    setup = results["setup"]
+    console = Console(width=130)
+    console.print(f"office: {len(world.people)} people, {len(world.places)} places, {len(world.items)} items; "
+                  f"{setup['train_goals']} training goals, {setup['test_goals']} unseen test goals; "
+                  f"{setup['seed_pairs']} seed pairs; KTD-Q agrees with the static policy on "
+                  f"{setup['imitation_agreement']:.0%} of its turns (static success {setup['static_success']:.2f})")
+
+    def p(value) -> str:
+        return "-" if value is None else f"{value:.3f}"
+    tables = [
+        (f"Table 3.2 analogue: {config.test_dialogs} test dialogs (training {config.batches} x {config.batch_size})",
+         ("success", "avg length of successes", "gave up"),
+         lambda r: (f"{r['success_rate']:.3f}", p(r["avg_success_length"]), f"{r['gave_up']:.3f}")),
+        (f"Table 3.3 analogue: parser recall on {config.heldout_commands} held-out commands "
+         "(p: paired t-test against the initial parser)",
+         ("Recall@1", "p", "Recall@10", "p"),
+         lambda r: (f"{r['recall_at_1']:.3f}", p(r["recall_at_1_p"]), f"{r['recall_at_10']:.3f}", p(r["recall_at_10_p"]))),
+        ("Table 3.4 analogue: the belief from the top-10 beam vs the top parse only (paired t-test)",
+         ("success, beam of 10", "success, top parse", "p"),
+         lambda r: (f"{r['success_rate']:.3f}", f"{r['top1_success_rate']:.3f}", p(r["top1_success_p"]))),
+    ]
+    for title, columns, cells in tables:
+        table = Table(title=title)
+        table.add_column("agent")
+        for column in columns:
+            table.add_column(column, justify="right")
+        for row in rows:
+            table.add_row(row["agent"], *cells(row))
+        console.print(table)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        dialogs = {name: dialog_rows(measured["test"][10]) for name, measured in results["agents"].items()}
+        Path(args.json).write_text(json.dumps({"experiment": "commands", "config": config.__dict__, "setup": setup,
+                                               "rows": rows, "test_dialogs": dialogs}, indent=2, default=list))
+    return 0

@@ -1,0 +1,55 @@
+"""The command dialogs' parser as a model: seed-initialised, or the trainer's latest version, and
+its beam with groundings (what `opal parse` prints and nlu sends on)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.grounding.knowledge_base import Grounded, KnowledgeBase
+from services.nlu.ccg.parser import Parse, SemanticParser
+from services.nlu.ccg.training import template_pairs
+from services.worlds.office import Goal, OfficeWorld
+
+
+def parser_model(agent: str) -> str:
+    return f"{agent}.parser"
+
+
+def seed_parser(world: OfficeWorld, goals: list[Goal] | None = None) -> tuple[SemanticParser, list[tuple[str, str]]]:
+    """The seed lexicon's parser trained on template pairs for `goals` (default: every goal),
+    and those pairs."""
+    parser = SemanticParser(world)
+    pairs = template_pairs(parser, KnowledgeBase(world), world.goals() if goals is None else goals)
+    parser.fit(pairs)
+    return parser, pairs
+
+
+def current_parser(world: OfficeWorld, models_root: Path, agent: str) -> tuple[SemanticParser, int]:
+    """The latest trained parser of `agent` in a model store, else the seed-initialised one
+    (version 0)."""
+    from services.trainer.model_store import ModelStore
+    store = ModelStore(models_root)
+    version = store.latest(parser_model(agent))
+    if version is None:
+        return seed_parser(world)[0], 0
+    return SemanticParser.load(world, store.path(parser_model(agent), version)), version
+
+
+def grounding_json(grounded: Grounded | None) -> tuple[str | None, dict[str, str]]:
+    """The action and its arguments (`{"location": ..}` or `{"item": .., "recipient": ..}`);
+    entity answers and confirmations have no action."""
+    if grounded is None or grounded.kind != "command":
+        return None, {}
+    return grounded.goal.action, grounded.goal.arguments
+
+
+def beam_json(beam: list[Parse], kb: KnowledgeBase) -> dict:
+    rows = []
+    for parse in beam:
+        grounded = kb.ground(parse.meaning)
+        action, args = grounding_json(grounded)
+        row = {"logical_form": parse.logical_form, "score": round(parse.score, 6), "action": action, "args": args,
+               "category": parse.category}
+        if grounded is not None and grounded.kind != "command":
+            row["grounding"] = grounded.entity or grounded.kind
+        rows.append(row)
+    return {"beam": rows}
