@@ -24,13 +24,15 @@ import numpy as np
 from services.grounding.knowledge_base import ARGUMENT_ORDER, Grounded
 from services.worlds.office import Goal, OfficeWorld
 
-MISMATCH = 0.01  # ε in M(u, m, p)
-# T(m, u): the response types expected after each system act (rows sum to 1 over the types)
+MISMATCH = 0.001  # ε in M(u, m, p)
+# T(m, u): the response types expected after each system act (rows sum to 1 over the types). The
+# null hypothesis ("none") is kept unlikely: with a uniform prior over 133 goals, a likely null
+# would let the rest of the goal space outweigh any single parsed goal however confident the parse.
 RESPONSE_TYPES = ("command", "entity", "confirmation", "none")
 TYPE_GIVEN_ACT = {
-    "repeat": {"command": 0.75, "entity": 0.15, "confirmation": 0.02, "none": 0.08},
-    "request": {"command": 0.2, "entity": 0.7, "confirmation": 0.02, "none": 0.08},
-    "confirm": {"command": 0.1, "entity": 0.1, "confirmation": 0.72, "none": 0.08},
+    "repeat": {"command": 0.8, "entity": 0.15, "confirmation": 0.03, "none": 0.02},
+    "request": {"command": 0.2, "entity": 0.75, "confirmation": 0.03, "none": 0.02},
+    "confirm": {"command": 0.1, "entity": 0.1, "confirmation": 0.78, "none": 0.02},
 }
 
 

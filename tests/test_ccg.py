@@ -1,0 +1,115 @@
+"""Chapter 3's semantic parser: categories, β-reduction, CKY with a beam, perceptron learning,
+candidate entries for unknown words, and grounding in the knowledge base."""
+import pytest
+
+from services.grounding.knowledge_base import KnowledgeBase
+from services.nlu.ccg.categories import category, combine
+from services.nlu.ccg.lexicon import tokenize
+from services.nlu.ccg.logic import Const, Lam, Var, apply, pred
+from services.nlu.ccg.parser import SemanticParser
+from services.nlu.command_parser import seed_parser
+from services.worlds.office import Goal, OfficeWorld
+
+ALICE_OFFICE = "navigate(the(λx.office(x) ∧ possess(alice,x) ∧ person(alice)))"
+
+
+@pytest.fixture(scope="module")
+def world():
+    return OfficeWorld.load()
+
+
+@pytest.fixture(scope="module")
+def kb(world):
+    return KnowledgeBase(world)
+
+
+@pytest.fixture()
+def parser(world):
+    return seed_parser(world)[0]
+
+
+def test_categories_parse_print_and_combine():
+    bring = category("(S/NP)/NP")
+    assert str(bring) == "(S/NP)/NP" and category("S/NP/NP") == bring
+    assert str(category("(NP/N)\\NP")) == "(NP/N)\\NP"
+    assert combine(bring, category("NP")) == (category("S/NP"), "left")
+    assert combine(category("NP"), category("(NP/N)\\NP")) == (category("NP/N"), "right")
+    assert combine(category("NP"), category("NP")) is None
+    with pytest.raises(ValueError):
+        category("(S/NP")
+
+
+def test_beta_reduction_and_printing():
+    bring = Lam("y", Lam("x", pred("bring", "x", "y")))
+    assert apply(apply(bring, Const("dave")), Const("calendar")).text == "bring(calendar,dave)"
+    with pytest.raises(TypeError):
+        apply(Const("dave"), Const("calendar"))
+    identity = Lam("x", Var("x"))
+    assert apply(identity, Const("kitchen")) == Const("kitchen")
+
+
+def test_tokenize_splits_possessives_and_drops_punctuation():
+    assert tokenize("Go to Alice's office, please!") == ("go", "to", "alice", "'s", "office", "please")
+
+
+def test_seed_parses_commands_answers_and_confirmations(parser):
+    assert parser.parse("go to alice's office")[0].logical_form == ALICE_OFFICE
+    assert parser.parse("bring dave a calendar")[0].logical_form == "bring(calendar,dave)"
+    assert parser.parse("bring the coffee to peggy")[0].logical_form == "bring(coffee,peggy)"
+    assert parser.parse("go to the office of walter")[0].logical_form == \
+        "navigate(the(λx.office(x) ∧ possess(walter,x) ∧ person(walter)))"
+    assert parser.parse("dave daniel")[0].logical_form == "dave"
+    assert parser.parse("yes")[0].logical_form == "yes"
+
+
+def test_beam_is_top_n_with_normalised_scores_and_distinct_meanings(parser):
+    beam = parser.parse("please bring frannie a day planner", beam_size=10)
+    assert 1 < len(beam) <= 10
+    assert sum(p.score for p in beam) == pytest.approx(1.0)
+    assert [p.score for p in beam] == sorted((p.score for p in beam), reverse=True)
+    assert len({p.logical_form for p in beam}) == len(beam)
+    assert len(parser.parse("please bring frannie a day planner", beam_size=3)) == 3
+    assert parser.parse("") == []
+
+
+def test_unknown_words_are_learned_from_pairs_and_generalise(world, kb, parser):
+    """A nickname and a verb outside the seed lexicon get candidate entries; one perceptron pass
+    over pairs using them makes new sentences with those words parse right."""
+    def top_goal(text):
+        grounded = kb.ground(parser.parse(text)[0].meaning)
+        return grounded.goal if grounded is not None else None
+    frannie = Goal("navigate", (("location", "francis_office"),))
+    hand = Goal("bring", (("item", "stapler"), ("recipient", "carol")))
+    parser.fit([("bring frannie a coffee", "bring(coffee,francis)"),
+                ("bring frannie a juice", "bring(juice,francis)"),
+                ("deliver the pen to walter", "bring(pen,walter)"),
+                ("deliver a mail to dave", "bring(mail,dave)")])
+    assert top_goal("go to frannie's office") == frannie
+    assert top_goal("deliver the stapler to carol") == hand
+
+
+def test_update_reports_right_updated_and_unreachable(parser):
+    assert parser.update("bring dave a calendar", "bring(calendar,dave)") is True
+    assert parser.update("bring dave a calendar", "bring(calendar,walter)") is None  # no parse means that
+    assert parser.update("go to alice's office", "the(λx.office(x) ∧ possess(alice,x) ∧ person(alice))") is False
+    assert parser.parse("go to alice's office")[0].logical_form != ALICE_OFFICE
+
+
+def test_saved_weights_load_to_the_same_beam(world, parser, tmp_path):
+    parser.fit([("fetch frannie the stapler", "bring(stapler,francis)")])
+    parser.save(tmp_path / "parser.npz")
+    loaded = SemanticParser.load(world, tmp_path / "parser.npz")
+    text = "fetch frannie a coffee"
+    assert [(p.logical_form, round(p.score, 9)) for p in loaded.parse(text)] == \
+        [(p.logical_form, round(p.score, 9)) for p in parser.parse(text)]
+
+
+def test_grounding_type_checks_and_resolves_descriptions(world, kb, parser):
+    office = parser.parse("robert's office")[0].meaning
+    assert kb.ground(office).entity == "robert_office"
+    assert kb.ground(parser.parse("bring dave a calendar")[0].meaning).goal == \
+        Goal("bring", (("item", "calendar"), ("recipient", "dave")))
+    assert kb.ground(pred("bring", "dave", "calendar")) is None  # a person is not an item
+    assert kb.ground(pred("navigate", "calendar")) is None
+    assert kb.ground(parser.parse("go to the office")[0].meaning) is None  # ten offices fit
+    assert kb.ground(Const("yes")).kind == "yes"
