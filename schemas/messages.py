@@ -69,6 +69,54 @@ class HierarchyState:
 
 
 @dataclass
+class CommandAct:
+    """Chapter 3's system acts: ask to repeat the command, confirm a goal (action + args) or an
+    argument (role = value), request an argument (role), execute a goal (ends the dialog)."""
+
+    kind: str  # "repeat" | "confirm" | "request" | "execute"
+    action: str = ""
+    args: dict[str, str] = field(default_factory=dict)
+    role: str = ""
+    value: str = ""
+
+
+@dataclass
+class CommandPartition:
+    goals: list[int]  # indices into the building's goals (OfficeWorld.goals())
+    belief: float
+
+
+@dataclass
+class CommandTurn:
+    act: CommandAct  # the system act the response answered
+    text: str
+
+
+@dataclass
+class CommandStep:
+    """A system turn, for the policy's learning: Table 3.1's features and the summary act."""
+
+    features: list[float]
+    act: int  # index into SUMMARY_ACTS
+
+
+@dataclass
+class CommandState:
+    """Chapter 3 dialogs: the HIS belief, the last system act, and the dialog so far."""
+
+    dialog_seed: str  # every service draws from (dialog_seed, turn, purpose)
+    policy: str = "learned"  # "static" | "learned" (KTD-Q "<agent>.command-policy")
+    explore: bool = False  # epsilon-greedy (training dialogs of a learning agent)
+    beam_size: int = 10
+    max_turns: int = 20
+    act: CommandAct = field(default_factory=lambda: CommandAct("repeat"))  # the opening "What should I do?"
+    belief: list[CommandPartition] = field(default_factory=list)  # empty: every goal in one partition
+    previous_top: list[int] = field(default_factory=list)
+    turns: list[CommandTurn] = field(default_factory=list)
+    steps: list[CommandStep] = field(default_factory=list)
+
+
+@dataclass
 class DialogState:
     session: str
     agent: str
@@ -86,6 +134,7 @@ class DialogState:
     policy: str = ""
     phase: str = ""  # chapter 5: "initialisation" (the static policy acts, the learned one learns), "training", "testing"
     hierarchy: Optional[HierarchyState] = None  # chapter 6 dialogs
+    commands: Optional[CommandState] = None  # chapter 3 dialogs
 
 
 @dataclass
@@ -100,6 +149,13 @@ class UserTurn:
 
 
 @dataclass
+class CommandParse:
+    logical_form: str
+    score: float  # normalised over the beam
+    category: str
+
+
+@dataclass
 class Understanding:
     """What nlu made of a user turn: description predicates, or an answer to `state.pending`."""
 
@@ -109,6 +165,8 @@ class Understanding:
     intent: str  # "describe" | "answer" | "unclear"
     predicates: list[str] = field(default_factory=list)
     answer: Optional[Query] = None  # the answered query (also appended to state.asked)
+    parses: list[CommandParse] = field(default_factory=list)  # chapter 3: the beam, best first
+    model_versions: dict[str, int] = field(default_factory=dict)
 
     def key(self, ns: str) -> str:
         return dialog_key(ns, self.state.session, "nlu")
@@ -191,6 +249,43 @@ class HierarchyCandidates:
 
 
 @dataclass
+class CommandHypothesis:
+    kind: str  # "command" | "entity" | "confirmation" | "none"
+    goals: list[int]  # the goals it is consistent with
+    probability: float
+
+
+@dataclass
+class CommandGrounding:
+    """Chapter 3: grounding's HIS update (the new belief is in state.commands.belief)."""
+
+    KIND = "CommandGrounding"
+    VERSION = 1
+    state: DialogState
+    hypotheses: list[CommandHypothesis]
+    model_versions: dict[str, int] = field(default_factory=dict)
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "command-grounding")
+
+
+@dataclass
+class CommandCandidates:
+    """Chapter 3: the summary state (Table 3.1) and the full act of each summary act."""
+
+    KIND = "CommandCandidates"
+    VERSION = 1
+    state: DialogState
+    features: list[float]
+    acts: list[CommandAct]  # in SUMMARY_ACTS order
+    static: int  # the hand-written policy's choice
+    model_versions: dict[str, int] = field(default_factory=dict)
+
+    def key(self, ns: str) -> str:
+        return dialog_key(ns, self.state.session, "command-candidates")
+
+
+@dataclass
 class CandidateQuery:
     kind: str  # "label" | "example"
     predicate: str
@@ -227,6 +322,7 @@ class SystemAct:
     model_versions: dict[str, int] = field(default_factory=dict)
     choices: dict[str, int] = field(default_factory=dict)  # chapter 6: the row each learned level chose ...
     decision_rows: list[list[float]] = field(default_factory=list)  # ... and pi_D's rows
+    command: Optional[CommandAct] = None  # chapter 3: the full act
 
     def key(self, ns: str) -> str:
         return dialog_key(ns, self.state.session, "system")
@@ -240,6 +336,7 @@ class Outcome:
     target: int
     guess: int
     success: bool
+    gave_up: bool = False  # chapter 3: the user gave up (no action was executed)
 
     def key(self, ns: str) -> str:
         return dialog_key(ns, self.state.session, "outcome")
@@ -319,6 +416,43 @@ class HierarchyReset:
 
 
 @dataclass
+class CommandReset:
+    """Chapter 3 experiments: start `agent` afresh. The trainer forgets the agent's command
+    dialogs, trains the seed parser on template pairs for `goals` (the training goals), creates
+    a fresh KTD-Q policy, and announces "<agent>.parser" and "<agent>.command-policy" with
+    barrier = `request`."""
+
+    KIND = "CommandReset"
+    VERSION = 1
+    agent: str
+    request: str
+    goals: list[int]
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/trainer/command-reset"
+
+
+@dataclass
+class CommandBarrier:
+    """Chapter 3: a batch of command dialogs is over. With `parser`, the trainer retrains the
+    parser from the seed pairs and the pairs induced from every successful dialog of the agent
+    since its reset; `policy` = "learn" runs KTD-Q over the episodes of `sessions`, "imitate"
+    fits the policy to the static one's (section 3.5). Both models are then announced with
+    barrier = `batch`."""
+
+    KIND = "CommandBarrier"
+    VERSION = 1
+    agent: str
+    batch: str
+    sessions: list[str]
+    parser: bool = False
+    policy: str = ""  # "" | "learn" | "imitate"
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/trainer/command-barrier"
+
+
+@dataclass
 class Committed:
     """The trainer stored every label of a finished dialog (acknowledges its Outcome): the edge
     re-sends an Outcome until it sees this, so no answer is lost while a trainer restarts."""
@@ -364,13 +498,16 @@ class BusError:
 
 
 MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
-            Committed, Handoff, BusError, AttributeGrounding, HierarchyCandidates, HierarchyReset)
+            Committed, Handoff, BusError, AttributeGrounding, HierarchyCandidates, HierarchyReset,
+            CommandGrounding, CommandCandidates, CommandReset, CommandBarrier)
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
-NESTED = (DialogState, Query, PredicateInfo, CandidateQuery, HierarchyQuery, HierarchyLabel, HierarchyState)
+NESTED = (DialogState, Query, PredicateInfo, CandidateQuery, HierarchyQuery, HierarchyLabel, HierarchyState,
+          CommandAct, CommandPartition, CommandTurn, CommandStep, CommandState, CommandParse, CommandHypothesis)
 
 DIALOG_STAGES = {"user": UserTurn, "nlu": Understanding, "grounding": Grounding,
                  "candidates": Candidates, "system": SystemAct, "outcome": Outcome,
-                 "attributes": AttributeGrounding, "hierarchy": HierarchyCandidates}
+                 "attributes": AttributeGrounding, "hierarchy": HierarchyCandidates,
+                 "command-grounding": CommandGrounding, "command-candidates": CommandCandidates}
 
 
 def dialog_key(ns: str, session: str, stage: str) -> str:

@@ -12,9 +12,11 @@ import pytest
 from schemas.codec import MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, decode_envelope, encode
 from schemas.jsonschema import SCHEMA_DIR, message_schema, write_all
 from schemas.messages import (
-    MESSAGES, AttributeGrounding, BusError, CandidateQuery, Candidates, DialogState, Grounding, HierarchyCandidates,
-    HierarchyLabel, HierarchyQuery, HierarchyReset, HierarchyState, Label, ModelVersion, Outcome, Committed, Handoff,
-    PredicateInfo, Query, SystemAct, TrainBarrier, Understanding, UserTurn,
+    MESSAGES, AttributeGrounding, BusError, CandidateQuery, Candidates, CommandAct, CommandBarrier, CommandCandidates,
+    CommandGrounding, CommandHypothesis, CommandParse, CommandPartition, CommandReset, CommandState, CommandStep,
+    CommandTurn, Committed, DialogState, Grounding, Handoff, HierarchyCandidates, HierarchyLabel, HierarchyQuery,
+    HierarchyReset, HierarchyState, Label, ModelVersion, Outcome, PredicateInfo, Query, SystemAct, TrainBarrier,
+    Understanding, UserTurn,
 )
 
 
@@ -31,6 +33,12 @@ def make_state(**changes) -> DialogState:
 
 def instances() -> list:
     state = make_state()
+    confirm = CommandAct("confirm", action="bring", args={"item": "calendar", "recipient": "francis"})
+    command_state = make_state(pending=None, asked=[], commands=CommandState(
+        dialog_seed="0/train/1/4", policy="learned", explore=True, act=confirm,
+        belief=[CommandPartition([40], 0.6), CommandPartition([0, 1, 2], 0.4)], previous_top=[40],
+        turns=[CommandTurn(CommandAct("repeat"), "bring frannie a calander")],
+        steps=[CommandStep([0.6, 0.4, 1.0], 1)]))
     hierarchical = make_state(pending=None, asked=[], phase="training", hierarchy=HierarchyState(
         dialog_seed="0/training/1/7", split="train", split_seed=0, split_fractions=[0.03, 0.03, 0.03],
         described=[1], test_images=[9, 4, 2], train_positions=[0, 5], confirmed=[1], denied=[0],
@@ -75,6 +83,18 @@ def instances() -> list:
                             action_rows=[[0.0, 1.0], [1.0, 1.0]], action_margins=[None, 0.05]),
         HierarchyReset(agent="h", request="h/reset/initialisation", phase="initialisation", levels=["q", "q", "a3c"],
                        seed=0, split_seed=0, split_fractions=[0.03, 0.03, 0.03], sensitive=[4]),
+        UserTurn(state=command_state, text="bring frannie a calander"),
+        Understanding(state=command_state, intent="command", model_versions={"c.parser": 2},
+                      parses=[CommandParse("bring(calendar,francis)", 0.75, "S"), CommandParse("francis", 0.25, "NP")]),
+        CommandGrounding(state=command_state, hypotheses=[CommandHypothesis("command", [40], 0.75),
+                                                          CommandHypothesis("entity", [13, 40, 50], 0.25)]),
+        CommandCandidates(state=command_state, features=[0.5, 0.25, 1.0], static=1,
+                          acts=[CommandAct("repeat"), confirm, CommandAct("request", role="item"),
+                                CommandAct("execute", action="bring", args={"item": "calendar", "recipient": "francis"})]),
+        SystemAct(state=command_state, act="confirm", text="bring the calendar to Francis?", command=confirm),
+        Outcome(state=command_state, target=-1, guess=-1, success=False, gave_up=True),
+        CommandReset(agent="c", request="c/reset", goals=[0, 3, 5]),
+        CommandBarrier(agent="c", batch="c/b1", sessions=["s-1", "s-2"], parser=True, policy="learn"),
     ]
 
 

@@ -116,7 +116,8 @@ def test_ktdq_imitates_a_policy_then_learns_from_rewards(tmp_path):
     policy.learn([[Step(states[0], 3, 20.0)]])
     assert not np.allclose(before, policy.learner.theta)
     policy.save(tmp_path / "policy.npz")
-    loaded = CommandPolicy().load_arrays(tmp_path / "policy.npz")
+    loaded = CommandPolicy.load(tmp_path / "policy.npz")
+    assert loaded.content_hash() == policy.content_hash()
     assert np.allclose(loaded.values(states[1]), policy.values(states[1]))
 
 

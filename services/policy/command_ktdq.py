@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.artifacts import load_npz
+from services.artifacts import content_hash, load_npz, save_npz
 from services.policy.command_summary import DIM, SUMMARY_ACTS
 from services.policy.ktdq import KTDQ
 
@@ -83,10 +83,18 @@ class CommandPolicy:
                 innovations.append(self.learner.update(rows(step.state)[step.act], step.reward, following))
         return float(np.mean(np.abs(innovations))) if innovations else 0.0
 
-    def save(self, path: Path | str) -> None:
-        np.savez(path, theta=self.learner.theta, P=self.learner.P)
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"theta": self.learner.theta, "P": self.learner.P}
 
-    def load_arrays(self, path: Path | str) -> CommandPolicy:
-        arrays = load_npz(path)
-        self.learner.theta, self.learner.P = arrays["theta"], arrays["P"]
-        return self
+    def content_hash(self) -> str:
+        return content_hash(self.arrays())
+
+    def save(self, path: Path | str) -> None:
+        save_npz(Path(path), self.arrays())
+
+    @classmethod
+    def load(cls, path: Path | str) -> "CommandPolicy":
+        arrays = load_npz(Path(path))
+        policy = cls()
+        policy.learner.theta, policy.learner.P = arrays["theta"], arrays["P"]
+        return policy

@@ -129,3 +129,60 @@ def lam(variables: str, body: Term) -> Term:
 def pred(name: str, *args: str | Term) -> Pred:
     """pred("possess", "y", "x"): one-letter strings are variables, longer ones constants."""
     return Pred(name, tuple(a if isinstance(a, Term) else Var(a) if len(a) == 1 else Const(a) for a in args))
+
+
+def read_term(text: str) -> Term:
+    """The inverse of printing, for closed meanings (what crosses the bus between nlu and
+    grounding): `bring(calendar,dave)`, `the(λx.office(x) ∧ possess(alice,x) ∧ person(alice))`."""
+    position = 0
+    bound: list[str] = []
+
+    def expect(token: str) -> None:
+        nonlocal position
+        if not text.startswith(token, position):
+            raise ValueError(f"expected {token!r} at {position} in {text!r}")
+        position += len(token)
+
+    def name() -> str:
+        nonlocal position
+        start = position
+        while position < len(text) and (text[position].isalnum() or text[position] == "_"):
+            position += 1
+        if start == position:
+            raise ValueError(f"expected a name at {start} in {text!r}")
+        return text[start:position]
+
+    def conjunction() -> Term:
+        parts = [atom()]
+        while text.startswith(" ∧ ", position):
+            expect(" ∧ ")
+            parts.append(atom())
+        return parts[0] if len(parts) == 1 else And(tuple(parts))
+
+    def atom() -> Term:
+        nonlocal position
+        if text.startswith("λ", position):
+            expect("λ")
+            var = name()
+            expect(".")
+            bound.append(var)
+            body = conjunction()
+            bound.pop()
+            return Lam(var, body)
+        head = name()
+        if not text.startswith("(", position):
+            return Var(head) if head in bound else Const(head)
+        expect("(")
+        args = [conjunction()]
+        while text.startswith(",", position):
+            expect(",")
+            args.append(conjunction())
+        expect(")")
+        if head == "the" and len(args) == 1:
+            return The(args[0])
+        return App(Var(head), args[0]) if head in bound else Pred(head, tuple(args))
+
+    term = conjunction()
+    if position != len(text):
+        raise ValueError(f"unexpected {text[position:]!r} in {text!r}")
+    return term

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from services.artifacts import load_npz
+from services.artifacts import content_hash, load_npz, save_npz
 from services.nlu.ccg.categories import Category, category, combine
 from services.nlu.ccg.lexicon import CANDIDATES_PER_CATEGORY, MAX_PHRASE, SKIP, Entry, Lexicon, tokenize
 from services.nlu.ccg.logic import Term, apply
@@ -196,11 +196,17 @@ class SemanticParser:
 
     # --- artifacts -----------------------------------------------------------------------
 
-    def save(self, path: Path | str) -> None:
+    def arrays(self) -> dict[str, np.ndarray]:
         names = sorted(self.weights)
-        np.savez(path, names=np.array(names, dtype=str), values=np.array([self.weights[n] for n in names]))
+        return {"names": np.array(names, dtype=str), "values": np.array([self.weights[n] for n in names])}
+
+    def content_hash(self) -> str:
+        return content_hash(self.arrays())
+
+    def save(self, path: Path | str) -> None:
+        save_npz(Path(path), self.arrays())
 
     @classmethod
-    def load(cls, world: OfficeWorld, path: Path | str, **kwargs) -> SemanticParser:
-        arrays = load_npz(path)
+    def load(cls, world: OfficeWorld, path: Path | str, **kwargs) -> "SemanticParser":
+        arrays = load_npz(Path(path))
         return cls(world, dict(zip(arrays["names"].tolist(), arrays["values"].tolist())), **kwargs)
