@@ -2,8 +2,10 @@
 its beam with groundings (what `opal parse` prints and nlu sends on)."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
+from schemas.messages import CommandParse, CommandTurn, Understanding, UserTurn
 from services.grounding.knowledge_base import Grounded, KnowledgeBase
 from services.nlu.ccg.parser import Parse, SemanticParser
 from services.nlu.ccg.training import template_pairs
@@ -53,3 +55,13 @@ def beam_json(beam: list[Parse], kb: KnowledgeBase) -> dict:
             row["grounding"] = grounded.entity or grounded.kind
         rows.append(row)
     return {"beam": rows}
+
+
+def understand_command(turn: UserTurn, parser: SemanticParser, model_versions: dict[str, int]) -> Understanding:
+    """nlu for chapter 3: the beam of the response, and the turn added to the dialog so far."""
+    commands = turn.state.commands
+    beam = parser.parse(turn.text, commands.beam_size)
+    said = dataclasses.replace(commands, turns=[*commands.turns, CommandTurn(commands.act, turn.text)])
+    return Understanding(state=dataclasses.replace(turn.state, commands=said),
+                         intent="command" if beam else "unclear", model_versions=model_versions,
+                         parses=[CommandParse(p.logical_form, p.score, p.category) for p in beam])

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas.messages import CommandStep
 from services.artifacts import content_hash, load_npz, save_npz
 from services.policy.command_summary import DIM, SUMMARY_ACTS
 from services.policy.ktdq import KTDQ
@@ -31,6 +32,15 @@ class Step:
     state: np.ndarray
     act: int
     reward: float
+
+
+def episode(steps: list[CommandStep], success: bool) -> list[Step]:
+    """A logged dialog's rewards: -1 per turn, and +-`success` at its end (a wrong execution and
+    a user who gave up both count as failure)."""
+    found = [Step(np.array(s.features), s.act, TURN_REWARD) for s in steps]
+    if found:
+        found[-1].reward += SUCCESS_REWARD if success else -SUCCESS_REWARD
+    return found
 
 
 def rows(state: np.ndarray) -> np.ndarray:
@@ -93,7 +103,7 @@ class CommandPolicy:
         save_npz(Path(path), self.arrays())
 
     @classmethod
-    def load(cls, path: Path | str) -> "CommandPolicy":
+    def load(cls, path: Path | str) -> CommandPolicy:
         arrays = load_npz(Path(path))
         policy = cls()
         policy.learner.theta, policy.learner.P = arrays["theta"], arrays["P"]

@@ -207,6 +207,6 @@ class SemanticParser:
         save_npz(Path(path), self.arrays())
 
     @classmethod
-    def load(cls, world: OfficeWorld, path: Path | str, **kwargs) -> "SemanticParser":
+    def load(cls, world: OfficeWorld, path: Path | str, **kwargs) -> SemanticParser:
         arrays = load_npz(Path(path))
         return cls(world, dict(zip(arrays["names"].tolist(), arrays["values"].tolist())), **kwargs)

@@ -16,19 +16,25 @@ combinations never occurred in training (Table 3.2), its parser on held-out anno
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import stats
 
-from services.grounding.his_belief import Act, GoalSpace, initial_belief, update
+from schemas.messages import CommandState, DialogState, SystemAct, UserTurn
+from services.grounding.command_grounding import ground_command
+from services.grounding.command_wire import act_of
+from services.grounding.his_belief import Act, GoalSpace
 from services.grounding.knowledge_base import KnowledgeBase
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.ccg.training import induced_pairs
-from services.nlu.command_parser import seed_parser
-from services.policy.command_ktdq import SUCCESS_REWARD, TURN_REWARD, CommandPolicy, Step
-from services.policy.command_summary import MAX_TURNS, SUMMARY_ACTS, full_act, static_act, summarise
+from services.nlu.command_parser import seed_parser, understand_command
+from services.policy.command_decide import decide_command
+from services.policy.command_ktdq import CommandPolicy, Step, episode
+from services.policy.command_summary import MAX_TURNS
 from services.runtime.seeding import turn_rng
+from services.selection.command_candidates import command_candidates
 from services.simulator.command_users import CommandUser, Paraphraser
 from services.worlds.office import Goal, OfficeWorld
 
@@ -68,46 +74,68 @@ class CommandAgent:
 @dataclass
 class CommandDialog:
     goal: Goal
-    turns: list[tuple[Act, str]]  # the system act each user response answered, and the response
-    steps: list[Step]
-    executed: Goal | None
+    state: DialogState  # the last system act's: every turn and step of the dialog
     gave_up: bool
+
+    @property
+    def turns(self) -> list[tuple[Act, str]]:
+        """The system act each user response answered, and the response."""
+        return [(act_of(t.act), t.text) for t in self.state.commands.turns]
+
+    @property
+    def executed(self) -> Goal | None:
+        act = self.state.commands.act
+        return act_of(act).goal if act.kind == "execute" else None
 
     @property
     def success(self) -> bool:
         return self.executed == self.goal
 
     @property
+    def steps(self) -> list[Step]:
+        return episode(self.state.commands.steps, self.success)
+
+    @property
     def length(self) -> int:
-        return len(self.steps)
+        return len(self.state.commands.steps)
+
+
+def dialog_state(session: str, agent: str, seed: str, static: bool, explore: bool, beam_size: int) -> DialogState:
+    commands = CommandState(dialog_seed=seed, policy="static" if static else "learned", explore=explore,
+                            beam_size=beam_size, max_turns=MAX_TURNS)
+    return DialogState(session=session, agent=agent, round=0, training=explore, test_objects=[], train_objects=[],
+                       commands=commands)
+
+
+def in_process_turn(domain: CommandDomain, agent: CommandAgent) -> Callable[[UserTurn], SystemAct]:
+    """The services' pure functions, composed without the bus."""
+    def take(turn: UserTurn) -> SystemAct:
+        understood = understand_command(turn, agent.parser, {})
+        candidates = command_candidates(ground_command(understood, domain.kb, domain.space), domain.space)
+        return decide_command(candidates, None if agent.static else agent.policy, domain.world, {})
+    return take
+
+
+def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct], state: DialogState,
+                goal: Goal) -> CommandDialog:
+    """The simulated user with `goal` talks until the system executes or the user gives up."""
+    user = CommandUser(domain.paraphraser, goal, max_turns=state.commands.max_turns)
+    user_rng = turn_rng("commands-user", state.commands.dialog_seed)
+    text = domain.paraphraser.command(goal, user_rng)
+    while True:
+        act = take_turn(UserTurn(state=state, text=text))
+        state = act.state
+        if act.command.kind == "execute":
+            return CommandDialog(goal, state, gave_up=False)
+        text = user.respond(act_of(act.command), len(state.commands.turns), user_rng)
+        if text is None:
+            return CommandDialog(goal, state, gave_up=True)
 
 
 def run_dialog(domain: CommandDomain, agent: CommandAgent, goal: Goal, seed: str, explore: bool,
                beam_size: int = 10) -> CommandDialog:
-    user = CommandUser(domain.paraphraser, goal, max_turns=MAX_TURNS)
-    user_rng, policy_rng = turn_rng("commands-user", seed), turn_rng("commands-policy", seed)
-    act, belief, previous_top = Act("repeat"), initial_belief(domain.space), None  # "What should I do?"
-    text = domain.paraphraser.command(goal, user_rng)
-    turns, steps = [], []
-    for turn in range(1, MAX_TURNS + 1):
-        turns.append((act, text))
-        beam = agent.parser.parse(text, beam_size)
-        hypotheses = domain.space.hypotheses([(domain.kb.ground(p.meaning), p.score) for p in beam], act)
-        belief = update(belief, hypotheses, act)
-        summary = summarise(domain.space, belief, previous_top, hypotheses, turn)
-        state = summary.vector()
-        kind = static_act(summary) if agent.static else agent.policy.choose(state, policy_rng, explore)
-        act = full_act(kind, domain.space, belief, summary)
-        steps.append(Step(state, SUMMARY_ACTS.index(kind), TURN_REWARD))
-        previous_top = belief[0].goals
-        if act.kind == "execute":
-            steps[-1].reward += SUCCESS_REWARD if act.goal == goal else -SUCCESS_REWARD
-            return CommandDialog(goal, turns, steps, act.goal, False)
-        text = user.respond(act, turn, user_rng)
-        if text is None:
-            break
-    steps[-1].reward -= SUCCESS_REWARD
-    return CommandDialog(goal, turns, steps, None, True)
+    state = dialog_state(seed, "in-process", seed, agent.static, explore, beam_size)
+    return play_dialog(domain, in_process_turn(domain, agent), state, goal)
 
 
 def split_goals(world: OfficeWorld, seed: int, test_fraction: float = 0.25) -> tuple[list[Goal], list[Goal]]:
@@ -287,8 +315,8 @@ def run_cli(args) -> int:
         (f"Table 3.2 analogue: {config.test_dialogs} test dialogs (training {config.batches} x {config.batch_size})",
          ("success", "avg length of successes", "gave up"),
          lambda r: (f"{r['success_rate']:.3f}", p(r["avg_success_length"]), f"{r['gave_up']:.3f}")),
-        (f"Table 3.3 analogue: parser recall on {config.heldout_commands} held-out commands "
-         "(p: paired t-test against the initial parser)",
+        (f"Table 3.3 analogue: parser recall on {config.heldout_commands} held-out commands"
+         f" (p: paired t-test against the initial parser)",
          ("Recall@1", "p", "Recall@10", "p"),
          lambda r: (f"{r['recall_at_1']:.3f}", p(r["recall_at_1_p"]), f"{r['recall_at_10']:.3f}", p(r["recall_at_10_p"]))),
         ("Table 3.4 analogue: the belief from the top-10 beam vs the top parse only (paired t-test)",
