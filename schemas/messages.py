@@ -419,14 +419,15 @@ class HierarchyReset:
 class CommandReset:
     """Chapter 3 experiments: start `agent` afresh. The trainer forgets the agent's command
     dialogs, trains the seed parser on template pairs for `goals` (the training goals), creates
-    a fresh KTD-Q policy, and announces "<agent>.parser" and "<agent>.command-policy" with
-    barrier = `request`."""
+    a fresh KTD-Q policy (or a copy of agent `policy_from`'s), and announces "<agent>.parser"
+    and "<agent>.command-policy" with barrier = `request`."""
 
     KIND = "CommandReset"
     VERSION = 1
     agent: str
     request: str
     goals: list[int]
+    policy_from: str = ""
 
     def key(self, ns: str) -> str:
         return f"opal/{ns}/trainer/command-reset"

@@ -473,8 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         "commands", help="chapter 3: command dialogs learning the parser and the dialog policy",
         description="Chapter 3 (sections 3.6-3.7): training in batches, then test dialogs on unseen (action, "
                     "arguments) combinations; prints the Table 3.2-3.4 analogues.")
-    commands.add_argument("--office", type=Path, default=None, help="the building (default: Figure 3.1's office)")
-    commands.add_argument("--seed", type=int, default=0, help="the goal split and every draw (default: 0)")
+    Settings.add_arguments(commands)  # --office, --seed (the goal split and every draw), and for --bus the deployment
     commands.add_argument("--batches", type=int, default=4, help="training batches (default: 4)")
     commands.add_argument("--batch-size", type=int, default=None, help="dialogs per batch (default: 50; --quick 10)")
     commands.add_argument("--test-dialogs", type=int, default=None, help="test dialogs (default: 100; --quick 30)")
@@ -482,7 +481,10 @@ def main(argv: list[str] | None = None) -> int:
                           help="held-out annotated commands for parser recall (default: 200; --quick 60)")
     commands.add_argument("--agents", nargs="+", default=list(COMMAND_AGENTS), choices=list(COMMAND_AGENTS),
                           help="which agents (default: all; 'initial' never learns)")
+    commands.add_argument("--imitation", type=int, default=None,
+                          help="the static policy's dialogs KTD-Q is initialised from (default: 100; --quick 30)")
     commands.add_argument("--quick", action="store_true", help="small batches, for a look")
+    _add_bus_arguments(commands, "run it over the Zenoh services (a deployment of its own)")
     commands.add_argument("--json", type=Path, default=None, help="write results.json here")
     commands.set_defaults(func=cmd_experiment_commands)
 

@@ -1,6 +1,7 @@
 """grounding on the bus: Understanding -> Grounding, with per-agent classifier banks
 swapped atomically when the trainer announces a new ModelVersion; chapter 6 dialogs ->
-AttributeGrounding with the agent's attribute-net ("<agent>.hierarchy")."""
+AttributeGrounding with the agent's attribute-net ("<agent>.hierarchy"); chapter 3 dialogs ->
+CommandGrounding (the beam grounded in the knowledge base, the HIS belief updated)."""
 from __future__ import annotations
 
 import dataclasses
@@ -11,14 +12,17 @@ from schemas.messages import AttributeGrounding, Grounding, ModelVersion, Predic
 from services.grounding.attribute_belief import guess as best_image
 from services.grounding.attribute_belief import active_sets, log_belief
 from services.grounding.classifiers import ClassifierBank, Usage
+from services.grounding.command_grounding import ground_command
 from services.grounding.embedding_bank import bank_loader
+from services.grounding.his_belief import GoalSpace
+from services.grounding.knowledge_base import KnowledgeBase
 from services.grounding.text_encoder import TextEncoder
 from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
 from services.selection.neighbours import NEIGHBOURS, ObjectIndex, unlabeled_among
 from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
 from services.trainer.model_store import ModelStore, agent_of, classifiers_model
-from services.worlds.context import feature_contexts, policy_pool_cache, world_and_features
+from services.worlds.context import feature_contexts, office_world, policy_pool_cache, world_and_features
 
 
 def _rounded(values) -> list[float]:
@@ -95,6 +99,8 @@ class GroundingService(Service):
             version = self.store.latest(name) if name.endswith(".classifiers") else None
             if version is not None:
                 self._swap(name, version, self.load_bank(self.store.path(name, version)))
+        office = office_world(self.settings)
+        self.office_kb, self.goal_space = KnowledgeBase(office), GoalSpace(office)
         self.on_models(self._on_model)
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
 
@@ -112,6 +118,9 @@ class GroundingService(Service):
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:
         agent = understanding.state.agent
+        if understanding.state.commands is not None:
+            self.emit(ground_command(understanding, self.office_kb, self.goal_space))
+            return
         if understanding.state.hierarchy is not None:
             model, versions = self.hierarchies.of(agent)
             h = understanding.state.hierarchy

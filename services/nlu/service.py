@@ -1,15 +1,19 @@
 """nlu on the bus: UserTurn -> Understanding (chapter 4's predicates and answers; chapter 6's
-attributes and answers)."""
+attributes and answers; chapter 3's beam of parses, with the agent's "<agent>.parser")."""
 from __future__ import annotations
 
 import dataclasses
 
 from schemas.messages import HierarchyLabel, Understanding, UserTurn
 from services.grounding.attribute_belief import description_attributes
+from services.nlu.ccg.parser import SemanticParser
+from services.nlu.command_parser import seed_parser, understand_command
 from services.nlu.answers import parse_example, parse_yes_no
 from services.nlu.predicates import extract_predicates
 from services.runtime.service import Service
-from services.worlds.context import policy_pool_cache, world_and_features
+from services.trainer.command_models import CommandModels
+from services.trainer.model_store import ModelStore
+from services.worlds.context import office_world, policy_pool_cache, world_and_features
 
 
 def understand(turn: UserTurn) -> Understanding:
@@ -74,9 +78,21 @@ class NluService(Service):
     name = "nlu"
 
     def setup(self) -> None:
+        self.office = office_world(self.settings)
+        self.parsers = CommandModels(self, ModelStore(self.settings.run_dir / "models"), ".parser",
+                                     lambda path: SemanticParser.load(self.office, path))
+        self.seed = None  # the seed-initialised parser, for agents the trainer has not trained
+        self.on_models(self.parsers.take)
         self.on("dialog/*/user", UserTurn, self._on_turn)
 
     def _on_turn(self, turn: UserTurn, key: str) -> None:
+        if turn.state.commands is not None:
+            parser, versions = self.parsers.of(turn.state.agent)
+            if parser is None:
+                self.seed = self.seed or seed_parser(self.office)[0]
+                parser = self.seed
+            self.emit(understand_command(turn, parser, versions))
+            return
         h = turn.state.hierarchy
         if h is None:
             self.emit(understand(turn))

@@ -6,6 +6,8 @@ whose weights the trainer announces as a ModelVersion "<agent>.policy"; in the
 initialisation phase the static policy acts while the learned one learns from its dialogs.
 Chapter 6 dialogs (HierarchyCandidates) are decided by the hierarchy of the agent's model
 "<agent>.hierarchy" (choose_turn), which says the row each learned level chose.
+Chapter 3 dialogs (CommandCandidates) are decided by the static policy or the agent's KTD-Q
+"<agent>.command-policy" (decide_command).
 """
 from __future__ import annotations
 
@@ -13,7 +15,9 @@ import dataclasses
 
 import numpy as np
 
-from schemas.messages import Candidates, HierarchyCandidates, ModelVersion, SystemAct
+from schemas.messages import Candidates, CommandCandidates, HierarchyCandidates, ModelVersion, SystemAct
+from services.policy.command_decide import decide_command
+from services.policy.command_ktdq import CommandPolicy
 from services.policy.hierarchical_learned import choose_turn
 from services.policy.oal import decide_oal
 from services.policy.reinforce import ReinforcePolicy
@@ -22,8 +26,10 @@ from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
 from services.selection.hierarchical_candidates import TurnCandidates
 from services.selection.service import as_action, as_query
+from services.trainer.command_models import CommandModels
 from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
 from services.trainer.model_store import ModelStore
+from services.worlds.context import office_world
 
 HIERARCHY_ACTS = {"clarify": "clarification", "label": "label_query", "example": "example_query"}
 
@@ -71,7 +77,10 @@ class PolicyService(Service):
                 self.policies[name] = ReinforcePolicy.load(self.store.path(name, version))
                 self.models[name] = version
         self.hierarchies = HierarchyModels(self, self.store)
+        self.office = office_world(self.settings)
+        self.command_policies = CommandModels(self, self.store, ".command-policy", CommandPolicy.load)
         self.on_models(self._on_model)
+        self.on("dialog/*/command-candidates", CommandCandidates, self._on_command_candidates)
         self.on("dialog/*/candidates", Candidates, self._on_candidates)
         self.on("dialog/*/hierarchy", HierarchyCandidates, self._on_hierarchy)
 
@@ -79,8 +88,12 @@ class PolicyService(Service):
         model, _ = self.hierarchies.of(candidates.state.agent)
         self.emit(decide_hierarchy(candidates, model))
 
+    def _on_command_candidates(self, candidates: CommandCandidates, key: str) -> None:
+        policy, versions = self.command_policies.of(candidates.state.agent)  # none yet: the static policy
+        self.emit(decide_command(candidates, policy, self.office, versions))
+
     def _on_model(self, announced: ModelVersion) -> None:
-        if self.hierarchies.take(announced):
+        if self.hierarchies.take(announced) or self.command_policies.take(announced):
             return
         if not announced.name.endswith(".policy") or announced.version <= self.models.get(announced.name, 0):
             return

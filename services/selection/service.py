@@ -1,23 +1,26 @@
 """selection on the bus: Grounding -> Candidates (label and example queries with features):
 those of chapter 4 (Eq. 4.1), or chapter 5's beam when the dialog names a policy; chapter 6:
-AttributeGrounding -> HierarchyCandidates (turn_candidates, with the agent's model)."""
+AttributeGrounding -> HierarchyCandidates (turn_candidates, with the agent's model); chapter 3:
+CommandGrounding -> CommandCandidates (the summary state and the full act of each summary act)."""
 from __future__ import annotations
 
 import numpy as np
 
-from schemas.messages import (AttributeGrounding, CandidateQuery, Candidates, Grounding, HierarchyCandidates,
-                              HierarchyQuery)
+from schemas.messages import (AttributeGrounding, CandidateQuery, Candidates, CommandGrounding, Grounding,
+                              HierarchyCandidates, HierarchyQuery)
+from services.grounding.his_belief import GoalSpace
 from services.policy.hierarchical_learned import LEARNERS
 from services.policy.hierarchical_static import Action, StaticHierarchySettings
 from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
 from services.selection.active_learning import example_queries, label_queries
 from services.selection.beam import select_beam
+from services.selection.command_candidates import command_candidates
 from services.selection.features import guess_features, query_features
 from services.selection.hierarchical_candidates import Neighbourhood, TurnInputs, turn_candidates
 from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
 from services.trainer.model_store import ModelStore
-from services.worlds.context import policy_pool_cache, world_and_features
+from services.worlds.context import office_world, policy_pool_cache, world_and_features
 
 
 def select(grounding: Grounding) -> Candidates:
@@ -90,6 +93,9 @@ class SelectionService(Service):
         self.neighbourhoods: dict[tuple, Neighbourhood] = {}
         self.on("dialog/*/grounding", Grounding, self._on_grounding)
         self.on("dialog/*/attributes", AttributeGrounding, self._on_attributes)
+        self.goal_space = GoalSpace(office_world(self.settings))
+        self.on("dialog/*/command-grounding", CommandGrounding,
+                lambda grounding, key: self.emit(command_candidates(grounding, self.goal_space)))
         self.on_models(self.hierarchies.take)
 
     def _on_attributes(self, grounding: AttributeGrounding, key: str) -> None:

@@ -1,7 +1,9 @@
 """trainer on the bus: answers -> durable labels -> retrained classifiers -> ModelVersion;
 logged episodes -> an updated dialog policy (chapter 5) -> ModelVersion; chapter 6: the
 attribute-net, the description history and the hierarchy's levels of an agent, pretrained
-and reset on a HierarchyReset, updated from each batch's logged dialogs (hierarchy_learning).
+and reset on a HierarchyReset, updated from each batch's logged dialogs (hierarchy_learning);
+chapter 3: an agent's parser and KTD-Q policy, reset on a CommandReset, learned at each
+CommandBarrier from its logged command dialogs (command_learning).
 
 Labels are stored (committed to SQLite) as they arrive. The classifiers of the predicates
 that got new labels, or were heard for the first time, are refit on a schedule:
@@ -13,6 +15,7 @@ process, so it never blocks a dialog.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from collections import OrderedDict
@@ -20,24 +23,30 @@ from collections import OrderedDict
 import numpy as np
 
 from schemas.codec import decode, encode
-from schemas.messages import (Candidates, Committed, HierarchyCandidates, HierarchyReset, Label, ModelVersion, Outcome,
-                              SystemAct, TrainBarrier, Understanding)
+from schemas.messages import (Candidates, CommandBarrier, CommandReset, Committed, HierarchyCandidates, HierarchyReset,
+                              Label, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding)
 from services.grounding.attribute_net import AttributeNetSettings
 from services.grounding.embedding_bank import EmbeddingBank, bank_loader
 from services.grounding.text_encoder import TextEncoder
 from services.grounding.classifiers import ClassifierBank, Contexts, fit_labels
+from services.grounding.knowledge_base import KnowledgeBase
+from services.nlu.ccg.parser import SemanticParser
+from services.nlu.command_parser import parser_model
+from services.policy.command_ktdq import CommandPolicy
 from services.policy.episodes import episodes_from_messages
 from services.policy.hierarchical_learned import Condition
 from services.policy.oal import LEARNING_RATE
 from services.policy.reinforce import ReinforcePolicy
 from services.runtime.service import Service
 from services.trainer.attribute_updates import pretrain
+from services.trainer.command_learning import CommandAgentModels, CommandDialogLog
+from services.trainer.command_models import command_policy_model
 from services.trainer.hierarchy_learning import HierarchyAgent, LoggedDialog
 from services.trainer.hierarchy_model import hierarchy_model
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer, labels_from_dialog
 from services.trainer.model_store import ModelStore, classifiers_model
-from services.worlds.context import feature_contexts, policy_pool_cache, world_and_features
+from services.worlds.context import feature_contexts, office_world, policy_pool_cache, world_and_features
 
 
 def train_bank(store: LabelStore, agent: str, features: np.ndarray, contexts: Contexts,
@@ -97,6 +106,17 @@ class TrainerService(Service):
         self.hierarchy_served: dict[str, ModelVersion] = {}  # reset request or batch -> its announcement
         self.on("trainer/hierarchy-reset", HierarchyReset, lambda reset, key: self._on_hierarchy_reset(reset))
         self.on("dialog/*/hierarchy", HierarchyCandidates, self._on_hierarchy_turn)
+        # chapter 3: every command dialog is in a durable log; the models resume from the store
+        self.office = office_world(self.settings)
+        self.office_kb = KnowledgeBase(self.office)
+        self.command_log = CommandDialogLog(self.settings.run_dir / "commands")
+        self.command_agents: dict[str, CommandAgentModels] = {}
+        self.command_barriers: list[tuple[float, CommandBarrier]] = []
+        self.command_served: dict[str, list[ModelVersion]] = {}  # reset request or batch -> its announcements
+        for agent in self.command_log.agents():
+            self._resume_command_agent(agent)
+        self.on("trainer/command-reset", CommandReset, lambda reset, key: self._on_command_reset(reset))
+        self.on("trainer/command-barrier", CommandBarrier, lambda barrier, key: self._on_command_barrier(barrier))
 
     # -- labels ---------------------------------------------------------------
     def _learn(self, labels: list[Label], publish: bool) -> None:
@@ -245,8 +265,85 @@ class TrainerService(Service):
         self.emit(announced)
         return announced
 
+    # -- chapter 3's command dialogs -------------------------------------------------
+    def _resume_command_agent(self, agent: str) -> None:
+        goals, _, outcomes = self.command_log.load(agent)
+        models = CommandAgentModels.fresh(self.office, goals)
+        parser, policy = parser_model(agent), command_policy_model(agent)
+        if (version := self.store.latest(parser)) is not None:
+            models.parser = SemanticParser.load(self.office, self.store.path(parser, version))
+            self.models[parser] = version
+        if (version := self.store.latest(policy)) is not None:
+            models.policy = CommandPolicy.load(self.store.path(policy, version))
+            self.models[policy] = version
+        models.dialogs = {o.state.session: o for o in outcomes}
+        self.command_agents[agent] = models
+
+    def _command_agent(self, agent: str) -> CommandAgentModels:
+        """An agent never reset (e.g. a person chatting) starts from the seed over every goal."""
+        if agent not in self.command_agents:
+            self.command_log.reset(agent, list(range(len(self.office.goals()))), "")
+            self.command_agents[agent] = CommandAgentModels.fresh(self.office, list(range(len(self.office.goals()))))
+        return self.command_agents[agent]
+
+    def _on_command_reset(self, reset: CommandReset) -> None:
+        if reset.request not in self.command_served:
+            models = CommandAgentModels.fresh(self.office, reset.goals)
+            if reset.policy_from:
+                models.policy = copy.deepcopy(self._command_agent(reset.policy_from).policy)
+            self.command_log.reset(reset.agent, reset.goals, reset.policy_from)
+            self.command_agents[reset.agent] = models
+            self.command_served[reset.request] = self._announce_command_models(
+                reset.agent, reset.request, {"seed_pairs": float(len(models.seed_pairs))})
+        for announced in self.command_served[reset.request]:  # a re-sent request is answered again
+            self.emit(announced)
+
+    def _announce_command_models(self, agent: str, barrier: str, metrics: dict[str, float]) -> list[ModelVersion]:
+        models = self.command_agents[agent]
+        announced = []
+        for name, model in ((parser_model(agent), models.parser), (command_policy_model(agent), models.policy)):
+            version, path = self.store.save(name, model)
+            self.models[name] = version
+            announced.append(ModelVersion(name=name, version=version, content_hash=model.content_hash(),
+                                          path=str(path.resolve()), barrier=barrier, metrics=metrics))
+        return announced
+
+    def _on_command_outcome(self, outcome: Outcome) -> None:
+        state = outcome.state
+        models = self._command_agent(state.agent)
+        if state.session not in models.dialogs:
+            self.command_log.add(state.agent, outcome)
+            models.dialogs[state.session] = outcome
+        self.emit(Committed(session=state.session, labels=0))  # only after the log's fsync
+        self._serve_command_barriers()
+
+    def _on_command_barrier(self, barrier: CommandBarrier) -> None:
+        self.command_barriers.append((time.monotonic(), barrier))
+        self._serve_command_barriers()
+
+    def _serve_command_barriers(self) -> None:
+        waiting = []
+        for since, barrier in self.command_barriers:
+            if barrier.batch not in self.command_served:
+                models = self._command_agent(barrier.agent)
+                if not set(barrier.sessions) <= set(models.dialogs) and time.monotonic() - since <= self.BARRIER_WAIT_S:
+                    waiting.append((since, barrier))
+                    continue
+                metrics = {"dialogs": float(len(models.dialogs))}
+                if barrier.parser:
+                    metrics |= {f"parser_{k}": v for k, v in models.learn_parser(self.office_kb).items()}
+                if barrier.policy:
+                    metrics |= {f"policy_{k}": v for k, v in models.learn_policy(barrier.sessions, barrier.policy).items()}
+                self.command_served[barrier.batch] = self._announce_command_models(barrier.agent, barrier.batch, metrics)
+            for announced in self.command_served[barrier.batch]:
+                self.emit(announced)
+        self.command_barriers = waiting
+
     def _on_outcome(self, outcome: Outcome, key: str) -> None:
         state = outcome.state
+        if state.commands is not None:
+            self._on_command_outcome(outcome)
+            return
         if state.hierarchy is not None:
             self.hierarchy_outcomes[state.session] = outcome
         if self._learns_policy(state):
@@ -300,6 +397,7 @@ class TrainerService(Service):
 
     def idle(self) -> None:
         self._serve_barriers()
+        self._serve_command_barriers()
         for agent in list(self.new_labels):
             self._maybe_retrain(agent)
 

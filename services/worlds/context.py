@@ -19,6 +19,7 @@ from sklearn.decomposition import PCA
 from services.worlds.attribute_splits import PoolCache, attribute_matrix
 from services.worlds.emoji import EmojiWorld
 from services.worlds.features import load_features
+from services.worlds.office import OfficeWorld
 from services.worlds.tabletop import TabletopWorld
 
 WORLDS = {"tabletop": TabletopWorld, "emoji": EmojiWorld}
@@ -78,3 +79,13 @@ def feature_contexts(settings) -> dict[str, tuple[int, int]]:
     """context name -> column range of the feature matrix."""
     return _load(settings.world, settings.n_objects, settings.seed, settings.extractor,
                  str(Path(settings.cache_dir).resolve()), False)[2]
+
+
+@functools.cache
+def _office(path: str | None) -> OfficeWorld:
+    return OfficeWorld.load(path)
+
+
+def office_world(settings) -> OfficeWorld:
+    """Chapter 3's building (--office, else Figure 3.1's), one per process."""
+    return _office(str(settings.office) if settings.office else None)

@@ -204,19 +204,25 @@ class CommandExperiment:
     batch_size: int = 50
     test_dialogs: int = 100
     heldout_commands: int = 200
+    imitation_dialogs: int = 100  # the static policy's dialogs KTD-Q starts from
     seed: int = 0
     agents: tuple[str, ...] = tuple(AGENTS)
+
+
+def heldout_commands(domain: CommandDomain, test_goals: list[Goal], config: CommandExperiment) -> list[tuple[str, Goal]]:
+    """Annotated commands for parser recall: the simulated users' paraphrases of test goals."""
+    rng = turn_rng("commands-heldout", config.seed)
+    return [(domain.paraphraser.command(goal, rng), goal)
+            for goal in draw_goals(test_goals, config.heldout_commands, f"{config.seed}/heldout")]
 
 
 def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: None) -> dict:
     domain = CommandDomain(world)
     train_goals, test_goals = split_goals(world, config.seed)
-    start, setup, seed_pairs = initial_agent(domain, train_goals, config.seed)
+    start, setup, seed_pairs = initial_agent(domain, train_goals, config.seed, config.imitation_dialogs)
     train_draws = [draw_goals(train_goals, config.batch_size, f"{config.seed}/train/{b}") for b in range(config.batches)]
     test_draws = draw_goals(test_goals, config.test_dialogs, f"{config.seed}/test")
-    heldout_rng = turn_rng("commands-heldout", config.seed)
-    heldout = [(domain.paraphraser.command(goal, heldout_rng), goal)
-               for goal in draw_goals(test_goals, config.heldout_commands, f"{config.seed}/heldout")]
+    heldout = heldout_commands(domain, test_goals, config)
     initial_recall = {k: recall(start.parser, domain.kb, heldout, k) for k in (1, 10)}
     results = {"setup": {**setup, "train_goals": len(train_goals), "test_goals": len(test_goals)}, "agents": {}}
     for name in config.agents:
@@ -277,6 +283,37 @@ def dialog_rows(dialogs: list[CommandDialog]) -> list[dict]:
              "gave_up": d.gave_up, "dialog": [[act.kind, text] for act, text in d.turns]} for d in dialogs]
 
 
+def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> dict:
+    """Bring up the services in a fresh namespace, run every agent through them, stop them."""
+    import sys
+    import time
+    from pathlib import Path
+
+    from services.cli import _bus, _settings, bring_up
+    from services.runtime.launch import stop_supervisor, wait_live
+    from services.simulator.client import DialogClient
+    from services.simulator.experiments.commands_bus import run_on_services
+    from services.trainer.model_store import ModelStore
+
+    if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
+        args.ns = f"commands-{time.strftime('%Y%m%d-%H%M%S')}"
+    args.run_dir = args.run_dir or Path("runs") / args.ns
+    settings = _settings(args)
+    print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
+    bring_up(settings, args.timeout)
+    try:
+        with _bus(settings) as bus:
+            wait_live(bus, settings.ns, timeout=args.timeout)
+            client = DialogClient(bus, settings.ns)
+            try:
+                return run_on_services(client, ModelStore(settings.run_dir / "models"), CommandDomain(world), config,
+                                       f"c{time.strftime('%H%M%S')}", args.concurrency, tick, args.timeout)
+            finally:
+                client.shutdown()
+    finally:
+        stop_supervisor(settings.ns)
+
+
 def run_cli(args) -> int:
     import json
     import sys
@@ -293,14 +330,17 @@ def run_cli(args) -> int:
     except OfficeError as exc:
         print(f"opal experiment commands: {exc}", file=sys.stderr)
         return 2
-    sizes = {"batch_size": 10, "test_dialogs": 30, "heldout": 60} if args.quick else \
-        {"batch_size": 50, "test_dialogs": 100, "heldout": 200}
+    sizes = {"batch_size": 10, "test_dialogs": 30, "heldout": 60, "imitation": 30} if args.quick else \
+        {"batch_size": 50, "test_dialogs": 100, "heldout": 200, "imitation": 100}
     sizes.update({k: getattr(args, k) for k in sizes if getattr(args, k) is not None})
     config = CommandExperiment(batches=args.batches, batch_size=sizes["batch_size"], test_dialogs=sizes["test_dialogs"],
-                               heldout_commands=sizes["heldout"], seed=args.seed, agents=tuple(args.agents))
+                               heldout_commands=sizes["heldout"], imitation_dialogs=sizes["imitation"],
+                               seed=args.seed, agents=tuple(args.agents))
     total = len(config.agents) * (config.batches * config.batch_size + 2 * config.test_dialogs)
-    with tqdm(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
-        results = run_experiment(world, config, lambda: bar.update(1))
+    with tqdm(total=total + (config.imitation_dialogs if args.bus else 0), desc="dialogs", unit="dialog",
+              file=sys.stderr) as bar:
+        results = (run_on_bus(args, world, config, lambda: bar.update(1)) if args.bus else
+                   run_experiment(world, config, lambda: bar.update(1)))
     rows = summary_rows(results)
     setup = results["setup"]
     console = Console(width=130)
@@ -315,8 +355,8 @@ def run_cli(args) -> int:
         (f"Table 3.2 analogue: {config.test_dialogs} test dialogs (training {config.batches} x {config.batch_size})",
          ("success", "avg length of successes", "gave up"),
          lambda r: (f"{r['success_rate']:.3f}", p(r["avg_success_length"]), f"{r['gave_up']:.3f}")),
-        (f"Table 3.3 analogue: parser recall on {config.heldout_commands} held-out commands"
-         f" (p: paired t-test against the initial parser)",
+        (f"Table 3.3 analogue: parser recall on {config.heldout_commands} held-out commands (p: paired t-test "
+         + "against the initial parser)",
          ("Recall@1", "p", "Recall@10", "p"),
          lambda r: (f"{r['recall_at_1']:.3f}", p(r["recall_at_1_p"]), f"{r['recall_at_10']:.3f}", p(r["recall_at_10_p"]))),
         ("Table 3.4 analogue: the belief from the top-10 beam vs the top parse only (paired t-test)",
@@ -334,6 +374,7 @@ def run_cli(args) -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         dialogs = {name: dialog_rows(measured["test"][10]) for name, measured in results["agents"].items()}
-        Path(args.json).write_text(json.dumps({"experiment": "commands", "config": config.__dict__, "setup": setup,
+        Path(args.json).write_text(json.dumps({"experiment": "commands", "bus": bool(args.bus),
+                                               "config": config.__dict__, "setup": setup,
                                                "rows": rows, "test_dialogs": dialogs}, indent=2, default=list))
     return 0

@@ -1,0 +1,108 @@
+"""The trainer's side of chapter 3: an agent's parser and KTD-Q policy, learned from its logged
+command dialogs (section 3.4's induced pairs, section 3.5's KTD-Q), and the durable log of those
+dialogs.
+
+`learn_parser` retrains from the seed weights on the seed pairs plus the pairs induced (with
+the current parser) from every successful dialog since the agent's reset, in session order
+(what the in-process experiment does after a batch). `learn_policy` runs KTD-Q over the
+episodes of a batch, or fits the policy to the static one's episodes ("imitate").
+"""
+from __future__ import annotations
+
+import base64
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from schemas.codec import DecodeError, decode, encode
+from schemas.messages import Outcome
+from services.grounding.command_wire import act_of
+from services.grounding.knowledge_base import KnowledgeBase
+from services.nlu.ccg.parser import SemanticParser
+from services.nlu.ccg.training import induced_pairs
+from services.nlu.command_parser import seed_parser
+from services.policy.command_ktdq import CommandPolicy, episode
+from services.worlds.office import Goal, OfficeWorld
+
+
+def executed_goal(outcome: Outcome) -> Goal | None:
+    act = outcome.state.commands.act
+    return act_of(act).goal if act.kind == "execute" else None
+
+
+@dataclass
+class CommandAgentModels:
+    parser: SemanticParser
+    seed_weights: dict[str, float]
+    seed_pairs: list[tuple[str, str]]
+    policy: CommandPolicy = field(default_factory=CommandPolicy)
+    dialogs: dict[str, Outcome] = field(default_factory=dict)  # session -> outcome
+
+    @classmethod
+    def fresh(cls, world: OfficeWorld, goals: list[int]) -> CommandAgentModels:
+        every = world.goals()
+        parser, pairs = seed_parser(world, [every[n] for n in goals])
+        return cls(parser, dict(parser.weights), pairs)
+
+    def learn_parser(self, kb: KnowledgeBase) -> dict[str, float]:
+        pairs = list(self.seed_pairs)
+        for session in sorted(self.dialogs):
+            outcome = self.dialogs[session]
+            if outcome.success:  # the user agreed with the executed action
+                turns = [(act_of(t.act), t.text) for t in outcome.state.commands.turns]
+                pairs += induced_pairs(self.parser, kb, turns, executed_goal(outcome))
+        parser = SemanticParser(kb.world, weights=self.seed_weights)
+        fit = parser.fit(pairs, epochs=3)
+        self.parser = parser
+        return {"pairs": float(len(pairs)), "induced": float(len(pairs) - len(self.seed_pairs)),
+                "right": float(fit["right"])}
+
+    def learn_policy(self, sessions: list[str], how: str) -> dict[str, float]:
+        episodes = [episode(self.dialogs[s].state.commands.steps, self.dialogs[s].success) for s in sessions
+                    if s in self.dialogs]
+        if how == "imitate":
+            self.policy = CommandPolicy()
+            return {"episodes": float(len(episodes)), "agreement": self.policy.imitate(episodes)}
+        return {"episodes": float(len(episodes)), "innovation": self.policy.learn(episodes)}
+
+
+class CommandDialogLog:
+    """One file per agent: its reset (the seed goals) and every finished dialog, appended and
+    fsynced before the trainer acknowledges the outcome, so a restarted trainer loses nothing."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+
+    def path(self, agent: str) -> Path:
+        return self.root / f"{agent}.jsonl"
+
+    def _append(self, agent: str, record: dict, truncate: bool = False) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.path(agent), "w" if truncate else "a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def reset(self, agent: str, goals: list[int], policy_from: str) -> None:
+        self._append(agent, {"reset": goals, "policy_from": policy_from}, truncate=True)
+
+    def add(self, agent: str, outcome: Outcome) -> None:
+        self._append(agent, {"outcome": base64.b64encode(encode(outcome)).decode()})
+
+    def agents(self) -> list[str]:
+        return sorted(p.stem for p in self.root.glob("*.jsonl")) if self.root.is_dir() else []
+
+    def load(self, agent: str) -> tuple[list[int], str, list[Outcome]]:
+        """The reset's goals and policy source, and the dialogs (a torn last line is skipped)."""
+        goals, policy_from, outcomes = [], "", []
+        for line in self.path(agent).read_text().splitlines():
+            try:
+                record = json.loads(line)
+                if "reset" in record:
+                    goals, policy_from = record["reset"], record.get("policy_from", "")
+                else:
+                    outcomes.append(decode(base64.b64decode(record["outcome"])))
+            except (ValueError, KeyError, DecodeError):
+                continue
+        return goals, policy_from, outcomes
