@@ -1,0 +1,73 @@
+"""`opal experiment commands --bus`: chapter 3 through real service processes on Zenoh loopback
+gives the in-process experiment's dialogs; the log holds every turn; the trainer's durable
+dialog log and its models answer every reset and barrier."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections import Counter
+
+import pytest
+
+from replay.reader import iter_records
+from schemas.codec import decode
+from schemas.messages import ModelVersion
+from services.trainer.command_learning import CommandDialogLog
+from tests.conftest import free_port
+
+COMMON = ["--batches", "2", "--batch-size", "6", "--test-dialogs", "5", "--heldout", "12", "--imitation", "10",
+          "--agents", "initial", "dialog", "batchwise"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("commands-bus")
+    env = {**os.environ, "OPAL_HOME": str(root / "home")}
+    bus = [sys.executable, "-m", "services.cli", "experiment", "commands", "--bus", "--ns", f"cbus{os.getpid()}",
+           "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(root / "run"), "--cache-dir",
+           str(root / "cache"), "--n-objects", "800", "--extractor", "handcrafted", *COMMON,
+           "--json", str(root / "bus.json")]
+    done = subprocess.run(bus, capture_output=True, text=True, timeout=400, env=env)
+    assert done.returncode == 0, done.stdout + done.stderr[-3000:]
+    local = [sys.executable, "-m", "services.cli", "experiment", "commands", *COMMON, "--json", str(root / "local.json")]
+    done = subprocess.run(local, capture_output=True, text=True, timeout=400, env=env)
+    assert done.returncode == 0, done.stdout + done.stderr[-3000:]
+    return {"root": root, "bus": json.loads((root / "bus.json").read_text()),
+            "local": json.loads((root / "local.json").read_text())}
+
+
+def test_the_services_give_the_in_process_dialogs(runs):
+    bus, local = runs["bus"], runs["local"]
+    assert bus["bus"] is True and local["bus"] is False
+    assert bus["test_dialogs"] == local["test_dialogs"]  # every goal, utterance, act, length and outcome
+    assert bus["rows"] == local["rows"]
+    assert {k: bus["setup"][k] for k in local["setup"]} == local["setup"]
+    assert sum(len(d["dialog"]) for dialogs in bus["test_dialogs"].values() for d in dialogs) > 15
+
+
+def test_the_log_holds_every_turn_and_the_trainer_every_dialog(runs):
+    run = runs["root"] / "run"
+    kinds, announced, finished = Counter(), Counter(), set()
+    for record in iter_records([run]):
+        kinds[record.topic] += 1
+        if record.topic in ("ModelVersion", "Outcome"):
+            message = decode(record.data)
+            if isinstance(message, ModelVersion):
+                announced[message.name.split("-", 1)[1]] += 1
+            else:
+                finished.add(message.state.session)
+    turns = kinds["SystemAct"]
+    assert turns > 0 and kinds["CommandCandidates"] == kinds["CommandGrounding"] == turns
+    assert kinds["UserTurn"] == kinds["Understanding"] == turns
+    # reported: the imitation dialogs and every agent's training dialogs (tests are not learned from)
+    assert len(finished) == 10 + 3 * 2 * 6
+    log = CommandDialogLog(run / "commands")
+    agents = {name.split("-", 1)[1]: name for name in log.agents()}
+    assert set(agents) == {"imitation", "initial", "dialog", "batchwise"}
+    goals, policy_from, outcomes = log.load(agents["batchwise"])
+    assert len(outcomes) == 12 and len(goals) == 100 and policy_from == agents["imitation"]
+    # each agent: a reset, and one version of each model per barrier
+    assert announced["imitation.parser"] >= 2 and announced["batchwise.parser"] >= 3
+    assert announced["batchwise.command-policy"] >= 3
