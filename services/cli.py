@@ -258,6 +258,39 @@ def cmd_parse(args) -> int:
     return 0
 
 
+def cmd_chat(args) -> int:
+    """A terminal chat over the running services (start them with `opal up`)."""
+    from services.gateway.terminal import chat_commands, chat_objects
+    from services.runtime.launch import wait_live
+    from services.simulator.client import DialogClient
+    settings = _settings(args)
+    agent = args.agent or ("commands" if args.domain == "commands" else "inquisitive-chat")
+
+    def read(prompt: str) -> str:
+        print(prompt, end="", flush=True)
+        line = sys.stdin.readline()
+        if not line:
+            raise EOFError
+        return line
+
+    def write(text: str) -> None:
+        print(text, flush=True)
+    with _bus(settings) as bus:
+        wait_live(bus, settings.ns, timeout=args.timeout)
+        client = DialogClient(bus, settings.ns)
+        try:
+            if args.domain == "commands":
+                finished = chat_commands(client, agent, args.policy, read, write, args.timeout)
+            else:
+                from services.worlds.context import world_and_features
+                world, _ = world_and_features(settings)
+                finished = chat_objects(client, world, agent, read, write, settings.seed, timeout=args.timeout)
+        finally:
+            client.shutdown()
+    print(f"bye ({finished} dialog{'s' if finished != 1 else ''} finished)", file=sys.stderr)
+    return 0
+
+
 def cmd_demo(args) -> int:
     from services.simulator.demo import run_demo
     return run_demo(args)
@@ -496,6 +529,17 @@ def main(argv: list[str] | None = None) -> int:
     parse.add_argument("--json", action="store_true",
                        help='print {"beam": [{"logical_form", "score", "action", "args"}, ...]}')
     parse.set_defaults(func=cmd_parse)
+
+    chat = sub.add_parser("chat", help="talk to the running services from a terminal (every turn is recorded)")
+    chat.add_argument("--domain", default="commands", choices=["commands", "objects"],
+                      help="chapter 3's commands, or chapters 4-5's object descriptions (default: commands)")
+    Settings.add_arguments(chat)
+    chat.add_argument("--agent", default=None,
+                      help="whose models (default: commands; objects: inquisitive-chat, a chapter 4 agent kind)")
+    chat.add_argument("--policy", default="learned", choices=["learned", "static"],
+                      help="commands: the agent's KTD-Q (static until the trainer has one) or the static policy")
+    chat.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the services (default: 60)")
+    chat.set_defaults(func=cmd_chat)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_arguments(demo)

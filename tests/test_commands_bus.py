@@ -66,8 +66,9 @@ def test_the_log_holds_every_turn_and_the_trainer_every_dialog(runs):
     log = CommandDialogLog(run / "commands")
     agents = {name.split("-", 1)[1]: name for name in log.agents()}
     assert set(agents) == {"imitation", "initial", "dialog", "batchwise"}
-    goals, policy_from, outcomes = log.load(agents["batchwise"])
-    assert len(outcomes) == 12 and len(goals) == 100 and policy_from == agents["imitation"]
+    goals, policy_from, ready, outcomes = log.load(agents["batchwise"])
+    assert len(outcomes) == 12 and len(goals) == 100 and policy_from == agents["imitation"] and ready
+    assert log.load(agents["imitation"])[2]  # imitated at its barrier
     # each agent: a reset, and one version of each model per barrier
     assert announced["imitation.parser"] >= 2 and announced["batchwise.parser"] >= 3
     assert announced["batchwise.command-policy"] >= 3

@@ -6,6 +6,10 @@ dialogs.
 the current parser) from every successful dialog since the agent's reset, in session order
 (what the in-process experiment does after a batch). `learn_policy` runs KTD-Q over the
 episodes of a batch, or fits the policy to the static one's episodes ("imitate").
+
+Deployed (the continuous schedule), an agent learns after every dialog: the parser at once;
+the policy once IMITATE_AFTER dialogs decided by the static policy (no learned policy is
+announced before) were imitated, by KTD-Q from then on.
 """
 from __future__ import annotations
 
@@ -26,6 +30,9 @@ from services.policy.command_ktdq import CommandPolicy, episode
 from services.worlds.office import Goal, OfficeWorld
 
 
+IMITATE_AFTER = 20
+
+
 def executed_goal(outcome: Outcome) -> Goal | None:
     act = outcome.state.commands.act
     return act_of(act).goal if act.kind == "execute" else None
@@ -37,6 +44,7 @@ class CommandAgentModels:
     seed_weights: dict[str, float]
     seed_pairs: list[tuple[str, str]]
     policy: CommandPolicy = field(default_factory=CommandPolicy)
+    policy_ready: bool = False  # imitated the static policy (or copied a policy that did)
     dialogs: dict[str, Outcome] = field(default_factory=dict)  # session -> outcome
 
     @classmethod
@@ -62,7 +70,7 @@ class CommandAgentModels:
         episodes = [episode(self.dialogs[s].state.commands.steps, self.dialogs[s].success) for s in sessions
                     if s in self.dialogs]
         if how == "imitate":
-            self.policy = CommandPolicy()
+            self.policy, self.policy_ready = CommandPolicy(), True
             return {"episodes": float(len(episodes)), "agreement": self.policy.imitate(episodes)}
         return {"episodes": float(len(episodes)), "innovation": self.policy.learn(episodes)}
 
@@ -84,8 +92,13 @@ class CommandDialogLog:
             f.flush()
             os.fsync(f.fileno())
 
-    def reset(self, agent: str, goals: list[int], policy_from: str) -> None:
-        self._append(agent, {"reset": goals, "policy_from": policy_from}, truncate=True)
+    def reset(self, agent: str, goals: list[int], policy_from: str, policy_ready: bool) -> None:
+        self._append(agent, {"reset": goals, "policy_from": policy_from, "policy_ready": policy_ready},
+                     truncate=True)
+
+    def mark_ready(self, agent: str) -> None:
+        """The agent's policy has imitated the static one: announce it from now on."""
+        self._append(agent, {"policy_ready": True})
 
     def add(self, agent: str, outcome: Outcome) -> None:
         self._append(agent, {"outcome": base64.b64encode(encode(outcome)).decode()})
@@ -93,16 +106,28 @@ class CommandDialogLog:
     def agents(self) -> list[str]:
         return sorted(p.stem for p in self.root.glob("*.jsonl")) if self.root.is_dir() else []
 
-    def load(self, agent: str) -> tuple[list[int], str, list[Outcome]]:
-        """The reset's goals and policy source, and the dialogs (a torn last line is skipped)."""
-        goals, policy_from, outcomes = [], "", []
+    def load(self, agent: str) -> tuple[list[int], str, bool, list[Outcome]]:
+        """The reset's goals and policy source, whether the policy is ready, and the dialogs (a
+        torn last line is skipped)."""
+        goals, policy_from, ready, outcomes = [], "", False, []
         for line in self.path(agent).read_text().splitlines():
             try:
                 record = json.loads(line)
                 if "reset" in record:
                     goals, policy_from = record["reset"], record.get("policy_from", "")
-                else:
+                ready = ready or bool(record.get("policy_ready"))
+                if "outcome" in record:
                     outcomes.append(decode(base64.b64decode(record["outcome"])))
             except (ValueError, KeyError, DecodeError):
                 continue
-        return goals, policy_from, outcomes
+        return goals, policy_from, ready, outcomes
+
+
+def learn_continuously(models: CommandAgentModels, session: str, kb: KnowledgeBase) -> tuple[dict[str, float], bool]:
+    """After one finished dialog: the metrics, and whether the policy is ready to announce."""
+    metrics = {f"parser_{k}": v for k, v in models.learn_parser(kb).items()}
+    if models.policy_ready:
+        metrics |= {f"policy_{k}": v for k, v in models.learn_policy([session], "learn").items()}
+    elif len(models.dialogs) >= IMITATE_AFTER:
+        metrics |= {f"policy_{k}": v for k, v in models.learn_policy(sorted(models.dialogs), "imitate").items()}
+    return metrics, models.policy_ready

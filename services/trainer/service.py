@@ -39,7 +39,7 @@ from services.policy.oal import LEARNING_RATE
 from services.policy.reinforce import ReinforcePolicy
 from services.runtime.service import Service
 from services.trainer.attribute_updates import pretrain
-from services.trainer.command_learning import CommandAgentModels, CommandDialogLog
+from services.trainer.command_learning import CommandAgentModels, CommandDialogLog, learn_continuously
 from services.trainer.command_models import command_policy_model
 from services.trainer.hierarchy_learning import HierarchyAgent, LoggedDialog
 from services.trainer.hierarchy_model import hierarchy_model
@@ -267,8 +267,9 @@ class TrainerService(Service):
 
     # -- chapter 3's command dialogs -------------------------------------------------
     def _resume_command_agent(self, agent: str) -> None:
-        goals, _, outcomes = self.command_log.load(agent)
+        goals, _, ready, outcomes = self.command_log.load(agent)
         models = CommandAgentModels.fresh(self.office, goals)
+        models.policy_ready = ready
         parser, policy = parser_model(agent), command_policy_model(agent)
         if (version := self.store.latest(parser)) is not None:
             models.parser = SemanticParser.load(self.office, self.store.path(parser, version))
@@ -282,7 +283,7 @@ class TrainerService(Service):
     def _command_agent(self, agent: str) -> CommandAgentModels:
         """An agent never reset (e.g. a person chatting) starts from the seed over every goal."""
         if agent not in self.command_agents:
-            self.command_log.reset(agent, list(range(len(self.office.goals()))), "")
+            self.command_log.reset(agent, list(range(len(self.office.goals()))), "", False)
             self.command_agents[agent] = CommandAgentModels.fresh(self.office, list(range(len(self.office.goals()))))
         return self.command_agents[agent]
 
@@ -290,18 +291,23 @@ class TrainerService(Service):
         if reset.request not in self.command_served:
             models = CommandAgentModels.fresh(self.office, reset.goals)
             if reset.policy_from:
-                models.policy = copy.deepcopy(self._command_agent(reset.policy_from).policy)
-            self.command_log.reset(reset.agent, reset.goals, reset.policy_from)
+                source = self._command_agent(reset.policy_from)
+                models.policy, models.policy_ready = copy.deepcopy(source.policy), source.policy_ready
+            self.command_log.reset(reset.agent, reset.goals, reset.policy_from, models.policy_ready)
             self.command_agents[reset.agent] = models
             self.command_served[reset.request] = self._announce_command_models(
                 reset.agent, reset.request, {"seed_pairs": float(len(models.seed_pairs))})
         for announced in self.command_served[reset.request]:  # a re-sent request is answered again
             self.emit(announced)
 
-    def _announce_command_models(self, agent: str, barrier: str, metrics: dict[str, float]) -> list[ModelVersion]:
+    def _announce_command_models(self, agent: str, barrier: str | None, metrics: dict[str, float],
+                                 policy: bool = True) -> list[ModelVersion]:
         models = self.command_agents[agent]
         announced = []
-        for name, model in ((parser_model(agent), models.parser), (command_policy_model(agent), models.policy)):
+        chosen = [(parser_model(agent), models.parser)]
+        if policy:
+            chosen.append((command_policy_model(agent), models.policy))
+        for name, model in chosen:
             version, path = self.store.save(name, model)
             self.models[name] = version
             announced.append(ModelVersion(name=name, version=version, content_hash=model.content_hash(),
@@ -315,6 +321,13 @@ class TrainerService(Service):
             self.command_log.add(state.agent, outcome)
             models.dialogs[state.session] = outcome
         self.emit(Committed(session=state.session, labels=0))  # only after the log's fsync
+        if self.settings.train_schedule == "continuous":  # deployment: learn from every dialog as it ends
+            was_ready = models.policy_ready
+            metrics, policy_ready = learn_continuously(models, state.session, self.office_kb)
+            if policy_ready and not was_ready:
+                self.command_log.mark_ready(state.agent)
+            for announced in self._announce_command_models(state.agent, None, metrics, policy=policy_ready):
+                self.emit(announced)
         self._serve_command_barriers()
 
     def _on_command_barrier(self, barrier: CommandBarrier) -> None:
@@ -334,6 +347,8 @@ class TrainerService(Service):
                     metrics |= {f"parser_{k}": v for k, v in models.learn_parser(self.office_kb).items()}
                 if barrier.policy:
                     metrics |= {f"policy_{k}": v for k, v in models.learn_policy(barrier.sessions, barrier.policy).items()}
+                    if barrier.policy == "imitate":
+                        self.command_log.mark_ready(barrier.agent)
                 self.command_served[barrier.batch] = self._announce_command_models(barrier.agent, barrier.batch, metrics)
             for announced in self.command_served[barrier.batch]:
                 self.emit(announced)

@@ -298,6 +298,7 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> dic
     if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
         args.ns = f"commands-{time.strftime('%Y%m%d-%H%M%S')}"
     args.run_dir = args.run_dir or Path("runs") / args.ns
+    args.train_schedule = "barrier"  # the trainer learns when a batch is over, as in-process
     settings = _settings(args)
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
     bring_up(settings, args.timeout)

@@ -1,0 +1,112 @@
+"""`opal chat`: a person talks to the running services from a terminal. Every turn goes over the
+bus like a simulated user's (and so is recorded), and each finished dialog is reported to the
+trainer, which learns from it.
+
+- `--domain commands` (chapter 3): give a command ("bring bob a coffee"), answer the robot's
+  questions; when it acts, say whether it got it right.
+- `--domain objects` (chapters 4-5): the objects in front of you are listed with their
+  attributes; think of one, describe it, answer the robot's questions, and say which one it was.
+Type `quit` (or end the input) to leave; a dialog left unfinished counts as given up.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from schemas.messages import DialogState, Outcome
+from services.nlu.answers import parse_yes_no
+from services.simulator.experiments.commands import dialog_state
+
+QUIT = {"quit", "exit", "bye"}
+
+
+class Left(Exception):
+    """The person quit."""
+
+
+def asker(read: Callable[[str], str]) -> Callable[[str], str]:
+    def ask(prompt: str) -> str:
+        try:
+            line = read(prompt).strip()
+        except EOFError:
+            raise Left from None
+        if line.lower() in QUIT:
+            raise Left
+        return line
+    return ask
+
+
+def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], write: Callable[[str], None],
+                  timeout: float = 60.0) -> int:
+    """Command dialogs until the person quits; returns how many were finished."""
+    ask, finished, stamp = asker(read), 0, time.strftime("%Y%m%d-%H%M%S")
+    write("robot> What should I do? (type quit to leave)")
+    while True:
+        try:
+            text = ask("you> ")
+        except Left:
+            return finished
+        session = f"chat-{agent}-{stamp}-{finished}"
+        state = dialog_state(session, agent, session, policy == "static", explore=False, beam_size=10)
+        client.open(session)
+        try:
+            while True:
+                client.say(state, text)
+                act = client.wait_act(session, timeout)
+                state = act.state
+                write(f"robot> {act.text}")
+                if act.command.kind == "execute":
+                    right = parse_yes_no(ask("robot> Did I get it right? [yes/no] ")) is True
+                    client.report(Outcome(state=state, target=-1, guess=-1, success=right), timeout=timeout)
+                    finished += 1
+                    write("robot> Thanks! What else can I do?" if right else "robot> Sorry. What should I do?")
+                    break
+                text = ask("you> ")
+        except Left:
+            client.report(Outcome(state=state, target=-1, guess=-1, success=False, gave_up=True), timeout=timeout)
+            return finished
+        finally:
+            client.close(session)
+
+
+def chat_objects(client, world, agent: str, read: Callable[[str], str], write: Callable[[str], None],
+                 seed: int = 0, test_size: int = 4, train_size: int = 8, timeout: float = 60.0) -> int:
+    """Chapter 4's object dialogs until the person quits; returns how many were finished."""
+    ask, finished, stamp = asker(read), 0, time.strftime("%Y%m%d-%H%M%S")
+    rng = np.random.default_rng(seed)
+    while True:
+        objects = rng.choice(world.n_objects, test_size + train_size, replace=False)
+        test, train = [int(o) for o in objects[:test_size]], [int(o) for o in objects[test_size:]]
+        write("robot> The objects in front of us:")
+        for o in test:
+            write(f"  object {o}: {', '.join(a for a in world.attributes if world.has(o, a))}")
+        write("robot> Think of one of them and describe it to me (type quit to leave).")
+        session = f"chat-{agent}-{stamp}-{finished}"
+        state = DialogState(session=session, agent=agent, round=0, training=True, test_objects=test,
+                            train_objects=train, seed=int(rng.integers(2**31)))
+        client.open(session)
+        try:
+            text = ask("you> ")
+            while True:
+                client.say(state, text)
+                act = client.wait_act(session, timeout)
+                write(f"robot> {act.text}")
+                if act.act == "example_query":
+                    for o in act.state.train_objects:
+                        write(f"  object {o}: {', '.join(a for a in world.attributes if world.has(o, a))}")
+                if act.act == "guess":
+                    answer = ask(f"robot> Which object was it? {test} ")
+                    target = next((o for o in test if str(o) in answer.split()), -1)
+                    client.report(Outcome(state=act.state, target=target, guess=act.guess,
+                                          success=target == act.guess), timeout=timeout)
+                    finished += 1
+                    break
+                state = dataclasses.replace(act.state, turn=act.state.turn + 1)
+                text = ask("you> ")
+        except Left:
+            return finished
+        finally:
+            client.close(session)
