@@ -60,7 +60,7 @@ def scripted(replies):
 def test_a_command_dialog_is_executed_logged_and_learned_from(deployment):
     client, settings = deployment["client"], deployment["settings"]
     answers = iter(["bring robert a coffee"])
-    read, write, said, heard = scripted([
+    read, write, _, heard = scripted([
         (r"What should I do\? \(type quit", lambda c: next(answers, "quit")),
         (r"Did I get it right", "yes"),
         (r"Thanks!", "quit"),

@@ -351,7 +351,7 @@ def run_cli(args) -> int:
                   f"{setup['imitation_agreement']:.0%} of its turns (static success {setup['static_success']:.2f})")
 
     def p(value) -> str:
-        return "-" if value is None else f"{value:.3f}"
+        return "-" if value is None else f"{value:.2g}"
     tables = [
         (f"Table 3.2 analogue: {config.test_dialogs} test dialogs (training {config.batches} x {config.batch_size})",
          ("success", "avg length of successes", "gave up"),
