@@ -5,6 +5,8 @@ and stops cleanly at the torn end, so every flushed chunk is recovered.
 """
 from __future__ import annotations
 
+import struct
+
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -57,8 +59,8 @@ def _iter_file(path: Path) -> Iterator[Record]:
     with open(path, "rb") as stream:
         try:
             yield from records(NonSeekingReader(stream).iter_messages(log_time_order=False))
-        except (McapError, EOFError, ValueError, AssertionError):
-            return  # the torn end of a killed writer's file: everything before it was read
+        except (McapError, EOFError, ValueError, AssertionError, struct.error):
+            return  # the torn end of a killed writer's file (even inside a record header): all before it was read
 
 
 def iter_records(paths: list[str | Path], topics: list[str] | None = None) -> Iterator[Record]:
