@@ -6,7 +6,6 @@ and stops cleanly at the torn end, so every flushed chunk is recovered.
 from __future__ import annotations
 
 import struct
-
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass

@@ -5,7 +5,7 @@ import pytest
 from services.grounding.knowledge_base import KnowledgeBase
 from services.nlu.ccg.categories import category, combine
 from services.nlu.ccg.lexicon import tokenize
-from services.nlu.ccg.logic import Const, Lam, Var, apply, pred
+from services.nlu.ccg.logic import Const, Lam, Var, apply, pred, read_term
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import seed_parser
 from services.worlds.office import Goal, OfficeWorld
@@ -113,3 +113,13 @@ def test_grounding_type_checks_and_resolves_descriptions(world, kb, parser):
     assert kb.ground(pred("navigate", "calendar")) is None
     assert kb.ground(parser.parse("go to the office")[0].meaning) is None  # ten offices fit
     assert kb.ground(Const("yes")).kind == "yes"
+
+
+def test_logical_forms_read_back_to_the_same_meanings(parser):
+    """What nlu sends grounding over the bus is the printed logical form."""
+    for text in ("go to alice's office", "bring dave a calendar", "please bring frannie a day planner",
+                 "go to the office of walter", "dave daniel", "yes", "5"):
+        for parse in parser.parse(text, 50):
+            assert read_term(parse.logical_form) == parse.meaning
+    with pytest.raises(ValueError):
+        read_term("bring(calendar")

@@ -283,8 +283,9 @@ class TrainerService(Service):
     def _command_agent(self, agent: str) -> CommandAgentModels:
         """An agent never reset (e.g. a person chatting) starts from the seed over every goal."""
         if agent not in self.command_agents:
-            self.command_log.reset(agent, list(range(len(self.office.goals()))), "", False)
-            self.command_agents[agent] = CommandAgentModels.fresh(self.office, list(range(len(self.office.goals()))))
+            every = list(range(len(self.office.goals())))
+            self.command_log.reset(agent, every, "", False)
+            self.command_agents[agent] = CommandAgentModels.fresh(self.office, every)
         return self.command_agents[agent]
 
     def _on_command_reset(self, reset: CommandReset) -> None:
@@ -317,11 +318,12 @@ class TrainerService(Service):
     def _on_command_outcome(self, outcome: Outcome) -> None:
         state = outcome.state
         models = self._command_agent(state.agent)
-        if state.session not in models.dialogs:
+        new = state.session not in models.dialogs  # an outcome is re-sent until it is acknowledged
+        if new:
             self.command_log.add(state.agent, outcome)
             models.dialogs[state.session] = outcome
         self.emit(Committed(session=state.session, labels=0))  # only after the log's fsync
-        if self.settings.train_schedule == "continuous":  # deployment: learn from every dialog as it ends
+        if new and self.settings.train_schedule == "continuous":  # deployment: learn from each dialog as it ends
             was_ready = models.policy_ready
             metrics, policy_ready = learn_continuously(models, state.session, self.office_kb)
             if policy_ready and not was_ready:

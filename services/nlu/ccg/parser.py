@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from services.artifacts import content_hash, load_npz, save_npz
 from services.nlu.ccg.categories import Category, category, combine
@@ -57,7 +56,6 @@ class Parse:
     meaning: Term
     category: str
     score: float  # normalised over the beam
-    item: Item
 
 
 def _keep(cell: dict, item: Item) -> None:
@@ -162,7 +160,7 @@ class SemanticParser:
         scores = np.array([item.score for item in items])
         probabilities = np.exp(scores - scores.max())
         probabilities /= probabilities.sum()
-        return [Parse(item.logical_form, item.meaning, str(item.category), float(p), item)
+        return [Parse(item.logical_form, item.meaning, str(item.category), float(p))
                 for item, p in zip(items, probabilities)]
 
     # --- learning ------------------------------------------------------------------------
@@ -185,10 +183,10 @@ class SemanticParser:
         self._candidates.clear()
         return False
 
-    def fit(self, pairs: list[tuple[str, str]], epochs: int = 5, progress: bool = False) -> dict:
+    def fit(self, pairs: list[tuple[str, str]], epochs: int = 5) -> dict:
         """Perceptron epochs over (utterance, logical form) pairs; stops early once all are right."""
         outcome: Counter = Counter()
-        for _ in tqdm(range(epochs), desc="parser", disable=not progress, leave=False):
+        for _ in range(epochs):
             outcome = Counter(self.update(text, form) for text, form in pairs)
             if not outcome[False]:
                 break
