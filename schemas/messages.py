@@ -454,6 +454,23 @@ class CommandBarrier:
 
 
 @dataclass
+class SurveyResponse:
+    """A person's exit survey after a web dialog (chapter 7): Likert answers 0-4 by question."""
+
+    KIND = "SurveyResponse"
+    VERSION = 1
+    session: str
+    agent: str
+    answers: dict[str, int]
+    comment: str
+    completion_code: str
+    success: bool  # whether the person said the system got it right
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/gateway/survey/{self.session}"
+
+
+@dataclass
 class Committed:
     """The trainer stored every label of a finished dialog (acknowledges its Outcome): the edge
     re-sends an Outcome until it sees this, so no answer is lost while a trainer restarts."""
@@ -500,7 +517,7 @@ class BusError:
 
 MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
             Committed, Handoff, BusError, AttributeGrounding, HierarchyCandidates, HierarchyReset,
-            CommandGrounding, CommandCandidates, CommandReset, CommandBarrier)
+            CommandGrounding, CommandCandidates, CommandReset, CommandBarrier, SurveyResponse)
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
 NESTED = (DialogState, Query, PredicateInfo, CandidateQuery, HierarchyQuery, HierarchyLabel, HierarchyState,
           CommandAct, CommandPartition, CommandTurn, CommandStep, CommandState, CommandParse, CommandHypothesis)

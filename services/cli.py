@@ -291,6 +291,35 @@ def cmd_chat(args) -> int:
     return 0
 
 
+def cmd_web(args) -> int:
+    """The web gateway in the foreground, until Ctrl-C or SIGTERM (the services: `opal up`)."""
+    import logging
+    import os
+    import signal
+    import threading
+
+    from services.gateway.service import GatewayService, WebSettings
+    from services.runtime.zenoh_bus import ZenohBus
+    logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"), format="%(asctime)s gateway %(levelname)s %(message)s")
+    settings = _settings(args)
+    web = WebSettings(host=args.host, port=args.port, setup=args.setup, view=args.view, agent=args.agent,
+                      reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs)
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    bus = ZenohBus(settings.config, "client", settings.endpoint, identity="gateway")
+    service = GatewayService(bus, settings, web)
+    try:
+        service.start()
+        print(f"opal web: http://{args.host}:{args.port}/ ({args.setup}, {args.view}; admin: /admin)", flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        service.stop()
+        bus.close()
+    return 0
+
+
 def cmd_demo(args) -> int:
     from services.simulator.demo import run_demo
     return run_demo(args)
@@ -540,6 +569,22 @@ def main(argv: list[str] | None = None) -> int:
                       help="commands: the agent's KTD-Q (static until the trainer has one) or the static policy")
     chat.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the services (default: 60)")
     chat.set_defaults(func=cmd_chat)
+
+    web = sub.add_parser("web", help="the web gateway: people talk to the running services in a browser")
+    web.add_argument("--port", type=int, default=8000, help="HTTP port (default: 8000)")
+    web.add_argument("--host", default="127.0.0.1", help="HTTP address (default: 127.0.0.1, this machine only)")
+    web.add_argument("--setup", default="human-study", choices=["human-study", "objects", "commands"],
+                     help="chapter 7's study pages, chapter 4's object dialogs, or chapter 3's commands "
+                          "(default: human-study)")
+    web.add_argument("--view", default="pages", choices=["pages", "chat"],
+                     help="one question per page, or the pages with the dialog as a chat (default: pages)")
+    Settings.add_arguments(web)
+    web.add_argument("--agent", default="web", help="the agent whose models answer (default: web)")
+    web.add_argument("--reply-timeout", type=float, default=30.0,
+                     help="seconds to wait for the services before saying they are away (default: 30)")
+    web.add_argument("--pretrain-epochs", type=int, default=30,
+                     help="human-study: the attribute-net's pretraining epochs at the agent's reset (default: 30)")
+    web.set_defaults(func=cmd_web)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_arguments(demo)

@@ -16,7 +16,7 @@ from schemas.messages import (
     CommandGrounding, CommandHypothesis, CommandParse, CommandPartition, CommandReset, CommandState, CommandStep,
     CommandTurn, Committed, DialogState, Grounding, Handoff, HierarchyCandidates, HierarchyLabel, HierarchyQuery,
     HierarchyReset, HierarchyState, Label, ModelVersion, Outcome, PredicateInfo, Query, SystemAct, TrainBarrier,
-    Understanding, UserTurn,
+    SurveyResponse, Understanding, UserTurn,
 )
 
 
@@ -95,6 +95,8 @@ def instances() -> list:
         Outcome(state=command_state, target=-1, guess=-1, success=False, gave_up=True),
         CommandReset(agent="c", request="c/reset", goals=[0, 3, 5]),
         CommandBarrier(agent="c", batch="c/b1", sessions=["s-1", "s-2"], parser=True, policy="learn"),
+        SurveyResponse(session="web-1a2b", agent="web", answers={"understood": 3, "again": 4}, comment="nice",
+                       completion_code="9F3A77C1", success=True),
     ]
 
 

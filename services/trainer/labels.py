@@ -31,3 +31,16 @@ def labels_from_answer(state: DialogState, answer: Query) -> list[Label]:
 def labels_from_dialog(state: DialogState) -> list[Label]:
     """Every label a dialog's answers give (what its Outcome carries)."""
     return [label for answer in state.asked for label in labels_from_answer(state, answer)]
+
+
+def labels_from_hierarchy(state: DialogState, target: int, attributes: list[str]) -> list[Label]:
+    """Chapter 6 dialogs: the label and example answers (state.hierarchy.labels), and the
+    clarifications, which label the target (when the outcome names it). Ids as above, with the
+    answer's position among the dialog's labels."""
+    h = state.hierarchy
+    found = [(label.image, label.attribute, label.value) for label in h.labels]
+    if target >= 0:
+        found += [(target, a, True) for a in h.confirmed] + [(target, a, False) for a in h.denied]
+    return [Label(label_id=f"{state.session}/{n}/{attributes[a]}/{image}", agent=state.agent, predicate=attributes[a],
+                  object_id=image, value=value, session=state.session, turn=n)
+            for n, (image, a, value) in enumerate(found, start=1)]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import time
 from collections import OrderedDict
 
@@ -44,7 +45,7 @@ from services.trainer.command_models import command_policy_model
 from services.trainer.hierarchy_learning import HierarchyAgent, LoggedDialog
 from services.trainer.hierarchy_model import hierarchy_model
 from services.trainer.label_store import LabelStore
-from services.trainer.labels import labels_from_answer, labels_from_dialog
+from services.trainer.labels import labels_from_answer, labels_from_dialog, labels_from_hierarchy
 from services.trainer.model_store import ModelStore, classifiers_model
 from services.worlds.context import feature_contexts, office_world, policy_pool_cache, world_and_features
 
@@ -61,6 +62,12 @@ def train_bank(store: LabelStore, agent: str, features: np.ndarray, contexts: Co
         models[predicate] = fit_labels(predicate, store.labels(agent, predicate), features, contexts, seed, confidence)
     usage, dialogs = store.usage(agent)
     return ClassifierBank(models, features.shape[1], contexts, usage, dialogs)
+
+
+def dialog_number(session: str, sessions: list[str]) -> int:
+    """A batch's dialog order: experiments name sessions "...-d<n>"; others keep the barrier's order."""
+    found = re.search(r"-d(\d+)$", session)
+    return int(found.group(1)) if found else sessions.index(session)
 
 
 class TrainerService(Service):
@@ -197,7 +204,7 @@ class TrainerService(Service):
             self.emit(self.hierarchy_served[served])
             return self.hierarchy_served[served]
         agent = self.hierarchy_agents[barrier.agent]
-        order = sorted(set(barrier.sessions), key=lambda s: int(s.rsplit("-d", 1)[1]))  # the batch's dialog order
+        order = sorted(set(barrier.sessions), key=lambda s: dialog_number(s, barrier.sessions))
         dialogs = []
         for session in order:
             outcome = self.hierarchy_outcomes.pop(session)
@@ -374,6 +381,9 @@ class TrainerService(Service):
         # Understanding was missed (labels deduplicate by id)
         self.labels.hear(state.agent, state.description)
         labels = labels_from_dialog(state)
+        if state.hierarchy is not None:  # chapter 6: what people and simulated users taught, for good
+            world, _ = world_and_features(self.settings)
+            labels = labels_from_hierarchy(state, outcome.target, world.attributes)
         self._learn(labels, publish=True)
         self.labels.finish(state.session, state.agent, state.description, outcome.success)
         self.emit(Committed(session=state.session, labels=len(labels)))  # only after the commit
@@ -396,21 +406,27 @@ class TrainerService(Service):
     def _serve_barriers(self) -> None:
         waiting = []
         for since, barrier in self.barriers:
-            if barrier.policy.endswith(".hierarchy"):  # chapter 6: nothing to learn from a partial batch
-                if f"{barrier.agent}|{barrier.batch}" in self.hierarchy_served or \
-                        self._hierarchy_logged(barrier.sessions):
-                    self.update_hierarchy(barrier)
-                else:
+            try:
+                if self._serve_barrier(since, barrier):
                     waiting.append((since, barrier))
-                continue
-            complete = self.labels.finished(barrier.sessions) and (not barrier.policy or self._decided(barrier.sessions))
-            if complete or time.monotonic() - since > self.BARRIER_WAIT_S:
-                if barrier.policy:
-                    self.update_policy(barrier)
-                self.retrain(barrier.agent, barrier=barrier.batch)
-            else:
-                waiting.append((since, barrier))
+            except Exception as exc:  # dropped, reported once: never retried on every idle tick
+                self.report_error("trainer/barrier", f"barrier {barrier.batch} failed: {type(exc).__name__}: {exc}")
         self.barriers = waiting
+
+    def _serve_barrier(self, since: float, barrier: TrainBarrier) -> bool:
+        """Serve one barrier if its dialogs are in; whether it must wait."""
+        if barrier.policy.endswith(".hierarchy"):  # chapter 6: nothing to learn from a partial batch
+            if f"{barrier.agent}|{barrier.batch}" in self.hierarchy_served or self._hierarchy_logged(barrier.sessions):
+                self.update_hierarchy(barrier)
+                return False
+            return True
+        complete = self.labels.finished(barrier.sessions) and (not barrier.policy or self._decided(barrier.sessions))
+        if complete or time.monotonic() - since > self.BARRIER_WAIT_S:
+            if barrier.policy:
+                self.update_policy(barrier)
+            self.retrain(barrier.agent, barrier=barrier.batch)
+            return False
+        return True
 
     def idle(self) -> None:
         self._serve_barriers()

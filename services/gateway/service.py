@@ -1,0 +1,89 @@
+"""The gateway on the bus (`opal web`): an HTTP server whose browser sessions are dialog
+sessions. It joins the bus as the `gateway` service (liveliness, health), publishes UserTurns,
+renders SystemActs, reports outcomes and surveys, and keeps each session's latest state
+server-side. The services behind it are started separately (`opal up`)."""
+from __future__ import annotations
+
+import sqlite3
+import threading
+from dataclasses import dataclass
+
+import uvicorn
+
+from services.gateway.dialogs import WebDialogs
+from services.gateway.sessions import SessionStore
+from services.gateway.web import create_app
+from services.runtime.service import Service
+from services.simulator.client import DialogClient
+
+
+@dataclass
+class WebSettings:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    setup: str = "human-study"  # | "objects" | "commands"
+    view: str = "pages"  # | "chat"
+    agent: str = "web"
+    reply_timeout: float = 30.0  # then the page says the services are away and keeps the answer
+    pretrain_epochs: int = 30
+
+
+class GatewayService(Service):
+    name = "gateway"
+
+    def __init__(self, bus, settings, web: WebSettings, instance: str | None = None):
+        super().__init__(bus, settings, instance)
+        self.web = web
+
+    def setup(self) -> None:
+        if self.web.setup == "commands":
+            from services.worlds.context import office_world
+            world = office_world(self.settings)
+        else:
+            from services.worlds.context import world_and_features
+            world, _ = world_and_features(self.settings)
+        self.client = DialogClient(self.bus, self.ns)
+        self.store = SessionStore()
+        self.dialogs = WebDialogs(self.client, self.settings, self.web.setup, self.web.agent, world,
+                                  self.web.reply_timeout, self.web.pretrain_epochs)
+        self.on_models(lambda announced: self.models.__setitem__(announced.name, announced.version))
+        app = create_app(self.dialogs, self.store, self.web.view, self.admin_figures)
+        self.server = uvicorn.Server(uvicorn.Config(app, host=self.web.host, port=self.web.port, log_level="warning",
+                                                    access_log=False))
+        self.threads = [threading.Thread(target=self.server.run, name="http", daemon=True),
+                        threading.Thread(target=self._prepare, name="prepare", daemon=True)]
+        for thread in self.threads:
+            thread.start()
+
+    def _prepare(self) -> None:
+        self._guarded("prepare", self.dialogs.prepare)
+
+    def admin_figures(self) -> dict:
+        sessions = sorted(self.store.all(), key=lambda s: s.updated)
+        finished = [s for s in sessions if s.finished]
+        return {"live": len(sessions) - len(finished), "finished": len(finished),
+                "success": f"{sum(s.outcome for s in finished) / len(finished):.2f}" if finished else "-",
+                "outcomes": [float(s.outcome) for s in finished],
+                "sessions": [{"session": s.state.session, "turns": s.state.turn,
+                              "status": "finished" if s.finished else "waiting" if s.pending else "live"}
+                             for s in sessions[-50:]],
+                "labels": self.label_counts(), "models": sorted(self.models.items())}
+
+    def label_counts(self) -> list[tuple[str, int]]:
+        """Labels the trainer stored for this agent, by predicate (the label store, read-only)."""
+        path = self.settings.run_dir / "labels.sqlite"
+        if not path.exists():
+            return []
+        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+            rows = db.execute("SELECT predicate, COUNT(*) FROM labels WHERE agent = ? GROUP BY predicate "
+                              "ORDER BY COUNT(*) DESC", (self.web.agent,)).fetchall()
+        return [(p, int(n)) for p, n in rows]
+
+    def health(self) -> dict:
+        return {**super().health(), "setup": self.web.setup, "ready": self.dialogs.ready,
+                "sessions": len(self.store.all())}
+
+    def teardown(self) -> None:
+        self.server.should_exit = True
+        self.threads[0].join(timeout=10)
+        self.client.shutdown()
