@@ -1,0 +1,144 @@
+"""`opal web` end to end: the services (`opal up`) and the gateway as real processes over Zenoh on
+loopback, and a person played by headless Chromium (Debian's, driven by Playwright) who clicks
+through a human-study dialog. Screenshots of each page go to $OPAL_TEST_ARTIFACTS (default
+runs/test-artifacts/web)."""
+from __future__ import annotations
+
+import os
+import re
+import sqlite3
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import httpx
+import pytest
+
+from replay.reader import iter_records
+from schemas.codec import decode
+from services.runtime.launch import stop_supervisor
+from services.runtime.service import Settings
+from tests.conftest import free_port, wait_until
+
+CHROMIUM = Path("/usr/bin/chromium")
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync"]
+pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+ARTIFACTS = Path(os.environ.get("OPAL_TEST_ARTIFACTS", "runs/test-artifacts/web"))
+
+
+@pytest.fixture(scope="module")
+def web(tmp_path_factory):
+    root = tmp_path_factory.mktemp("web")
+    patch = pytest.MonkeyPatch()
+    patch.setenv("OPAL_HOME", str(root / "home"))
+    settings = Settings(ns=f"web{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=root / "run",
+                        cache_dir=root / "cache", n_objects=800, extractor="handcrafted")
+    cli = [sys.executable, "-m", "services.cli"]
+    up = subprocess.run([*cli, "up", *settings.to_argv(), "--timeout", "200"], capture_output=True, text=True,
+                        timeout=300)
+    assert up.returncode == 0, up.stdout + up.stderr
+    port = free_port()
+    gateway = subprocess.Popen([*cli, "web", "--port", str(port), "--setup", "human-study", "--pretrain-epochs", "2",
+                                *settings.to_argv()], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+
+    def ready():
+        try:
+            return httpx.get(f"{url}/healthz", timeout=2).json()["ready"]
+        except httpx.HTTPError:
+            return False
+    try:
+        wait_until(ready, timeout=240, interval=0.5, message="the gateway's agent")
+        yield {"url": url, "settings": settings}
+    finally:
+        gateway.terminate()
+        gateway.wait(timeout=30)
+        stop_supervisor(settings.ns)
+        patch.undo()
+
+
+def test_a_person_completes_a_human_study_dialog_in_a_browser(web):
+    from playwright.sync_api import sync_playwright
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    seen = Counter()
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
+        page = browser.new_page()
+        page.goto(web["url"])
+        assert "Describe this image" in page.inner_text("#question")
+        assert page.locator("img").count() == 1  # the target
+        page.screenshot(path=ARTIFACTS / "1-describe.png")
+        page.fill("input[name=text]", "small")
+        page.click("text=Send")
+        for _ in range(30):
+            question = page.inner_text("#question")
+            kind = ("clarification" if "product you want" in question else "label" if "image below" in question
+                    else "example" if "Click the image" in question else "guess" if "looking for" in question
+                    else "survey")
+            if not seen[kind]:
+                page.screenshot(path=ARTIFACTS / f"{len(seen) + 2}-{kind}.png")
+            seen[kind] += 1
+            if kind == "survey":
+                break
+            if kind == "clarification":
+                assert page.locator(".grid img").count() >= 1  # example images of the property
+                page.click("text=No" if seen[kind] % 2 else "text=Yes")
+            elif kind == "label":
+                page.click("text=Yes")
+            elif kind == "example":
+                assert page.locator(".pick .grid button").count() > 1  # the active training set
+                page.locator(".pick .grid button").first.click()
+            else:
+                page.click("text=Yes")
+        assert seen["clarification"] and seen["label"] and seen["example"] and seen["guess"] == 1, seen
+        for question in ("understood", "questions", "sensible", "again"):
+            page.check(f"input[name={question}][value='3']")
+        page.fill("input[name=comment]", "clear questions")
+        page.click("text=Finish")
+        code = page.inner_text("#code")
+        page.screenshot(path=ARTIFACTS / "9-done.png")
+        admin = browser.new_page()
+        admin.goto(f"{web['url']}/admin")
+        assert "1 finished" in admin.inner_text("body")
+        admin.screenshot(path=ARTIFACTS / "10-admin.png")
+        browser.close()
+    assert re.fullmatch(r"[0-9A-F]{8}", code)
+    run = web["settings"].run_dir
+
+    def logged():
+        topics = Counter(r.topic for r in iter_records([run]))
+        return topics if topics["SurveyResponse"] and topics["Label"] else None
+    topics = wait_until(logged, timeout=30, message="the survey and the labels in the log")
+    survey = next(decode(r.data) for r in iter_records([run]) if r.topic == "SurveyResponse")
+    assert survey.completion_code == code and survey.answers == {k: 3 for k in survey.answers} and survey.success
+    # the description and every answer went over the bus; the guess's answer is the outcome
+    assert topics["UserTurn"] == topics["SystemAct"] == 1 + seen["clarification"] + seen["label"] + seen["example"]
+    assert topics["Outcome"] == 1
+    with sqlite3.connect(run / "labels.sqlite") as db:
+        stored = db.execute("SELECT COUNT(*) FROM labels WHERE agent = 'web' AND session = ?",
+                            (survey.session,)).fetchone()[0]
+    assert stored >= seen["clarification"] + seen["label"] + 1  # an example answer gives a positive
+
+
+def test_bad_requests_get_short_4xx_answers(web):
+    url = web["url"]
+    with httpx.Client(base_url=url, follow_redirects=True) as client:
+        first = client.get("/")
+        assert first.status_code == 200 and "csrf" in first.text
+        for path in ("/image/../../etc/passwd", "/image/%2e%2e/secret", "/image/999999", "/image/1"):
+            response = client.get(path)
+            assert 400 <= response.status_code < 500 and "Traceback" not in response.text
+        forged = client.post("/answer", data={"csrf": "forged", "text": "small"})
+        assert forged.status_code == 400 and "expired" in forged.text
+        csrf = re.search(r'name="csrf" value="([^"]+)"', first.text).group(1)
+        long = client.post("/answer", data={"csrf": csrf, "text": "x" * 5000})
+        assert long.status_code == 400 and "at most" in long.text
+        huge = client.post("/answer", content=b"a=" + b"x" * 100_000,
+                           headers={"content-type": "application/x-www-form-urlencoded"})
+        assert huge.status_code == 413
+    assert httpx.post(f"{url}/answer", data={"csrf": "x"}).status_code == 400  # no session cookie
+    assert time.time()  # the gateway is still up afterwards:
+    assert httpx.get(f"{url}/healthz").json()["ready"] is True
