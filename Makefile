@@ -10,6 +10,8 @@ $(STAMP): requirements.txt pyproject.toml
 	python3 -c "import ensurepip, venv" 2>/dev/null || (apt-get update -qq && apt-get install -y -qq python3-venv)
 	@# the emoji world renders Noto's colour emoji font
 	test -f /usr/share/fonts/truetype/noto/NotoColorEmoji.ttf || (apt-get update -qq && apt-get install -y -qq fonts-noto-color-emoji)
+	@# the web gateway's end-to-end tests drive Debian's Chromium with Playwright
+	test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq chromium)
 	python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements.txt
