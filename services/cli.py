@@ -387,6 +387,20 @@ def cmd_replay_dialogs(args) -> int:
     return 0
 
 
+def cmd_study_export(args) -> int:
+    from replay.play import classified, merged_records
+    from replay.study import export, study_sessions
+    try:
+        sessions = study_sessions(item.message for item in classified(merged_records(args.logs)) if item.message)
+    except FileNotFoundError as exc:
+        print(f"opal study export: {exc}", file=sys.stderr)
+        return 2
+    paths = export(sessions, args.out)
+    surveys = sum(1 for s in sessions if s["survey"])
+    print(f"{len(sessions)} session(s), {surveys} survey(s): " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="opal", description="opal: a dialog system that learns while it works.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -585,6 +599,15 @@ def main(argv: list[str] | None = None) -> int:
     web.add_argument("--pretrain-epochs", type=int, default=30,
                      help="human-study: the attribute-net's pretraining epochs at the agent's reset (default: 30)")
     web.set_defaults(func=cmd_web)
+
+    study = sub.add_parser("study", help="the web study's data")
+    study_sub = study.add_subparsers(dest="study_command", required=True)
+    export_help = "write the web sessions, answers and surveys of MCAP logs as CSV and JSON"
+    study_export = study_sub.add_parser("export", help=export_help, description=export_help + ".")
+    study_export.add_argument("logs", nargs="+", help="MCAP files or directories of them")
+    study_export.add_argument("--out", type=Path, required=True, help="folder for sessions.csv, answers.csv, "
+                              "surveys.csv and sessions.json")
+    study_export.set_defaults(func=cmd_study_export)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_arguments(demo)

@@ -4,12 +4,14 @@ through a human-study dialog. Screenshots of each page go to $OPAL_TEST_ARTIFACT
 runs/test-artifacts/web)."""
 from __future__ import annotations
 
+import csv
+import json
 import os
 import re
+import signal
 import sqlite3
 import subprocess
 import sys
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -40,22 +42,28 @@ def web(tmp_path_factory):
     up = subprocess.run([*cli, "up", *settings.to_argv(), "--timeout", "200"], capture_output=True, text=True,
                         timeout=300)
     assert up.returncode == 0, up.stdout + up.stderr
-    port = free_port()
-    gateway = subprocess.Popen([*cli, "web", "--port", str(port), "--setup", "human-study", "--pretrain-epochs", "2",
-                                *settings.to_argv()], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    url = f"http://127.0.0.1:{port}"
+    gateways, urls = [], {}
+    for setup, extra in (("human-study", ["--pretrain-epochs", "2", "--reply-timeout", "8"]),
+                         ("commands", ["--view", "chat", "--agent", "web-commands"]),
+                         ("objects", ["--agent", "inquisitive-web"])):
+        port = free_port()
+        gateways.append(subprocess.Popen([*cli, "web", "--port", str(port), "--setup", setup, *extra,
+                                          *settings.to_argv()], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        urls[setup] = f"http://127.0.0.1:{port}"
 
-    def ready():
+    def ready(url):
         try:
             return httpx.get(f"{url}/healthz", timeout=2).json()["ready"]
         except httpx.HTTPError:
             return False
     try:
-        wait_until(ready, timeout=240, interval=0.5, message="the gateway's agent")
-        yield {"url": url, "settings": settings}
+        for url in urls.values():
+            wait_until(lambda: ready(url), timeout=240, interval=0.5, message=f"the gateway at {url}")
+        yield {"url": urls["human-study"], "urls": urls, "settings": settings, "cli": cli}
     finally:
-        gateway.terminate()
-        gateway.wait(timeout=30)
+        for gateway in gateways:
+            gateway.terminate()
+            gateway.wait(timeout=30)
         stop_supervisor(settings.ns)
         patch.undo()
 
@@ -121,6 +129,71 @@ def test_a_person_completes_a_human_study_dialog_in_a_browser(web):
         stored = db.execute("SELECT COUNT(*) FROM labels WHERE agent = 'web' AND session = ?",
                             (survey.session,)).fetchone()[0]
     assert stored >= seen["clarification"] + seen["label"] + 1  # an example answer gives a positive
+    out = run.parent / "study"
+    done = subprocess.run([*web["cli"], "study", "export", str(run), "--out", str(out)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    with open(out / "answers.csv") as f:
+        answers = [row for row in csv.DictReader(f) if row["session"] == survey.session]
+    assert answers[0]["act"] == "description" and answers[0]["answer"] == "small"
+    assert Counter(a["act"] for a in answers[1:]) == {"clarification": seen["clarification"],
+                                                       "label_query": seen["label"], "example_query": seen["example"]}
+    with open(out / "surveys.csv") as f:
+        assert [row["completion_code"] for row in csv.DictReader(f)] == [code]
+
+
+def answer_any(client: httpx.Client, response: httpx.Response, say: str, limit: int = 30) -> list[str]:
+    """Answer whatever each page asks (text, yes, the first image) until the survey; the questions."""
+    asked = []
+    for _ in range(limit):
+        csrf = re.search(r'name="csrf" value="([^"]+)"', response.text).group(1)
+        question = re.search(r'id="question">([^<]*)', response.text).group(1)
+        asked.append(question)
+        if "A few questions" in question:
+            break
+        if 'name="text"' in response.text:
+            response = client.post("/answer", data={"csrf": csrf, "text": say})
+        elif 'class="pick"' in response.text:
+            response = client.post("/answer", data={"csrf": csrf, "answer": "none"})
+        else:
+            response = client.post("/answer", data={"csrf": csrf, "answer": "yes"})
+        assert response.status_code == 200, response.text[-500:]
+    return asked
+
+
+def test_command_dialogs_in_the_chat_view_and_object_dialogs(web):
+    with httpx.Client(base_url=web["urls"]["commands"], follow_redirects=True, timeout=60) as client:
+        first = client.get("/")
+        assert "What should the robot do?" in first.text
+        asked = answer_any(client, first, "bring robert a coffee")
+        assert any("bring coffee to Robert Brown" in q for q in asked) and "A few questions" in asked[-1]
+        assert 'class="chat"' in client.get("/").text  # the transcript
+    with httpx.Client(base_url=web["urls"]["objects"], follow_redirects=True, timeout=60) as client:
+        first = client.get("/")
+        assert "Describe the highlighted object" in first.text and first.text.count("<img") == 4
+        asked = answer_any(client, first, "the red one")
+        assert any("Is this the object?" in q for q in asked) and "A few questions" in asked[-1]
+    def reported():
+        agents = {decode(r.data).state.agent for r in iter_records([web["settings"].run_dir]) if r.topic == "Outcome"}
+        return {"web-commands", "inquisitive-web"} <= agents
+    wait_until(reported, timeout=30, message="both outcomes in the log")
+
+
+def test_the_page_says_so_while_the_services_are_away_and_the_dialog_resumes(web):
+    status = subprocess.run([*web["cli"], "status", "--ns", web["settings"].ns, "--endpoint", web["settings"].endpoint,
+                             "--json"], capture_output=True, text=True, timeout=60)
+    nlu = next(s["pid"] for s in json.loads(status.stdout)["services"] if s["service"] == "nlu")
+    with httpx.Client(base_url=web["url"], follow_redirects=True, timeout=60) as client:
+        page = client.get("/")
+        csrf = re.search(r'name="csrf" value="([^"]+)"', page.text).group(1)
+        os.kill(nlu, signal.SIGSTOP)  # nlu hangs: no answer comes back
+        try:
+            away = client.post("/answer", data={"csrf": csrf, "text": "small"})
+        finally:
+            os.kill(nlu, signal.SIGCONT)
+        assert away.status_code == 200 and "not answering right now" in away.text and "Try again" in away.text
+        back = client.post("/retry", data={"csrf": csrf})
+        assert "Does the property" in back.text or "Click the image" in back.text
 
 
 def test_bad_requests_get_short_4xx_answers(web):
@@ -140,5 +213,4 @@ def test_bad_requests_get_short_4xx_answers(web):
                            headers={"content-type": "application/x-www-form-urlencoded"})
         assert huge.status_code == 413
     assert httpx.post(f"{url}/answer", data={"csrf": "x"}).status_code == 400  # no session cookie
-    assert time.time()  # the gateway is still up afterwards:
-    assert httpx.get(f"{url}/healthz").json()["ready"] is True
+    assert httpx.get(f"{url}/healthz").json()["ready"] is True  # the gateway is still up afterwards
