@@ -1,0 +1,95 @@
+"""The web gateway's checks on what a browser sends, and its HTTP rules (path traversal, length
+and size limits, CSRF, no stack traces), on the in-memory bus with no services behind it."""
+from __future__ import annotations
+
+import re
+
+import pytest
+from starlette.testclient import TestClient
+
+from services.gateway.dialogs import WebDialogs
+from services.gateway.sessions import MAX_SESSIONS, MAX_TEXT, SURVEY, BadInput, SessionStore, choice, clean_text, \
+    image_choice, likert
+from services.gateway.web import create_app
+from services.runtime.bus import InMemoryBus
+from services.runtime.service import Settings
+from services.simulator.client import DialogClient
+
+
+def test_text_is_trimmed_and_limited():
+    assert clean_text("  bring   dave\n a coffee ") == "bring dave a coffee"
+    assert len(clean_text("x" * MAX_TEXT)) == MAX_TEXT
+    for bad in ("", "   ", None, "x" * (MAX_TEXT + 1)):
+        with pytest.raises(BadInput):
+            clean_text(bad)
+
+
+def test_only_offered_answers_and_images_are_accepted():
+    assert choice("yes", ["yes", "no"]) == "yes"
+    with pytest.raises(BadInput):
+        choice("maybe", ["yes", "no"])
+    assert image_choice("12", [3, 12]) == 12 and image_choice("none", [3]) is None
+    for bad in ("13", "-3", "../12", "12/../3", "", None, "1e3"):
+        with pytest.raises(BadInput):
+            image_choice(bad, [3, 12])
+
+
+def test_the_survey_needs_every_answer_on_the_scale():
+    full = {key: "2" for key, _ in SURVEY}
+    assert likert(full) == {key: 2 for key, _ in SURVEY}
+    for broken in ({**full, SURVEY[0][0]: "5"}, {**full, SURVEY[0][0]: "-1"}, {k: v for k, v in list(full.items())[1:]}):
+        with pytest.raises(BadInput):
+            likert(broken)
+
+
+def test_sessions_have_unguessable_ids_and_the_oldest_finished_are_forgotten():
+    store = SessionStore()
+    first = store.new("commands", lambda _: None)
+    assert store.get(first.id) is first and store.get("nope") is None and store.get(None) is None
+    assert len(first.id) >= 24 and first.id != first.csrf
+    with pytest.raises(BadInput):
+        first.check_csrf("forged")
+    first.check_csrf(first.csrf)
+    first.outcome = True
+    for _ in range(MAX_SESSIONS):
+        store.new("commands", lambda _: None)
+    assert store.get(first.id) is None and len(store.all()) == MAX_SESSIONS
+
+
+@pytest.fixture()
+def app(tmp_path):
+    bus = InMemoryBus()
+    settings = Settings(ns="unit", run_dir=tmp_path / "run")
+    dialogs = WebDialogs(DialogClient(bus, "unit"), settings, "commands", "web", world=None, reply_timeout=0.2)
+    client = TestClient(create_app(dialogs, SessionStore(), "chat", admin=lambda: {}), raise_server_exceptions=False)
+    yield client
+    bus.close()
+
+
+def csrf_of(response) -> str:
+    return re.search(r'name="csrf" value="([^"]+)"', response.text).group(1)
+
+
+def test_http_rules(app):
+    page = app.get("/")
+    assert page.status_code == 200 and "What should the robot do?" in page.text
+    cookie = page.headers.get("set-cookie") or "".join(r.headers.get("set-cookie", "") for r in page.history)
+    assert "httponly" in cookie.lower() and "samesite=strict" in cookie.lower()
+    assert page.headers["x-frame-options"] == "DENY" and "default-src 'self'" in page.headers["content-security-policy"]
+    for path in ("/image/../../etc/passwd", "/image/..%2f..%2fetc%2fpasswd", "/image/7", "/image/-1", "/nowhere"):
+        response = app.get(path)
+        assert response.status_code == 404 and "Traceback" not in response.text
+    csrf = csrf_of(page)
+    assert app.post("/answer", data={"csrf": "forged", "text": "hi"}).status_code == 400
+    assert app.post("/answer", data={"csrf": csrf, "text": "x" * (MAX_TEXT + 1)}).status_code == 400
+    assert app.post("/answer", content=b"text=" + b"x" * 20_000,
+                    headers={"content-type": "application/x-www-form-urlencoded"}).status_code == 413
+    assert app.post("/survey", data={"csrf": csrf}).status_code == 400  # no survey before the dialog ends
+
+
+def test_no_services_behind_the_gateway_keeps_the_answer_and_says_so(app):
+    page = app.get("/")
+    away = app.post("/answer", data={"csrf": csrf_of(page), "text": "bring dave a coffee"})
+    assert away.status_code == 200 and "not answering right now" in away.text
+    again = app.post("/retry", data={"csrf": csrf_of(page)})
+    assert "not answering right now" in again.text and "bring dave a coffee" in again.text  # kept, in the chat
