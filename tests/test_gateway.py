@@ -61,7 +61,7 @@ def app(tmp_path):
     bus = InMemoryBus()
     settings = Settings(ns="unit", run_dir=tmp_path / "run")
     dialogs = WebDialogs(DialogClient(bus, "unit"), settings, "commands", "web", world=None, reply_timeout=0.2)
-    client = TestClient(create_app(dialogs, SessionStore(), "chat", admin=lambda: {}), raise_server_exceptions=False)
+    client = TestClient(create_app(dialogs, SessionStore(), "chat", admin=dict), raise_server_exceptions=False)
     yield client
     bus.close()
 

@@ -58,7 +58,7 @@ def web(tmp_path_factory):
             return False
     try:
         for url in urls.values():
-            wait_until(lambda: ready(url), timeout=240, interval=0.5, message=f"the gateway at {url}")
+            wait_until(lambda url=url: ready(url), timeout=240, interval=0.5, message=f"the gateway at {url}")
         yield {"url": urls["human-study"], "urls": urls, "settings": settings, "cli": cli}
     finally:
         for gateway in gateways:
