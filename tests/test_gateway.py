@@ -44,7 +44,7 @@ def test_the_survey_needs_every_answer_on_the_scale():
 
 def test_sessions_have_unguessable_ids_and_the_oldest_finished_are_forgotten():
     store = SessionStore()
-    first = store.new("commands", lambda _: None)
+    first = store.new("commands", None)
     assert store.get(first.id) is first and store.get("nope") is None and store.get(None) is None
     assert len(first.id) >= 24 and first.id != first.csrf
     with pytest.raises(BadInput):
@@ -52,7 +52,7 @@ def test_sessions_have_unguessable_ids_and_the_oldest_finished_are_forgotten():
     first.check_csrf(first.csrf)
     first.outcome = True
     for _ in range(MAX_SESSIONS):
-        store.new("commands", lambda _: None)
+        store.new("commands", None)
     assert store.get(first.id) is None and len(store.all()) == MAX_SESSIONS
 
 

@@ -80,15 +80,9 @@ class WebDialogs:
                            train_objects=[], phase="testing", hierarchy=hierarchy), target
 
     def start(self, store) -> WebSession:
-        bus_session = f"web-{secrets.token_hex(6)}"  # the cookie's id never appears on the bus
-        holder = {}
-
-        def state_for(_: str) -> DialogState:
-            holder["state"], holder["target"] = self.first_state(bus_session)
-            return holder["state"]
-        session = store.new(self.setup, state_for)
-        session.target = holder["target"]
-        return session
+        """A new dialog; its bus name is not the cookie's id, so logs never carry the cookie."""
+        state, target = self.first_state(f"web-{secrets.token_hex(6)}")
+        return store.new(self.setup, state, target)
 
     def say(self, session: WebSession, text: str) -> None:
         """Send the person's turn and wait for the system's act; if the services do not answer in

@@ -59,7 +59,7 @@ class GatewayService(Service):
         self._guarded("prepare", self.dialogs.prepare)
 
     def admin_figures(self) -> dict:
-        sessions = sorted(self.store.all(), key=lambda s: s.updated)
+        sessions = sorted(self.store.all(), key=lambda s: s.started)
         finished = [s for s in sessions if s.finished]
         return {"live": len(sessions) - len(finished), "finished": len(finished),
                 "success": f"{sum(s.outcome for s in finished) / len(finished):.2f}" if finished else "-",

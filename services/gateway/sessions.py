@@ -77,7 +77,7 @@ class WebSession:
     outcome: bool | None = None
     survey: dict[str, int] | None = None
     completion_code: str = ""
-    updated: float = field(default_factory=time.time)
+    started: float = field(default_factory=time.time)
 
     @property
     def finished(self) -> bool:
@@ -95,14 +95,12 @@ class SessionStore:
         self.sessions: dict[str, WebSession] = {}
         self.lock = threading.RLock()
 
-    def new(self, mode: str, state_for, target: int = -1) -> WebSession:
-        """`state_for(session_id)` builds the dialog's first state."""
-        session_id = secrets.token_urlsafe(18)
-        session = WebSession(session_id, secrets.token_urlsafe(18), mode, state_for(session_id), target)
+    def new(self, mode: str, state: DialogState, target: int = -1) -> WebSession:
+        session = WebSession(secrets.token_urlsafe(18), secrets.token_urlsafe(18), mode, state, target)
         with self.lock:
-            self.sessions[session_id] = session
+            self.sessions[session.id] = session
             if len(self.sessions) > MAX_SESSIONS:
-                finished = sorted((s for s in self.sessions.values() if s.finished), key=lambda s: s.updated)
+                finished = sorted((s for s in self.sessions.values() if s.finished), key=lambda s: s.started)
                 for old in finished[:len(self.sessions) - MAX_SESSIONS]:
                     del self.sessions[old.id]
         return session
