@@ -2,7 +2,6 @@
 loopback), recorded and learned from like any other."""
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
@@ -14,11 +13,10 @@ from schemas.codec import decode
 from schemas.messages import ModelVersion
 from services.gateway.terminal import chat_commands, chat_objects
 from services.runtime.launch import stop_supervisor
-from services.runtime.service import Settings
 from services.simulator.client import DialogClient
 from services.trainer.command_learning import CommandDialogLog
 from services.worlds.context import world_and_features
-from tests.conftest import free_port, wait_until
+from tests.conftest import opal_up, wait_until
 
 
 @pytest.fixture(scope="module")
@@ -26,12 +24,8 @@ def deployment(tmp_path_factory):
     root = tmp_path_factory.mktemp("chat")
     patch = pytest.MonkeyPatch()
     patch.setenv("OPAL_HOME", str(root / "home"))
-    settings = Settings(ns=f"chat{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=root / "run",
-                        cache_dir=root / "cache", n_objects=240, extractor="handcrafted")
+    settings = opal_up(root, "chat", n_objects=240)
     cli = [sys.executable, "-m", "services.cli"]
-    up = subprocess.run([*cli, "up", *settings.to_argv(), "--timeout", "120"], capture_output=True, text=True,
-                        timeout=180)  # before this process opens any zenoh session
-    assert up.returncode == 0, up.stdout + up.stderr
     from services.runtime.zenoh_bus import ZenohBus
     bus = ZenohBus(endpoint=settings.endpoint)
     yield {"settings": settings, "client": DialogClient(bus, settings.ns), "cli": cli}

@@ -21,8 +21,7 @@ import pytest
 from replay.reader import iter_records
 from schemas.codec import decode
 from services.runtime.launch import stop_supervisor
-from services.runtime.service import Settings
-from tests.conftest import free_port, wait_until
+from tests.conftest import free_port, opal_up, wait_until
 
 CHROMIUM = Path("/usr/bin/chromium")
 FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
@@ -36,12 +35,8 @@ def web(tmp_path_factory):
     root = tmp_path_factory.mktemp("web")
     patch = pytest.MonkeyPatch()
     patch.setenv("OPAL_HOME", str(root / "home"))
-    settings = Settings(ns=f"web{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=root / "run",
-                        cache_dir=root / "cache", n_objects=800, extractor="handcrafted")
+    settings = opal_up(root, "web", n_objects=800)
     cli = [sys.executable, "-m", "services.cli"]
-    up = subprocess.run([*cli, "up", *settings.to_argv(), "--timeout", "200"], capture_output=True, text=True,
-                        timeout=300)
-    assert up.returncode == 0, up.stdout + up.stderr
     gateways, urls = [], {}
     for setup, extra in (("human-study", ["--pretrain-epochs", "2", "--reply-timeout", "8"]),
                          ("commands", ["--view", "chat", "--agent", "web-commands"]),
