@@ -31,23 +31,18 @@ EXAMPLES_SHOWN = 4  # example images of an attribute on a clarification page
 TEST_OBJECTS, TRAIN_OBJECTS = 4, 8  # objects setup
 
 
-
-
 class WebDialogs:
     def __init__(self, client, settings, setup: str, agent: str, world, reply_timeout: float = 30.0,
                  pretrain_epochs: int = 30):
-        from services.worlds.context import office_world, policy_pool_cache
+        from services.worlds.context import policy_pool_cache
         self.client, self.settings, self.setup, self.agent, self.world = client, settings, setup, agent, world
         self.reply_timeout = reply_timeout
         self.pretrain_epochs = pretrain_epochs
         self.ready = setup != "human-study"  # human-study waits for the trainer's reset of the agent
-        self.rng = np.random.default_rng(secrets.randbits(32))
         if setup == "human-study":
             cache = policy_pool_cache(settings)
             self.labels = cache.labels
             self.pools = cache.pools(settings.seed, HUMAN_STUDY["split_fractions"], [])["test"]
-        if setup == "commands":
-            self.office = office_world(settings)
 
     def prepare(self) -> None:
         """Human-study: the trainer pretrains and resets the agent (static levels, frozen)."""
@@ -64,15 +59,16 @@ class WebDialogs:
     # -- sessions -------------------------------------------------------------------------
     def first_state(self, bus_session: str) -> tuple[DialogState, int]:
         """The dialog's first state and its target (-1 for commands)."""
+        rng = np.random.default_rng(secrets.randbits(64))  # one per dialog: requests run on several threads
         if self.setup == "commands":
             return command_state(bus_session, self.agent, bus_session, False, explore=False, beam_size=10), -1
         if self.setup == "objects":
-            objects = self.rng.choice(self.world.n_objects, TEST_OBJECTS + TRAIN_OBJECTS, replace=False)
+            objects = rng.choice(self.world.n_objects, TEST_OBJECTS + TRAIN_OBJECTS, replace=False)
             test, train = [int(o) for o in objects[:TEST_OBJECTS]], [int(o) for o in objects[TEST_OBJECTS:]]
             state = DialogState(session=bus_session, agent=self.agent, round=0, training=True, test_objects=test,
-                                train_objects=train, seed=int(self.rng.integers(2**31)))
-            return state, int(self.rng.choice(test))
-        target = int(self.rng.choice(self.pools["classifier-test"]))
+                                train_objects=train, seed=int(rng.integers(2**31)))
+            return state, int(rng.choice(test))
+        target = int(rng.choice(self.pools["classifier-test"]))
         hierarchy = HierarchyState(dialog_seed=bus_session, split="test", split_seed=self.settings.seed,
                                    split_fractions=HUMAN_STUDY["split_fractions"], max_turns=HUMAN_STUDY["max_turns"],
                                    active_images=HUMAN_STUDY["active_images"], one_attribute=True)
