@@ -115,7 +115,7 @@ class WebDialogs:
         return [int(i) for i in self.pools["classifier-train"][h.train_positions]]
 
     def page(self, session: WebSession) -> dict:
-        """kind, text, images (ids the page shows), and for questions the answers offered."""
+        """The page's kind (which answers it takes), its text and the ids of the images it shows."""
         act = session.act
         if session.survey is not None:
             return {"kind": "done", "text": "Thank you!", "images": [], "code": session.completion_code}
@@ -153,7 +153,7 @@ class WebDialogs:
             having = [int(i) for i in self.pools["classifier-train"] if self.labels[i, h.pending.attribute]]
             examples = [int(i) for i in np.random.default_rng(h.pending.attribute).permutation(having)[:EXAMPLES_SHOWN]]
             return {"kind": "yes-no", "text": f"Does the property '{name}' apply to the product you want?",
-                    "examples": examples, "images": examples, "note": f"Images that have '{name}':"}
+                    "images": examples, "note": f"Images that have '{name}':"}
         if act.act == "label_query":
             image = self.train_images(session)[h.pending.image]
             return {"kind": "yes-no", "text": f"Does the property '{name}' apply to the image below?", "images": [image]}
