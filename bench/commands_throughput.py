@@ -1,0 +1,92 @@
+"""Chapter 3's experiment, dialogs per second in-process vs over the services, side by side in
+one run (a benchmark, not a test).
+
+  in-process  `run_experiment`: every agent in this process (the same pure functions per turn),
+  bus         `run_on_services`: the same dialogs through nlu, grounding, selection, policy and
+              trainer, each its own OS process over Zenoh on loopback (recorder on), the parser
+              and the KTD-Q policy learned by the trainer and announced at every barrier.
+
+Both count every dialog they ran (the bus also counts its imitation dialogs, which in-process
+runs once in `initial_agent`), over the wall time of the experiment alone: the services are live
+before the clock starts. The bus path checks that it gave the in-process rows.
+
+  python bench/commands_throughput.py [--batch-size 10] [--test-dialogs 20] [--concurrency 1 8] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
+from services.runtime.service import Settings  # noqa: E402
+from services.simulator.experiments.commands import (CommandDomain, CommandExperiment, run_experiment,  # noqa: E402
+                                                      summary_rows)
+from services.worlds.office import OfficeWorld  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batches", type=int, default=4)
+    parser.add_argument("--batch-size", type=int, default=10)
+    parser.add_argument("--test-dialogs", type=int, default=20)
+    parser.add_argument("--imitation", type=int, default=20)
+    parser.add_argument("--concurrency", type=int, nargs="+", default=[1, 8], help="bus: dialogs at once")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    config = CommandExperiment(batches=args.batches, batch_size=args.batch_size, test_dialogs=args.test_dialogs,
+                               heldout_commands=20, imitation_dialogs=args.imitation)
+    per_agent = config.batches * config.batch_size + 2 * config.test_dialogs
+    world = OfficeWorld.load()
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["OPAL_HOME"] = str(Path(tmp) / "home")  # a supervisor registry of this run only
+        settings = Settings(ns=f"cmdbench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
+                            run_dir=Path(tmp) / "run", cache_dir=Path(tmp) / "cache", n_objects=240,
+                            extractor="handcrafted", train_schedule="barrier")
+        pid = start_supervisor(settings)  # before this process opens zenoh
+        try:
+            started = time.perf_counter()
+            local = run_experiment(world, config)
+            in_process_s = time.perf_counter() - started
+            in_process_dialogs = len(config.agents) * per_agent + config.imitation_dialogs
+            from services.runtime.zenoh_bus import ZenohBus
+            from services.simulator.client import DialogClient
+            from services.simulator.experiments.commands_bus import run_on_services
+            from services.trainer.model_store import ModelStore
+            bus_runs = []
+            with ZenohBus(endpoint=settings.endpoint) as bus:
+                wait_live(bus, settings.ns, timeout=180, supervisor_pid=pid)
+                client = DialogClient(bus, settings.ns)
+                for concurrency in args.concurrency:
+                    started = time.perf_counter()
+                    results = run_on_services(client, ModelStore(settings.run_dir / "models"), CommandDomain(world),
+                                              config, f"b{concurrency}", concurrency)
+                    bus_runs.append({"concurrency": concurrency, "seconds": time.perf_counter() - started,
+                                     "dialogs": in_process_dialogs,
+                                     "same_rows": summary_rows(results) == summary_rows(local)})
+                client.shutdown()
+        finally:
+            stop_supervisor(settings.ns)
+    in_process_rate = in_process_dialogs / in_process_s
+    result = {"in_process": {"dialogs": in_process_dialogs, "seconds": in_process_s, "dialogs_per_s": in_process_rate},
+              "bus": [{**run, "dialogs_per_s": run["dialogs"] / run["seconds"],
+                       "in_process_over_bus": in_process_rate / (run["dialogs"] / run["seconds"])} for run in bus_runs]}
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"in-process: {in_process_dialogs} dialogs in {in_process_s:.1f} s = {in_process_rate:.1f} dialogs/s")
+    for run in result["bus"]:
+        print(f"bus, {run['concurrency']} at once: {run['dialogs']} dialogs in {run['seconds']:.1f} s = "
+              f"{run['dialogs_per_s']:.1f} dialogs/s; in-process / bus = {run['in_process_over_bus']:.2f}; "
+              f"same rows: {run['same_rows']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
