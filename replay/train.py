@@ -1,4 +1,5 @@
-"""`opal replay train`: rebuild every agent's classifier bank offline from a log.
+"""`opal replay train`: rebuild every agent's classifier bank offline from a log (and, for
+chapter 3's command dialogs, each agent's parser and KTD-Q policy: `train_command_agents`).
 
 Labels come from the log's `Label` messages and, as the trainer derives them, from the
 answers in it: each answering `Understanding` and every answered query in an `Outcome`'s
@@ -29,7 +30,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from replay.play import ReplayError, classified, log_metadata_records
-from schemas.messages import Candidates, Label, Outcome, SystemAct, Understanding
+from schemas.messages import Candidates, CommandReset, Label, Outcome, SystemAct, Understanding
 from services.runtime.service import Settings
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer, labels_from_dialog
@@ -46,6 +47,8 @@ class TrainingData:
     sources: Counter = field(default_factory=Counter)  # kept labels per source
     skipped: Counter = field(default_factory=Counter)  # records that are not opal messages
     dialog_messages: list = field(default_factory=list)  # Candidates, SystemActs, Outcomes: policy episodes
+    command_dialogs: dict[str, dict[str, Outcome]] = field(default_factory=dict)  # chapter 3: agent -> session -> outcome
+    command_goals: dict[str, list[int]] = field(default_factory=dict)  # chapter 3: an agent's last reset's goals
 
 
 def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
@@ -54,10 +57,17 @@ def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
     candidates: list[tuple[int, Label]] = []
     heard: dict[str, set[str]] = defaultdict(set)
     dialog_messages = []
+    command_dialogs: dict[str, dict[str, Outcome]] = defaultdict(dict)
+    command_goals: dict[str, list[int]] = {}
     for item in classified(records, skipped):
         message = item.message
         if isinstance(message, (Candidates, SystemAct, Outcome)):
             dialog_messages.append(message)
+        if isinstance(message, Outcome) and message.state.commands is not None:
+            command_dialogs[message.state.agent][message.state.session] = message
+            continue
+        if isinstance(message, CommandReset):
+            command_goals[message.agent] = message.goals
         if message is None:
             skipped["invalid"] += 1
         elif isinstance(message, Label):
@@ -71,7 +81,8 @@ def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
             heard[message.state.agent].update(message.state.description)
             candidates += [(2, label) for label in labels_from_dialog(message.state)]
     candidates.sort(key=lambda c: (c[1].session, c[1].turn, c[1].label_id, c[0], astuple(c[1])))
-    data = TrainingData(skipped=skipped, dialog_messages=dialog_messages)
+    data = TrainingData(skipped=skipped, dialog_messages=dialog_messages, command_dialogs=dict(command_dialogs),
+                        command_goals=command_goals)
     ids: set[str] = set()
     for source, label in candidates:
         if label.label_id in ids:
@@ -183,9 +194,41 @@ def train(data: TrainingData, settings: Settings, out: Path, seed: int, progress
             name, learned, detail = train_policy(data, policy, policy_epochs, progress)
             models.save(name, learned)
             hashes[name], details[name] = learned.content_hash(), detail
+        for name, model, detail in train_command_agents(data, settings):
+            version, path = models.save(name, model)
+            hashes[name], details[name] = model.content_hash(), {**detail, "version": version, "path": str(path)}
     finally:
         store.close()
     return {"hash": combined_hash(hashes), "models": hashes, "details": details}
+
+
+def train_command_agents(data: TrainingData, settings: Settings) -> list[tuple[str, object, dict]]:
+    """Chapter 3, per agent with logged command dialogs: the parser from the seed pairs (over
+    its last reset's goals, else every goal) and the pairs induced from every successful dialog;
+    the KTD-Q policy imitating the logged decisions, then one KTD-Q pass over their episodes;
+    both in session order. Deterministic."""
+    from services.grounding.knowledge_base import KnowledgeBase
+    from services.nlu.command_parser import parser_model
+    from services.trainer.command_learning import CommandAgentModels
+    from services.trainer.command_models import command_policy_model
+    from services.worlds.context import office_world
+    if not data.command_dialogs:
+        return []
+    office = office_world(settings)
+    kb = KnowledgeBase(office)
+    trained = []
+    for agent, dialogs in sorted(data.command_dialogs.items()):
+        models = CommandAgentModels.fresh(office, data.command_goals.get(agent, list(range(len(office.goals())))))
+        models.dialogs = dict(dialogs)
+        parser = models.learn_parser(kb)
+        sessions = sorted(dialogs)
+        imitated = models.learn_policy(sessions, "imitate")
+        learned = models.learn_policy(sessions, "learn")
+        detail = {"agent": agent, "dialogs": len(dialogs), "successes": sum(o.success for o in dialogs.values())}
+        trained.append((parser_model(agent), models.parser, {**detail, **parser}))
+        trained.append((command_policy_model(agent), models.policy,
+                        {**detail, "agreement": imitated["agreement"], "innovation": learned["innovation"]}))
+    return trained
 
 
 POLICY_BATCH = 100  # episodes per update, as the thesis' batches of dialogs
@@ -243,7 +286,7 @@ def format_table(result: dict) -> str:
         lines.append("skipped: " + ", ".join(f"{n} {k}" for k, n in sorted(data.skipped.items())))
     lines.append("")
     if not result["models"]:
-        lines.append("no labels or heard predicates in the log: nothing to train")
+        lines.append("no labels, heard predicates or command dialogs in the log: nothing to train")
     else:
         lines.append(f"{'model':28s} {'labels':>7s} {'predicates':>10s} {'classifiers':>11s} {'mean C(p)':>9s}  hash")
         for name, digest in sorted(result["models"].items()):
@@ -251,6 +294,12 @@ def format_table(result: dict) -> str:
             if "episodes" in d:  # a dialog policy
                 lines.append(f"{name:28s} {d['episodes']} episodes, {d['steps']} decisions, {d['epochs']} epochs, "
                              f"mean return {d['last_mean_return']:.1f}  {digest[:16]}")
+                continue
+            if "dialogs" in d:  # chapter 3's parser or policy
+                what = (f"{d['induced']:.0f} induced pairs" if "induced" in d else
+                        f"imitation agrees on {d['agreement']:.0%} of the decisions")
+                lines.append(f"{name:28s} {d['dialogs']} command dialogs ({d['successes']} successful), {what}  "
+                             f"{digest[:16]}")
                 continue
             lines.append(f"{name:28s} {d['labels']:>7d} {d['predicates']:>10d} {d['classifiers']:>11d} "
                          f"{d['mean_kappa']:>9.3f}  {digest[:16]}")

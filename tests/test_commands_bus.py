@@ -18,7 +18,7 @@ from services.trainer.command_learning import CommandDialogLog
 from tests.conftest import free_port
 
 COMMON = ["--batches", "2", "--batch-size", "6", "--test-dialogs", "5", "--heldout", "12", "--imitation", "10",
-          "--agents", "initial", "dialog", "batchwise"]
+          "--agents", "initial", "dialog", "full", "batchwise"]
 
 
 @pytest.fixture(scope="module")
@@ -62,13 +62,32 @@ def test_the_log_holds_every_turn_and_the_trainer_every_dialog(runs):
     assert turns > 0 and kinds["CommandCandidates"] == kinds["CommandGrounding"] == turns
     assert kinds["UserTurn"] == kinds["Understanding"] == turns
     # reported: the imitation dialogs and every agent's training dialogs (tests are not learned from)
-    assert len(finished) == 10 + 3 * 2 * 6
+    assert len(finished) == 10 + 4 * 2 * 6
     log = CommandDialogLog(run / "commands")
     agents = {name.split("-", 1)[1]: name for name in log.agents()}
-    assert set(agents) == {"imitation", "initial", "dialog", "batchwise"}
+    assert set(agents) == {"imitation", "initial", "dialog", "full", "batchwise"}
     goals, policy_from, ready, outcomes = log.load(agents["batchwise"])
     assert len(outcomes) == 12 and len(goals) == 100 and policy_from == agents["imitation"] and ready
     assert log.load(agents["imitation"])[2]  # imitated at its barrier
     # each agent: a reset, and one version of each model per barrier
     assert announced["imitation.parser"] >= 2 and announced["batchwise.parser"] >= 3
     assert announced["batchwise.command-policy"] >= 3
+
+
+def test_replay_train_rebuilds_the_parsers_from_the_log(runs, tmp_path):
+    """Offline, from the MCAP log alone: the parser learned from the seed pairs and every logged
+    dialog is the one the trainer announced for the agent that learned once, from them all
+    (full; batchwise induced its later pairs with an already retrained parser)."""
+    run = runs["root"] / "run"
+    done = subprocess.run([sys.executable, "-m", "services.cli", "replay", "train", str(run), "--out",
+                           str(tmp_path / "offline"), "--json"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    offline = json.loads(done.stdout)["models"]
+    announced = {}
+    for record in iter_records([run]):
+        if record.topic == "ModelVersion":
+            message = decode(record.data)
+            announced[message.name] = message.content_hash  # the last announcement wins
+    full = next(n for n in announced if n.endswith("-full.parser"))
+    assert offline[full] == announced[full]
+    assert any(n.endswith("-batchwise.command-policy") for n in offline)
