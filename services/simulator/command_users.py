@@ -48,7 +48,7 @@ class Paraphraser:
         if place.owner is None:
             return choose(("", "the "), rng) + choose(place.names, rng)
         name = self.person(place.owner, rng)
-        return choose((f"{name}'s office", f"the office of {name}", f"{name}'s office"), rng)
+        return choose((f"{name}'s office", f"the office of {name}", f"{name}'s office"), rng)  # possessive: 2 in 3
 
     def item(self, item_id: str, rng: np.random.Generator) -> str:
         return choose(("", "a ", "the "), rng) + choose(self.world.items[item_id].names, rng)
