@@ -82,6 +82,7 @@ def test_a_person_completes_a_human_study_dialog_in_a_browser(web):
                     else "example" if "Click the image" in question else "guess" if "looking for" in question
                     else "survey")
             if not seen[kind]:
+                page.wait_for_load_state("networkidle")  # every image of the grid drawn
                 page.screenshot(path=ARTIFACTS / f"{len(seen) + 2}-{kind}.png")
             seen[kind] += 1
             if kind == "survey":
