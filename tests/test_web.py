@@ -63,79 +63,93 @@ def web(tmp_path_factory):
         patch.undo()
 
 
-def test_a_person_completes_a_human_study_dialog_in_a_browser(web):
+def click_through(page, seen: Counter, shots: set) -> str:
+    """One human-study dialog in the browser, from the description to the completion code."""
+    assert "Describe this image" in page.inner_text("#question")
+    assert page.locator("img").count() == 1  # the target
+    if "describe" not in shots:
+        page.screenshot(path=ARTIFACTS / "1-describe.png")
+        shots.add("describe")
+    page.fill("input[name=text]", "small")
+    page.click("text=Send")
+    for _ in range(30):
+        question = page.inner_text("#question")
+        kind = ("clarification" if "product you want" in question else "label" if "image below" in question
+                else "example" if "Click the image" in question else "guess" if "looking for" in question
+                else "survey")
+        if kind not in shots:
+            page.wait_for_load_state("networkidle")  # every image of the grid drawn
+            page.screenshot(path=ARTIFACTS / f"{len(shots) + 1}-{kind}.png")
+            shots.add(kind)
+        seen[kind] += 1
+        if kind == "survey":
+            break
+        if kind == "clarification":
+            assert page.locator(".grid img").count() >= 1  # example images of the property
+            page.click("text=No" if seen[kind] % 2 else "text=Yes")
+        elif kind == "label":
+            page.click("text=Yes")
+        elif kind == "example":
+            assert page.locator(".pick .grid button").count() > 1  # the active training set
+            page.locator(".pick .grid button").first.click()
+        else:
+            page.click("text=Yes")
+    for question in ("understood", "questions", "sensible", "again"):
+        page.check(f"input[name={question}][value='3']")
+    page.fill("input[name=comment]", "clear questions")
+    page.click("text=Finish")
+    return page.inner_text("#code")
+
+
+def test_people_complete_human_study_dialogs_in_a_browser(web):
+    """Dialogs until the person has answered a clarification, a label query and an example query
+    (the static policy draws its active-learning queries, so one dialog may lack a kind)."""
     from playwright.sync_api import sync_playwright
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    seen = Counter()
+    seen, shots, codes = Counter(), set(), []
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
         page = browser.new_page()
         page.goto(web["url"])
-        assert "Describe this image" in page.inner_text("#question")
-        assert page.locator("img").count() == 1  # the target
-        page.screenshot(path=ARTIFACTS / "1-describe.png")
-        page.fill("input[name=text]", "small")
-        page.click("text=Send")
-        for _ in range(30):
-            question = page.inner_text("#question")
-            kind = ("clarification" if "product you want" in question else "label" if "image below" in question
-                    else "example" if "Click the image" in question else "guess" if "looking for" in question
-                    else "survey")
-            if not seen[kind]:
-                page.wait_for_load_state("networkidle")  # every image of the grid drawn
-                page.screenshot(path=ARTIFACTS / f"{len(seen) + 2}-{kind}.png")
-            seen[kind] += 1
-            if kind == "survey":
-                break
-            if kind == "clarification":
-                assert page.locator(".grid img").count() >= 1  # example images of the property
-                page.click("text=No" if seen[kind] % 2 else "text=Yes")
-            elif kind == "label":
-                page.click("text=Yes")
-            elif kind == "example":
-                assert page.locator(".pick .grid button").count() > 1  # the active training set
-                page.locator(".pick .grid button").first.click()
-            else:
-                page.click("text=Yes")
-        assert seen["clarification"] and seen["label"] and seen["example"] and seen["guess"] == 1, seen
-        for question in ("understood", "questions", "sensible", "again"):
-            page.check(f"input[name={question}][value='3']")
-        page.fill("input[name=comment]", "clear questions")
-        page.click("text=Finish")
-        code = page.inner_text("#code")
-        page.screenshot(path=ARTIFACTS / "9-done.png")
+        while len(codes) < 4 and not (seen["clarification"] and seen["label"] and seen["example"]):
+            if codes:
+                page.click("text=Another dialog")
+            codes.append(click_through(page, seen, shots))
+        page.screenshot(path=ARTIFACTS / "8-done.png")
+        assert seen["clarification"] and seen["label"] and seen["example"] and seen["guess"] == len(codes), seen
         admin = browser.new_page()
         admin.goto(f"{web['url']}/admin")
-        assert "1 finished" in admin.inner_text("body")
-        admin.screenshot(path=ARTIFACTS / "10-admin.png")
+        assert f"{len(codes)} finished" in admin.inner_text("body")
+        admin.screenshot(path=ARTIFACTS / "9-admin.png")
         browser.close()
-    assert re.fullmatch(r"[0-9A-F]{8}", code)
+    assert all(re.fullmatch(r"[0-9A-F]{8}", code) for code in codes) and len(set(codes)) == len(codes)
     run = web["settings"].run_dir
 
     def logged():
         topics = Counter(r.topic for r in iter_records([run]))
-        return topics if topics["SurveyResponse"] and topics["Label"] else None
-    topics = wait_until(logged, timeout=30, message="the survey and the labels in the log")
-    survey = next(decode(r.data) for r in iter_records([run]) if r.topic == "SurveyResponse")
-    assert survey.completion_code == code and survey.answers == {k: 3 for k in survey.answers} and survey.success
-    # the description and every answer went over the bus; the guess's answer is the outcome
-    assert topics["UserTurn"] == topics["SystemAct"] == 1 + seen["clarification"] + seen["label"] + seen["example"]
-    assert topics["Outcome"] == 1
+        return topics if topics["SurveyResponse"] == len(codes) and topics["Label"] else None
+    topics = wait_until(logged, timeout=30, message="the surveys and the labels in the log")
+    surveys = [decode(r.data) for r in iter_records([run]) if r.topic == "SurveyResponse"]
+    assert [s.completion_code for s in surveys] == codes
+    assert all(s.answers == {k: 3 for k in s.answers} and s.success for s in surveys)
+    # the descriptions and every answer went over the bus; each guess's answer is its outcome
+    questions = seen["clarification"] + seen["label"] + seen["example"]
+    assert topics["UserTurn"] == topics["SystemAct"] == len(codes) + questions
+    assert topics["Outcome"] == len(codes)
     with sqlite3.connect(run / "labels.sqlite") as db:
-        stored = db.execute("SELECT COUNT(*) FROM labels WHERE agent = 'web' AND session = ?",
-                            (survey.session,)).fetchone()[0]
+        stored = db.execute("SELECT COUNT(*) FROM labels WHERE agent = 'web'").fetchone()[0]
     assert stored >= seen["clarification"] + seen["label"] + 1  # an example answer gives a positive
     out = run.parent / "study"
     done = subprocess.run([*web["cli"], "study", "export", str(run), "--out", str(out)], capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     with open(out / "answers.csv") as f:
-        answers = [row for row in csv.DictReader(f) if row["session"] == survey.session]
-    assert answers[0]["act"] == "description" and answers[0]["answer"] == "small"
-    assert Counter(a["act"] for a in answers[1:]) == {"clarification": seen["clarification"],
-                                                       "label_query": seen["label"], "example_query": seen["example"]}
+        answers = list(csv.DictReader(f))
+    assert [a["answer"] for a in answers if a["act"] == "description"] == ["small"] * len(codes)
+    assert Counter(a["act"] for a in answers if a["act"] != "description") == {
+        "clarification": seen["clarification"], "label_query": seen["label"], "example_query": seen["example"]}
     with open(out / "surveys.csv") as f:
-        assert [row["completion_code"] for row in csv.DictReader(f)] == [code]
+        assert [row["completion_code"] for row in csv.DictReader(f)] == codes
 
 
 def answer_any(client: httpx.Client, response: httpx.Response, say: str, limit: int = 30) -> list[str]:
