@@ -106,6 +106,8 @@ def test_people_complete_human_study_dialogs_in_a_browser(web):
     (the static policy draws its active-learning queries, so one dialog may lack a kind)."""
     from playwright.sync_api import sync_playwright
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    for old in ARTIFACTS.glob("*.png"):  # this run's screenshots only
+        old.unlink()
     seen, shots, codes = Counter(), set(), []
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
