@@ -78,6 +78,7 @@ class WebSession:
     survey: dict[str, int] | None = None
     completion_code: str = ""
     started: float = field(default_factory=time.time)
+    lock: threading.RLock = field(default_factory=threading.RLock, repr=False, compare=False)
 
     @property
     def finished(self) -> bool:

@@ -77,35 +77,47 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
         session.check_csrf(form.get("csrf"))
         return session, form
 
+    def respond(session: WebSession, form) -> None:
+        """One answer, checked against the page it answers; a session's answers go one at a time
+        (a double click cannot send a turn twice)."""
+        with session.lock:
+            page = dialogs.page(session)
+            kind = page["kind"]
+            if kind in ("describe", "reply"):
+                dialogs.say(session, clean_text(form.get("text")))
+            elif kind == "yes-no":
+                dialogs.say(session, choice(form.get("answer"), ["yes", "no"]))
+            elif kind == "pick":
+                dialogs.say(session, dialogs.answer_text(page, image_choice(form.get("answer"), page["images"])))
+            elif kind in ("guess", "confirm-action"):
+                dialogs.finish(session, choice(form.get("answer"), ["yes", "no"]) == "yes")
+            else:
+                raise BadInput("this page takes no answer")
+
     async def answer(request: Request) -> Response:
         session, form = await posted(request)
-        page = dialogs.page(session)
-        kind = page["kind"]
-        if kind in ("describe", "reply"):
-            await run_in_threadpool(dialogs.say, session, clean_text(form.get("text")))
-        elif kind == "yes-no":
-            await run_in_threadpool(dialogs.say, session, choice(form.get("answer"), ["yes", "no"]))
-        elif kind == "pick":
-            picked = image_choice(form.get("answer"), page["images"])
-            await run_in_threadpool(dialogs.say, session, dialogs.answer_text(page, picked))
-        elif kind in ("guess", "confirm-action"):
-            right = choice(form.get("answer"), ["yes", "no"]) == "yes"
-            await run_in_threadpool(dialogs.finish, session, right)
-        else:
-            raise BadInput("this page takes no answer")
+        await run_in_threadpool(respond, session, form)
         return home(session)
 
     async def retry(request: Request) -> Response:
         session, _ = await posted(request)
-        await run_in_threadpool(dialogs.retry, session)
+
+        def again() -> None:
+            with session.lock:
+                dialogs.retry(session)
+        await run_in_threadpool(again)
         return home(session)
 
     async def survey(request: Request) -> Response:
         session, form = await posted(request)
-        if dialogs.page(session)["kind"] != "survey":
-            raise BadInput("there is no survey to fill in yet")
         comment = form.get("comment") or ""
-        await run_in_threadpool(dialogs.survey, session, likert(form), clean_text(comment) if comment.strip() else "")
+
+        def fill() -> None:
+            with session.lock:
+                if dialogs.page(session)["kind"] != "survey":
+                    raise BadInput("there is no survey to fill in now")
+                dialogs.survey(session, likert(form), clean_text(comment) if comment.strip() else "")
+        await run_in_threadpool(fill)
         return home(session)
 
     async def new(request: Request) -> Response:
