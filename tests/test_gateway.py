@@ -93,3 +93,13 @@ def test_no_services_behind_the_gateway_keeps_the_answer_and_says_so(app):
     assert away.status_code == 200 and "not answering right now" in away.text
     again = app.post("/retry", data={"csrf": csrf_of(page)})
     assert "not answering right now" in again.text and "bring dave a coffee" in again.text  # kept, in the chat
+
+
+def test_a_double_submit_sends_the_turn_once(app):
+    from concurrent.futures import ThreadPoolExecutor
+    page = app.get("/")
+    form = {"csrf": csrf_of(page), "text": "bring dave a coffee"}
+    with ThreadPoolExecutor(2) as pool:
+        statuses = sorted(pool.map(lambda _: app.post("/answer", data=form).status_code, range(2)))
+    assert statuses == [200, 400]  # the second found the first's page: no answer expected there
+    assert app.get("/").text.count("bring dave a coffee") == 1
