@@ -298,7 +298,7 @@ def cmd_web(args) -> int:
     import signal
     import threading
 
-    from services.gateway.service import GatewayService, WebSettings
+    from services.gateway.service import GatewayError, GatewayService, WebSettings
     from services.runtime.zenoh_bus import ZenohBus
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"), format="%(asctime)s gateway %(levelname)s %(message)s")
     settings = _settings(args)
@@ -314,6 +314,9 @@ def cmd_web(args) -> int:
         print(f"opal web: http://{args.host}:{args.port}/ ({args.setup}, {args.view}; admin: /admin)", flush=True)
         while not stop.wait(0.5):
             pass
+    except GatewayError as exc:
+        print(f"opal web: {exc}", file=sys.stderr)
+        return 2
     finally:
         service.stop()
         bus.close()

@@ -226,3 +226,10 @@ def test_bad_requests_get_short_4xx_answers(web):
         assert huge.status_code == 413
     assert httpx.post(f"{url}/answer", data={"csrf": "x"}).status_code == 400  # no session cookie
     assert httpx.get(f"{url}/healthz").json()["ready"] is True  # the gateway is still up afterwards
+
+
+def test_a_port_in_use_is_a_clear_error(web):
+    port = web["url"].rsplit(":", 1)[1]
+    done = subprocess.run([*web["cli"], "web", "--port", port, "--setup", "commands", *web["settings"].to_argv()],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and f"cannot serve HTTP on 127.0.0.1:{port}" in done.stderr

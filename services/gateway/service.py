@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import sqlite3
 import threading
+import time
 from dataclasses import dataclass
 
 import uvicorn
@@ -26,6 +27,10 @@ class WebSettings:
     agent: str = "web"
     reply_timeout: float = 30.0  # then the page says the services are away and keeps the answer
     pretrain_epochs: int = 30
+
+
+class GatewayError(RuntimeError):
+    pass
 
 
 class GatewayService(Service):
@@ -54,6 +59,11 @@ class GatewayService(Service):
                         threading.Thread(target=self._prepare, name="prepare", daemon=True)]
         for thread in self.threads:
             thread.start()
+        deadline = time.monotonic() + 20
+        while not self.server.started and self.threads[0].is_alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not self.server.started:
+            raise GatewayError(f"cannot serve HTTP on {self.web.host}:{self.web.port} (is the port in use?)")
 
     def _prepare(self) -> None:
         self._guarded("prepare", self.dialogs.prepare)
@@ -84,6 +94,7 @@ class GatewayService(Service):
                 "sessions": len(self.store.all())}
 
     def teardown(self) -> None:
-        self.server.should_exit = True
-        self.threads[0].join(timeout=10)
-        self.client.shutdown()
+        if hasattr(self, "server"):  # setup got that far
+            self.server.should_exit = True
+            self.threads[0].join(timeout=10)
+            self.client.shutdown()
