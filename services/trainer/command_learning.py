@@ -24,7 +24,7 @@ from schemas.messages import Outcome
 from services.grounding.command_wire import act_of
 from services.grounding.knowledge_base import KnowledgeBase
 from services.nlu.ccg.parser import SemanticParser
-from services.nlu.ccg.training import induced_pairs
+from services.nlu.ccg.training import retrain
 from services.nlu.command_parser import seed_parser
 from services.policy.command_ktdq import CommandPolicy, episode
 from services.worlds.office import Goal, OfficeWorld
@@ -54,17 +54,11 @@ class CommandAgentModels:
         return cls(parser, dict(parser.weights), pairs)
 
     def learn_parser(self, kb: KnowledgeBase) -> dict[str, float]:
-        pairs = list(self.seed_pairs)
-        for session in sorted(self.dialogs):
-            outcome = self.dialogs[session]
-            if outcome.success:  # the user agreed with the executed action
-                turns = [(act_of(t.act), t.text) for t in outcome.state.commands.turns]
-                pairs += induced_pairs(self.parser, kb, turns, executed_goal(outcome))
-        parser = SemanticParser(kb.world, weights=self.seed_weights)
-        fit = parser.fit(pairs, epochs=3)
-        self.parser = parser
-        return {"pairs": float(len(pairs)), "induced": float(len(pairs) - len(self.seed_pairs)),
-                "right": float(fit["right"])}
+        finished = [([(act_of(t.act), t.text) for t in o.state.commands.turns], executed_goal(o))
+                    for o in (self.dialogs[s] for s in sorted(self.dialogs))
+                    if o.success]  # the user agreed with the executed action
+        self.parser, metrics = retrain(self.parser, kb, self.seed_weights, self.seed_pairs, finished)
+        return metrics
 
     def learn_policy(self, sessions: list[str], how: str) -> dict[str, float]:
         episodes = [episode(self.dialogs[s].state.commands.steps, self.dialogs[s].success) for s in sessions

@@ -9,6 +9,7 @@ with no such parse are dropped.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from services.grounding.his_belief import Act
@@ -65,6 +66,21 @@ def induced_pairs(parser: SemanticParser, kb: KnowledgeBase, turns: list[tuple[A
         if pair is not None:
             pairs.append(pair)
     return pairs
+
+
+def retrain(current: SemanticParser, kb: KnowledgeBase, seed_weights: dict[str, float],
+            seed_pairs: list[tuple[str, str]], finished: Iterable[tuple[list[tuple[Act, str]], Goal]],
+            epochs: int = 3) -> tuple[SemanticParser, dict[str, float]]:
+    """Section 3.4's retraining: from the seed weights, on the seed pairs plus the pairs induced
+    (with the `current` parser) from each successful dialog, given as (its turns, the goal it
+    executed). Returns the new parser and what it was fit on."""
+    pairs = list(seed_pairs)
+    for turns, goal in finished:
+        pairs += induced_pairs(current, kb, turns, goal)
+    parser = SemanticParser(kb.world, weights=seed_weights)
+    fit = parser.fit(pairs, epochs=epochs)
+    return parser, {"pairs": float(len(pairs)), "induced": float(len(pairs) - len(seed_pairs)),
+                    "right": float(fit["right"])}
 
 
 def template_pairs(parser: SemanticParser, kb: KnowledgeBase, goals: list[Goal]) -> list[tuple[str, str]]:

@@ -28,7 +28,7 @@ from services.grounding.command_wire import act_of
 from services.grounding.his_belief import Act, GoalSpace
 from services.grounding.knowledge_base import KnowledgeBase
 from services.nlu.ccg.parser import SemanticParser
-from services.nlu.ccg.training import induced_pairs
+from services.nlu.ccg.training import retrain
 from services.nlu.command_parser import seed_parser, understand_command
 from services.policy.command_decide import decide_command
 from services.policy.command_ktdq import CommandPolicy, Step, episode
@@ -170,14 +170,9 @@ def learn(agent: CommandAgent, schedule: dict, domain: CommandDomain, initial: S
           seed_pairs: list[tuple[str, str]], dialogs: list[CommandDialog], new: list[CommandDialog]) -> None:
     """Retrain the parser from the seed pairs and every dialog's induced pairs; one KTD-Q pass
     over the new dialogs."""
-    if schedule["parser"]:
-        pairs = list(seed_pairs)
-        for dialog in dialogs:
-            if dialog.success:  # the user agreed with the executed action
-                pairs += induced_pairs(agent.parser, domain.kb, dialog.turns, dialog.executed)
-        parser = SemanticParser(domain.world, weights=initial.weights)
-        parser.fit(pairs, epochs=3)
-        agent.parser = parser
+    if schedule["parser"]:  # from the dialogs whose user agreed with the executed action
+        agent.parser, _ = retrain(agent.parser, domain.kb, initial.weights, seed_pairs,
+                                  [(d.turns, d.executed) for d in dialogs if d.success])
     if schedule["policy"]:
         agent.policy.learn([d.steps for d in new])
 
