@@ -210,7 +210,7 @@ def train_command_agents(data: TrainingData, settings: Settings) -> list[tuple[s
     from services.grounding.knowledge_base import KnowledgeBase
     from services.nlu.command_parser import parser_model
     from services.trainer.command_learning import CommandAgentModels
-    from services.trainer.command_models import command_policy_model
+    from services.trainer.model_store import command_policy_model
     from services.worlds.context import office_world
     if not data.command_dialogs:
         return []

@@ -11,8 +11,7 @@ from services.nlu.command_parser import seed_parser, understand_command
 from services.nlu.answers import parse_example, parse_yes_no
 from services.nlu.predicates import extract_predicates
 from services.runtime.service import Service
-from services.trainer.command_models import CommandModels
-from services.trainer.model_store import ModelStore
+from services.trainer.model_store import AnnouncedModels, ModelStore
 from services.worlds.context import office_world, policy_pool_cache, world_and_features
 
 
@@ -79,15 +78,15 @@ class NluService(Service):
 
     def setup(self) -> None:
         self.office = office_world(self.settings)
-        self.parsers = CommandModels(self, ModelStore(self.settings.run_dir / "models"), ".parser",
-                                     lambda path: SemanticParser.load(self.office, path))
+        self.parsers = AnnouncedModels(self, ModelStore(self.settings.run_dir / "models"), ".parser",
+                                       lambda path: SemanticParser.load(self.office, path), warm_start=True)
         self.seed = None  # the seed-initialised parser, for agents the trainer has not trained
         self.on_models(self.parsers.take)
         self.on("dialog/*/user", UserTurn, self._on_turn)
 
     def _on_turn(self, turn: UserTurn, key: str) -> None:
         if turn.state.commands is not None:
-            parser, versions = self.parsers.of(turn.state.agent)
+            parser, versions = self.parsers.get(turn.state.agent)
             if parser is None:
                 self.seed = self.seed or seed_parser(self.office)[0]
                 parser = self.seed

@@ -26,9 +26,8 @@ from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
 from services.selection.hierarchical_candidates import TurnCandidates
 from services.selection.service import as_action, as_query
-from services.trainer.command_models import CommandModels
 from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
-from services.trainer.model_store import ModelStore
+from services.trainer.model_store import AnnouncedModels, ModelStore
 from services.worlds.context import office_world
 
 HIERARCHY_ACTS = {"clarify": "clarification", "label": "label_query", "example": "example_query"}
@@ -78,7 +77,8 @@ class PolicyService(Service):
                 self.models[name] = version
         self.hierarchies = HierarchyModels(self, self.store)
         self.office = office_world(self.settings)
-        self.command_policies = CommandModels(self, self.store, ".command-policy", CommandPolicy.load)
+        self.command_policies = AnnouncedModels(self, self.store, ".command-policy", CommandPolicy.load,
+                                                warm_start=True)
         self.on_models(self._on_model)
         self.on("dialog/*/command-candidates", CommandCandidates, self._on_command_candidates)
         self.on("dialog/*/candidates", Candidates, self._on_candidates)
@@ -89,7 +89,7 @@ class PolicyService(Service):
         self.emit(decide_hierarchy(candidates, model))
 
     def _on_command_candidates(self, candidates: CommandCandidates, key: str) -> None:
-        policy, versions = self.command_policies.of(candidates.state.agent)  # none yet: the static policy
+        policy, versions = self.command_policies.get(candidates.state.agent)  # none yet: the static policy
         self.emit(decide_command(candidates, policy, self.office, versions))
 
     def _on_model(self, announced: ModelVersion) -> None:

@@ -15,6 +15,7 @@ from services.grounding.attribute_net import AttributeNet, AttributeNetSettings
 from services.policy.hierarchical_learned import Condition, HierarchicalPolicy
 from services.policy.hierarchical_static import StaticHierarchySettings
 from services.selection.hierarchical_candidates import DescriptionHistory
+from services.trainer.model_store import AnnouncedModels
 
 LEVELS = ("clarification", "active", "decision")
 
@@ -70,29 +71,9 @@ class HierarchyModel:
         return cls(net, arrays["f1"].copy(), arrays["known"].copy(), history, condition, policy)
 
 
-class HierarchyModels:
-    """The "<agent>.hierarchy" models a service acts with: the latest announced version of each
-    (fetched from the trainer when not on this host, its content hash checked)."""
+class HierarchyModels(AnnouncedModels):
+    """The "<agent>.hierarchy" models a service acts with (`of` raises LookupError before the
+    agent's reset was announced)."""
 
     def __init__(self, service, store):
-        self.service = service
-        self.store = store
-        self.loaded: dict[str, HierarchyModel] = {}
-
-    def take(self, announced) -> bool:
-        """Load an announced newer version; whether the announcement was a hierarchy model."""
-        if not announced.name.endswith(".hierarchy"):
-            return False
-        service = self.service
-        if announced.version > service.models.get(announced.name, 0):
-            self.loaded[announced.name] = self.store.fetch_verified(announced, service.bus, service.ns,
-                                                                    HierarchyModel.load)
-            service.models[announced.name] = announced.version
-        return True
-
-    def of(self, agent: str) -> tuple[HierarchyModel, dict[str, int]]:
-        """The agent's model and its version (for the messages' model_versions)."""
-        name = hierarchy_model(agent)
-        if name not in self.loaded:
-            raise LookupError(f"no model {name} announced yet")
-        return self.loaded[name], {name: self.service.models[name]}
+        super().__init__(service, store, ".hierarchy", HierarchyModel.load)

@@ -84,7 +84,55 @@ def agent_of(model_name: str) -> str:
     return model_name.removesuffix(".classifiers")
 
 
-
 def policy_model(agent: str) -> str:
     """A learned dialog policy (chapter 5), named by the agent that learns it."""
     return f"{agent}.policy"
+
+
+def command_policy_model(agent: str) -> str:
+    """Chapter 3's KTD-Q command-dialog policy of an agent."""
+    return f"{agent}.command-policy"
+
+
+class AnnouncedModels:
+    """The models of one kind (names ending in `suffix`) a service acts with: each agent's latest
+    announced version, fetched from the trainer when not on this host, its content hash checked.
+    With `warm_start`, the latest version in the store is in use from the start (after a restart)."""
+
+    def __init__(self, service, store: ModelStore, suffix: str, load: Callable[[Path], object],
+                 warm_start: bool = False):
+        self.service = service
+        self.store = store
+        self.suffix = suffix
+        self.load = load
+        self.loaded: dict[str, object] = {}
+        for name in store.names() if warm_start else ():
+            version = store.latest(name) if name.endswith(suffix) else None
+            if version is not None:
+                self.loaded[name] = load(store.path(name, version))
+                service.models[name] = version
+
+    def take(self, announced) -> bool:
+        """Load an announced newer version; whether the announcement was one of these models."""
+        if not announced.name.endswith(self.suffix):
+            return False
+        service = self.service
+        if announced.version > service.models.get(announced.name, 0):
+            self.loaded[announced.name] = self.store.fetch_verified(announced, service.bus, service.ns, self.load)
+            service.models[announced.name] = announced.version
+        return True
+
+    def get(self, agent: str) -> tuple[object | None, dict[str, int]]:
+        """The agent's model and its version (for the messages' model_versions), or None before any."""
+        name = f"{agent}{self.suffix}"
+        if name not in self.loaded:
+            return None, {}
+        return self.loaded[name], {name: self.service.models[name]}
+
+    def of(self, agent: str) -> tuple[object, dict[str, int]]:
+        """As `get`, for a model the dialog cannot do without."""
+        model, versions = self.get(agent)
+        if model is None:
+            raise LookupError(f"no model {agent}{self.suffix} announced yet")
+        return model, versions
+

@@ -41,12 +41,11 @@ from services.policy.reinforce import ReinforcePolicy
 from services.runtime.service import Service
 from services.trainer.attribute_updates import pretrain
 from services.trainer.command_learning import CommandAgentModels, CommandDialogLog, learn_continuously
-from services.trainer.command_models import command_policy_model
 from services.trainer.hierarchy_learning import HierarchyAgent, LoggedDialog
 from services.trainer.hierarchy_model import hierarchy_model
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer, labels_from_dialog, labels_from_hierarchy
-from services.trainer.model_store import ModelStore, classifiers_model
+from services.trainer.model_store import ModelStore, classifiers_model, command_policy_model
 from services.worlds.context import feature_contexts, office_world, policy_pool_cache, world_and_features
 
 

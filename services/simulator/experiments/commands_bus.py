@@ -18,7 +18,7 @@ from services.nlu.command_parser import parser_model
 from services.simulator.experiments.commands import (AGENTS, CommandDialog, CommandDomain, CommandExperiment,
                                                       dialog_state, draw_goals, heldout_commands, play_dialog,
                                                       recall, split_goals)
-from services.trainer.command_models import command_policy_model
+from services.trainer.model_store import command_policy_model
 
 MODEL_SERVICES = {"parser": ["nlu"], "policy": ["policy"]}
 
