@@ -31,6 +31,16 @@ EXAMPLES_SHOWN = 4  # example images of an attribute on a clarification page
 TEST_OBJECTS, TRAIN_OBJECTS = 4, 8  # objects setup
 
 
+def object_dialog_state(world, session: str, agent: str, rng: np.random.Generator, test_size: int = TEST_OBJECTS,
+                        train_size: int = TRAIN_OBJECTS) -> DialogState:
+    """A chapter 4 dialog's first state: test objects the target is among, training objects the
+    system may ask about, and the dialog's seed, all drawn from `rng`."""
+    objects = rng.choice(world.n_objects, test_size + train_size, replace=False)
+    test, train = [int(o) for o in objects[:test_size]], [int(o) for o in objects[test_size:]]
+    return DialogState(session=session, agent=agent, round=0, training=True, test_objects=test, train_objects=train,
+                       seed=int(rng.integers(2**31)))
+
+
 class WebDialogs:
     def __init__(self, client, settings, setup: str, agent: str, world, reply_timeout: float = 30.0,
                  pretrain_epochs: int = 30):
@@ -63,11 +73,8 @@ class WebDialogs:
         if self.setup == "commands":
             return command_state(bus_session, self.agent, bus_session, False, explore=False, beam_size=10), -1
         if self.setup == "objects":
-            objects = rng.choice(self.world.n_objects, TEST_OBJECTS + TRAIN_OBJECTS, replace=False)
-            test, train = [int(o) for o in objects[:TEST_OBJECTS]], [int(o) for o in objects[TEST_OBJECTS:]]
-            state = DialogState(session=bus_session, agent=self.agent, round=0, training=True, test_objects=test,
-                                train_objects=train, seed=int(rng.integers(2**31)))
-            return state, int(rng.choice(test))
+            state = object_dialog_state(self.world, bus_session, self.agent, rng)
+            return state, int(rng.choice(state.test_objects))
         target = int(rng.choice(self.pools["classifier-test"]))
         hierarchy = HierarchyState(dialog_seed=bus_session, split="test", split_seed=self.settings.seed,
                                    split_fractions=HUMAN_STUDY["split_fractions"], max_turns=HUMAN_STUDY["max_turns"],

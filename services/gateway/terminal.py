@@ -16,7 +16,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from schemas.messages import DialogState, Outcome
+from schemas.messages import Outcome
+from services.gateway.dialogs import object_dialog_state
 from services.nlu.answers import parse_yes_no
 from services.simulator.experiments.commands import dialog_state
 
@@ -77,16 +78,17 @@ def chat_objects(client, world, agent: str, read: Callable[[str], str], write: C
     """Chapter 4's object dialogs until the person quits; returns how many were finished."""
     ask, finished, stamp = asker(read), 0, time.strftime("%Y%m%d-%H%M%S")
     rng = np.random.default_rng(seed)
-    while True:
-        objects = rng.choice(world.n_objects, test_size + train_size, replace=False)
-        test, train = [int(o) for o in objects[:test_size]], [int(o) for o in objects[test_size:]]
-        write("robot> The objects in front of us:")
-        for o in test:
+
+    def show(objects: list[int]) -> None:
+        for o in objects:
             write(f"  object {o}: {', '.join(a for a in world.attributes if world.has(o, a))}")
-        write("robot> Think of one of them and describe it to me (type quit to leave).")
+    while True:
         session = f"chat-{agent}-{stamp}-{finished}"
-        state = DialogState(session=session, agent=agent, round=0, training=True, test_objects=test,
-                            train_objects=train, seed=int(rng.integers(2**31)))
+        state = object_dialog_state(world, session, agent, rng, test_size, train_size)
+        test = state.test_objects
+        write("robot> The objects in front of us:")
+        show(test)
+        write("robot> Think of one of them and describe it to me (type quit to leave).")
         client.open(session)
         try:
             text = ask("you> ")
@@ -95,8 +97,7 @@ def chat_objects(client, world, agent: str, read: Callable[[str], str], write: C
                 act = client.wait_act(session, timeout)
                 write(f"robot> {act.text}")
                 if act.act == "example_query":
-                    for o in act.state.train_objects:
-                        write(f"  object {o}: {', '.join(a for a in world.attributes if world.has(o, a))}")
+                    show(act.state.train_objects)
                 if act.act == "guess":
                     answer = ask(f"robot> Which object was it? {test} ")
                     target = next((o for o in test if str(o) in answer.split()), -1)
