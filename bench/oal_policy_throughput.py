@@ -15,7 +15,6 @@ cached and the services live before the clock starts.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -24,6 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.throughput_report import report, throughput  # noqa: E402
 from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
 from services.runtime.service import Settings  # noqa: E402
 from services.simulator.experiments.oal_policy import (PolicyExperiment, run_experiment,  # noqa: E402
@@ -72,18 +72,9 @@ def main() -> int:
                 client.shutdown()
         finally:
             stop_supervisor(settings.ns)
-    in_process_rate = in_process_dialogs / in_process_s
-    result = {"in_process": {"dialogs": in_process_dialogs, "seconds": in_process_s, "dialogs_per_s": in_process_rate},
-              "bus": [{**run, "dialogs_per_s": run["dialogs"] / run["seconds"],
-                       "in_process_over_bus": in_process_rate / (run["dialogs"] / run["seconds"])} for run in bus_runs],
-              "world": args.world, "batch_size": args.batch_size, "batches": args.batches}
-    if args.json:
-        print(json.dumps(result, indent=2))
-        return 0
-    print(f"in-process: {in_process_dialogs} dialogs in {in_process_s:.1f} s = {in_process_rate:.1f} dialogs/s")
-    for run in result["bus"]:
-        print(f"bus, {run['concurrency']} at once: {run['dialogs']} dialogs in {run['seconds']:.1f} s = "
-              f"{run['dialogs_per_s']:.1f} dialogs/s; in-process / bus = {run['in_process_over_bus']:.2f}")
+    result = {**throughput(in_process_dialogs, in_process_s, bus_runs), "world": args.world,
+              "batch_size": args.batch_size, "batches": args.batches}
+    report(result, args.json)
     return 0
 
 
