@@ -75,7 +75,7 @@ class TrainerService(Service):
     OPEN_DIALOGS = 10_000  # policy-learning dialogs whose decisions are held until their outcome
 
     def setup(self) -> None:
-        _, self.features = world_and_features(self.settings)
+        self.world, self.features = world_and_features(self.settings)
         self.contexts = feature_contexts(self.settings)
         self.labels = LabelStore(self.settings.run_dir / "labels.sqlite")
         self.store = ModelStore(self.settings.run_dir / "models")
@@ -379,10 +379,8 @@ class TrainerService(Service):
         # the outcome carries every answer of the dialog: nothing is lost if an answer's
         # Understanding was missed (labels deduplicate by id)
         self.labels.hear(state.agent, state.description)
-        labels = labels_from_dialog(state)
-        if state.hierarchy is not None:  # chapter 6: what people and simulated users taught, for good
-            world, _ = world_and_features(self.settings)
-            labels = labels_from_hierarchy(state, outcome.target, world.attributes)
+        labels = (labels_from_hierarchy(state, outcome.target, self.world.attributes) if state.hierarchy is not None
+                  else labels_from_dialog(state))  # chapter 6: what people and simulated users taught, for good
         self._learn(labels, publish=True)
         self.labels.finish(state.session, state.agent, state.description, outcome.success)
         self.emit(Committed(session=state.session, labels=len(labels)))  # only after the commit
