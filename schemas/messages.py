@@ -127,6 +127,7 @@ class DialogState:
     turn: int = 0
     seed: int = 0  # the dialog's random seed: every service draws from (seed, turn), so replays repeat
     description: list[str] = field(default_factory=list)  # predicates of the user's description
+    words: dict[str, str] = field(default_factory=dict)  # predicate (stem) -> the word the user typed, for questions
     asked: list[Query] = field(default_factory=list)  # answered queries, in order
     pending: Optional[Query] = None  # the query awaiting the user's answer
     # chapter 5: "" = the chapter 4 agent named by `agent`; "static" = the static policy of
@@ -502,6 +503,43 @@ class Handoff:
 
 
 @dataclass
+class StudyAnswer:
+    """One answer a person gave on a web page, with what the page showed: the property word it
+    asked about and the ids of its images (`opal study export` writes these)."""
+
+    KIND = "StudyAnswer"
+    VERSION = 1
+    session: str
+    agent: str
+    turn: int  # the dialog's turn the answer was sent in
+    act: str  # "description" | "clarification" | "label_query" | "example_query" | "guess"
+    question: str  # the page's question, as the person read it
+    property: str  # the property word asked about ("" for the description and the guess)
+    images: list[int]  # the images the page showed, the target first when it was shown
+    answer: str  # "yes" | "no" | "can't tell" | "none of these" | an image id | the text typed
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/gateway/answer/{self.session}"
+
+
+@dataclass
+class SessionAbandoned:
+    """A web session the person left idle for the gateway's session timeout: it ends here
+    (its memory is freed), unfinished or, with `finished`, with only the survey left."""
+
+    KIND = "SessionAbandoned"
+    VERSION = 1
+    session: str
+    agent: str
+    turns: int
+    idle_s: float
+    finished: bool
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/gateway/abandoned/{self.session}"
+
+
+@dataclass
 class BusError:
     KIND = "BusError"
     VERSION = 1
@@ -517,7 +555,8 @@ class BusError:
 
 MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
             Committed, Handoff, BusError, AttributeGrounding, HierarchyCandidates, HierarchyReset,
-            CommandGrounding, CommandCandidates, CommandReset, CommandBarrier, SurveyResponse)
+            CommandGrounding, CommandCandidates, CommandReset, CommandBarrier, SurveyResponse, StudyAnswer,
+            SessionAbandoned)
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
 NESTED = (DialogState, Query, PredicateInfo, CandidateQuery, HierarchyQuery, HierarchyLabel, HierarchyState,
           CommandAct, CommandPartition, CommandTurn, CommandStep, CommandState, CommandParse, CommandHypothesis)

@@ -16,7 +16,7 @@ from schemas.messages import (
     CommandGrounding, CommandHypothesis, CommandParse, CommandPartition, CommandReset, CommandState, CommandStep,
     CommandTurn, Committed, DialogState, Grounding, Handoff, HierarchyCandidates, HierarchyLabel, HierarchyQuery,
     HierarchyReset, HierarchyState, Label, ModelVersion, Outcome, PredicateInfo, Query, SystemAct, TrainBarrier,
-    SurveyResponse, Understanding, UserTurn,
+    SessionAbandoned, StudyAnswer, SurveyResponse, Understanding, UserTurn,
 )
 
 
@@ -24,6 +24,7 @@ def make_state(**changes) -> DialogState:
     state = DialogState(
         session="s-42", agent="inquisitive-c1", round=2, training=True, test_objects=[3, 7, 11],
         train_objects=[20, 21, 22, 23], turn=4, seed=987654, description=["red", "mug"],
+        words={"red": "red", "mug": "mugs"},
         asked=[Query("label", "red", True, object_id=21, label=False),
                Query("example", "shini", False, example=22),
                Query("example", "tall", False, none_of_these=True)],
@@ -97,6 +98,9 @@ def instances() -> list:
         CommandBarrier(agent="c", batch="c/b1", sessions=["s-1", "s-2"], parser=True, policy="learn"),
         SurveyResponse(session="web-1a2b", agent="web", answers={"understood": 3, "again": 4}, comment="nice",
                        completion_code="9F3A77C1", success=True),
+        StudyAnswer(session="web-1a2b", agent="web", turn=2, act="label_query", question="Does 'striped' apply?",
+                    property="striped", images=[12, 40], answer="can't tell"),
+        SessionAbandoned(session="web-1a2b", agent="web", turns=3, idle_s=1800.5, finished=False),
     ]
 
 

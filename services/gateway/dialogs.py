@@ -1,31 +1,38 @@
 """What a web session says and shows, per setup (no HTTP here; the bus through a DialogClient).
 
-- human-study (chapter 7): the person sees a target image and describes it; the chapter 6
-  dialog asks one question per page (clarification with example images of the attribute, label
-  query on one image, example query on a grid of the active training set), then guesses; an
-  exit survey gives a completion code.
-- objects (chapter 4): the person sees the test objects, describes one, answers label and
-  example queries, and says whether the guess was right.
+- human-study (chapter 7): instructions and consent first; the person sees a target image and
+  describes it; the chapter 6 dialog asks one question per page (clarification with example
+  images of the attribute, label query on one image, example query on a grid of the active
+  training set), the target always in view, then guesses; the survey page says whether the
+  guess was right, and submitting it gives a completion code.
+- objects (chapter 4): the person sees the test objects, describes the highlighted one, answers
+  label and example queries about the objects shown, and says whether the guess was right.
 - commands (chapter 3): the person gives a command and answers the robot.
 
 Form answers become the utterances a simulated user would type ("yes", "this one: 12",
-"none of these"), so every human answer travels, is recorded and is learned from exactly like
-a simulated one. A turn the services do not answer in time is kept and re-sent.
+"none of these", "I can't tell"), so every human answer travels, is recorded and is learned
+from exactly like a simulated one; each is also logged as a StudyAnswer with the property word
+and the images its page showed. A turn the services do not answer in time is kept and re-sent;
+a service's error on it is shown as what it is.
 """
 from __future__ import annotations
 
 import dataclasses
+import logging
 import secrets
 
 import numpy as np
 
 from schemas.codec import encode
-from schemas.messages import DialogState, HierarchyReset, HierarchyState, Outcome, SurveyResponse, TrainBarrier
-from services.gateway.sessions import WebSession
-from services.simulator.client import DialogTimeout
+from schemas.messages import DialogState, HierarchyReset, HierarchyState, Outcome, StudyAnswer, SurveyResponse, \
+    TrainBarrier
+from services.gateway.sessions import CANNOT_TELL, WebSession
+from services.policy.static import agent_for
+from services.simulator.client import DialogFailed, DialogTimeout
 from services.simulator.experiments.commands import dialog_state as command_state
 from services.trainer.hierarchy_model import hierarchy_model
 
+log = logging.getLogger("gateway")
 HUMAN_STUDY = {"split_fractions": [0.03, 0.03, 0.03], "active_images": 100, "max_turns": 20}
 EXAMPLES_SHOWN = 4  # example images of an attribute on a clarification page
 TEST_OBJECTS, TRAIN_OBJECTS = 4, 8  # objects setup
@@ -49,6 +56,8 @@ class WebDialogs:
         self.reply_timeout = reply_timeout
         self.pretrain_epochs = pretrain_epochs
         self.ready = setup != "human-study"  # human-study waits for the trainer's reset of the agent
+        if setup == "objects":
+            self.budget = agent_for(agent).budget  # raises for a name that is not a chapter 4 agent
         if setup == "human-study":
             cache = policy_pool_cache(settings)
             self.labels = cache.labels
@@ -83,9 +92,23 @@ class WebDialogs:
                            train_objects=[], phase="testing", hierarchy=hierarchy), target
 
     def start(self, store) -> WebSession:
-        """A new dialog; its bus name is not the cookie's id, so logs never carry the cookie."""
+        """A new dialog; its bus name is not the cookie's id, so logs never carry the cookie.
+        Human-study dialogs begin with the instructions and consent page."""
         state, target = self.first_state(f"web-{secrets.token_hex(6)}")
-        return store.new(self.setup, state, target)
+        return store.new(self.setup, state, target, consented=self.setup != "human-study")
+
+    def answer(self, session: WebSession, page: dict, answer: str, text: str) -> None:
+        """The person's answer to `page` (as shown: "yes", "can't tell", an image id, the text
+        typed), logged with what the page showed, and sent as the utterance `text`."""
+        self.record(session, page, answer)
+        self.say(session, text)
+
+    def record(self, session: WebSession, page: dict, answer: str) -> None:
+        images = ([page["target"]] if page.get("target", -1) >= 0 else []) + list(page["images"])
+        record = StudyAnswer(session=session.state.session, agent=self.agent, turn=session.state.turn,
+                             act=page["act"], question=page["text"], property=page.get("property", ""),
+                             images=list(dict.fromkeys(images)), answer=answer)
+        self.client.bus.publish(record.key(self.client.ns), encode(record))
 
     def say(self, session: WebSession, text: str) -> None:
         """Send the person's turn and wait for the system's act; if the services do not answer in
@@ -100,12 +123,17 @@ class WebDialogs:
 
     def _send(self, session: WebSession) -> None:
         client, name = self.client, session.state.session
+        session.failure = None
         client.open(name)
         try:
             client.say(session.state, session.pending)
             act = client.wait_act(name, self.reply_timeout)
         except DialogTimeout:
             return  # pending stays: the page says the services are away and offers to retry
+        except DialogFailed as exc:  # pending stays too, and the page says what went wrong
+            session.failure = str(exc)
+            log.warning("session %s: %s", name, exc)
+            return
         finally:
             client.close(name)
         session.pending = None
@@ -122,50 +150,92 @@ class WebDialogs:
         return [int(i) for i in self.pools["classifier-train"][h.train_positions]]
 
     def page(self, session: WebSession) -> dict:
-        """The page's kind (which answers it takes), its text and the ids of the images it shows."""
+        """The page: its kind (which answers it takes), the act it answers (for the log), its
+        text, the ids of the images it shows, and, on question pages, the target to keep in view
+        (`target`), the property asked about and the progress line."""
         act = session.act
+        if not session.consented:
+            return {"kind": "consent", "act": "", "text": "Before you start", "images": []}
         if session.survey is not None:
-            return {"kind": "done", "text": "Thank you!", "images": [], "code": session.completion_code}
+            return {"kind": "done", "act": "", "text": "Thank you!", "images": [], "code": session.completion_code}
         if session.finished:
-            return {"kind": "survey", "text": "A few questions about the system.", "images": []}
+            return {"kind": "survey", "act": "", "text": "A few questions about the system.", "images": [],
+                    **self.result(session)}
+        if session.failure is not None:
+            return {"kind": "failed", "act": "", "text": f"Sorry, something went wrong on our side: "
+                    f"{session.failure}. Your answer is kept: try again, or tell the study's organisers.",
+                    "images": []}
         if session.pending is not None:
-            return {"kind": "waiting", "text": "The system is not answering right now. Your answer is kept: try again "
-                    "in a moment.", "images": []}
-        if act is None:
-            if self.setup == "human-study":
-                return {"kind": "describe", "text": "Describe this image with one property, in a few words.",
-                        "images": [session.target]}
-            if self.setup == "objects":
-                return {"kind": "describe", "text": "Describe the highlighted object so that the system can find it "
-                        "among the others.", "images": session.state.test_objects, "target": session.target}
-            return {"kind": "describe", "text": "What should the robot do? (e.g. bring Dave a coffee)", "images": []}
+            return {"kind": "waiting", "act": "", "text": "The system is not answering right now. Your answer is "
+                    "kept: try again in a moment.", "images": []}
         if self.setup == "commands":
-            if act.command is not None and act.command.kind == "execute":
-                return {"kind": "confirm-action", "text": act.text + " Did I get it right?", "images": []}
-            return {"kind": "reply", "text": act.text, "images": []}
+            return self._command_page(act)
         if self.setup == "objects":
-            if act.act == "guess":
-                return {"kind": "guess", "text": f"{act.text} Is this the object?", "images": [act.guess]}
-            if act.act == "label_query":
-                return {"kind": "yes-no", "text": act.text, "images": [act.query.object_id]}
-            if act.act == "example_query":
-                return {"kind": "pick", "text": act.text, "images": session.state.train_objects}
-            return {"kind": "describe", "text": act.text, "images": session.state.test_objects,
-                    "target": session.target}
-        h = act.state.hierarchy
+            return self._object_page(session, act)
+        return self._study_page(session, act)
+
+    def _command_page(self, act) -> dict:
+        if act is None:
+            return {"kind": "describe", "act": "command", "text": "What should the robot do? (e.g. bring Dave a "
+                    "coffee)", "images": []}
+        if act.command is not None and act.command.kind == "execute":
+            return {"kind": "confirm-action", "act": "execute", "text": act.text + " Did I get it right?",
+                    "images": []}
+        return {"kind": "reply", "act": act.act, "text": act.text, "images": []}
+
+    def _object_page(self, session: WebSession, act) -> dict:
+        """Chapter 4: the question names the object it shows, in the person's own word."""
+        state, target = session.state, session.target
+        describe = {"kind": "describe", "act": "description", "images": state.test_objects, "target": target}
+        if act is None:
+            return {**describe, "text": "Describe the highlighted object so that the system can find it among the "
+                    "others."}
         if act.act == "guess":
-            return {"kind": "guess", "text": "Is this the image you were looking for?", "images": [act.guess]}
+            return {"kind": "guess", "act": "guess", "text": "Is this the object you described?",
+                    "images": [act.guess], "target": target}
+        if act.query is None:
+            return {**describe, "text": act.text}
+        word = state.words.get(act.query.predicate, act.query.predicate)
+        progress = f"Question {len(state.asked) + 1} of at most {self.budget(state.training)}"
+        question = {"act": act.act, "property": word, "target": target, "progress": progress}
+        if act.act == "label_query":
+            return {**question, "kind": "yes-no", "can_tell": True, "images": [act.query.object_id],
+                    "text": f"Would you use the word '{word}' to describe the object below?"}
+        return {**question, "kind": "pick", "images": state.train_objects,
+                "text": f"Click an object that you would describe as '{word}', or 'none of these'."}
+
+    def _study_page(self, session: WebSession, act) -> dict:
+        target = session.target
+        if act is None:
+            return {"kind": "describe", "act": "description", "text": "Describe this image with one property, in a "
+                    "few words.", "images": [target]}
+        if act.act == "guess":
+            return {"kind": "guess", "act": "guess", "text": "Is this the image you were looking for?",
+                    "images": [act.guess], "target": target}
+        h = act.state.hierarchy
         name = self.attribute(h.pending.attribute)
+        question = {"act": act.act, "property": name, "target": target,
+                    "progress": f"Question {len(h.asked) + 1} of at most {h.max_turns}"}
         if act.act == "clarification":
             having = [int(i) for i in self.pools["classifier-train"] if self.labels[i, h.pending.attribute]]
             examples = [int(i) for i in np.random.default_rng(h.pending.attribute).permutation(having)[:EXAMPLES_SHOWN]]
-            return {"kind": "yes-no", "text": f"Does the property '{name}' apply to the product you want?",
-                    "images": examples, "note": f"Images that have '{name}':"}
+            return {**question, "kind": "yes-no", "can_tell": True, "images": examples,
+                    "text": f"Does the property '{name}' apply to your image?",
+                    "note": f"Other images that have '{name}', as examples:"}
         if act.act == "label_query":
             image = self.train_images(session)[h.pending.image]
-            return {"kind": "yes-no", "text": f"Does the property '{name}' apply to the image below?", "images": [image]}
-        return {"kind": "pick", "text": f"Click the image that has the property '{name}', or 'none of these'.",
-                "images": self.train_images(session)}
+            return {**question, "kind": "yes-no", "can_tell": True, "images": [image],
+                    "text": f"Does the property '{name}' apply to the image below?"}
+        return {**question, "kind": "pick", "images": self.train_images(session),
+                "text": f"Click an image that has the property '{name}', or 'none of these'."}
+
+    def result(self, session: WebSession) -> dict:
+        """After the guess: whether it was the target (which the gateway knows), for the page."""
+        guess = session.act.guess if session.act is not None else None
+        if self.setup == "commands" or guess is None:
+            return {}
+        right = guess == session.target
+        return {"result": "right" if right else "wrong", "images": [] if right else [session.target, guess]}
 
     def visible_images(self, session: WebSession) -> set[int]:
         page = self.page(session)
@@ -176,7 +246,7 @@ class WebDialogs:
         """A page's answer as the utterance a simulated user would type."""
         if page["kind"] == "pick":
             return "none of these" if value is None else f"this one: {value}"
-        return str(value)
+        return "I can't tell" if value == CANNOT_TELL else str(value)
 
     def finish(self, session: WebSession, right: bool) -> None:
         """The person said whether the guess (or the action) was right: report the outcome; the

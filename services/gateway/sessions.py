@@ -24,6 +24,7 @@ SURVEY = (  # chapter 7's exit survey, each on a Likert scale 0-4
     ("again", "I would use this system again."),
 )
 LIKERT = ("strongly disagree", "disagree", "neither", "agree", "strongly agree")
+CANNOT_TELL = "can't tell"  # the answer to a yes/no question a picture cannot settle ("soft", "light")
 
 
 class BadInput(ValueError):
@@ -77,7 +78,10 @@ class WebSession:
     outcome: bool | None = None
     survey: dict[str, int] | None = None
     completion_code: str = ""
+    consented: bool = True  # human-study: False until the person agreed on the instructions page
+    failure: str | None = None  # a service's error on the pending turn, shown as it is
     started: float = field(default_factory=time.time)
+    seen: float = field(default_factory=time.monotonic)  # the person's last request (for the session timeout)
     lock: threading.RLock = field(default_factory=threading.RLock, repr=False, compare=False)
 
     @property
@@ -90,14 +94,18 @@ class WebSession:
 
 
 class SessionStore:
-    """Thread-safe: the HTTP server's threads and the bus's callbacks share it."""
+    """Thread-safe: the HTTP server's threads and the bus's callbacks share it. The outcomes of
+    finished dialogs outlive their sessions (the admin page's figures)."""
 
     def __init__(self):
         self.sessions: dict[str, WebSession] = {}
         self.lock = threading.RLock()
+        self.outcomes: list[bool] = []  # each finished dialog's success, in the order they finished
+        self.abandoned = 0
 
-    def new(self, mode: str, state: DialogState, target: int = -1) -> WebSession:
-        session = WebSession(secrets.token_urlsafe(18), secrets.token_urlsafe(18), mode, state, target)
+    def new(self, mode: str, state: DialogState, target: int = -1, consented: bool = True) -> WebSession:
+        session = WebSession(secrets.token_urlsafe(18), secrets.token_urlsafe(18), mode, state, target,
+                             consented=consented)
         with self.lock:
             self.sessions[session.id] = session
             if len(self.sessions) > MAX_SESSIONS:
@@ -107,8 +115,34 @@ class SessionStore:
         return session
 
     def get(self, session_id: str | None) -> WebSession | None:
+        """The session, marked as seen now (a request of its person)."""
         with self.lock:
-            return self.sessions.get(session_id or "")
+            session = self.sessions.get(session_id or "")
+            if session is not None:
+                session.seen = time.monotonic()
+            return session
+
+    def finished(self, session: WebSession) -> None:
+        with self.lock:
+            self.outcomes.append(bool(session.outcome))
+
+    def expire(self, idle_s: float, now: float | None = None) -> list[WebSession]:
+        """Forget the sessions nobody asked for in `idle_s` seconds; those whose survey was not
+        sent are returned (abandoned). A session busy with a turn is not idle."""
+        now = time.monotonic() if now is None else now
+        left = []
+        with self.lock:
+            for session in list(self.sessions.values()):
+                if now - session.seen < idle_s or not session.lock.acquire(blocking=False):
+                    continue
+                try:
+                    del self.sessions[session.id]
+                finally:
+                    session.lock.release()
+                if session.survey is None:
+                    left.append(session)
+            self.abandoned += len(left)
+        return left
 
     def all(self) -> list[WebSession]:
         with self.lock:

@@ -3,10 +3,12 @@
 Every POST carries the session's CSRF token; the session id is a random value in an HttpOnly,
 SameSite=Strict cookie; answers are checked against what the page offered; images are served
 only by integer id and only those the session's page shows (anything else, `../` included,
-is a 404); errors show a short message, never a stack trace.
+is a 404); errors show a short message, never a stack trace. /admin and its plot need the
+admin token (`?token=`, then an HttpOnly cookie), compared in constant time.
 """
 from __future__ import annotations
 
+import hmac
 import io
 import logging
 from functools import lru_cache
@@ -22,12 +24,13 @@ from starlette.responses import HTMLResponse, JSONResponse, RedirectResponse, Re
 from starlette.routing import Route
 
 from services.gateway.dialogs import WebDialogs
-from services.gateway.sessions import LIKERT, MAX_TEXT, SURVEY, BadInput, SessionStore, WebSession, choice, \
-    clean_text, image_choice, likert
-from services.gateway.templates import render
+from services.gateway.sessions import CANNOT_TELL, LIKERT, MAX_TEXT, SURVEY, BadInput, SessionStore, WebSession, \
+    choice, clean_text, image_choice, likert
+from services.gateway.templates import SCRIPT, render
 
 log = logging.getLogger("gateway")
 COOKIE = "opal_session"
+ADMIN_COOKIE = "opal_admin"
 MAX_BODY = 16_384  # bytes of a form
 
 
@@ -43,8 +46,10 @@ class SecurityHeaders(BaseHTTPMiddleware):
         return response
 
 
-def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", admin=None) -> Starlette:
-    """`admin()` returns the admin page's figures (see GatewayService.admin_figures)."""
+def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", admin=None,
+               admin_token: str = "") -> Starlette:
+    """`admin()` returns the admin page's figures (see GatewayService.admin_figures); the admin
+    pages answer only requests that carry `admin_token`."""
 
     def session_of(request: Request) -> WebSession | None:
         return store.get(request.cookies.get(COOKIE))
@@ -52,13 +57,17 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
     def page_response(session: WebSession, error: str | None = None, status: int = 200) -> HTMLResponse:
         html = render("page", page=dialogs.page(session), csrf=session.csrf, error=error, max_text=MAX_TEXT,
                       survey=SURVEY, likert=LIKERT, chat=view == "chat" or dialogs.setup == "commands",
-                      transcript=session.transcript, title=dialogs.setup)
+                      transcript=session.transcript, title=dialogs.setup,
+                      noun="object" if dialogs.setup == "objects" else "image")
         return HTMLResponse(html, status_code=status)
 
     def home(session: WebSession) -> RedirectResponse:
         response = RedirectResponse("/", status_code=303)
         response.set_cookie(COOKIE, session.id, httponly=True, samesite="strict")
         return response
+
+    async def script(request: Request) -> Response:
+        return Response(SCRIPT, media_type="text/javascript", headers={"Cache-Control": "no-cache"})
 
     async def index(request: Request) -> Response:
         if not dialogs.ready:
@@ -83,14 +92,24 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
         with session.lock:
             page = dialogs.page(session)
             kind = page["kind"]
-            if kind in ("describe", "reply"):
-                dialogs.say(session, clean_text(form.get("text")))
+            if kind == "consent":
+                choice(form.get("answer"), ["agree"])
+                session.consented = True
+            elif kind in ("describe", "reply"):
+                text = clean_text(form.get("text"))
+                dialogs.answer(session, page, text, text)
             elif kind == "yes-no":
-                dialogs.say(session, choice(form.get("answer"), ["yes", "no"]))
+                value = choice(form.get("answer"), ["yes", "no"] + ([CANNOT_TELL] if page.get("can_tell") else []))
+                dialogs.answer(session, page, value, dialogs.answer_text(page, value))
             elif kind == "pick":
-                dialogs.say(session, dialogs.answer_text(page, image_choice(form.get("answer"), page["images"])))
+                picked = image_choice(form.get("answer"), page["images"])
+                dialogs.answer(session, page, "none of these" if picked is None else str(picked),
+                               dialogs.answer_text(page, picked))
             elif kind in ("guess", "confirm-action"):
-                dialogs.finish(session, choice(form.get("answer"), ["yes", "no"]) == "yes")
+                value = choice(form.get("answer"), ["yes", "no"])
+                dialogs.record(session, page, value)
+                dialogs.finish(session, value == "yes")
+                store.finished(session)
             else:
                 raise BadInput("this page takes no answer")
 
@@ -140,10 +159,23 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
         return Response(await run_in_threadpool(png, image_id), media_type="image/png",
                         headers={"Cache-Control": "private, max-age=3600"})
 
+    def authorised(request: Request) -> bool:
+        given = request.query_params.get("token") or request.cookies.get(ADMIN_COOKIE) or ""
+        return hmac.compare_digest(given.encode(), admin_token.encode())
+
     async def admin_page(request: Request) -> Response:
+        if not authorised(request):
+            return HTMLResponse(render("not-ready", message="The admin page needs its token: open the address "
+                                       "`opal web` printed at start (/admin?token=...)."), status_code=403)
+        if "token" in request.query_params:  # into a cookie, out of the address bar and the history
+            response = RedirectResponse("/admin", status_code=303)
+            response.set_cookie(ADMIN_COOKIE, admin_token, httponly=True, samesite="strict", path="/admin")
+            return response
         return HTMLResponse(render("admin", title="admin", **admin()))
 
     async def admin_plot(request: Request) -> Response:
+        if not authorised(request):
+            raise HTTPException(403)
         return Response(await run_in_threadpool(plot_admin, admin()), media_type="image/png")
 
     async def healthz(request: Request) -> Response:
@@ -165,7 +197,8 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
         return HTMLResponse(render("not-ready", message="Something went wrong on our side. Please reload."),
                             status_code=500)
 
-    routes = [Route("/", index), Route("/answer", answer, methods=["POST"]), Route("/retry", retry, methods=["POST"]),
+    routes = [Route("/", index), Route("/opal.js", script), Route("/answer", answer, methods=["POST"]),
+              Route("/retry", retry, methods=["POST"]),
               Route("/survey", survey, methods=["POST"]), Route("/new", new, methods=["POST"]),
               Route("/image/{image_id:int}", image), Route("/admin", admin_page), Route("/admin/plot.png", admin_plot),
               Route("/healthz", healthz)]
@@ -174,18 +207,30 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
 
 
 def plot_admin(figures: dict) -> bytes:
-    """Success rate over finished dialogs, and labels per predicate (matplotlib, PNG)."""
+    """Success rate over finished dialogs, and labels per predicate (matplotlib, PNG): integer
+    ticks and fixed ranges, and a note instead of an empty axis before the first dialog."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3))
     outcomes = figures["outcomes"]
+    n = np.arange(1, len(outcomes) + 1)
     if outcomes:
-        left.plot(np.arange(1, len(outcomes) + 1), np.cumsum(outcomes) / np.arange(1, len(outcomes) + 1))
-    left.set(title="success rate", xlabel="finished dialogs", ylim=(0, 1))
+        left.plot(n, np.cumsum(outcomes) / n, marker="o")
+    else:
+        left.text(0.5, 0.5, "no finished dialog yet", ha="center", va="center", transform=left.transAxes)
+    left.set(title="success rate so far", xlabel="finished dialogs", ylim=(-0.05, 1.05), xlim=(0.5, max(len(n), 1) + 0.5))
+    left.xaxis.set_major_locator(MaxNLocator(integer=True))
     top = figures["labels"][:15]
-    right.barh([p for p, _ in top], [n for _, n in top])
-    right.set(title="labels by predicate")
+    if top:
+        right.barh([p for p, _ in top][::-1], [c for _, c in top][::-1])
+        right.set_xlim(0, max(c for _, c in top) * 1.1)
+    else:
+        right.text(0.5, 0.5, "no labels yet", ha="center", va="center", transform=right.transAxes)
+        right.set_yticks([])
+    right.xaxis.set_major_locator(MaxNLocator(integer=True))
+    right.set(title="labels by predicate", xlabel="labels")
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")

@@ -29,13 +29,17 @@ def stem(word: str) -> str:
     return stemmer.stemWord(word.lower())
 
 
+def predicate_words(text: str) -> dict[str, str]:
+    """Each predicate (the stem of a non-stop-word token: its identity, shared by "stripes" and
+    "striped") -> the word the user typed first for it (what a question should say back), in
+    first occurrence order."""
+    words: dict[str, str] = {}
+    for token in tokenize(text):
+        if token not in STOP_WORDS and len(token) >= 2:
+            words.setdefault(stem(token), token)
+    return words
+
+
 def extract_predicates(text: str) -> list[str]:
     """Stems of the non-stop-word tokens, first occurrence order, no repeats."""
-    predicates: list[str] = []
-    for token in tokenize(text):
-        if token in STOP_WORDS or len(token) < 2:
-            continue
-        predicate = stem(token)
-        if predicate not in predicates:
-            predicates.append(predicate)
-    return predicates
+    return list(predicate_words(text))

@@ -8,8 +8,8 @@ from schemas.messages import HierarchyLabel, Understanding, UserTurn
 from services.grounding.attribute_belief import description_attributes
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import seed_parser, understand_command
-from services.nlu.answers import parse_example, parse_yes_no
-from services.nlu.predicates import extract_predicates
+from services.nlu.answers import cannot_tell, parse_example, parse_yes_no
+from services.nlu.predicates import predicate_words
 from services.runtime.service import Service
 from services.trainer.model_store import AnnouncedModels, ModelStore
 from services.worlds.context import office_world, policy_pool_cache, world_and_features
@@ -20,14 +20,17 @@ def understand(turn: UserTurn) -> Understanding:
     state = turn.state
     pending = state.pending
     if pending is None:
-        predicates = extract_predicates(turn.text)
-        if not predicates:
+        words = predicate_words(turn.text)
+        if not words:
             return Understanding(state=state, intent="unclear")
-        return Understanding(state=dataclasses.replace(state, description=predicates),
+        predicates = list(words)
+        return Understanding(state=dataclasses.replace(state, description=predicates, words={**state.words, **words}),
                              intent="describe", predicates=predicates)
     if pending.kind == "label":
+        # "can't tell" answers the query (it is not asked again) and gives no label
         value = parse_yes_no(turn.text)
-        answer = None if value is None else dataclasses.replace(pending, label=value)
+        answer = pending if cannot_tell(turn.text) else None if value is None else dataclasses.replace(pending,
+                                                                                                       label=value)
     else:
         choice = parse_example(turn.text, state.train_objects)
         answer = (None if choice is None else
@@ -60,7 +63,7 @@ def understand_attributes(turn: UserTurn, attributes: list[str], synonyms: dict[
         found = [HierarchyLabel(choice, pending.attribute, True)] if choice != "none" else \
             [HierarchyLabel(image, pending.attribute, False) for image in train_images]
         answered["labels"] = [*h.labels, *found]
-    else:
+    elif not cannot_tell(turn.text):  # "can't tell" answers (not asked again) but confirms, denies, labels nothing
         value = parse_yes_no(turn.text)
         if value is None:
             return Understanding(state=state, intent="unclear")

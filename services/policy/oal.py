@@ -45,7 +45,7 @@ def act_for(candidates: Candidates, choice: int) -> SystemAct:
     chosen = candidates.queries[choice - 1]
     query = Query(kind=chosen.kind, predicate=chosen.predicate, on_topic=chosen.on_topic, object_id=chosen.object_id)
     return SystemAct(state=dataclasses.replace(state, pending=query), act=f"{chosen.kind}_query", query=query,
-                     text=question_text(query), model_versions=versions)
+                     text=question_text(query, state.words), model_versions=versions)
 
 
 def choice_of(candidates: Candidates, act: SystemAct) -> int | None:
@@ -66,7 +66,7 @@ def decide_oal(candidates: Candidates, learned: ReinforcePolicy | None, rng: np.
     state = candidates.state
     if state.pending is not None:  # the answer was not understood: ask again
         return SystemAct(state=state, act=f"{state.pending.kind}_query", query=state.pending,
-                         text="Sorry, I did not understand. " + question_text(state.pending),
+                         text="Sorry, I did not understand. " + question_text(state.pending, state.words),
                          model_versions=candidates.model_versions)
     asked = len(state.asked)
     if asked >= limits.max_turns:

@@ -45,10 +45,13 @@ def agent_for(name: str) -> StaticAgent:
     return AGENTS[kind]
 
 
-def question_text(query: Query) -> str:
+def question_text(query: Query, words: dict[str, str]) -> str:
+    """The question in the user's own word for the predicate (`words`: stem -> word typed);
+    a predicate from an earlier dialog, with no word typed in this one, is named by its stem."""
+    word = words.get(query.predicate, query.predicate)
     if query.kind == "label":
-        return f"Would you use the word '{query.predicate}' to describe object {query.object_id}?"
-    return f"Can you show me an object among these that you would describe as '{query.predicate}'?"
+        return f"Would you use the word '{word}' to describe object {query.object_id}?"
+    return f"Which of these objects would you describe as '{word}'? Give its number, or say 'none of these'."
 
 
 def choose_query(agent: StaticAgent, queries: list[CandidateQuery], rng: np.random.Generator) -> CandidateQuery | None:
@@ -72,7 +75,8 @@ def decide(agent: StaticAgent, candidates: Candidates, rng: np.random.Generator)
     versions = candidates.model_versions
     if state.pending is not None:  # the answer was not understood: ask again
         return SystemAct(state=state, act=f"{state.pending.kind}_query", query=state.pending,
-                         text="Sorry, I did not understand. " + question_text(state.pending), model_versions=versions)
+                         text="Sorry, I did not understand. " + question_text(state.pending, state.words),
+                         model_versions=versions)
     if not state.description and state.turn < MAX_REQUESTS:
         return SystemAct(state=state, act="request", text="Please describe the object you have in mind.",
                          model_versions=versions)
@@ -84,4 +88,4 @@ def decide(agent: StaticAgent, candidates: Candidates, rng: np.random.Generator)
                          text=f"I think you mean object {candidates.guess}.", model_versions=versions)
     query = Query(kind=chosen.kind, predicate=chosen.predicate, on_topic=chosen.on_topic, object_id=chosen.object_id)
     return SystemAct(state=dataclasses.replace(state, pending=query), act=f"{chosen.kind}_query", query=query,
-                     text=question_text(query), model_versions=versions)
+                     text=question_text(query, state.words), model_versions=versions)

@@ -10,13 +10,21 @@ from collections.abc import Callable
 import msgpack
 
 from schemas.codec import DecodeError, decode, encode
-from schemas.messages import Committed, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, UserTurn
+from schemas.messages import BusError, Committed, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, UserTurn
 from services.runtime.bus import Bus
 from services.trainer.model_store import classifiers_model
 
 
 class DialogTimeout(TimeoutError):
     pass
+
+
+class DialogFailed(RuntimeError):
+    """A service reported an error on this dialog's message (its BusError): no act will come."""
+
+    def __init__(self, error: BusError):
+        super().__init__(f"the {error.service} service {error.error}")
+        self.error = error
 
 
 class DialogClient:
@@ -31,7 +39,8 @@ class DialogClient:
         self._committed: set[str] = set()  # sessions whose labels the trainer stored
         self._undeclare = [bus.subscribe(f"opal/{ns}/dialog/*/system", self._on_act),
                            bus.subscribe(f"opal/{ns}/models/**", self._on_model),
-                           bus.subscribe(f"opal/{ns}/trainer/committed/*", self._on_committed)]
+                           bus.subscribe(f"opal/{ns}/trainer/committed/*", self._on_committed),
+                           bus.subscribe(f"opal/{ns}/errors", self._on_error)]
 
     def _decoded(self, payload: bytes):
         """The message, or None (counted as rejected) for bytes that are not one."""
@@ -66,6 +75,19 @@ class DialogClient:
         except DecodeError:
             self.rejected += 1
 
+    def _on_error(self, key: str, payload: bytes) -> None:
+        """A service's error about an open session's message ends that session's wait at once."""
+        error = self._decoded(payload)
+        if not isinstance(error, BusError):
+            return
+        parts = error.source_key.split("/")
+        if len(parts) < 5 or parts[2] != "dialog":
+            return
+        with self._lock:
+            inbox = self._inboxes.get(parts[3])
+        if inbox is not None:
+            inbox.put(error)
+
     def open(self, session: str) -> None:
         with self._lock:
             self._inboxes[session] = queue.Queue()
@@ -85,6 +107,8 @@ class DialogClient:
             act = inbox.get(timeout=timeout)
         except queue.Empty:
             raise DialogTimeout(f"no system act for session {session} within {timeout:.0f}s") from None
+        if isinstance(act, BusError):
+            raise DialogFailed(act)
         if not isinstance(act, SystemAct):
             raise DecodeError("type", f"expected SystemAct, got {type(act).__name__}")
         return act
