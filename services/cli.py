@@ -302,8 +302,9 @@ def cmd_web(args) -> int:
     from services.runtime.zenoh_bus import ZenohBus
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"), format="%(asctime)s gateway %(levelname)s %(message)s")
     settings = _settings(args)
-    web = WebSettings(host=args.host, port=args.port, setup=args.setup, view=args.view, agent=args.agent,
-                      reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs)
+    web = WebSettings(host=args.host, port=args.port, setup=args.setup, view=args.view, agent=args.agent or "",
+                      reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs,
+                      admin_token=args.admin_token or "", session_timeout=args.session_timeout)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
@@ -311,7 +312,8 @@ def cmd_web(args) -> int:
     service = GatewayService(bus, settings, web)
     try:
         service.start()
-        print(f"opal web: http://{args.host}:{args.port}/ ({args.setup}, {args.view}; admin: /admin)", flush=True)
+        print(f"opal web: http://{args.host}:{args.port}/ ({args.setup}, {args.view}, agent {web.agent})", flush=True)
+        print(f"opal web: admin page: http://{args.host}:{args.port}/admin?token={web.admin_token}", flush=True)
         while not stop.wait(0.5):
             pass
     except GatewayError as exc:
@@ -596,7 +598,13 @@ def main(argv: list[str] | None = None) -> int:
     web.add_argument("--view", default="pages", choices=["pages", "chat"],
                      help="one question per page, or the pages with the dialog as a chat (default: pages)")
     Settings.add_arguments(web)
-    web.add_argument("--agent", default="web", help="the agent whose models answer (default: web)")
+    web.add_argument("--agent", default=None,
+                     help="the agent whose models answer (default: web; objects: inquisitive-web, a chapter 4 agent "
+                          "kind: baseline-NAME or inquisitive-NAME)")
+    web.add_argument("--admin-token", default=None,
+                     help="the token /admin needs (?token=...; default: a random one, printed at start)")
+    web.add_argument("--session-timeout", type=float, default=1800.0,
+                     help="seconds without a request after which a session ends as abandoned (default: 1800)")
     web.add_argument("--reply-timeout", type=float, default=30.0,
                      help="seconds to wait for the services before saying they are away (default: 30)")
     web.add_argument("--pretrain-epochs", type=int, default=30,

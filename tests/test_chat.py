@@ -99,10 +99,87 @@ def test_an_object_dialog_ends_in_a_guess_the_person_scores(deployment):
         (r"describe it to me", lambda c: "quit" if said.count("the red one") else "the red one"),
         (r"Which object was it", which),
         (r"Would you use the word", "no"),
-        (r"show me an object", "none of these"),
+        (r"Which of these objects", "none of these"),
         (r"describe the object", "the red one"),
     ])
     assert chat_objects(client, world, "inquisitive-chat", read, write, timeout=60) == 1
     assert heard[0] == "robot> The objects in front of us:" and "I think you mean object" in " ".join(heard)
     assert wait_until(lambda: any(r.topic == "Outcome" and decode(r.data).state.agent == "inquisitive-chat"
                                   for r in iter_records([settings.run_dir])), timeout=30)
+
+
+def test_object_questions_list_their_objects_use_the_persons_word_and_take_plain_answers(deployment):
+    """A baseline agent asks only about the description's predicate: "striped" (stem "stripe")."""
+    client, settings = deployment["client"], deployment["settings"]
+    world, _ = world_and_features(settings)
+    read, write, said, heard = scripted([
+        (r"describe it to me", lambda c: "quit" if said.count("striped") else "striped"),
+        (r"Which object was it", "0"),
+        (r"Would you use the word", "can't tell"),
+        (r"Which one\?", "none of these"),
+        (r"Which of these objects", "yes"),  # no number: asked which one, not "did not understand"
+    ])
+    assert chat_objects(client, world, "baseline-striped", read, write, timeout=60) == 1
+    questions = [(n, line) for n, line in enumerate(heard) if "Would you use the word" in line or "Which of these" in line]
+    assert questions and not any("did not understand" in line for line in heard), heard
+    for n, line in questions:
+        assert "'striped'" in line and "stripe'" not in line
+        if "Would you use the word" in line:  # the object it asks about was listed just before, with attributes
+            asked = re.search(r"object (\d+)\?", line).group(1)
+            listed = heard[n - 1]
+            assert listed.startswith(f"  object {asked}: ") and len(listed) > len(f"  object {asked}: ")
+        else:
+            assert "none of these" in line and heard[n - 9] == "robot> Look at these:"  # the 8 training objects
+            assert all(listed.startswith("  object ") for listed in heard[n - 8:n])
+
+
+class ScriptedClient:
+    """The services, played by a script of SystemActs (what the terminal shows and sends)."""
+
+    def __init__(self, acts):
+        self.acts, self.said = acts, []
+
+    def open(self, session):
+        pass
+
+    def close(self, session):
+        pass
+
+    def say(self, state, text):
+        self.said.append(text)
+
+    def wait_act(self, session, timeout):
+        return self.acts.pop(0)(self.state_of(session))
+
+    def state_of(self, session):
+        from schemas.messages import DialogState
+        return DialogState(session=session, agent="baseline-x", round=0, training=True, test_objects=[1, 2],
+                           train_objects=[3, 4], words={"stripe": "striped"})
+
+    def report(self, outcome, timeout):
+        self.outcome = outcome
+
+
+def test_a_yes_to_an_example_query_asks_which_one_before_anything_is_sent():
+    from schemas.messages import Query, SystemAct
+    example = Query("example", "stripe", True)
+
+    class World:
+        attributes, n_objects = ["red", "striped"], 4
+
+        def has(self, o, a):
+            return (o + len(a)) % 2 == 0
+    client = ScriptedClient([
+        lambda s: SystemAct(state=s, act="example_query", query=example, text="Which of these objects ...?"),
+        lambda s: SystemAct(state=s, act="guess", guess=1, text="I think you mean object 1."),
+    ])
+    read, write, said, heard = scripted([
+        (r"describe it to me", lambda c: "quit" if said.count("striped") else "striped"),
+        (r"Which one\?", "number 4"),
+        (r"Which of these objects", "yes"),
+        (r"Which object was it", "1"),
+    ])
+    assert chat_objects(client, World(), "baseline-x", read, write, test_size=2, train_size=2) == 1
+    assert client.said == ["striped", "number 4"]  # the bare "yes" never went to the services
+    assert heard[heard.index("robot> Look at these:") + 1].startswith("  object ")
+    assert client.outcome.guess == 1  # the dialog ended and was reported

@@ -18,7 +18,8 @@ import numpy as np
 
 from schemas.messages import Outcome
 from services.gateway.dialogs import object_dialog_state
-from services.nlu.answers import parse_yes_no
+from services.nlu.answers import parse_example, parse_yes_no
+from services.simulator.client import DialogFailed
 from services.simulator.experiments.commands import dialog_state
 
 QUIT = {"quit", "exit", "bye"}
@@ -75,7 +76,9 @@ def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], w
 
 def chat_objects(client, world, agent: str, read: Callable[[str], str], write: Callable[[str], None],
                  seed: int = 0, test_size: int = 4, train_size: int = 8, timeout: float = 60.0) -> int:
-    """Chapter 4's object dialogs until the person quits; returns how many were finished."""
+    """Chapter 4's object dialogs until the person quits; returns how many were finished. A
+    question lists the objects it asks about (with their attributes, as the object list shows
+    them) before asking, and says how to answer it."""
     ask, finished, stamp = asker(read), 0, time.strftime("%Y%m%d-%H%M%S")
     rng = np.random.default_rng(seed)
 
@@ -91,22 +94,33 @@ def chat_objects(client, world, agent: str, read: Callable[[str], str], write: C
         write("robot> Think of one of them and describe it to me (type quit to leave).")
         client.open(session)
         try:
-            text = ask("you> ")
+            text, shown = ask("you> "), None
             while True:
                 client.say(state, text)
                 act = client.wait_act(session, timeout)
-                write(f"robot> {act.text}")
-                if act.act == "example_query":
-                    show(act.state.train_objects)
                 if act.act == "guess":
+                    write(f"robot> {act.text}")
                     answer = ask(f"robot> Which object was it? {test} ")
                     target = next((o for o in test if str(o) in answer.split()), -1)
                     client.report(Outcome(state=act.state, target=target, guess=act.guess,
                                           success=target == act.guess), timeout=timeout)
                     finished += 1
                     break
+                query = act.query
+                if query is not None and query != shown:  # a question asked again is not listed again
+                    write("robot> Look at this one:" if query.kind == "label" else "robot> Look at these:")
+                    show([query.object_id] if query.kind == "label" else act.state.train_objects)
+                    shown = query
+                write(f"robot> {act.text}")
                 state = dataclasses.replace(act.state, turn=act.state.turn + 1)
-                text = ask("you> ")
+                text = ask("you [yes / no / can't tell]> " if query is not None and query.kind == "label" else
+                           "you [a number / none of these]> " if query is not None else "you> ")
+                while query is not None and query.kind == "example" and parse_example(text, act.state.train_objects) \
+                        is None and parse_yes_no(text):  # "yes" to "which of these ...?"
+                    text = ask("robot> Which one? Type its number, or 'none of these'.\nyou> ")
+        except DialogFailed as exc:
+            write(f"robot> Sorry, something went wrong: {exc}.")
+            return finished
         except Left:
             return finished
         finally:
