@@ -2,15 +2,19 @@
 and size limits, CSRF, no stack traces), on the in-memory bus with no services behind it."""
 from __future__ import annotations
 
+import logging
 import re
+import threading
 
 import pytest
 from starlette.testclient import TestClient
 
+from schemas.codec import encode
+from schemas.messages import BusError
 from services.gateway.dialogs import WebDialogs
 from services.gateway.sessions import MAX_SESSIONS, MAX_TEXT, SURVEY, BadInput, SessionStore, choice, clean_text, \
     image_choice, likert
-from services.gateway.web import create_app
+from services.gateway.web import admin_figure, create_app
 from services.runtime.bus import InMemoryBus
 from services.runtime.service import Settings
 from services.simulator.client import DialogClient
@@ -56,14 +60,92 @@ def test_sessions_have_unguessable_ids_and_the_oldest_finished_are_forgotten():
     assert store.get(first.id) is None and len(store.all()) == MAX_SESSIONS
 
 
+def test_idle_sessions_are_forgotten_and_the_unfinished_returned_as_abandoned():
+    store = SessionStore()
+    idle, done, busy, fresh = (store.new("commands", None) for _ in range(4))
+    done.survey = {"again": 3}
+    for session in (idle, done, busy):
+        session.seen -= 100
+    taken = threading.Event()
+    release = threading.Event()
+
+    def hold():  # a turn in progress: the session is not idle, however long the services take
+        with busy.lock:
+            taken.set()
+            release.wait(10)
+    worker = threading.Thread(target=hold)
+    worker.start()
+    taken.wait(10)
+    try:
+        assert store.expire(60) == [idle] and store.abandoned == 1
+    finally:
+        release.set()
+        worker.join()
+    assert store.get(idle.id) is None and store.get(done.id) is None  # memory freed, finished or not
+    assert store.get(fresh.id) is fresh and store.get(busy.id) is busy  # and get() marks it seen again
+    assert store.expire(60) == []
+
+
+def test_admin_plots_have_integer_ticks_and_sensible_ranges_from_the_first_dialog():
+    import matplotlib.pyplot as plt
+    fig = admin_figure({"outcomes": [1.0], "labels": [("red", 3), ("soft", 1)]})
+    success, labels = fig.axes
+    assert success.get_xlim() == (0.5, 1.5) and success.get_ylim() == (-0.05, 1.05)
+    assert [t for t in success.get_xticks() if 0.5 <= t <= 1.5] == [1.0]
+    assert all(float(t).is_integer() for t in labels.get_xticks())
+    assert [t.get_text() for t in labels.get_yticklabels()] == ["soft", "red"]  # the most labelled on top
+    plt.close(fig)
+    empty = admin_figure({"outcomes": [], "labels": []})
+    assert [t.get_text() for t in empty.axes[0].texts] == ["no finished dialog yet"] and not empty.axes[0].lines
+    plt.close(empty)
+
+
+FIGURES = {"live": 0, "finished": 0, "abandoned": 0, "success": "-", "outcomes": [], "sessions": [], "labels": [],
+           "models": []}
+
+
 @pytest.fixture()
-def app(tmp_path):
+def served(tmp_path):
     bus = InMemoryBus()
     settings = Settings(ns="unit", run_dir=tmp_path / "run")
     dialogs = WebDialogs(DialogClient(bus, "unit"), settings, "commands", "web", world=None, reply_timeout=0.2)
-    client = TestClient(create_app(dialogs, SessionStore(), "chat", admin=dict), raise_server_exceptions=False)
-    yield client
+    client = TestClient(create_app(dialogs, SessionStore(), "chat", admin=lambda: FIGURES, admin_token="s3cret"),
+                        raise_server_exceptions=False)
+    yield client, bus
     bus.close()
+
+
+@pytest.fixture()
+def app(served):
+    return served[0]
+
+
+def test_admin_needs_its_token(served):
+    app, _ = served
+    for path in ("/admin", "/admin?token=wrong", "/admin/plot.png", "/admin/plot.png?token=s3cre"):
+        response = app.get(path)
+        assert response.status_code == 403 and "Traceback" not in response.text
+    page = app.get("/admin?token=s3cret")  # then a cookie, and the token leaves the address bar
+    assert page.status_code == 200 and "0 live, 0 finished, 0 abandoned" in page.text and str(page.url).endswith(
+        "/admin")
+    plot = app.get("/admin/plot.png")
+    assert plot.status_code == 200 and plot.content.startswith(b"\x89PNG")
+
+
+def test_a_service_error_on_the_dialog_is_shown_as_it_is_and_logged(served, caplog):
+    app, bus = served
+
+    def fail(key, payload):  # the policy of a deployment that cannot decide this dialog
+        error = BusError(service="policy", instance="p-1", source_key=key,
+                         error="failed: ValueError: unknown agent 'web'", count=1)
+        bus.publish(error.key("unit"), encode(error))
+    bus.subscribe("opal/unit/dialog/*/user", fail)
+    page = app.get("/")
+    with caplog.at_level(logging.WARNING, logger="gateway"):
+        failed = app.post("/answer", data={"csrf": csrf_of(page), "text": "bring dave a coffee"})
+    assert failed.status_code == 200 and "unknown agent &#39;web&#39;" in failed.text and "Try again" in failed.text
+    assert "not answering" not in failed.text and "Traceback" not in failed.text
+    assert any("unknown agent 'web'" in record.getMessage() for record in caplog.records)
 
 
 def csrf_of(response) -> str:

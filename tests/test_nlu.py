@@ -1,13 +1,17 @@
 """services/nlu: predicate extraction, answer parsing and `understand`."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 from sklearn.feature_extraction.text import ENGLISH_STOP_WORDS
 
-from schemas.messages import DialogState, Query, UserTurn
-from services.nlu.answers import parse_example, parse_yes_no
-from services.nlu.predicates import extract_predicates, stem
-from services.nlu.service import understand
+from schemas.messages import DialogState, HierarchyQuery, HierarchyState, Query, UserTurn
+from services.nlu.answers import cannot_tell, parse_example, parse_yes_no
+from services.nlu.predicates import extract_predicates, predicate_words, stem
+from services.nlu.service import understand, understand_attributes
+from services.policy.static import question_text
+from services.trainer.labels import labels_from_answer, labels_from_hierarchy
 
 
 def test_predicates_drop_stop_words_stem_dedupe_and_ignore_case_and_punctuation():
@@ -50,9 +54,24 @@ def test_parse_yes_no(text, expected):
     ("no object like that", [5, 7], "none"),
     ("5 or 7", [5, 7], None),  # ambiguous
     ("I am not sure", [5, 7], None),
+    ("no", [5, 7], "none"),  # "which of these is X?" - "no"
+    ("I do not know", [5, 7], None),  # "not", but not a no
 ])
 def test_parse_example(text, offered, expected):
     assert parse_example(text, offered) == expected
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("can't tell", True), ("I cant tell", True), ("I can't tell", True), ("don't know", True), ("not sure", True),
+    ("no idea", True), ("yes", False), ("no", False), ("the red one", False),
+])
+def test_cannot_tell(text, expected):
+    assert cannot_tell(text) is expected
+
+
+def test_predicate_words_keep_the_word_typed_first_for_each_stem():
+    assert predicate_words("Striped mugs, the stripes") == {"stripe": "striped", "mug": "mugs"}
+    assert list(predicate_words("Striped mugs")) == extract_predicates("Striped mugs")
 
 
 def test_parse_example_repeated_id_is_not_ambiguous():
@@ -75,6 +94,35 @@ def test_description_without_pending_query():
     assert result.predicates == ["tall", "blue", "bottl"]
     assert result.state.description == result.predicates
     assert result.answer is None and result.state.asked == []
+
+
+def test_questions_use_the_persons_word_and_keep_the_stem_as_the_predicate():
+    described = understand(UserTurn(state(), "the striped one"))
+    assert described.predicates == ["stripe"] and described.state.words == {"stripe": "striped"}
+    asked = Query("label", "stripe", True, object_id=10)
+    assert "'striped'" in question_text(asked, described.state.words)
+    assert "'stripe'" in question_text(asked, {})  # a predicate of an earlier dialog: no word typed here
+    answered = understand(UserTurn(dataclasses.replace(described.state, pending=asked), "yes"))
+    assert labels_from_answer(answered.state, answered.answer)[0].predicate == "stripe"
+
+
+def test_cannot_tell_answers_a_label_query_without_a_label():
+    pending = Query("label", "soft", True, object_id=10)
+    result = understand(UserTurn(state(pending=pending), "I can't tell"))
+    assert result.intent == "answer" and result.state.pending is None and result.state.asked == [pending]
+    assert result.answer.label is None and labels_from_answer(result.state, result.answer) == []
+
+
+@pytest.mark.parametrize("kind", ["clarify", "label"])
+def test_cannot_tell_answers_a_chapter_6_question_without_confirming_denying_or_labelling(kind):
+    pending = HierarchyQuery(kind, attribute=1, image=0)
+    h = HierarchyState(dialog_seed="s", split="test", split_seed=0, split_fractions=[0.1, 0.1, 0.1],
+                       train_positions=[0], pending=pending)
+    result = understand_attributes(UserTurn(state(hierarchy=h), "can't tell"), ["red", "soft"], {}, [40])
+    answered = result.state.hierarchy
+    assert result.intent == "answer" and answered.pending is None and answered.asked == [pending]
+    assert answered.confirmed == answered.denied == answered.labels == []
+    assert labels_from_hierarchy(result.state, target=7, attributes=["red", "soft"]) == []
 
 
 def test_empty_description_is_unclear():

@@ -206,9 +206,9 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
                      exception_handlers={BadInput: bad_input, HTTPException: http_error, Exception: server_error})
 
 
-def plot_admin(figures: dict) -> bytes:
-    """Success rate over finished dialogs, and labels per predicate (matplotlib, PNG): integer
-    ticks and fixed ranges, and a note instead of an empty axis before the first dialog."""
+def admin_figure(figures: dict):
+    """Success rate over finished dialogs, and labels per predicate (a matplotlib Figure):
+    integer ticks and fixed ranges, and a note instead of an empty axis before the first dialog."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -220,18 +220,26 @@ def plot_admin(figures: dict) -> bytes:
         left.plot(n, np.cumsum(outcomes) / n, marker="o")
     else:
         left.text(0.5, 0.5, "no finished dialog yet", ha="center", va="center", transform=left.transAxes)
-    left.set(title="success rate so far", xlabel="finished dialogs", ylim=(-0.05, 1.05), xlim=(0.5, max(len(n), 1) + 0.5))
-    left.xaxis.set_major_locator(MaxNLocator(integer=True))
+    left.set(title="success rate so far", xlabel="finished dialogs", ylim=(-0.05, 1.05),
+             xlim=(0.5, max(len(n), 1) + 0.5))
+    left.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
     top = figures["labels"][:15]
     if top:
-        right.barh([p for p, _ in top][::-1], [c for _, c in top][::-1])
+        right.barh([p for p, _ in top][::-1], [c for _, c in top][::-1])  # the most labelled on top
         right.set_xlim(0, max(c for _, c in top) * 1.1)
     else:
         right.text(0.5, 0.5, "no labels yet", ha="center", va="center", transform=right.transAxes)
         right.set_yticks([])
-    right.xaxis.set_major_locator(MaxNLocator(integer=True))
+    right.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
     right.set(title="labels by predicate", xlabel="labels")
     fig.tight_layout()
+    return fig
+
+
+def plot_admin(figures: dict) -> bytes:
+    """The admin figure as a PNG."""
+    import matplotlib.pyplot as plt
+    fig = admin_figure(figures)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
     plt.close(fig)
