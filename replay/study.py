@@ -2,9 +2,11 @@
 JSON.
 
 A study session is a dialog the gateway ran (its session id starts with "web-"). Per session:
-what the system asked and what the person answered, turn by turn (the description first), how
-it ended, and the exit survey with its completion code. A message seen twice (a turn re-sent
-while the services were away) is kept once.
+each answer the person gave, one row each in the order given (the description first), with
+the page's question, the property word it asked about and the ids of the images it showed (the
+gateway's StudyAnswer records); how it ended (the Outcome, or abandoned when the person left it
+idle); and the exit survey with its completion code. A "can't tell" stays a "can't tell". A
+message seen twice (a turn re-sent while the services were away) is kept once.
 """
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import json
 from collections.abc import Iterable
 from pathlib import Path
 
-from schemas.messages import Outcome, SurveyResponse, SystemAct, UserTurn
+from schemas.messages import Outcome, SessionAbandoned, StudyAnswer, SurveyResponse
 from services.gateway.sessions import SURVEY
 
 SURVEY_KEYS = [key for key, _ in SURVEY]
@@ -23,33 +25,37 @@ def study_sessions(messages: Iterable) -> list[dict]:
     """Sessions in the order they began."""
     sessions: dict[str, dict] = {}
     for message in messages:
-        if not isinstance(message, (UserTurn, SystemAct, Outcome, SurveyResponse)):
+        if isinstance(message, Outcome):
+            name = message.state.session
+        elif isinstance(message, (StudyAnswer, SurveyResponse, SessionAbandoned)):
+            name = message.session
+        else:
             continue
-        name = message.session if isinstance(message, SurveyResponse) else message.state.session
         if not name.startswith("web-"):
             continue
-        session = sessions.setdefault(name, {"session": name, "agent": "", "turns": {}, "outcome": None,
-                                             "survey": None})
-        if isinstance(message, UserTurn):
-            session["agent"] = message.state.agent
-            session["turns"].setdefault(message.state.turn, {})["answer"] = message.text
-        elif isinstance(message, SystemAct):
-            session["turns"].setdefault(message.state.turn + 1, {})["question"] = message.text
-            session["turns"][message.state.turn + 1]["act"] = message.act
+        session = sessions.setdefault(name, {"session": name, "agent": "", "answers": {}, "outcome": None,
+                                             "abandoned": False, "survey": None})
+        if isinstance(message, StudyAnswer):
+            session["agent"] = message.agent
+            session["answers"].setdefault((message.turn, message.act), {
+                "turn": message.turn, "act": message.act, "property": message.property, "images": message.images,
+                "question": message.question, "answer": message.answer})
         elif isinstance(message, Outcome):
             session["outcome"] = {"target": message.target, "guess": message.guess, "success": message.success,
                                   "gave_up": message.gave_up}
+        elif isinstance(message, SessionAbandoned):
+            session["abandoned"] = True
         else:
             session["survey"] = {"completion_code": message.completion_code, "success": message.success,
                                  "comment": message.comment, **message.answers}
-    found = []
     for session in sessions.values():
-        turns = session.pop("turns")
-        session["answers"] = [{"turn": n, "act": turns[n].get("act", "description"),
-                               "question": turns[n].get("question", "(description)"), "answer": turns[n]["answer"]}
-                              for n in sorted(turns) if "answer" in turns[n]]
-        found.append(session)
-    return found
+        session["answers"] = list(session["answers"].values())
+    return list(sessions.values())
+
+
+def ended(session: dict) -> str:
+    return ("surveyed" if session["survey"] else "abandoned" if session["abandoned"] else
+            "guessed" if session["outcome"] else "open")
 
 
 def export(sessions: list[dict], out: Path) -> dict[str, Path]:
@@ -57,18 +63,20 @@ def export(sessions: list[dict], out: Path) -> dict[str, Path]:
     paths = {name: out / f"{name}.csv" for name in ("sessions", "answers", "surveys")}
     with open(paths["sessions"], "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["session", "agent", "answers", "target", "guess", "success", "gave_up", "completion_code"])
+        writer.writerow(["session", "agent", "answers", "target", "guess", "success", "gave_up", "ended",
+                         "completion_code"])
         for s in sessions:
             outcome, survey = s["outcome"] or {}, s["survey"] or {}
             writer.writerow([s["session"], s["agent"], len(s["answers"]), outcome.get("target", ""),
                              outcome.get("guess", ""), outcome.get("success", ""), outcome.get("gave_up", ""),
-                             survey.get("completion_code", "")])
+                             ended(s), survey.get("completion_code", "")])
     with open(paths["answers"], "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["session", "turn", "act", "question", "answer"])
+        writer.writerow(["session", "turn", "act", "property", "images", "question", "answer"])
         for s in sessions:
             for a in s["answers"]:
-                writer.writerow([s["session"], a["turn"], a["act"], a["question"], a["answer"]])
+                writer.writerow([s["session"], a["turn"], a["act"], a["property"], " ".join(map(str, a["images"])),
+                                 a["question"], a["answer"]])
     with open(paths["surveys"], "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["session", "completion_code", "success", *SURVEY_KEYS, "comment"])

@@ -1,6 +1,7 @@
 """replay/: `opal replay play|train|export|dialogs` on real opal logs, torn files and foreign files."""
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import random
@@ -18,10 +19,12 @@ from mcap.writer import Writer
 from replay.dialogs import format_dialogs, transcripts
 from replay.play import classified, merged_records, renamespace, run, schedule
 from replay.reader import Record, iter_records
+from replay.study import export, study_sessions
 from replay.train import collect, combined_hash
 from schemas.codec import decode, encode, to_plain
 from schemas.messages import (BusError, CandidateQuery, Candidates, DialogState, Grounding, Label, ModelVersion,
-                              Outcome, PredicateInfo, Query, SystemAct, Understanding, UserTurn)
+                              Outcome, PredicateInfo, Query, SessionAbandoned, StudyAnswer, SurveyResponse, SystemAct,
+                              Understanding, UserTurn)
 from services.cli import main
 from services.recorder.mcap_log import INVALID_TOPIC, McapLog
 from services.runtime.service import Settings
@@ -534,3 +537,34 @@ def test_train_learns_a_policy_from_the_logged_dialogs_deterministically(logs, c
     from services.policy.reinforce import ReinforcePolicy
     saved = ReinforcePolicy.load(tmp_path / "out" / "models" / "policy.reinforce" / "1" / "model.npz")
     assert saved.content_hash() == first["models"]["policy.reinforce"] and saved.theta.any()
+
+
+# -- the web study's export ----------------------------------------------------------
+
+def test_study_export_writes_property_words_images_and_one_row_per_answer(tmp_path):
+    def answer(session, turn, act, prop, images, given):
+        return StudyAnswer(session=session, agent="web", turn=turn, act=act, question=f"{act}?", property=prop,
+                           images=images, answer=given)
+    state = DialogState(session="web-1", agent="web", round=0, training=False, test_objects=[], train_objects=[])
+    messages = [answer("web-1", 0, "description", "", [7], "soft"),
+                answer("web-1", 1, "clarification", "soft", [7, 20, 21], "can't tell"),
+                answer("web-1", 1, "clarification", "soft", [7, 20, 21], "can't tell"),  # re-sent: kept once
+                answer("web-1", 2, "example_query", "red", [7, 30, 31], "31"),
+                answer("web-1", 3, "guess", "", [7, 9], "no"),
+                Outcome(state=state, target=7, guess=9, success=False),
+                SurveyResponse(session="web-1", agent="web", answers={k: 2 for k in ("understood", "questions",
+                               "sensible", "again")}, comment="", completion_code="AB12CD34", success=False),
+                answer("web-2", 0, "description", "", [5], "red"),
+                SessionAbandoned(session="web-2", agent="web", turns=1, idle_s=1800.0, finished=False),
+                answer("chat-3", 0, "description", "", [5], "red")]  # not a web session
+    export(study_sessions(messages), tmp_path)
+    with open(tmp_path / "answers.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["session"], r["act"], r["property"], r["images"], r["answer"]) for r in rows] == [
+        ("web-1", "description", "", "7", "soft"), ("web-1", "clarification", "soft", "7 20 21", "can't tell"),
+        ("web-1", "example_query", "red", "7 30 31", "31"), ("web-1", "guess", "", "7 9", "no"),
+        ("web-2", "description", "", "5", "red")]
+    with open(tmp_path / "sessions.csv") as f:
+        sessions = {r["session"]: r for r in csv.DictReader(f)}
+    assert sessions["web-1"]["ended"] == "surveyed" and sessions["web-1"]["answers"] == "4"
+    assert sessions["web-2"]["ended"] == "abandoned" and sessions["web-2"]["target"] == ""
