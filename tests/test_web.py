@@ -1,7 +1,7 @@
 """`opal web` end to end: the services (`opal up`) and the gateway as real processes over Zenoh on
 loopback, and a person played by headless Chromium (Debian's, driven by Playwright) who clicks
-through a human-study dialog. Screenshots of each page go to $OPAL_TEST_ARTIFACTS (default
-runs/test-artifacts/web)."""
+through human-study and object dialogs. Screenshots of each page go to $OPAL_TEST_ARTIFACTS
+(default runs/test-artifacts/web)."""
 from __future__ import annotations
 
 import csv
@@ -30,6 +30,10 @@ pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium
 ARTIFACTS = Path(os.environ.get("OPAL_TEST_ARTIFACTS", "runs/test-artifacts/web"))
 
 
+ADMIN_TOKEN = "test-admin-token"
+SESSION_TIMEOUT = 4  # seconds, the commands gateway's (its sessions are short)
+
+
 @pytest.fixture(scope="module")
 def web(tmp_path_factory):
     root = tmp_path_factory.mktemp("web")
@@ -37,13 +41,17 @@ def web(tmp_path_factory):
     patch.setenv("OPAL_HOME", str(root / "home"))
     settings = opal_up(root, "web", n_objects=800)
     cli = [sys.executable, "-m", "services.cli"]
-    gateways, urls = [], {}
-    for setup, extra in (("human-study", ["--pretrain-epochs", "2", "--reply-timeout", "8"]),
-                         ("commands", ["--view", "chat", "--agent", "web-commands"]),
-                         ("objects", ["--agent", "inquisitive-web"])):
+    gateways, urls, outputs = [], {}, {}
+    for setup, extra in (("human-study", ["--pretrain-epochs", "2", "--reply-timeout", "8",
+                                          "--admin-token", ADMIN_TOKEN]),
+                         ("commands", ["--view", "chat", "--agent", "web-commands",
+                                       "--session-timeout", str(SESSION_TIMEOUT)]),
+                         ("objects", [])):  # the defaults: agent inquisitive-web, a random admin token
         port = free_port()
-        gateways.append(subprocess.Popen([*cli, "web", "--port", str(port), "--setup", setup, *extra,
-                                          *settings.to_argv()], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        outputs[setup] = root / f"{setup}.out"
+        with open(outputs[setup], "w") as out:
+            gateways.append(subprocess.Popen([*cli, "web", "--port", str(port), "--setup", setup, *extra,
+                                              *settings.to_argv()], stdout=out, stderr=subprocess.STDOUT))
         urls[setup] = f"http://127.0.0.1:{port}"
 
     def ready(url):
@@ -54,7 +62,7 @@ def web(tmp_path_factory):
     try:
         for url in urls.values():
             wait_until(lambda url=url: ready(url), timeout=240, interval=0.5, message=f"the gateway at {url}")
-        yield {"url": urls["human-study"], "urls": urls, "settings": settings, "cli": cli}
+        yield {"url": urls["human-study"], "urls": urls, "settings": settings, "cli": cli, "outputs": outputs}
     finally:
         for gateway in gateways:
             gateway.terminate()
@@ -63,67 +71,114 @@ def web(tmp_path_factory):
         patch.undo()
 
 
-def click_through(page, seen: Counter, shots: set) -> str:
-    """One human-study dialog in the browser, from the description to the completion code."""
-    assert "Describe this image" in page.inner_text("#question")
-    assert page.locator("img").count() == 1  # the target
-    if "describe" not in shots:
-        page.screenshot(path=ARTIFACTS / "1-describe.png")
-        shots.add("describe")
-    page.fill("input[name=text]", "small")
-    page.click("text=Send")
-    for _ in range(30):
-        question = page.inner_text("#question")
-        kind = ("clarification" if "product you want" in question else "label" if "image below" in question
-                else "example" if "Click the image" in question else "guess" if "looking for" in question
-                else "survey")
-        if kind not in shots:
-            page.wait_for_load_state("networkidle")  # every image of the grid drawn
-            page.screenshot(path=ARTIFACTS / f"{len(shots) + 1}-{kind}.png")
-            shots.add(kind)
-        seen[kind] += 1
-        if kind == "survey":
-            break
-        if kind == "clarification":
-            assert page.locator(".grid img").count() >= 1  # example images of the property
-            page.click("text=No" if seen[kind] % 2 else "text=Yes")
-        elif kind == "label":
-            page.click("text=Yes")
-        elif kind == "example":
-            assert page.locator(".pick .grid button").count() > 1  # the active training set
-            page.locator(".pick .grid button").first.click()
-        else:
-            page.click("text=Yes")
-    for question in ("understood", "questions", "sensible", "again"):
-        page.check(f"input[name={question}][value='3']")
-    page.fill("input[name=comment]", "clear questions")
-    page.click("text=Finish")
-    return page.inner_text("#code")
-
-
-def test_people_complete_human_study_dialogs_in_a_browser(web):
-    """Dialogs until the person has answered a clarification, a label query and an example query
-    (the static policy draws its active-learning queries, so one dialog may lack a kind)."""
+@pytest.fixture(scope="module")
+def browser():
     from playwright.sync_api import sync_playwright
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     for old in ARTIFACTS.glob("*.png"):  # this run's screenshots only
         old.unlink()
-    seen, shots, codes = Counter(), set(), []
     with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
-        page = browser.new_page()
-        page.goto(web["url"])
-        while len(codes) < 4 and not (seen["clarification"] and seen["label"] and seen["example"]):
-            if codes:
-                page.click("text=Another dialog")
-            codes.append(click_through(page, seen, shots))
-        page.screenshot(path=ARTIFACTS / "8-done.png")
-        assert seen["clarification"] and seen["label"] and seen["example"] and seen["guess"] == len(codes), seen
-        admin = browser.new_page()
-        admin.goto(f"{web['url']}/admin")
-        assert f"{len(codes)} finished" in admin.inner_text("body")
-        admin.screenshot(path=ARTIFACTS / "9-admin.png")
-        browser.close()
+        chromium = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
+        yield chromium
+        chromium.close()
+
+
+def shoot(page, name: str, shots: set) -> None:
+    """A screenshot of the page's first appearance, every image drawn."""
+    if name not in shots:
+        page.wait_for_load_state("networkidle")
+        page.screenshot(path=ARTIFACTS / f"{name}.png", full_page=True)
+        shots.add(name)
+
+
+def image_ids(page, selector: str) -> list[int]:
+    return [int(src.rsplit("/", 1)[1]) for src in page.locator(selector).evaluate_all("els => els.map(e => e.src)")]
+
+
+def study_kind(question: str) -> str:
+    return ("clarification" if "apply to your image" in question else "label" if "image below" in question
+            else "example" if "Click an image" in question else "guess" if "looking for" in question
+            else "survey")
+
+
+def click_through(page, seen: Counter, shots: set) -> dict:
+    """One human-study dialog in the browser, from the consent page to the completion code.
+    Answers "can't tell" to the first clarification and the first label query."""
+    assert "Before you start" in page.inner_text("#question") and "Can't tell" in page.inner_text("body")
+    shoot(page, "study-0-consent", shots)
+    page.click("button[value=agree]")
+    assert "Describe this image" in page.inner_text("#question")
+    (target,) = image_ids(page, "img")  # the target, alone
+    shoot(page, "study-1-describe", shots)
+    page.fill("input[name=text]", "small")
+    # the page itself says at once that the system is working (the script), here kept from leaving
+    page.evaluate("document.addEventListener('submit', event => event.preventDefault())")
+    page.click("button[type=submit]")
+    assert page.locator("#thinking").is_visible() and page.evaluate("document.body.classList.contains('busy')")
+    shoot(page, "study-2-thinking", shots)
+    with page.expect_navigation():
+        page.evaluate("document.querySelector('form.answers').submit()")
+    dialog = {"target": target, "guess": None}
+    for _ in range(30):
+        page.wait_for_selector("#question")
+        kind = study_kind(page.inner_text("#question"))
+        seen[kind] += 1
+        if kind == "survey":
+            break
+        # the target stays in view on every question page
+        assert image_ids(page, ".yours img") == [target]
+        if kind != "guess":
+            assert re.fullmatch(r"Question \d+ of at most 20", page.inner_text("#progress"))
+        shoot(page, f"study-3-{kind}", shots)
+        if kind in ("clarification", "label"):
+            assert page.locator(".main .grid img").count() >= 1  # example images of the property / the image
+            if not seen[f"{kind}-can't-tell"]:
+                seen[f"{kind}-can't-tell"] += 1
+                page.click('button[value="can\'t tell"]')
+            else:
+                page.click("button[value=no]" if kind == "clarification" and seen[kind] % 2 else "button[value=yes]")
+        elif kind == "example":
+            assert page.locator(".pick .grid button").count() > 1  # the active training set
+            none = page.locator("button.none")
+            assert none.is_visible() and none.evaluate("b => getComputedStyle(b).borderStyle") != "none"
+            page.locator(".pick .grid button").first.click()
+        else:
+            (dialog["guess"],) = image_ids(page, ".main .grid img")
+            page.click("button[value=yes]")
+    result = page.inner_text("#result")
+    if dialog["guess"] == target:
+        assert "found your image" in result
+        shoot(page, "study-4-survey-right", shots)
+    else:  # and the target is shown beside the guess
+        assert "not your image" in result and image_ids(page, ".main .grid img") == [target, dialog["guess"]]
+        shoot(page, "study-4-survey-wrong", shots)
+    for question in ("understood", "questions", "sensible", "again"):
+        page.check(f"input[name={question}][value='3']")
+    page.fill("input[name=comment]", "clear questions")
+    page.click("text=Finish")
+    dialog["code"] = page.inner_text("#code")
+    return dialog
+
+
+def test_people_complete_human_study_dialogs_in_a_browser(web, browser):
+    """Dialogs until the person has answered a clarification, a label query and an example query
+    (the static policy draws its active-learning queries, so one dialog may lack a kind)."""
+    seen, shots, dialogs = Counter(), set(), []
+    page = browser.new_page()
+    page.goto(web["url"])
+    while len(dialogs) < 4 and not (seen["clarification"] and seen["label"] and seen["example"]):
+        if dialogs:
+            page.click("text=Another dialog")
+        dialogs.append(click_through(page, seen, shots))
+    shoot(page, "study-5-done", shots)
+    assert seen["clarification"] and seen["label"] and seen["example"] and seen["guess"] == len(dialogs), seen
+    codes = [d["code"] for d in dialogs]
+    admin = browser.new_page()
+    admin.goto(f"{web['url']}/admin")
+    assert "needs its token" in admin.inner_text("body")
+    admin.goto(f"{web['url']}/admin?token={ADMIN_TOKEN}")
+    assert f"{len(codes)} finished" in admin.inner_text("body") and admin.url.endswith("/admin")
+    shoot(admin, "study-6-admin", shots)
     assert all(re.fullmatch(r"[0-9A-F]{8}", code) for code in codes) and len(set(codes)) == len(codes)
     run = web["settings"].run_dir
 
@@ -133,25 +188,87 @@ def test_people_complete_human_study_dialogs_in_a_browser(web):
     topics = wait_until(logged, timeout=30, message="the surveys and the labels in the log")
     surveys = [decode(r.data) for r in iter_records([run]) if r.topic == "SurveyResponse"]
     assert [s.completion_code for s in surveys] == codes
-    assert all(s.answers == {k: 3 for k in s.answers} and s.success for s in surveys)
+    # success is whether the guess was the target, whatever the person clicked (always "yes" here)
+    right = {d["code"]: d["guess"] == d["target"] for d in dialogs}
+    assert all(s.answers == {k: 3 for k in s.answers} and s.success == right[s.completion_code] for s in surveys)
+    admin.reload()
+    assert f"success rate {sum(right.values()) / len(right):.2f}" in admin.inner_text("body")
     # the descriptions and every answer went over the bus; each guess's answer is its outcome
     questions = seen["clarification"] + seen["label"] + seen["example"]
     assert topics["UserTurn"] == topics["SystemAct"] == len(codes) + questions
-    assert topics["Outcome"] == len(codes)
-    with sqlite3.connect(run / "labels.sqlite") as db:
-        stored = db.execute("SELECT COUNT(*) FROM labels WHERE agent = 'web'").fetchone()[0]
-    assert stored >= seen["clarification"] + seen["label"] + 1  # an example answer gives a positive
+    assert topics["Outcome"] == len(codes) and topics["StudyAnswer"] == len(codes) * 2 + questions
     out = run.parent / "study"
     done = subprocess.run([*web["cli"], "study", "export", str(run), "--out", str(out)], capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+    with open(out / "sessions.csv") as f:
+        ours = {row["session"] for row in csv.DictReader(f) if row["agent"] == "web"}
     with open(out / "answers.csv") as f:
-        answers = list(csv.DictReader(f))
-    assert [a["answer"] for a in answers if a["act"] == "description"] == ["small"] * len(codes)
-    assert Counter(a["act"] for a in answers if a["act"] != "description") == {
-        "clarification": seen["clarification"], "label_query": seen["label"], "example_query": seen["example"]}
+        study = [a for a in csv.DictReader(f) if a["session"] in ours]
+    assert [a["answer"] for a in study if a["act"] == "description"] == ["small"] * len(codes)
+    assert Counter(a["act"] for a in study if a["act"] != "description") == {
+        "clarification": seen["clarification"], "label_query": seen["label"], "example_query": seen["example"],
+        "guess": len(codes)}
+    targets = {s.session: dialogs[codes.index(s.completion_code)]["target"] for s in surveys}
+    for a in study:
+        assert int(a["images"].split()[0]) == targets[a["session"]]  # the target, first
+        if a["act"] in ("clarification", "label_query", "example_query"):  # the word, not "clarify 36"
+            assert re.fullmatch(r"[a-z][a-z ]*", a["property"]) and f"'{a['property']}'" in a["question"]
+    cannot = [a for a in study if a["answer"] == "can't tell"]
+    assert len(cannot) == seen["clarification-can't-tell"] + seen["label-can't-tell"] >= 1
+    with sqlite3.connect(run / "labels.sqlite") as db:
+        stored = db.execute("SELECT COUNT(*) FROM labels WHERE agent = 'web'").fetchone()[0]
+        for a in cannot:  # never a label: not of the target (clarification), not of the image (label query)
+            image = int(a["images"].split()[0 if a["act"] == "clarification" else 1])
+            assert not db.execute("SELECT COUNT(*) FROM labels WHERE session = ? AND predicate = ? AND object_id = ?",
+                                  (a["session"], a["property"], image)).fetchone()[0], a
+    assert stored >= seen["clarification"] + seen["label"] - len(cannot) + 1  # an example answer gives a positive
     with open(out / "surveys.csv") as f:
         assert [row["completion_code"] for row in csv.DictReader(f)] == codes
+
+
+def test_object_dialogs_in_a_browser_with_the_defaults(web, browser):
+    """`opal web --setup objects` with its default agent: each question shows the object it asks
+    about, in the person's own word, with the target in view; the survey page says whether the
+    guess was right."""
+    page, shots = browser.new_page(), set()
+    page.goto(web["urls"]["objects"])
+    assert "Describe the highlighted object" in page.inner_text("#question")
+    shown = image_ids(page, ".main .grid img")
+    (target,) = image_ids(page, ".grid .target img")
+    assert len(shown) == 4 and target in shown
+    shoot(page, "objects-1-describe", shots)
+    page.fill("input[name=text]", "the striped one")
+    page.click("button[type=submit]")
+    guess, cannot = None, False
+    for _ in range(12):
+        question = page.inner_text("#question")
+        if "A few questions" in question:
+            break
+        assert "services" not in question and "went wrong" not in question, question
+        assert image_ids(page, ".yours img") == [target]
+        if "Would you use the word" in question:
+            assert "'striped' to describe the object below" in question
+            assert len(image_ids(page, ".main .grid img")) == 1 and "Question " in page.inner_text("#progress")
+            shoot(page, "objects-2-label", shots)
+            page.click("button[value=no]" if cannot else 'button[value="can\'t tell"]')
+            cannot = True
+        elif "Click an object" in question:
+            assert page.locator("button.none").is_visible() and "'striped'" in question
+            shoot(page, "objects-3-example", shots)
+            page.click("button.none")
+        else:
+            assert "Is this the object you described?" in question
+            (guess,) = image_ids(page, ".main .grid img")
+            shoot(page, "objects-4-guess", shots)
+            page.click("button[value=yes]")
+    assert guess is not None
+    assert ("found your object" if guess == target else "not your object") in page.inner_text("#result")
+    shoot(page, "objects-5-survey", shots)
+    printed = web["outputs"]["objects"].read_text()
+    token = re.search(r"admin page: http://\S+/admin\?token=(\S+)", printed).group(1)
+    assert httpx.get(f"{web['urls']['objects']}/admin").status_code == 403
+    assert "1 finished" in httpx.get(f"{web['urls']['objects']}/admin?token={token}", follow_redirects=True).text
 
 
 def answer_any(client: httpx.Client, response: httpx.Response, say: str, limit: int = 30) -> list[str]:
@@ -173,22 +290,42 @@ def answer_any(client: httpx.Client, response: httpx.Response, say: str, limit: 
     return asked
 
 
-def test_command_dialogs_in_the_chat_view_and_object_dialogs(web):
+def test_command_dialogs_in_the_chat_view(web):
     with httpx.Client(base_url=web["urls"]["commands"], follow_redirects=True, timeout=60) as client:
         first = client.get("/")
         assert "What should the robot do?" in first.text
         asked = answer_any(client, first, "bring robert a coffee")
         assert any("bring coffee to Robert Brown" in q for q in asked) and "A few questions" in asked[-1]
         assert 'class="chat"' in client.get("/").text  # the transcript
-    with httpx.Client(base_url=web["urls"]["objects"], follow_redirects=True, timeout=60) as client:
-        first = client.get("/")
-        assert "Describe the highlighted object" in first.text and first.text.count("<img") == 4
-        asked = answer_any(client, first, "the red one")
-        assert any("Is this the object?" in q for q in asked) and "A few questions" in asked[-1]
+
     def reported():
         agents = {decode(r.data).state.agent for r in iter_records([web["settings"].run_dir]) if r.topic == "Outcome"}
-        return {"web-commands", "inquisitive-web"} <= agents
-    wait_until(reported, timeout=30, message="both outcomes in the log")
+        return "web-commands" in agents
+    wait_until(reported, timeout=30, message="the outcome in the log")
+
+
+def test_idle_sessions_end_as_abandoned_are_logged_and_freed(web):
+    url = web["urls"]["commands"]
+    with httpx.Client(base_url=url, follow_redirects=True, timeout=60) as client:
+        first = client.get("/")
+        csrf = re.search(r'name="csrf" value="([^"]+)"', first.text).group(1)
+        assert client.post("/answer", data={"csrf": csrf, "text": "go to"}).status_code == 200
+
+        def abandoned():
+            ended = [decode(r.data) for r in iter_records([web["settings"].run_dir]) if r.topic == "SessionAbandoned"]
+            return [e for e in ended if e.agent == "web-commands" and not e.finished and e.turns >= 1]
+        (ended,) = wait_until(abandoned, timeout=60, message="the abandoned session in the log")
+        assert ended.idle_s >= SESSION_TIMEOUT
+        wait_until(lambda: httpx.get(f"{url}/healthz").json()["sessions"] == 0, timeout=30,
+                   message="the idle sessions' memory freed")
+        late = client.post("/answer", data={"csrf": csrf, "text": "go to the kitchen"})
+        assert late.status_code == 400 and "expired" in late.text
+
+
+def test_an_objects_agent_that_is_no_chapter_4_agent_is_a_clear_error(web):
+    done = subprocess.run([*web["cli"], "web", "--port", str(free_port()), "--setup", "objects", "--agent", "web",
+                           *web["settings"].to_argv()], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "unknown agent 'web'" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_the_page_says_so_while_the_services_are_away_and_the_dialog_resumes(web):
@@ -198,6 +335,7 @@ def test_the_page_says_so_while_the_services_are_away_and_the_dialog_resumes(web
     with httpx.Client(base_url=web["url"], follow_redirects=True, timeout=60) as client:
         page = client.get("/")
         csrf = re.search(r'name="csrf" value="([^"]+)"', page.text).group(1)
+        assert "Describe this image" in client.post("/answer", data={"csrf": csrf, "answer": "agree"}).text
         os.kill(nlu, signal.SIGSTOP)  # nlu hangs: no answer comes back
         try:
             away = client.post("/answer", data={"csrf": csrf, "text": "small"})
@@ -205,7 +343,7 @@ def test_the_page_says_so_while_the_services_are_away_and_the_dialog_resumes(web
             os.kill(nlu, signal.SIGCONT)
         assert away.status_code == 200 and "not answering right now" in away.text and "Try again" in away.text
         back = client.post("/retry", data={"csrf": csrf})
-        assert "Does the property" in back.text or "Click the image" in back.text
+        assert "Does the property" in back.text or "Click an image" in back.text
 
 
 def test_bad_requests_get_short_4xx_answers(web):
@@ -219,6 +357,8 @@ def test_bad_requests_get_short_4xx_answers(web):
         forged = client.post("/answer", data={"csrf": "forged", "text": "small"})
         assert forged.status_code == 400 and "expired" in forged.text
         csrf = re.search(r'name="csrf" value="([^"]+)"', first.text).group(1)
+        assert client.post("/answer", data={"csrf": csrf, "answer": "maybe"}).status_code == 400  # only "agree"
+        client.post("/answer", data={"csrf": csrf, "answer": "agree"})
         long = client.post("/answer", data={"csrf": csrf, "text": "x" * 5000})
         assert long.status_code == 400 and "at most" in long.text
         huge = client.post("/answer", content=b"a=" + b"x" * 100_000,

@@ -222,11 +222,12 @@ class WebDialogs:
             return {**question, "kind": "yes-no", "can_tell": True, "images": examples,
                     "text": f"Does the property '{name}' apply to your image?",
                     "note": f"Other images that have '{name}', as examples:"}
+        learning = "This question helps the system learn the word: it is about the images here, not yours."
         if act.act == "label_query":
             image = self.train_images(session)[h.pending.image]
-            return {**question, "kind": "yes-no", "can_tell": True, "images": [image],
+            return {**question, "kind": "yes-no", "can_tell": True, "images": [image], "note": learning,
                     "text": f"Does the property '{name}' apply to the image below?"}
-        return {**question, "kind": "pick", "images": self.train_images(session),
+        return {**question, "kind": "pick", "images": self.train_images(session), "note": learning,
                 "text": f"Click an image that has the property '{name}', or 'none of these'."}
 
     def result(self, session: WebSession) -> dict:
@@ -248,15 +249,18 @@ class WebDialogs:
             return "none of these" if value is None else f"this one: {value}"
         return "I can't tell" if value == CANNOT_TELL else str(value)
 
-    def finish(self, session: WebSession, right: bool) -> None:
+    def finish(self, session: WebSession, said_right: bool) -> None:
         """The person said whether the guess (or the action) was right: report the outcome; the
-        trainer stores its labels, and a human-study dialog is learned from at once."""
+        trainer stores its labels, and a human-study dialog is learned from at once. A guess is
+        right when it is the target the gateway showed (a slip of the person's finger is in the
+        StudyAnswer, not in the reward); an action, when the person says so."""
         act, state = session.act, session.act.state
         guess = act.guess if act.guess is not None else -1
+        right = said_right if self.setup == "commands" else guess == session.target
         self.client.report(Outcome(state=state, target=session.target if self.setup != "commands" else -1,
                                    guess=guess, success=right), timeout=self.reply_timeout)
         session.outcome = right
-        session.transcript.append(("you", "yes" if right else "no"))
+        session.transcript.append(("you", "yes" if said_right else "no"))
         if self.setup == "human-study":
             barrier = TrainBarrier(agent=self.agent, batch=f"{state.session}/learn", sessions=[state.session],
                                    policy=hierarchy_model(self.agent))
