@@ -196,7 +196,8 @@ def test_people_complete_human_study_dialogs_in_a_browser(web, browser):
     # the descriptions and every answer went over the bus; each guess's answer is its outcome
     questions = seen["clarification"] + seen["label"] + seen["example"]
     assert topics["UserTurn"] == topics["SystemAct"] == len(codes) + questions
-    assert topics["Outcome"] == len(codes) and topics["StudyAnswer"] == len(codes) * 2 + questions
+    # and each answer, consent included, as the page showed it
+    assert topics["Outcome"] == len(codes) and topics["StudyAnswer"] == len(codes) * 3 + questions
     out = run.parent / "study"
     done = subprocess.run([*web["cli"], "study", "export", str(run), "--out", str(out)], capture_output=True,
                           text=True, timeout=120)
@@ -206,6 +207,8 @@ def test_people_complete_human_study_dialogs_in_a_browser(web, browser):
     with open(out / "answers.csv") as f:
         study = [a for a in csv.DictReader(f) if a["session"] in ours]
     assert [a["answer"] for a in study if a["act"] == "description"] == ["small"] * len(codes)
+    assert [a["answer"] for a in study if a["act"] == "consent"] == ["agree"] * len(codes)
+    study = [a for a in study if a["act"] != "consent"]
     assert Counter(a["act"] for a in study if a["act"] != "description") == {
         "clarification": seen["clarification"], "label_query": seen["label"], "example_query": seen["example"],
         "guess": len(codes)}

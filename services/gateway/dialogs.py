@@ -155,7 +155,7 @@ class WebDialogs:
         (`target`), the property asked about and the progress line."""
         act = session.act
         if not session.consented:
-            return {"kind": "consent", "act": "", "text": "Before you start", "images": []}
+            return {"kind": "consent", "act": "consent", "text": "Before you start", "images": []}
         if session.survey is not None:
             return {"kind": "done", "act": "", "text": "Thank you!", "images": [], "code": session.completion_code}
         if session.finished:

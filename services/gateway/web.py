@@ -93,7 +93,7 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
             page = dialogs.page(session)
             kind = page["kind"]
             if kind == "consent":
-                choice(form.get("answer"), ["agree"])
+                dialogs.record(session, page, choice(form.get("answer"), ["agree"]))  # the study's record of consent
                 session.consented = True
             elif kind in ("describe", "reply"):
                 text = clean_text(form.get("text"))
@@ -161,7 +161,7 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
 
     def authorised(request: Request) -> bool:
         given = request.query_params.get("token") or request.cookies.get(ADMIN_COOKIE) or ""
-        return hmac.compare_digest(given.encode(), admin_token.encode())
+        return bool(admin_token) and hmac.compare_digest(given.encode(), admin_token.encode())
 
     async def admin_page(request: Request) -> Response:
         if not authorised(request):
