@@ -120,7 +120,8 @@ def test_object_questions_list_their_objects_use_the_persons_word_and_take_plain
         (r"Which of these objects", "yes"),  # no number: asked which one, not "did not understand"
     ])
     assert chat_objects(client, world, "baseline-striped", read, write, timeout=60) == 1
-    questions = [(n, line) for n, line in enumerate(heard) if "Would you use the word" in line or "Which of these" in line]
+    questions = [(n, line) for n, line in enumerate(heard)
+                 if "Would you use the word" in line or "Which of these" in line]
     assert questions and not any("did not understand" in line for line in heard), heard
     for n, line in questions:
         assert "'striped'" in line and "stripe'" not in line

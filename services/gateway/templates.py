@@ -16,11 +16,12 @@ BASE = """<!doctype html>
                  font-size: 1.1rem; }
  .progress { color: #555; margin: 0; }
  .layout { display: flex; gap: 2rem; align-items: flex-start; } .main { flex: 1; }
- .yours { position: sticky; top: 1rem; text-align: center; background: #fff7f7; border: 2px solid #d33; padding: .5rem; border-radius: 6px; }
+ .yours { position: sticky; top: 1rem; text-align: center; background: #fff7f7; border: 2px solid #d33;
+         padding: .5rem; border-radius: 6px; }
  .yours p { margin: 0 0 .3rem; font-weight: bold; } .yours img { width: 160px; height: 160px; }
  .grid { display: flex; flex-wrap: wrap; gap: .5rem; }
  .grid img, .grid button img { width: 96px; height: 96px; image-rendering: pixelated; border: 2px solid #ddd; }
- .grid .target img { border: 4px solid #d33; }
+ .grid .target img { border-color: #d33; box-shadow: 0 0 0 3px #d33; }  /* a ring that keeps the size */
  .few img { width: 160px; height: 160px; }
  .big img { width: 224px; height: 224px; image-rendering: pixelated; }
  figure { margin: 0; text-align: center; } figcaption { font-size: .9rem; color: #555; }
@@ -82,11 +83,15 @@ PAGE = """{% extends "base" %}{% block body %}
 {% elif page.kind == "survey" and page.result %}
  {% if page.result == "right" %}<p class="result right" id="result">The system found your {{ noun }}.</p>
  {% else %}<p class="result wrong" id="result">The system's guess was not your {{ noun }}.</p>
- <div class="grid few"><figure class="target"><img src="/image/{{ page.images[0] }}" alt="your {{ noun }}"><figcaption>your {{ noun }}</figcaption></figure>
-  <figure><img src="/image/{{ page.images[1] }}" alt="the system's guess"><figcaption>its guess</figcaption></figure></div>
+ <div class="grid few">
+  <figure class="target"><img src="/image/{{ page.images[0] }}" alt="your {{ noun }}">
+   <figcaption>your {{ noun }}</figcaption></figure>
+  <figure><img src="/image/{{ page.images[1] }}" alt="the system's guess"><figcaption>its guess</figcaption></figure>
+ </div>
  {% endif %}
 {% else %}
- <div class="grid{% if page.images|length == 1 %} big{% elif page.images|length <= 4 %} few{% endif %}">{% for image in page.images %}
+ <div class="grid{% if page.images|length == 1 %} big{% elif page.images|length <= 4 %} few{% endif %}">
+ {% for image in page.images %}
   <span class="{% if page.target == image %}target{% endif %}"><img src="/image/{{ image }}" alt="image {{ image }}"></span>
  {% endfor %}</div>
  {% if page.kind == "describe" and page.target is defined %}<p>Yours is the one outlined in red.</p>{% endif %}
