@@ -196,6 +196,10 @@ def test_people_complete_human_study_dialogs_in_a_browser(web, browser):
     # the descriptions and every answer went over the bus; each guess's answer is its outcome
     questions = seen["clarification"] + seen["label"] + seen["example"]
     assert topics["UserTurn"] == topics["SystemAct"] == len(codes) + questions
+    questions_logged = [decode(r.data).text for r in iter_records([run]) if r.topic == "SystemAct"
+                        and decode(r.data).act != "guess"]
+    assert questions_logged and all(re.search(r"'[a-z][a-z ]*'", text) and not re.search(r"\d", text)
+                                                for text in questions_logged)  # words, not "clarify 36"
     # and each answer, consent included, as the page showed it
     assert topics["Outcome"] == len(codes) and topics["StudyAnswer"] == len(codes) * 3 + questions
     out = run.parent / "study"

@@ -28,14 +28,20 @@ from services.selection.hierarchical_candidates import TurnCandidates
 from services.selection.service import as_action, as_query
 from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
 from services.trainer.model_store import AnnouncedModels, ModelStore
-from services.worlds.context import office_world
+from services.worlds.context import office_world, world_and_features
 
 HIERARCHY_ACTS = {"clarify": "clarification", "label": "label_query", "example": "example_query"}
 
 
-def decide_hierarchy(candidates: HierarchyCandidates, model: HierarchyModel) -> SystemAct:
+HIERARCHY_QUESTIONS = {"clarify": "Does the property '{}' apply to the image you want?",
+                       "label": "Does the property '{}' apply to this image?",
+                       "example": "Which of these images has the property '{}'?"}
+
+
+def decide_hierarchy(candidates: HierarchyCandidates, model: HierarchyModel, attributes: list[str]) -> SystemAct:
     """Chapter 6: pi_C, pi_AL and pi_D of the agent's model choose (learned levels explore in
-    the initialisation and training phases, not in testing)."""
+    the initialisation and training phases, not in testing). The act's text names the
+    attribute by its word (`attributes`: the world's), so that logs read as the dialog went."""
     state = candidates.state
     h = state.hierarchy
     policy = model.policy
@@ -60,7 +66,8 @@ def decide_hierarchy(candidates: HierarchyCandidates, model: HierarchyModel) -> 
                          model_versions=candidates.model_versions, choices=choices, decision_rows=decision_rows)
     asked = dataclasses.replace(h, pending=as_query(action))
     return SystemAct(state=dataclasses.replace(state, hierarchy=asked), act=HIERARCHY_ACTS[action.kind],
-                     text=f"{action.kind} {action.attribute}", model_versions=candidates.model_versions,
+                     text=HIERARCHY_QUESTIONS[action.kind].format(attributes[action.attribute]),
+                     model_versions=candidates.model_versions,
                      choices=choices, decision_rows=decision_rows)
 
 
@@ -86,7 +93,8 @@ class PolicyService(Service):
 
     def _on_hierarchy(self, candidates: HierarchyCandidates, key: str) -> None:
         model, _ = self.hierarchies.of(candidates.state.agent)
-        self.emit(decide_hierarchy(candidates, model))
+        world, _ = world_and_features(self.settings)  # cached: loaded at the first chapter 6 dialog
+        self.emit(decide_hierarchy(candidates, model, world.attributes))
 
     def _on_command_candidates(self, candidates: CommandCandidates, key: str) -> None:
         policy, versions = self.command_policies.get(candidates.state.agent)  # none yet: the static policy
