@@ -155,7 +155,7 @@ def click_through(page, seen: Counter, shots: set) -> dict:
     for question in ("understood", "questions", "sensible", "again"):
         page.check(f"input[name={question}][value='3']")
     page.fill("input[name=comment]", "clear questions")
-    page.click("text=Finish")
+    page.click("form[action='/survey'] button")
     dialog["code"] = page.inner_text("#code")
     return dialog
 
@@ -168,7 +168,7 @@ def test_people_complete_human_study_dialogs_in_a_browser(web, browser):
     page.goto(web["url"])
     while len(dialogs) < 4 and not (seen["clarification"] and seen["label"] and seen["example"]):
         if dialogs:
-            page.click("text=Another dialog")
+            page.click("form[action='/new'] button")
         dialogs.append(click_through(page, seen, shots))
     shoot(page, "study-5-done", shots)
     assert seen["clarification"] and seen["label"] and seen["example"] and seen["guess"] == len(dialogs), seen
@@ -335,22 +335,26 @@ def test_an_objects_agent_that_is_no_chapter_4_agent_is_a_clear_error(web):
     assert done.returncode == 2 and "unknown agent 'web'" in done.stderr and "Traceback" not in done.stderr
 
 
-def test_the_page_says_so_while_the_services_are_away_and_the_dialog_resumes(web):
+def test_the_page_says_so_while_the_services_are_away_and_the_dialog_resumes(web, browser):
     status = subprocess.run([*web["cli"], "status", "--ns", web["settings"].ns, "--endpoint", web["settings"].endpoint,
                              "--json"], capture_output=True, text=True, timeout=60)
     nlu = next(s["pid"] for s in json.loads(status.stdout)["services"] if s["service"] == "nlu")
-    with httpx.Client(base_url=web["url"], follow_redirects=True, timeout=60) as client:
-        page = client.get("/")
-        csrf = re.search(r'name="csrf" value="([^"]+)"', page.text).group(1)
-        assert "Describe this image" in client.post("/answer", data={"csrf": csrf, "answer": "agree"}).text
-        os.kill(nlu, signal.SIGSTOP)  # nlu hangs: no answer comes back
-        try:
-            away = client.post("/answer", data={"csrf": csrf, "text": "small"})
-        finally:
-            os.kill(nlu, signal.SIGCONT)
-        assert away.status_code == 200 and "not answering right now" in away.text and "Try again" in away.text
-        back = client.post("/retry", data={"csrf": csrf})
-        assert "Does the property" in back.text or "Click an image" in back.text
+    page = browser.new_page()
+    page.goto(web["url"])
+    page.click("button[value=agree]")
+    page.fill("input[name=text]", "small")
+    os.kill(nlu, signal.SIGSTOP)  # nlu hangs: no answer comes back (for less than zenoh's 10 s lease)
+    try:
+        page.click("button[type=submit]", timeout=60_000)
+    finally:
+        os.kill(nlu, signal.SIGCONT)
+    assert "not answering right now" in page.inner_text("#question")
+    page.screenshot(path=ARTIFACTS / "study-7-services-away.png")
+    for _ in range(5):  # as a person would, until the services are back (nlu may have to reconnect)
+        page.click("form[action='/retry'] button")
+        if "not answering" not in page.inner_text("#question"):
+            break
+    assert study_kind(page.inner_text("#question")) in ("clarification", "label", "example", "guess")
 
 
 def test_bad_requests_get_short_4xx_answers(web):
