@@ -115,7 +115,8 @@ PAGE = """{% extends "base" %}{% block body %}
  <p><label>Anything else? <input name="comment" maxlength="{{ max_text }}" size="50"></label></p>
  <button type="submit">Finish</button></form>
  {% elif page.kind == "done" %}
- <p>Your completion code: <strong id="code">{{ page.code }}</strong></p>
+ <p>Your completion code: <strong id="code">{{ page.code }}</strong>
+ (enter it where you took this task, to show that you finished it).</p>
  <form method="post" action="/new"><input type="hidden" name="csrf" value="{{ csrf }}"><button type="submit">Another dialog</button></form>
  {% endif %}
  <p id="thinking" class="thinking" role="status" hidden>Thinking&hellip; the system is working on your answer.</p>
