@@ -183,4 +183,23 @@ def test_a_yes_to_an_example_query_asks_which_one_before_anything_is_sent():
     assert chat_objects(client, World(), "baseline-x", read, write, test_size=2, train_size=2) == 1
     assert client.said == ["striped", "number 4"]  # the bare "yes" never went to the services
     assert heard[heard.index("robot> Look at these:") + 1].startswith("  object ")
-    assert client.outcome.guess == 1  # the dialog ended and was reported
+    assert client.outcome.guess == 1  # the dialog ended and was reported, and the person told the result
+    assert ("robot> I got it right!" if client.outcome.success else "robot> Sorry, I guessed wrong.") in heard
+
+
+def test_a_service_error_ends_the_object_chat_with_the_error_as_it_is():
+    from schemas.messages import BusError
+    from services.simulator.client import DialogFailed
+
+    class World:
+        attributes, n_objects = ["red"], 4
+
+        def has(self, o, a):
+            return True
+
+    def fail(state):
+        raise DialogFailed(BusError(service="policy", instance="p", source_key="k", count=1,
+                                    error="failed: ValueError: unknown agent 'web'"))
+    read, write, said, heard = scripted([(r"describe it to me", "red")])
+    assert chat_objects(ScriptedClient([fail]), World(), "web", read, write, test_size=2, train_size=2) == 0
+    assert heard[-1] == "robot> Sorry, something went wrong: the policy service failed: ValueError: unknown agent 'web'."

@@ -104,6 +104,7 @@ def chat_objects(client, world, agent: str, read: Callable[[str], str], write: C
                     target = next((o for o in test if str(o) in answer.split()), -1)
                     client.report(Outcome(state=act.state, target=target, guess=act.guess,
                                           success=target == act.guess), timeout=timeout)
+                    write("robot> I got it right!" if target == act.guess else "robot> Sorry, I guessed wrong.")
                     finished += 1
                     break
                 query = act.query
