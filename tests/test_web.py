@@ -267,6 +267,7 @@ def test_object_dialogs_in_a_browser_with_the_defaults(web, browser):
         else:
             assert "Is this the object you described?" in question
             (guess,) = image_ids(page, ".main .grid img")
+            assert page.locator(".main .grid .target").count() == 0  # no red ring that gives the answer away
             shoot(page, "objects-4-guess", shots)
             page.click("button[value=yes]")
     assert guess is not None

@@ -92,7 +92,7 @@ PAGE = """{% extends "base" %}{% block body %}
 {% else %}
  <div class="grid{% if page.images|length == 1 %} big{% elif page.images|length <= 4 %} few{% endif %}">
  {% for image in page.images %}
-  <span class="{% if page.target == image %}target{% endif %}"><img src="/image/{{ image }}" alt="image {{ image }}"></span>
+  <span class="{% if page.kind == 'describe' and page.target == image %}target{% endif %}"><img src="/image/{{ image }}" alt="image {{ image }}"></span>
  {% endfor %}</div>
  {% if page.kind == "describe" and page.target is defined %}<p>Yours is the one outlined in red.</p>{% endif %}
 {% endif %}
