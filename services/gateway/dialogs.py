@@ -197,7 +197,8 @@ class WebDialogs:
             return {**describe, "text": act.text}
         word = state.words.get(act.query.predicate, act.query.predicate)
         progress = f"Question {len(state.asked) + 1} of at most {self.budget(state.training)}"
-        question = {"act": act.act, "property": word, "target": target, "progress": progress}
+        question = {"act": act.act, "property": word, "target": target, "progress": progress,
+                    "note": "This question helps the system learn the word: it is about the objects here, not yours."}
         if act.act == "label_query":
             return {**question, "kind": "yes-no", "can_tell": True, "images": [act.query.object_id],
                     "text": f"Would you use the word '{word}' to describe the object below?"}
