@@ -71,14 +71,31 @@ def test_no_to_a_confirmation_lowers_its_goal_and_yes_raises_it(space):
 
 
 def test_joint_belief_is_the_product_of_its_factors():
-    """b(p,u) = k P(u) T(m,u) M(u,m,p) b(p), hand-computed for two partitions and two hypotheses."""
+    """b(p,u) = k P(u) T(m,u) M(u,m,p) b(p) / B(u), hand-computed for two partitions and two
+    hypotheses, B(u) = sum_p M(u,m,p) b(p)."""
     partitions = [Partition(frozenset({0}), 0.25), Partition(frozenset({1, 2}), 0.75)]
     hypotheses = [Hypothesis("command", frozenset({0}), 0.8), Hypothesis("none", frozenset({0, 1, 2}), 0.2)]
     joint = joint_belief(partitions, hypotheses, Act("repeat"))
     T = TYPE_GIVEN_ACT["repeat"]
-    expected = np.array([[0.25 * 0.8 * T["command"], 0.25 * 0.2 * T["none"]],
-                         [0.75 * 0.8 * T["command"] * MISMATCH, 0.75 * 0.2 * T["none"]]])
+    command_prior = 0.25 + 0.75 * MISMATCH
+    expected = np.array([[0.25 * 0.8 * T["command"] / command_prior, 0.25 * 0.2 * T["none"]],
+                         [0.75 * 0.8 * T["command"] * MISMATCH / command_prior, 0.75 * 0.2 * T["none"]]])
     assert np.allclose(joint, expected / expected.sum())
+
+
+def test_a_top_parse_outweighs_all_other_goals_on_the_first_turn(space):
+    """The first-turn bug of issue 14: a beam whose top parse names one goal of 133 while much of
+    its mass grounds to nothing. The named goal, not "all other goals", is the top partition."""
+    alice_office = Goal("navigate", (("location", "alice_office"),))
+    beam = [(Grounded("command", goal=alice_office), 0.38), (None, 0.45), (Grounded("entity", entity="alice"), 0.17)]
+    belief = update(initial_belief(space), space.hypotheses(beam, Act("repeat")), Act("repeat"))
+    assert belief[0].goals == {space.index[alice_office]} and belief[0].belief > 0.8
+    # the null hypothesis alone says nothing: the belief stays as it was
+    start = update(initial_belief(space), space.hypotheses([(Grounded("command", goal=COFFEE_DAVE), 0.5)],
+                                                            Act("repeat")), Act("repeat"))
+    after = update(start, space.hypotheses([(None, 1.0)], Act("repeat")), Act("repeat"))
+    assert sorted((sorted(p.goals), round(p.belief, 9)) for p in after) == \
+        sorted((sorted(p.goals), round(p.belief, 9)) for p in start)
 
 
 def test_split_shares_belief_by_goal_counts():

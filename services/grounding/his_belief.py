@@ -10,10 +10,22 @@ hypothesis, consistent with every goal. Partitions are split until each lies ins
 every hypothesis' goals (a split shares b(p) in proportion to the goals on each side, i.e. a
 uniform goal prior), then
 
-  b(p, u) = k · P(u) · T(m, u) · M(u, m, p) · b(p)        b(p) = Σ_u b(p, u)
+  b(p, u) = k · P(u) · T(m, u) · M(u, m, p) · b(p) / B(u)        b(p) = Σ_u b(p, u)
 
-with T(m, u) how likely the response type is after m, and M(u, m, p) = 1 if p's goals are
-consistent with u, else ε (a misparse never rules the true goal out for good).
+with T(m, u) how likely the response type is after m, M(u, m, p) = 1 if p's goals are
+consistent with u, else ε (a misparse never rules the true goal out for good), and
+B(u) = Σ_p M(u, m, p) · b(p) the belief already on the goals u is consistent with.
+
+B(u) is Bayes' rule, the one step the thesis' equation (section 3.5, thesis lines 435-437) leaves
+implicit: its P(u) is "the probability of the utterance hypothesis u given the user response",
+a posterior over meanings from the parser, while HIS (Young et al. 2010) multiplies b(p) by the
+observation's likelihood, P(response | u) ∝ P(u | response) / P(u), and P(u) under the current
+belief is B(u). Without it the uniform goal prior counts twice: a parse naming one goal of 133
+starts from b = 1/133 while the null hypothesis (consistent with everything) keeps the whole
+prior, so a 0.45 parse of "go to alice's office" lost to "all other goals" (0.41 against 0.38).
+With it each hypothesis hands its P(u) · T(m, u) to the goals it is consistent with, in
+proportion to their belief: the parser's confidence becomes the belief, and the null
+hypothesis leaves the belief as it was.
 """
 from __future__ import annotations
 
@@ -24,10 +36,10 @@ import numpy as np
 from services.grounding.knowledge_base import ARGUMENT_ORDER, Grounded
 from services.worlds.office import Goal, OfficeWorld
 
-MISMATCH = 0.001  # ε in M(u, m, p)
-# T(m, u): the response types expected after each system act (rows sum to 1 over the types). The
-# null hypothesis ("none") is kept unlikely: with a uniform prior over 133 goals, a likely null
-# would let the rest of the goal space outweigh any single parsed goal however confident the parse.
+MISMATCH = 1e-4  # ε in M(u, m, p): a goal a hypothesis names keeps ~1% of its mass off the other 132
+# T(m, u): the response types expected after each system act (rows sum to 1 over the types); the
+# thesis' 0-1 relevance softened so that no response type is ruled out. The null hypothesis
+# ("none", the beam's mass that grounds to nothing) is unlikely: it carries no information.
 RESPONSE_TYPES = ("command", "entity", "confirmation", "none")
 TYPE_GIVEN_ACT = {
     "repeat": {"command": 0.8, "entity": 0.15, "confirmation": 0.03, "none": 0.02},
@@ -131,13 +143,15 @@ def split(partitions: list[Partition], goals: frozenset[int]) -> list[Partition]
 
 
 def joint_belief(partitions: list[Partition], hypotheses: list[Hypothesis], act: Act) -> np.ndarray:
-    """b(p, u) = k · P(u) · T(m, u) · M(u, m, p) · b(p), as a (partitions × hypotheses) matrix."""
+    """b(p, u) = k · P(u) · T(m, u) · M(u, m, p) · b(p) / B(u), as a (partitions × hypotheses)
+    matrix; B(u) = Σ_p M(u, m, p) · b(p) turns the parser's P(u | response) into a likelihood."""
     expected = TYPE_GIVEN_ACT["repeat" if act.kind == "execute" else act.kind]
     prior = np.array([p.belief for p in partitions])
     P_u = np.array([h.probability for h in hypotheses])
     T = np.array([expected[h.kind] for h in hypotheses])
     M = np.array([[1.0 if p.goals <= h.goals else MISMATCH for h in hypotheses] for p in partitions])
-    joint = prior[:, None] * P_u[None, :] * T[None, :] * M
+    consistent = prior @ M  # B(u)
+    joint = prior[:, None] * P_u[None, :] * T[None, :] * M / consistent[None, :]
     return joint / joint.sum()
 
 
