@@ -109,6 +109,7 @@ class CommandState:
     explore: bool = False  # epsilon-greedy (training dialogs of a learning agent)
     beam_size: int = 10
     max_turns: int = 20
+    speaker: str = ""  # the person talking (a person id of the building) whom "me", "my" and "I" name; "" unknown
     act: CommandAct = field(default_factory=lambda: CommandAct("repeat"))  # the opening "What should I do?"
     belief: list[CommandPartition] = field(default_factory=list)  # empty: every goal in one partition
     previous_top: list[int] = field(default_factory=list)

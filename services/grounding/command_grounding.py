@@ -15,7 +15,7 @@ def ground_command(understanding: Understanding, kb: KnowledgeBase, space: GoalS
     state = understanding.state
     commands = state.commands
     act = act_of(commands.act)
-    beam = [(kb.ground(read_term(p.logical_form)), p.score) for p in understanding.parses]
+    beam = [(kb.ground(read_term(p.logical_form), commands.speaker), p.score) for p in understanding.parses]
     hypotheses = space.hypotheses(beam, act)
     belief = update(belief_of(commands.belief, space), hypotheses, act)
     updated = dataclasses.replace(commands, belief=belief_message(belief))

@@ -1,17 +1,18 @@
 """Grounding logical forms in the office knowledge base (section 3.4).
 
 A meaning grounds to a command (an action with its arguments, type-checked: navigate takes a
-place, bring an item and a person), an entity (a noun-phrase answer such as "dave daniel" or
+place, or a person meaning their office; bring an item and a person), an entity (a noun-phrase answer such as "dave daniel" or
 "Bob's office"), or a confirmation (yes / no). Definite descriptions the(λx.φ) denote the one
 entity satisfying every conjunct of φ, evaluated against the facts office(o), possess(p, o),
 person(p), item(i) and room(r); a description that fits none or several entities does not
-ground.
+ground. The indexical constant `speaker` ("me", "my", "I") denotes the person talking, given
+with each grounding (the dialog state carries it); unknown, it does not ground.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from services.nlu.ccg.logic import And, Const, Lam, Pred, Term, The, substitute
+from services.nlu.ccg.logic import SPEAKER, And, Const, Lam, Pred, Term, The, bind_constant, substitute
 from services.worlds.office import Goal, OfficeWorld
 
 ARGUMENT_KINDS = {"navigate": {"location": "place"}, "bring": {"item": "item", "recipient": "person"}}
@@ -55,7 +56,10 @@ class KnowledgeBase:
             return fits[0] if len(fits) == 1 else None
         return None
 
-    def ground(self, meaning: Term | None) -> Grounded | None:
+    def ground(self, meaning: Term | None, speaker: str | None = None) -> Grounded | None:
+        """`speaker`: the person id "me" and "my" denote (None or "": unknown)."""
+        if meaning is not None and speaker:
+            meaning = bind_constant(meaning, SPEAKER, Const(speaker))
         if isinstance(meaning, Const) and meaning.name in ("yes", "no"):
             return Grounded(meaning.name)
         if isinstance(meaning, Pred) and meaning.name in ARGUMENT_ORDER:
@@ -65,6 +69,8 @@ class KnowledgeBase:
             args = {}
             for role, term in zip(roles, meaning.args):
                 entity = self.resolve(term)
+                if meaning.name == "navigate" and entity in self.world.people:  # "find dave": where he works
+                    entity = self.world.people[entity].office
                 if entity is None or self.world.kind(entity) != ARGUMENT_KINDS[meaning.name][role]:
                     return None
                 args[role] = entity

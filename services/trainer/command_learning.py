@@ -54,7 +54,7 @@ class CommandAgentModels:
         return cls(parser, dict(parser.weights), pairs)
 
     def learn_parser(self, kb: KnowledgeBase) -> dict[str, float]:
-        finished = [([(act_of(t.act), t.text) for t in o.state.commands.turns], executed_goal(o))
+        finished = [([(act_of(t.act), t.text) for t in o.state.commands.turns], executed_goal(o), o.state.commands.speaker)
                     for o in (self.dialogs[s] for s in sorted(self.dialogs))
                     if o.success]  # the user agreed with the executed action
         self.parser, metrics = retrain(self.parser, kb, self.seed_weights, self.seed_pairs, finished)

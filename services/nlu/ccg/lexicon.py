@@ -1,17 +1,23 @@
-"""The CCG lexicon of the office domain (sections 2.6, 3.4): a small seed lexicon built from the
+"""The CCG lexicon of the office domain (sections 2.6, 3.4): a seed lexicon built from the
 knowledge base, and candidate entries for words it lacks.
 
-The seed knows first, last and full names, each room's and item's first name, `office`, the
-possessive, a few determiners and prepositions, the verbs `go`, `walk` and `bring`, and
-`yes` / `no`. It does not know nicknames, titles, synonyms such as "day planner", other verbs,
-politeness or misspellings: those are what the parser learns from dialogs.
+The seed knows every name the building gives its entities: people by first, last and full
+name, nickname, honorific and surname ("dr parker", "ms ashcraft"), and the role their title
+names when only one person holds it ("the director"); rooms and items by each of their names.
+It knows `office`, the possessive with or without the apostrophe ("walter's office", "walters
+office"), "me" / "I" / "my" for the speaker (bound at grounding), a few determiners and
+prepositions, the verbs `go`, `walk`, `bring` and `find`, requests phrased as needs ("dave
+needs a coffee", "I want a coffee"), and `yes` / `no`. Politeness and pronouns that only point
+back ("could you please", "hey robot", "in her office") are skipped at no cost. It does not
+know other verbs or misspellings: those are what the parser learns from dialogs.
 
 A word outside the seed gets a candidate entry for every (category, meaning) pair of the seed
-(so "frannie" may be NP : francis, "deliver" (S/PP)/NP like `bring`, "yeah" S : yes) and can be
-skipped; every word can be skipped. Which candidate is right is left to the parser's weights,
-which learning moves. Candidate features: the entry itself, an `unknown` indicator, and the
-character similarity of the word to the seed words with that meaning (so "calander" starts
-closer to calendar than to coffee).
+(so "deliver" (S/PP)/NP like `bring`, "yeah" S : yes) and can be skipped; every word can be
+skipped. Which candidate is right is left to the parser's weights, which learning moves.
+Candidate features: the entry itself, an `unknown` indicator, the character similarity of the
+word to the seed words with that meaning (so "calander" starts closer to calendar than to
+coffee), and, given a text encoder, the similarity of their meanings (so "deliver" starts
+closer to `bring` than to `go`: zero-shot, from the packaged MiniLM encoder).
 """
 from __future__ import annotations
 
@@ -20,7 +26,7 @@ from dataclasses import dataclass, field
 from difflib import SequenceMatcher
 
 from services.nlu.ccg.categories import Category, category
-from services.nlu.ccg.logic import And, App, Const, Lam, Term, The, Var, lam, pred
+from services.nlu.ccg.logic import SPEAKER, And, App, Const, Lam, Term, The, Var, apply, lam, pred
 from services.worlds.office import OfficeWorld
 
 MAX_PHRASE = 3  # longest multi-word entry, in tokens
@@ -52,29 +58,67 @@ def _of() -> Term:
     return lam("yfx", And((App(Var("f"), Var("x")), pred("possess", "y", "x"), pred("person", "y"))))
 
 
+HONORIFICS = ("mr", "ms", "mrs", "miss")  # before any surname
+DOCTOR = ("dr", "doctor")  # before a PhD's surname
+# Words skipped at no cost: politeness, addressing the robot, and pronouns or phrases that only
+# point back at what the command already named ("bob wants a coffee, bring it to him").
+FILLERS = ("please", "could", "can", "would", "will", "you", "kindly", "hey", "hi", "hello", "robot", "thanks",
+           "thank", "just", "now", "it", "her", "him", "them", "so")
+FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to")
+
+
+def person_names(world: OfficeWorld) -> list[tuple[str, str]]:
+    """(phrase, person id) for every way the building names a person. A title naming one person
+    only ("director") names them; "PhD" gives "dr" / "doctor" before the surname."""
+    titles = [p.title.lower() for p in world.people.values() if p.title]
+    names = []
+    for person in world.people.values():
+        first, last = person.first.lower(), person.last.lower()
+        phrases = [*person.names, *(f"{h} {last}" for h in HONORIFICS)]
+        title = person.title.lower() if person.title else None
+        if title == "phd":
+            phrases = [n for n in phrases if "phd" not in n.split()]
+            phrases += [f"{d} {last}" for d in DOCTOR] + [f"{d} {first} {last}" for d in DOCTOR]
+        elif title and titles.count(title) == 1:
+            phrases.append(title)
+        names += [(phrase, person.id) for phrase in dict.fromkeys(phrases)]
+    return names
+
+
 def seed_entries(world: OfficeWorld) -> list[tuple[str, str, Term]]:
     """(phrase, category, meaning) triples of the seed lexicon."""
     entries: list[tuple[str, str, Term]] = []
-    for person in world.people.values():
-        for name in {person.first.lower(), person.last.lower(), f"{person.first} {person.last}".lower()}:
-            entries.append((name, "NP", Const(person.id)))
+    for name, person in person_names(world):
+        entries.append((name, "NP", Const(person)))
+        # the possessive typed without its apostrophe: "walters office", "francis office"
+        entries.append((f"{name}s", "NP/N", apply(_possessive(), Const(person))))
+        if name.endswith("s"):
+            entries.append((name, "NP/N", apply(_possessive(), Const(person))))
     for place in world.places.values():
         if place.owner is None:
-            entries.append((place.names[0], "NP", Const(place.id)))
+            entries += [(name, "NP", Const(place.id)) for name in place.names]
     for item in world.items.values():
-        entries.append((item.names[0], "NP", Const(item.id)))
+        entries += [(name, "NP", Const(item.id)) for name in item.names]
     identity = Lam("x", Var("x"))
+    speaker = Const(SPEAKER)
+    navigate = Lam("x", pred("navigate", "x"))
+    needs = lam("yx", pred("bring", "y", "x"))  # "dave needs | a coffee": the item first, then who needs it
     entries += [
+        ("me", "NP", speaker), ("i", "NP", speaker), ("myself", "NP", speaker),
+        ("my", "NP/N", apply(_possessive(), speaker)),
         ("office", "N", Lam("x", pred("office", "x"))),
         ("'s", "(NP/N)\\NP", _possessive()),
         ("of", "(N\\N)/NP", _of()),
         ("the", "NP/N", Lam("f", The(Var("f")))),
         ("the", "NP/NP", identity), ("a", "NP/NP", identity), ("an", "NP/NP", identity),
-        ("to", "PP/NP", identity),
-        ("go", "S/PP", Lam("x", pred("navigate", "x"))),
-        ("walk", "S/PP", Lam("x", pred("navigate", "x"))),
+        ("some", "NP/NP", identity),
+        ("to", "PP/NP", identity), ("for", "PP/NP", identity),
+        ("go", "S/PP", navigate),
+        ("walk", "S/PP", navigate),
+        ("find", "S/NP", navigate),  # find a person: go to their office
         ("bring", "(S/PP)/NP", lam("xy", pred("bring", "x", "y"))),    # bring a coffee | to dave
         ("bring", "(S/NP)/NP", lam("yx", pred("bring", "x", "y"))),    # bring dave | a coffee
+        *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "want", "wants", "would like", "needed")),
         ("yes", "S", Const("yes")),
         ("no", "S", Const("no")),
     ]
@@ -94,7 +138,8 @@ class Lexicon:
             key = (category(cat), meaning)
             self.phrases.setdefault(words, []).append(self._entry(words, key[0], meaning))
             meanings.setdefault(key, set()).update(words)
-        self.seed_words = {w for words in self.phrases for w in words}
+        self.fillers = {tuple(phrase.split()) for phrase in (*FILLERS, *FILLER_PHRASES)}
+        self.seed_words = {w for words in self.phrases for w in words} | {w for f in self.fillers for w in f}
         self.meanings = meanings  # every (category, meaning) of the seed, with the words that carry it
 
     @staticmethod
@@ -111,14 +156,16 @@ class Lexicon:
             found.append(self._entry((word,), cat, meaning, (("unknown", 1.0), ("similar", close))))
         return tuple(found)
 
-    def skip(self, word: str) -> Entry:
-        return Entry((word,), SKIP, None, ((f"skip|{word}", 1.0), ("skip", 1.0)))
+    def skip(self, words: tuple[str, ...]) -> Entry:
+        """Skipping a word costs (`skip`), except a filler word or phrase."""
+        filler = words in self.fillers
+        return Entry(words, SKIP, None, ((f"skip|{' '.join(words)}", 1.0), *(() if filler else (("skip", 1.0),))))
 
     def leaves(self, tokens: tuple[str, ...], start: int, end: int) -> list[Entry]:
-        """Seed entries spanning tokens[start:end], and a single word's skip entry (candidate
-        entries for unknown words are the parser's to rank)."""
+        """Seed entries spanning tokens[start:end], and the span's skip entry if it is one word
+        or a filler phrase (candidate entries for unknown words are the parser's to rank)."""
         words = tokens[start:end]
         found = list(self.phrases.get(words, ()))
-        if end - start == 1:
-            found.append(self.skip(words[0]))
+        if end - start == 1 or words in self.fillers:
+            found.append(self.skip(words))
         return found

@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+SPEAKER = "speaker"  # the constant "me", "my" and "I" mean, bound to the person talking at grounding
+
 
 class Term:
     @cached_property
@@ -116,6 +118,26 @@ def substitute(term: Term, var: str, value: Term) -> Term:
     if isinstance(term, App):
         func, arg = substitute(term.func, var, value), substitute(term.arg, var, value)
         return apply(func, arg) if isinstance(func, Lam) else App(func, arg)
+    raise TypeError(f"not a term: {term!r}")
+
+
+def bind_constant(term: Term, name: str, value: Term) -> Term:
+    """term with the constant `name` replaced by `value`: an indexical such as `speaker` ("me",
+    "my") bound to whoever is talking when the meaning is grounded."""
+    if isinstance(term, Const):
+        return value if term.name == name else term
+    if isinstance(term, Var):
+        return term
+    if isinstance(term, Pred):
+        return Pred(term.name, tuple(bind_constant(a, name, value) for a in term.args))
+    if isinstance(term, And):
+        return And(tuple(bind_constant(p, name, value) for p in term.parts))
+    if isinstance(term, Lam):
+        return Lam(term.var, bind_constant(term.body, name, value))
+    if isinstance(term, The):
+        return The(bind_constant(term.description, name, value))
+    if isinstance(term, App):
+        return App(bind_constant(term.func, name, value), bind_constant(term.arg, name, value))
     raise TypeError(f"not a term: {term!r}")
 
 

@@ -38,9 +38,11 @@ class Target:
         return grounded.kind == self.kind
 
 
-def best_pair(parser: SemanticParser, kb: KnowledgeBase, text: str, target: Target) -> tuple[str, str] | None:
+def best_pair(parser: SemanticParser, kb: KnowledgeBase, text: str, target: Target,
+              speaker: str | None = None) -> tuple[str, str] | None:
+    """The best parse of `text` that grounds to `target`, "me" meaning `speaker`."""
     for item in parser.complete_parses(text):
-        if target.matches(kb.ground(item.meaning), kb.world):
+        if target.matches(kb.ground(item.meaning, speaker), kb.world):
             return text, item.logical_form
     return None
 
@@ -54,29 +56,30 @@ def response_target(goal: Goal, act: Act) -> Target:
 
 
 def induced_pairs(parser: SemanticParser, kb: KnowledgeBase, turns: list[tuple[Act, str]],
-                  final: Goal) -> list[tuple[str, str]]:
-    """Figure 3.2: pairs from a dialog that ended executing `final`, the user agreeing.
-    A command given in answer to a request is also accepted as a command."""
+                  final: Goal, speaker: str | None = None) -> list[tuple[str, str]]:
+    """Figure 3.2: pairs from a dialog that ended executing `final`, the user agreeing; "me"
+    is the dialog's `speaker`. A command given in answer to a request is also accepted as a
+    command."""
     pairs = []
     for act, text in turns:
         target = response_target(final, act)
-        pair = best_pair(parser, kb, text, target)
+        pair = best_pair(parser, kb, text, target, speaker)
         if pair is None and target.kind == "argument":
-            pair = best_pair(parser, kb, text, Target(final, "command"))
+            pair = best_pair(parser, kb, text, Target(final, "command"), speaker)
         if pair is not None:
             pairs.append(pair)
     return pairs
 
 
 def retrain(current: SemanticParser, kb: KnowledgeBase, seed_weights: dict[str, float],
-            seed_pairs: list[tuple[str, str]], finished: Iterable[tuple[list[tuple[Act, str]], Goal]],
+            seed_pairs: list[tuple[str, str]], finished: Iterable[tuple[list[tuple[Act, str]], Goal, str]],
             epochs: int = 3) -> tuple[SemanticParser, dict[str, float]]:
     """Section 3.4's retraining: from the seed weights, on the seed pairs plus the pairs induced
     (with the `current` parser) from each successful dialog, given as (its turns, the goal it
-    executed). Returns the new parser and what it was fit on."""
+    executed, its speaker or ""). Returns the new parser and what it was fit on."""
     pairs = list(seed_pairs)
-    for turns, goal in finished:
-        pairs += induced_pairs(current, kb, turns, goal)
+    for turns, goal, speaker in finished:
+        pairs += induced_pairs(current, kb, turns, goal, speaker)
     parser = SemanticParser(kb.world, weights=seed_weights)
     fit = parser.fit(pairs, epochs=epochs)
     return parser, {"pairs": float(len(pairs)), "induced": float(len(pairs) - len(seed_pairs)),

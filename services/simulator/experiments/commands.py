@@ -172,7 +172,7 @@ def learn(agent: CommandAgent, schedule: dict, domain: CommandDomain, initial: S
     over the new dialogs."""
     if schedule["parser"]:  # from the dialogs whose user agreed with the executed action
         agent.parser, _ = retrain(agent.parser, domain.kb, initial.weights, seed_pairs,
-                                  [(d.turns, d.executed) for d in dialogs if d.success])
+                                  [(d.turns, d.executed, d.state.commands.speaker) for d in dialogs if d.success])
     if schedule["policy"]:
         agent.policy.learn([d.steps for d in new])
 
