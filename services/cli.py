@@ -236,15 +236,12 @@ def cmd_parse(args) -> int:
     """The beam of the current parser (the trainer's latest for --agent, else the seed one)."""
     from services.grounding.knowledge_base import KnowledgeBase
     from services.nlu.command_parser import beam_json, current_parser
-    from services.worlds.office import OfficeError, OfficeWorld
     settings = _settings(args)
-    try:
-        world = OfficeWorld.load(settings.office)
-    except OfficeError as exc:
-        print(f"opal parse: {exc}", file=sys.stderr)
+    world, speaker = _office_and_user(settings, args.user, "parse")
+    if world is None:
         return 2
     parser, version = current_parser(world, settings.run_dir / "models", args.agent)
-    result = beam_json(parser.parse(args.text, args.beam), KnowledgeBase(world))
+    result = beam_json(parser.parse(args.text, args.beam), KnowledgeBase(world), speaker)
     if args.json:
         print(json.dumps(result, ensure_ascii=False))
         return 0
@@ -258,6 +255,27 @@ def cmd_parse(args) -> int:
     return 0
 
 
+def _office_and_user(settings, user: str | None, command: str):
+    """The building and the person `--user` names (None: not given), or (None, None) after
+    saying why not."""
+    from services.nlu.ccg.lexicon import person_named
+    from services.worlds.context import office_world
+    from services.worlds.office import OfficeError
+    try:
+        world = office_world(settings)
+    except OfficeError as exc:
+        print(f"opal {command}: {exc}", file=sys.stderr)
+        return None, None
+    if user is None:
+        return world, None
+    speaker = person_named(world, user)
+    if speaker is None:
+        print(f"opal {command}: --user {user!r} is nobody of the building (one of: {', '.join(world.people)})",
+              file=sys.stderr)
+        return None, None
+    return world, speaker
+
+
 def cmd_chat(args) -> int:
     """A terminal chat over the running services (start them with `opal up`)."""
     from services.gateway.terminal import chat_commands, chat_objects
@@ -265,6 +283,10 @@ def cmd_chat(args) -> int:
     from services.simulator.client import DialogClient
     settings = _settings(args)
     agent = args.agent or ("commands" if args.domain == "commands" else "inquisitive-chat")
+    if args.domain == "commands":
+        world, speaker = _office_and_user(settings, args.user, "chat")
+        if world is None:
+            return 2
 
     def read(prompt: str) -> str:
         print(prompt, end="", flush=True)
@@ -280,7 +302,7 @@ def cmd_chat(args) -> int:
         client = DialogClient(bus, settings.ns)
         try:
             if args.domain == "commands":
-                finished = chat_commands(client, agent, args.policy, read, write, args.timeout)
+                finished = chat_commands(client, agent, args.policy, read, write, args.timeout, world, speaker)
             else:
                 from services.worlds.context import world_and_features
                 world, _ = world_and_features(settings)
@@ -302,8 +324,13 @@ def cmd_web(args) -> int:
     from services.runtime.zenoh_bus import ZenohBus
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"), format="%(asctime)s gateway %(levelname)s %(message)s")
     settings = _settings(args)
+    speaker = ""
+    if args.user is not None:
+        world, speaker = _office_and_user(settings, args.user, "web")
+        if world is None:
+            return 2
     web = WebSettings(host=args.host, port=args.port, setup=args.setup, view=args.view, agent=args.agent,
-                      reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs)
+                      reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs, user=speaker)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
@@ -572,6 +599,7 @@ def main(argv: list[str] | None = None) -> int:
     Settings.add_arguments(parse)  # --run-dir (the model store) and --office
     parse.add_argument("--agent", default="commands", help="whose trained parser (default: commands)")
     parse.add_argument("--beam", type=int, default=10, help="parses in the beam (default: 10)")
+    parse.add_argument("--user", default=None, help='who is speaking, a person of the building ("me", "my")')
     parse.add_argument("--json", action="store_true",
                        help='print {"beam": [{"logical_form", "score", "action", "args"}, ...]}')
     parse.set_defaults(func=cmd_parse)
@@ -585,6 +613,9 @@ def main(argv: list[str] | None = None) -> int:
     chat.add_argument("--policy", default="learned", choices=["learned", "static"],
                       help="commands: the agent's KTD-Q (static until the trainer has one) or the static policy")
     chat.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the services (default: 60)")
+    chat.add_argument("--user", default=None,
+                      help='commands: who is speaking, a person of the building ("me" and "my" name them); '
+                           "asked once when not given")
     chat.set_defaults(func=cmd_chat)
 
     web = sub.add_parser("web", help="the web gateway: people talk to the running services in a browser")
@@ -597,6 +628,8 @@ def main(argv: list[str] | None = None) -> int:
                      help="one question per page, or the pages with the dialog as a chat (default: pages)")
     Settings.add_arguments(web)
     web.add_argument("--agent", default="web", help="the agent whose models answer (default: web)")
+    web.add_argument("--user", default=None,
+                     help='commands: who is speaking, a person of the building ("me" and "my" name them)')
     web.add_argument("--reply-timeout", type=float, default=30.0,
                      help="seconds to wait for the services before saying they are away (default: 30)")
     web.add_argument("--pretrain-epochs", type=int, default=30,

@@ -43,10 +43,11 @@ def object_dialog_state(world, session: str, agent: str, rng: np.random.Generato
 
 class WebDialogs:
     def __init__(self, client, settings, setup: str, agent: str, world, reply_timeout: float = 30.0,
-                 pretrain_epochs: int = 30):
+                 pretrain_epochs: int = 30, user: str = ""):
         from services.worlds.context import policy_pool_cache
         self.client, self.settings, self.setup, self.agent, self.world = client, settings, setup, agent, world
         self.reply_timeout = reply_timeout
+        self.user = user  # commands: whom "me" names
         self.pretrain_epochs = pretrain_epochs
         self.ready = setup != "human-study"  # human-study waits for the trainer's reset of the agent
         if setup == "human-study":
@@ -71,7 +72,8 @@ class WebDialogs:
         """The dialog's first state and its target (-1 for commands)."""
         rng = np.random.default_rng(secrets.randbits(64))  # one per dialog: requests run on several threads
         if self.setup == "commands":
-            return command_state(bus_session, self.agent, bus_session, False, explore=False, beam_size=10), -1
+            return command_state(bus_session, self.agent, bus_session, False, explore=False, beam_size=10,
+                                 speaker=self.user), -1
         if self.setup == "objects":
             state = object_dialog_state(self.world, bus_session, self.agent, rng)
             return state, int(rng.choice(state.test_objects))

@@ -27,6 +27,7 @@ class WebSettings:
     agent: str = "web"
     reply_timeout: float = 30.0  # then the page says the services are away and keeps the answer
     pretrain_epochs: int = 30
+    user: str = ""  # commands: the person speaking ("me"), a person id; "" unknown
 
 
 class GatewayError(RuntimeError):
@@ -50,7 +51,7 @@ class GatewayService(Service):
         self.client = DialogClient(self.bus, self.ns)
         self.store = SessionStore()
         self.dialogs = WebDialogs(self.client, self.settings, self.web.setup, self.web.agent, world,
-                                  self.web.reply_timeout, self.web.pretrain_epochs)
+                                  self.web.reply_timeout, self.web.pretrain_epochs, self.web.user)
         self.on_models(lambda announced: self.models.__setitem__(announced.name, announced.version))
         app = create_app(self.dialogs, self.store, self.web.view, self.admin_figures)
         self.server = uvicorn.Server(uvicorn.Config(app, host=self.web.host, port=self.web.port, log_level="warning",

@@ -3,7 +3,8 @@ bus like a simulated user's (and so is recorded), and each finished dialog is re
 trainer, which learns from it.
 
 - `--domain commands` (chapter 3): give a command ("bring bob a coffee"), answer the robot's
-  questions; when it acts, say whether it got it right.
+  questions; when it acts, say whether it got it right. Who is speaking (`--user`, else asked
+  once) travels in the dialog state, so "bring me a coffee" and "go to my office" resolve.
 - `--domain objects` (chapters 4-5): the objects in front of you are listed with their
   attributes; think of one, describe it, answer the robot's questions, and say which one it was.
 Type `quit` (or end the input) to leave; a dialog left unfinished counts as given up.
@@ -19,6 +20,7 @@ import numpy as np
 from schemas.messages import Outcome
 from services.gateway.dialogs import object_dialog_state
 from services.nlu.answers import parse_yes_no
+from services.nlu.ccg.lexicon import person_named
 from services.simulator.experiments.commands import dialog_state
 
 QUIT = {"quit", "exit", "bye"}
@@ -40,10 +42,28 @@ def asker(read: Callable[[str], str]) -> Callable[[str], str]:
     return ask
 
 
+def ask_speaker(world, ask: Callable[[str], str], write: Callable[[str], None]) -> str:
+    """Who is talking, asked once; "" (and "me" will not be understood) if the answer names nobody."""
+    answer = ask("robot> Who are you? (your name in the building, e.g. alice) ")
+    speaker = person_named(world, answer)
+    if speaker is None:
+        write(f"robot> I don't know {answer!r} here, so I won't know who \"me\" is.")
+        return ""
+    person = world.people[speaker]
+    write(f"robot> Hello, {person.first} {person.last}.")
+    return speaker
+
+
 def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], write: Callable[[str], None],
-                  timeout: float = 60.0) -> int:
-    """Command dialogs until the person quits; returns how many were finished."""
+                  timeout: float = 60.0, world=None, speaker: str | None = None) -> int:
+    """Command dialogs until the person quits; returns how many were finished. `speaker`: who is
+    talking (a person id of `world`), or None to ask once."""
     ask, finished, stamp = asker(read), 0, time.strftime("%Y%m%d-%H%M%S")
+    if speaker is None:
+        try:
+            speaker = ask_speaker(world, ask, write)
+        except Left:
+            return finished
     write("robot> What should I do? (type quit to leave)")
     while True:
         try:
@@ -51,7 +71,8 @@ def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], w
         except Left:
             return finished
         session = f"chat-{agent}-{stamp}-{finished}"
-        state = dialog_state(session, agent, session, policy == "static", explore=False, beam_size=10)
+        state = dialog_state(session, agent, session, policy == "static", explore=False, beam_size=10,
+                             speaker=speaker)
         client.open(session)
         try:
             while True:

@@ -44,10 +44,11 @@ def grounding_json(grounded: Grounded | None) -> tuple[str | None, dict[str, str
     return grounded.goal.action, grounded.goal.arguments
 
 
-def beam_json(beam: list[Parse], kb: KnowledgeBase) -> dict:
+def beam_json(beam: list[Parse], kb: KnowledgeBase, speaker: str | None = None) -> dict:
+    """The beam with each parse's grounding, "me" meaning `speaker`."""
     rows = []
     for parse in beam:
-        grounded = kb.ground(parse.meaning)
+        grounded = kb.ground(parse.meaning, speaker)
         action, args = grounding_json(grounded)
         row = {"logical_form": parse.logical_form, "score": round(parse.score, 6), "action": action, "args": args,
                "category": parse.category}

@@ -85,6 +85,17 @@ def person_names(world: OfficeWorld) -> list[tuple[str, str]]:
     return names
 
 
+def person_named(world: OfficeWorld, text: str) -> str | None:
+    """The person a short answer names ("alice", "I'm Dr Parker", "bob"), or an id; None if it
+    names nobody or several people."""
+    tokens = tokenize(text)
+    if text.strip().lower() in world.people:
+        return text.strip().lower()
+    found = {person for name, person in person_names(world)
+             if any(tokens[n:n + len(name.split())] == tuple(name.split()) for n in range(len(tokens)))}
+    return found.pop() if len(found) == 1 else None
+
+
 def seed_entries(world: OfficeWorld) -> list[tuple[str, str, Term]]:
     """(phrase, category, meaning) triples of the seed lexicon."""
     entries: list[tuple[str, str, Term]] = []

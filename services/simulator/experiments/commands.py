@@ -100,9 +100,11 @@ class CommandDialog:
         return len(self.state.commands.steps)
 
 
-def dialog_state(session: str, agent: str, seed: str, static: bool, explore: bool, beam_size: int) -> DialogState:
+def dialog_state(session: str, agent: str, seed: str, static: bool, explore: bool, beam_size: int,
+                 speaker: str = "") -> DialogState:
+    """A command dialog's first state; `speaker` is whom "me" names (a person id, "" unknown)."""
     commands = CommandState(dialog_seed=seed, policy="static" if static else "learned", explore=explore,
-                            beam_size=beam_size, max_turns=MAX_TURNS)
+                            beam_size=beam_size, max_turns=MAX_TURNS, speaker=speaker)
     return DialogState(session=session, agent=agent, round=0, training=explore, test_objects=[], train_objects=[],
                        commands=commands)
 
