@@ -21,6 +21,9 @@ class TextEncoder:
         self._lock = threading.Lock()
         self._vectors: dict[str, np.ndarray] | None = None  # read from the cache at the first encode
 
+    def __deepcopy__(self, memo) -> "TextEncoder":
+        return self  # one model per process: copies of what holds it (a parser) share it
+
     def _cached(self) -> dict[str, np.ndarray]:
         if self._vectors is None:
             self._vectors = {}

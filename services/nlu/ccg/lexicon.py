@@ -63,7 +63,7 @@ DOCTOR = ("dr", "doctor")  # before a PhD's surname
 # Words skipped at no cost: politeness, addressing the robot, and pronouns or phrases that only
 # point back at what the command already named ("bob wants a coffee, bring it to him").
 FILLERS = ("please", "could", "can", "would", "will", "you", "kindly", "hey", "hi", "hello", "robot", "thanks",
-           "thank", "just", "now", "it", "her", "him", "them", "so")
+           "thank", "just", "now", "it", "her", "him", "them", "so", "in")
 FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to")
 
 
@@ -141,16 +141,24 @@ def similarity(word: str, other: str) -> float:
 
 
 class Lexicon:
-    def __init__(self, world: OfficeWorld):
+    """`encoder`: a text encoder (services/grounding/text_encoder.py) for the zero-shot `meaning`
+    feature of candidate entries, or None for none."""
+
+    def __init__(self, world: OfficeWorld, encoder=None):
         self.phrases: dict[tuple[str, ...], list[Entry]] = {}
         meanings: dict[tuple[Category, Term], set[str]] = {}
+        self.carried: dict[tuple[Category, Term], set[str]] = {}  # the seed phrases of each meaning
         for phrase, cat, meaning in seed_entries(world):
             words = tuple(phrase.split())
             key = (category(cat), meaning)
             self.phrases.setdefault(words, []).append(self._entry(words, key[0], meaning))
             meanings.setdefault(key, set()).update(words)
+            self.carried.setdefault(key, set()).add(phrase)
+        self.encoder = encoder
+        self._candidates: dict[str, tuple[Entry, ...]] = {}
         self.fillers = {tuple(phrase.split()) for phrase in (*FILLERS, *FILLER_PHRASES)}
-        self.seed_words = {w for words in self.phrases for w in words} | {w for f in self.fillers for w in f}
+        # words with a seed entry of their own (one-word fillers' is skipping): no candidates for them
+        self.seed_words = {w for words in self.phrases for w in words} | {f[0] for f in self.fillers if len(f) == 1}
         self.meanings = meanings  # every (category, meaning) of the seed, with the words that carry it
 
     @staticmethod
@@ -161,11 +169,29 @@ class Lexicon:
 
     def candidates(self, word: str) -> tuple[Entry, ...]:
         """Candidate entries for a word outside the seed: one per seed (category, meaning)."""
-        found = []
-        for (cat, meaning), words in self.meanings.items():
-            close = max(similarity(word, w) for w in words)
-            found.append(self._entry((word,), cat, meaning, (("unknown", 1.0), ("similar", close))))
-        return tuple(found)
+        if word not in self._candidates:
+            related = self.related(word)
+            found = []
+            for key, words in self.meanings.items():
+                close = max(similarity(word, w) for w in words)
+                extra = (("meaning", related[key]),) if related else ()
+                found.append(self._entry((word,), key[0], key[1], (("unknown", 1.0), ("similar", close), *extra)))
+            self._candidates[word] = tuple(found)
+        return self._candidates[word]
+
+    def related(self, word: str) -> dict[tuple[Category, Term], float]:
+        """Zero-shot: how much closer in meaning (MiniLM cosine) the word is to each seed meaning's
+        closest phrase than to the seed meanings on average ("take" is closer to `bring` than
+        to `walk`); single-word cosines all sit near 0.3, so only the difference says anything."""
+        if self.encoder is None:
+            return {}
+        keys = list(self.carried)
+        phrases = sorted({p for key in keys for p in self.carried[key]})
+        vectors = self.encoder.encode([word, *phrases])
+        cosine = dict(zip(phrases, vectors[1:] @ vectors[0]))
+        closest = {key: max(float(cosine[p]) for p in self.carried[key]) for key in keys}
+        mean = sum(closest.values()) / len(closest)
+        return {key: value - mean for key, value in closest.items()}
 
     def skip(self, words: tuple[str, ...]) -> Entry:
         """Skipping a word costs (`skip`), except a filler word or phrase."""

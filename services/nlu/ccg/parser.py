@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,14 @@ from services.nlu.ccg.logic import Term, apply
 from services.worlds.office import OfficeWorld
 
 ROOTS = (category("S"), category("NP"), category("PP"))
-INITIAL_WEIGHTS = {"unknown": -1.0, "similar": 2.0, "skip": -0.5}
+DEFAULT_ENCODER = object()  # the process-wide MiniLM encoder
+
+
+@cache
+def default_encoder():
+    from services.grounding.text_encoder import TextEncoder
+    return TextEncoder()
+INITIAL_WEIGHTS = {"unknown": -1.0, "similar": 2.0, "meaning": 4.0, "skip": -0.5}
 
 
 @dataclass(frozen=True)
@@ -67,9 +75,11 @@ def _keep(cell: dict, item: Item) -> None:
 
 class SemanticParser:
     def __init__(self, world: OfficeWorld, weights: dict[str, float] | None = None, beam_size: int = 10,
-                 cell_size: int = 48):
+                 cell_size: int = 48, encoder=DEFAULT_ENCODER):
+        """`encoder`: the text encoder of the zero-shot `meaning` feature (default: the packaged
+        MiniLM, one per process, loaded when an unknown word first needs it), None for none."""
         self.world = world
-        self.lexicon = Lexicon(world)
+        self.lexicon = Lexicon(world, default_encoder() if encoder is DEFAULT_ENCODER else encoder)
         self.weights = dict(INITIAL_WEIGHTS if weights is None else weights)
         self.beam_size = beam_size
         self.cell_size = cell_size

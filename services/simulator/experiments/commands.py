@@ -119,11 +119,12 @@ def in_process_turn(domain: CommandDomain, agent: CommandAgent) -> Callable[[Use
 
 
 def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct], state: DialogState,
-                goal: Goal) -> CommandDialog:
-    """The simulated user with `goal` talks until the system executes or the user gives up."""
+                goal: Goal, opening: str | None = None) -> CommandDialog:
+    """The simulated user with `goal` talks until the system executes or the user gives up;
+    `opening`: its first sentence instead of a paraphrase of its own."""
     user = CommandUser(domain.paraphraser, goal, max_turns=state.commands.max_turns)
     user_rng = turn_rng("commands-user", state.commands.dialog_seed)
-    text = domain.paraphraser.command(goal, user_rng)
+    text = domain.paraphraser.command(goal, user_rng) if opening is None else opening
     while True:
         act = take_turn(UserTurn(state=state, text=text))
         state = act.state
@@ -135,9 +136,9 @@ def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct
 
 
 def run_dialog(domain: CommandDomain, agent: CommandAgent, goal: Goal, seed: str, explore: bool,
-               beam_size: int = 10) -> CommandDialog:
-    state = dialog_state(seed, "in-process", seed, agent.static, explore, beam_size)
-    return play_dialog(domain, in_process_turn(domain, agent), state, goal)
+               beam_size: int = 10, opening: str | None = None, speaker: str = "") -> CommandDialog:
+    state = dialog_state(seed, "in-process", seed, agent.static, explore, beam_size, speaker)
+    return play_dialog(domain, in_process_turn(domain, agent), state, goal, opening)
 
 
 def split_goals(world: OfficeWorld, seed: int, test_fraction: float = 0.25) -> tuple[list[Goal], list[Goal]]:
@@ -179,11 +180,13 @@ def learn(agent: CommandAgent, schedule: dict, domain: CommandDomain, initial: S
         agent.policy.learn([d.steps for d in new])
 
 
-def recall(parser: SemanticParser, kb: KnowledgeBase, commands: list[tuple[str, Goal]], k: int) -> np.ndarray:
-    """Per command: 1 if a parse among the top k grounds to its goal."""
+def recall(parser: SemanticParser, kb: KnowledgeBase, commands: list[tuple[str, Goal]], k: int,
+           speakers: list[str | None] | None = None) -> np.ndarray:
+    """Per command: 1 if a parse among the top k grounds to its goal ("me" naming its speaker)."""
     hits = []
-    for text, goal in commands:
-        grounded = [kb.ground(p.meaning) for p in parser.parse(text, k)]
+    for n, (text, goal) in enumerate(commands):
+        speaker = speakers[n] if speakers else None
+        grounded = [kb.ground(p.meaning, speaker) for p in parser.parse(text, k)]
         hits.append(float(any(g is not None and g.goal == goal for g in grounded)))
     return np.array(hits)
 
@@ -245,7 +248,7 @@ def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: N
                 tick()
             tested[beam_size] = runs
         hits = {k: recall(agent.parser, domain.kb, heldout, k) for k in (1, 10)}
-        results["agents"][name] = {"train_success": per_batch, "test": tested, "recall": hits}
+        results["agents"][name] = {"train_success": per_batch, "test": tested, "recall": hits, "agent": agent}
     results["initial_recall"] = initial_recall
     return results
 
