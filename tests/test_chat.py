@@ -16,6 +16,7 @@ from services.runtime.launch import stop_supervisor
 from services.simulator.client import DialogClient
 from services.trainer.command_learning import CommandDialogLog
 from services.worlds.context import world_and_features
+from services.worlds.office import OfficeWorld
 from tests.conftest import opal_up, wait_until
 
 
@@ -61,7 +62,8 @@ def test_a_command_dialog_is_executed_logged_and_learned_from(deployment):
         (r"You want me to bring coffee to Robert Brown\?", "yes"),
         (r"\?", "bring robert a coffee"),
     ])
-    assert chat_commands(client, "chatter", "learned", read, write, timeout=60) == 1
+    world = OfficeWorld.load()
+    assert chat_commands(client, "chatter", "learned", read, write, timeout=60, world=world, speaker="") == 1
     assert any("I will bring coffee to Robert Brown" in line for line in heard), heard
     log = CommandDialogLog(settings.run_dir / "commands")
     _, _, ready, outcomes = log.load("chatter")
@@ -78,7 +80,8 @@ def test_a_command_dialog_is_executed_logged_and_learned_from(deployment):
 
 def test_the_cli_chat_reads_stdin_and_a_dialog_left_open_counts_as_given_up(deployment):
     settings = deployment["settings"]
-    done = subprocess.run([*deployment["cli"], "chat", "--domain", "commands", "--agent", "piped", *settings.to_argv()],
+    done = subprocess.run([*deployment["cli"], "chat", "--domain", "commands", "--agent", "piped", "--user", "alice",
+                           *settings.to_argv()],
                           input="go to the kitchen\n", capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "robot>" in done.stdout and "bye (0 dialogs finished)" in done.stderr

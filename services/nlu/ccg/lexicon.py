@@ -6,7 +6,7 @@ name, nickname, honorific and surname ("dr parker", "ms ashcraft"), and the role
 names when only one person holds it ("the director"); rooms and items by each of their names.
 It knows `office`, the possessive with or without the apostrophe ("walter's office", "walters
 office"), "me" / "I" / "my" for the speaker (bound at grounding), a few determiners and
-prepositions, the verbs `go`, `walk`, `bring` and `find`, requests phrased as needs ("dave
+prepositions, the verbs `go`, `walk`, `visit`, `find`, `bring`, `take` and `deliver`, requests phrased as needs ("dave
 needs a coffee", "I want a coffee"), and `yes` / `no`. Politeness and pronouns that only point
 back ("could you please", "hey robot", "in her office") are skipped at no cost. It does not
 know other verbs or misspellings: those are what the parser learns from dialogs.
@@ -58,6 +58,7 @@ def _of() -> Term:
     return lam("yfx", And((App(Var("f"), Var("x")), pred("possess", "y", "x"), pred("person", "y"))))
 
 
+BRING = ("bring", "take", "deliver")
 HONORIFICS = ("mr", "ms", "mrs", "miss")  # before any surname
 DOCTOR = ("dr", "doctor")  # before a PhD's surname
 # Words skipped at no cost: politeness, addressing the robot, and pronouns or phrases that only
@@ -126,9 +127,9 @@ def seed_entries(world: OfficeWorld) -> list[tuple[str, str, Term]]:
         ("to", "PP/NP", identity), ("for", "PP/NP", identity),
         ("go", "S/PP", navigate),
         ("walk", "S/PP", navigate),
-        ("find", "S/NP", navigate),  # find a person: go to their office
-        ("bring", "(S/PP)/NP", lam("xy", pred("bring", "x", "y"))),    # bring a coffee | to dave
-        ("bring", "(S/NP)/NP", lam("yx", pred("bring", "x", "y"))),    # bring dave | a coffee
+        *((verb, "S/NP", navigate) for verb in ("find", "visit")),  # a person: their office
+        *((verb, "(S/PP)/NP", lam("xy", pred("bring", "x", "y"))) for verb in BRING),  # bring a coffee | to dave
+        *((verb, "(S/NP)/NP", lam("yx", pred("bring", "x", "y"))) for verb in BRING),  # bring dave | a coffee
         *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "want", "wants", "would like", "needed")),
         ("yes", "S", Const("yes")),
         ("no", "S", Const("no")),
