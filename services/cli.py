@@ -589,6 +589,9 @@ def main(argv: list[str] | None = None) -> int:
                           help="which agents (default: all; 'initial' never learns)")
     commands.add_argument("--imitation", type=int, default=None,
                           help="the static policy's dialogs KTD-Q is initialised from (default: 100; --quick 30)")
+    commands.add_argument("--test-users", default="paraphrase", choices=["paraphrase", "heldout"],
+                          help="test dialogs and held-out commands from the training users' paraphrases, or from "
+                               "templates kept out of training (default: paraphrase)")
     commands.add_argument("--quick", action="store_true", help="small batches, for a look")
     _add_bus_arguments(commands, "run it over the Zenoh services (a deployment of its own)")
     commands.add_argument("--json", type=Path, default=None, help="write results.json here")

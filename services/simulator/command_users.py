@@ -7,6 +7,11 @@ The generator varies verbs and frames ("bring dave a coffee", "deliver the coffe
 ("day planner"), adds politeness, misspells words now and then ("calander"), and sometimes
 replies off-topic ("5"). A user who has answered for many turns gives up with some probability.
 All draws come from the generator the caller passes, so dialogs replay exactly.
+
+`HeldoutParaphraser` gives commands from other templates (verbs, frames, politeness) that no
+training user says; the chapter 3 experiment's `--test-users heldout` opens its test dialogs
+and writes its held-out recall commands with it, so its test phase measures language the
+agents never heard.
 """
 from __future__ import annotations
 
@@ -82,6 +87,28 @@ class Paraphraser:
                 at = int(rng.integers(1, len(word) - 2))
                 words[n] = word[:at] + word[at + 1] + word[at] + word[at + 2:]
         return " ".join(words)
+
+
+HELDOUT_NAVIGATE = ("make your way to {place}", "swing by {place}", "pop over to {place}", "drop by {place}",
+                    "i need you at {place}", "your next stop is {place}", "travel to {place}", "stop at {place}")
+HELDOUT_BRING = ("drop off {item} with {recipient}", "{recipient} has asked for {item}", "hand over {item} to {recipient}",
+                 "pick up {item} for {recipient}", "run {item} over to {recipient}", "{recipient} could use {item}",
+                 "get {item} to {recipient}", "{recipient} is waiting for {item}")
+HELDOUT_PREFIXES = ("", "", "excuse me, ", "when you get a chance, ", "robot would you kindly ", "ok robot ")
+HELDOUT_SUFFIXES = ("", "", " now", " asap", " if you can", " thank you")
+
+
+class HeldoutParaphraser(Paraphraser):
+    """Commands from templates kept out of training (none of them is a training user's)."""
+
+    def command(self, goal: Goal, rng: np.random.Generator) -> str:
+        args = goal.arguments
+        if goal.action == "navigate":
+            core = choose(HELDOUT_NAVIGATE, rng).format(place=self.place(args["location"], rng))
+        else:
+            core = choose(HELDOUT_BRING, rng).format(item=self.item(args["item"], rng),
+                                                     recipient=self.person(args["recipient"], rng))
+        return self.misspell(choose(HELDOUT_PREFIXES, rng) + core + choose(HELDOUT_SUFFIXES, rng), rng)
 
 
 class CommandUser:

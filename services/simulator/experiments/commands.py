@@ -35,7 +35,7 @@ from services.policy.command_ktdq import CommandPolicy, Step, episode
 from services.policy.command_summary import MAX_TURNS
 from services.runtime.seeding import turn_rng
 from services.selection.command_candidates import command_candidates
-from services.simulator.command_users import CommandUser, Paraphraser
+from services.simulator.command_users import CommandUser, HeldoutParaphraser, Paraphraser
 from services.worlds.office import Goal, OfficeWorld
 
 # which models an agent updates, and when ("batch": after every batch, "end": once after all)
@@ -53,12 +53,17 @@ class CommandDomain:
     world: OfficeWorld
     kb: KnowledgeBase = field(init=False)
     space: GoalSpace = field(init=False)
-    paraphraser: Paraphraser = field(init=False)
+    paraphraser: Paraphraser = field(init=False)  # the training users' (and by default the test users')
+    heldout: Paraphraser = field(init=False)  # templates kept out of training (--test-users heldout)
 
     def __post_init__(self):
         self.kb = KnowledgeBase(self.world)
         self.space = GoalSpace(self.world)
         self.paraphraser = Paraphraser(self.world)
+        self.heldout = HeldoutParaphraser(self.world)
+
+    def test_users(self, config: CommandExperiment) -> Paraphraser:
+        return self.heldout if config.test_users == "heldout" else self.paraphraser
 
 
 @dataclass
@@ -119,12 +124,14 @@ def in_process_turn(domain: CommandDomain, agent: CommandAgent) -> Callable[[Use
 
 
 def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct], state: DialogState,
-                goal: Goal, opening: str | None = None) -> CommandDialog:
+                goal: Goal, opening: str | None = None, users: Paraphraser | None = None) -> CommandDialog:
     """The simulated user with `goal` talks until the system executes or the user gives up;
-    `opening`: its first sentence instead of a paraphrase of its own."""
-    user = CommandUser(domain.paraphraser, goal, max_turns=state.commands.max_turns)
+    `opening`: its first sentence instead of a paraphrase of its own; `users`: its paraphraser
+    (default: the training users')."""
+    users = users or domain.paraphraser
+    user = CommandUser(users, goal, max_turns=state.commands.max_turns)
     user_rng = turn_rng("commands-user", state.commands.dialog_seed)
-    text = domain.paraphraser.command(goal, user_rng) if opening is None else opening
+    text = users.command(goal, user_rng) if opening is None else opening
     while True:
         act = take_turn(UserTurn(state=state, text=text))
         state = act.state
@@ -136,9 +143,10 @@ def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct
 
 
 def run_dialog(domain: CommandDomain, agent: CommandAgent, goal: Goal, seed: str, explore: bool,
-               beam_size: int = 10, opening: str | None = None, speaker: str = "") -> CommandDialog:
+               beam_size: int = 10, opening: str | None = None, speaker: str = "",
+               users: Paraphraser | None = None) -> CommandDialog:
     state = dialog_state(seed, "in-process", seed, agent.static, explore, beam_size, speaker)
-    return play_dialog(domain, in_process_turn(domain, agent), state, goal, opening)
+    return play_dialog(domain, in_process_turn(domain, agent), state, goal, opening, users)
 
 
 def split_goals(world: OfficeWorld, seed: int, test_fraction: float = 0.25) -> tuple[list[Goal], list[Goal]]:
@@ -207,12 +215,14 @@ class CommandExperiment:
     imitation_dialogs: int = 100  # the static policy's dialogs KTD-Q starts from
     seed: int = 0
     agents: tuple[str, ...] = tuple(AGENTS)
+    test_users: str = "paraphrase"  # | "heldout": test dialogs and held-out commands from templates kept out of training
 
 
 def heldout_commands(domain: CommandDomain, test_goals: list[Goal], config: CommandExperiment) -> list[tuple[str, Goal]]:
-    """Annotated commands for parser recall: the simulated users' paraphrases of test goals."""
+    """Annotated commands for parser recall: the test users' paraphrases of test goals."""
     rng = turn_rng("commands-heldout", config.seed)
-    return [(domain.paraphraser.command(goal, rng), goal)
+    users = domain.test_users(config)
+    return [(users.command(goal, rng), goal)
             for goal in draw_goals(test_goals, config.heldout_commands, f"{config.seed}/heldout")]
 
 
@@ -244,7 +254,8 @@ def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: N
         for beam_size in (10, 1):
             runs = []
             for n, goal in enumerate(test_draws):
-                runs.append(run_dialog(domain, agent, goal, f"{config.seed}/test/{n}", explore=False, beam_size=beam_size))
+                runs.append(run_dialog(domain, agent, goal, f"{config.seed}/test/{n}", explore=False, beam_size=beam_size,
+                                       users=domain.test_users(config)))
                 tick()
             tested[beam_size] = runs
         hits = {k: recall(agent.parser, domain.kb, heldout, k) for k in (1, 10)}
@@ -336,7 +347,7 @@ def run_cli(args) -> int:
     sizes.update({k: getattr(args, k) for k in sizes if getattr(args, k) is not None})
     config = CommandExperiment(batches=args.batches, batch_size=sizes["batch_size"], test_dialogs=sizes["test_dialogs"],
                                heldout_commands=sizes["heldout"], imitation_dialogs=sizes["imitation"],
-                               seed=args.seed, agents=tuple(args.agents))
+                               seed=args.seed, agents=tuple(args.agents), test_users=args.test_users)
     total = len(config.agents) * (config.batches * config.batch_size + 2 * config.test_dialogs)
     with tqdm(total=total + (config.imitation_dialogs if args.bus else 0), desc="dialogs", unit="dialog",
               file=sys.stderr) as bar:

@@ -49,7 +49,7 @@ class BusAgent:
                                     lambda path: SemanticParser.load(world, path))
 
     def dialog(self, goal, seed: str, session: str, static: bool, explore: bool, beam_size: int = 10,
-               report: bool = True) -> CommandDialog:
+               report: bool = True, users=None) -> CommandDialog:
         client = self.client
 
         def take(turn: UserTurn) -> SystemAct:
@@ -58,7 +58,7 @@ class BusAgent:
         state: DialogState = dialog_state(session, self.agent, seed, static, explore, beam_size)
         client.open(session)
         try:
-            dialog = play_dialog(self.domain, take, state, goal)
+            dialog = play_dialog(self.domain, take, state, goal, users=users)
         finally:
             client.close(session)
         if report:
@@ -75,9 +75,9 @@ def run_on_services(client, store, domain: CommandDomain, config: CommandExperim
     goal_ids = [domain.space.index[g] for g in train_goals]
 
     def batch(agent: BusAgent, goals, seeds, sessions, static: bool, explore: bool, beam_size: int = 10,
-              report: bool = True) -> list[CommandDialog]:
+              report: bool = True, users=None) -> list[CommandDialog]:
         def one(i: int) -> CommandDialog:
-            dialog = agent.dialog(goals[i], seeds[i], sessions[i], static, explore, beam_size, report)
+            dialog = agent.dialog(goals[i], seeds[i], sessions[i], static, explore, beam_size, report, users)
             tick()
             return dialog
         with ThreadPoolExecutor(concurrency) as pool:
@@ -120,7 +120,8 @@ def run_on_services(client, store, domain: CommandDomain, config: CommandExperim
         for beam_size in (10, 1):
             sessions = [f"{agent.agent}-test{beam_size}-d{n:04d}" for n in range(len(test_draws))]
             tested[beam_size] = batch(agent, test_draws, [f"{config.seed}/test/{n}" for n in range(len(test_draws))],
-                                      sessions, static=False, explore=False, beam_size=beam_size, report=False)
+                                      sessions, static=False, explore=False, beam_size=beam_size, report=False,
+                                      users=domain.test_users(config))
         parser = agent.parser(store)
         results["agents"][name] = {"train_success": per_batch, "test": tested,
                                    "recall": {k: recall(parser, domain.kb, heldout, k) for k in (1, 10)}}
