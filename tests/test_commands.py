@@ -72,12 +72,12 @@ def test_no_to_a_confirmation_lowers_its_goal_and_yes_raises_it(space):
 
 def test_joint_belief_is_the_product_of_its_factors():
     """b(p,u) = k P(u) T(m,u) M(u,m,p) b(p) / B(u), hand-computed for two partitions and two
-    hypotheses, B(u) = sum_p M(u,m,p) b(p)."""
+    hypotheses, B(u) = sum_p M(u,m,p) |p| / |goals|."""
     partitions = [Partition(frozenset({0}), 0.25), Partition(frozenset({1, 2}), 0.75)]
     hypotheses = [Hypothesis("command", frozenset({0}), 0.8), Hypothesis("none", frozenset({0, 1, 2}), 0.2)]
     joint = joint_belief(partitions, hypotheses, Act("repeat"))
     T = TYPE_GIVEN_ACT["repeat"]
-    command_prior = 0.25 + 0.75 * MISMATCH
+    command_prior = 1 / 3 + 2 / 3 * MISMATCH  # goal 0 is one of three
     expected = np.array([[0.25 * 0.8 * T["command"] / command_prior, 0.25 * 0.2 * T["none"]],
                          [0.75 * 0.8 * T["command"] * MISMATCH / command_prior, 0.75 * 0.2 * T["none"]]])
     assert np.allclose(joint, expected / expected.sum())
@@ -96,6 +96,22 @@ def test_a_top_parse_outweighs_all_other_goals_on_the_first_turn(space):
     after = update(start, space.hypotheses([(None, 1.0)], Act("repeat")), Act("repeat"))
     assert sorted((sorted(p.goals), round(p.belief, 9)) for p in after) == \
         sorted((sorted(p.goals), round(p.belief, 9)) for p in start)
+
+
+def test_evidence_accumulates_over_turns(space):
+    """A "sure" the parser reads as yes or no alike still raises the confirmed goal, turn after
+    turn: B(u) is the goal prior's. (Divided by the current belief instead, each turn's belief
+    was the parser's split again, 0.5, and the static policy confirmed until the user gave up.)"""
+    start = update(initial_belief(space), space.hypotheses([(Grounded("command", goal=COFFEE_DAVE), 0.4),
+                                                            (None, 0.6)], Act("repeat")), Act("repeat"))
+    confirm = Act("confirm", goal=COFFEE_DAVE)
+    unsure = [(Grounded("yes"), 0.4), (Grounded("no"), 0.4), (None, 0.2)]
+    beliefs = [next(p.belief for p in start if p.goals == {space.index[COFFEE_DAVE]})]
+    belief = start
+    for _ in range(2):
+        belief = update(belief, space.hypotheses(unsure, confirm), confirm)
+        beliefs.append(next(p.belief for p in belief if p.goals == {space.index[COFFEE_DAVE]}))
+    assert beliefs[0] < beliefs[1] < beliefs[2] and beliefs[2] > 0.8
 
 
 def test_split_shares_belief_by_goal_counts():

@@ -14,18 +14,20 @@ uniform goal prior), then
 
 with T(m, u) how likely the response type is after m, M(u, m, p) = 1 if p's goals are
 consistent with u, else ε (a misparse never rules the true goal out for good), and
-B(u) = Σ_p M(u, m, p) · b(p) the belief already on the goals u is consistent with.
+B(u) = Σ_p M(u, m, p) · |p| / |goals| the prior probability of u: how likely a user whose goal
+is drawn from the uniform goal prior is to say something consistent with u.
 
 B(u) is Bayes' rule, the one step the thesis' equation (section 3.5, thesis lines 435-437) leaves
 implicit: its P(u) is "the probability of the utterance hypothesis u given the user response",
 a posterior over meanings from the parser, while HIS (Young et al. 2010) multiplies b(p) by the
-observation's likelihood, P(response | u) ∝ P(u | response) / P(u), and P(u) under the current
-belief is B(u). Without it the uniform goal prior counts twice: a parse naming one goal of 133
-starts from b = 1/133 while the null hypothesis (consistent with everything) keeps the whole
-prior, so a 0.45 parse of "go to alice's office" lost to "all other goals" (0.41 against 0.38).
-With it each hypothesis hands its P(u) · T(m, u) to the goals it is consistent with, in
-proportion to their belief: the parser's confidence becomes the belief, and the null
-hypothesis leaves the belief as it was.
+observation's likelihood, P(response | u) ∝ P(u | response) / P(u). Without it the goal prior
+counts twice: a parse naming one goal of 133 starts from b = 1/133 while the null hypothesis
+(consistent with everything) keeps the whole prior, so a 0.45 parse of "go to alice's office"
+lost to "all other goals" (0.41 against 0.38). With it the first turn's belief is the parser's
+confidence, and the null hypothesis leaves the belief as it was. P(u) is the prior over user
+acts, not the current belief's marginal: divided by the current belief, a misparse repeated
+after the user denied its goal would hand that goal all of its mass back, and the dialog would
+confirm and be denied the same goal until the user gives up.
 """
 from __future__ import annotations
 
@@ -144,13 +146,15 @@ def split(partitions: list[Partition], goals: frozenset[int]) -> list[Partition]
 
 def joint_belief(partitions: list[Partition], hypotheses: list[Hypothesis], act: Act) -> np.ndarray:
     """b(p, u) = k · P(u) · T(m, u) · M(u, m, p) · b(p) / B(u), as a (partitions × hypotheses)
-    matrix; B(u) = Σ_p M(u, m, p) · b(p) turns the parser's P(u | response) into a likelihood."""
+    matrix; B(u) = Σ_p M(u, m, p) · |p| / |goals| turns the parser's P(u | response) into a
+    likelihood."""
     expected = TYPE_GIVEN_ACT["repeat" if act.kind == "execute" else act.kind]
     prior = np.array([p.belief for p in partitions])
     P_u = np.array([h.probability for h in hypotheses])
     T = np.array([expected[h.kind] for h in hypotheses])
     M = np.array([[1.0 if p.goals <= h.goals else MISMATCH for h in hypotheses] for p in partitions])
-    consistent = prior @ M  # B(u)
+    sizes = np.array([len(p.goals) for p in partitions], dtype=float)
+    consistent = (sizes / sizes.sum()) @ M  # B(u), under the uniform goal prior
     joint = prior[:, None] * P_u[None, :] * T[None, :] * M / consistent[None, :]
     return joint / joint.sum()
 
