@@ -44,6 +44,7 @@ def top_goal(parser, world, text):
     ("frannie wants a sandwich, bring it to her", Goal("bring", (("item", "sandwich"), ("recipient", "francis")))),
     ("find the secretary in her office", Goal("navigate", (("location", "alice_office"),))),
     ("go to francis office", Goal("navigate", (("location", "francis_office"),))),
+    ("take the stapler to walters office", Goal("bring", (("item", "stapler"), ("recipient", "walter")))),
 ])
 def test_the_seed_parser_reads_the_buildings_words_first(parser, world, text, goal):
     assert top_goal(parser, world, text) == goal

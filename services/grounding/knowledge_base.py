@@ -1,7 +1,8 @@
 """Grounding logical forms in the office knowledge base (section 3.4).
 
 A meaning grounds to a command (an action with its arguments, type-checked: navigate takes a
-place, or a person meaning their office; bring an item and a person), an entity (a noun-phrase answer such as "dave daniel" or
+place, or a person meaning their office; bring an item and a person, or an office meaning whose
+it is), an entity (a noun-phrase answer such as "dave daniel" or
 "Bob's office"), or a confirmation (yes / no). Definite descriptions the(λx.φ) denote the one
 entity satisfying every conjunct of φ, evaluated against the facts office(o), possess(p, o),
 person(p), item(i) and room(r); a description that fits none or several entities does not
@@ -71,6 +72,8 @@ class KnowledgeBase:
                 entity = self.resolve(term)
                 if meaning.name == "navigate" and entity in self.world.people:  # "find dave": where he works
                     entity = self.world.people[entity].office
+                if role == "recipient" and entity in self.world.places:  # "bring a pen to my office": its owner
+                    entity = self.world.places[entity].owner
                 if entity is None or self.world.kind(entity) != ARGUMENT_KINDS[meaning.name][role]:
                     return None
                 args[role] = entity
