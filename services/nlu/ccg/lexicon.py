@@ -6,17 +6,18 @@ name, nickname, honorific and surname ("dr parker", "ms ashcraft"), and the role
 names when only one person holds it ("the director"); rooms and items by each of their names.
 It knows `office`, the possessive with or without the apostrophe ("walter's office", "walters
 office"), "me" / "I" / "my" for the speaker (bound at grounding), a few determiners and
-prepositions, the verbs `go`, `walk`, `visit`, `find`, `bring`, `take` and `deliver`, requests phrased as needs ("dave
-needs a coffee", "I want a coffee"), and `yes` / `no`. Politeness and pronouns that only point
-back ("could you please", "hey robot", "in her office") are skipped at no cost. It does not
-know other verbs or misspellings: those are what the parser learns from dialogs.
+prepositions, the verbs `go`, `walk`, `visit`, `find`, `bring`, `take` and `deliver`, requests
+phrased as needs ("dave needs a coffee", "I want a coffee"), and `yes` / `no`. Politeness and
+pronouns that only point back ("could you please", "hey robot", "in her office") are skipped at
+no cost. It does not know other verbs or misspellings: those are what the parser learns from
+dialogs.
 
 A word outside the seed gets a candidate entry for every (category, meaning) pair of the seed
-(so "deliver" (S/PP)/NP like `bring`, "yeah" S : yes) and can be skipped; every word can be
+(so "carry" (S/PP)/NP like `bring`, "yeah" S : yes) and can be skipped; every word can be
 skipped. Which candidate is right is left to the parser's weights, which learning moves.
 Candidate features: the entry itself, an `unknown` indicator, the character similarity of the
 word to the seed words with that meaning (so "calander" starts closer to calendar than to
-coffee), and, given a text encoder, the similarity of their meanings (so "deliver" starts
+coffee), and, given a text encoder, the similarity of their meanings (so "carry" starts
 closer to `bring` than to `go`: zero-shot, from the packaged MiniLM encoder).
 """
 from __future__ import annotations
