@@ -36,6 +36,7 @@ class WebSettings:
     agent: str = ""  # "": the setup's default (DEFAULT_AGENTS)
     reply_timeout: float = 30.0  # then the page says the services are away and keeps the answer
     pretrain_epochs: int = 30
+    user: str = ""  # commands: the person speaking ("me"), a person id; "" unknown
     admin_token: str = ""  # "": a random one, printed at start
     session_timeout: float = 1800.0  # seconds without a request, then the session ends as abandoned
 
@@ -66,7 +67,7 @@ class GatewayService(Service):
         self.store = SessionStore()
         try:
             self.dialogs = WebDialogs(self.client, self.settings, self.web.setup, self.web.agent, world,
-                                      self.web.reply_timeout, self.web.pretrain_epochs)
+                                      self.web.reply_timeout, self.web.pretrain_epochs, self.web.user)
         except ValueError as exc:  # an objects agent that is no chapter 4 agent kind
             raise GatewayError(f"--setup {self.web.setup}: {exc}") from None
         self.swept = time.monotonic()
