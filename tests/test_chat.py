@@ -59,12 +59,12 @@ def test_a_command_dialog_is_executed_logged_and_learned_from(deployment):
         (r"What should I do\? \(type quit", lambda c: next(answers, "quit")),
         (r"Did I get it right", "yes"),
         (r"Thanks!", "quit"),
-        (r"You want me to bring coffee to Robert Brown\?", "yes"),
+        (r"You want me to bring the coffee to Robert Brown\?", "yes"),
         (r"\?", "bring robert a coffee"),
     ])
     world = OfficeWorld.load()
     assert chat_commands(client, "chatter", "learned", read, write, timeout=60, world=world, speaker="") == 1
-    assert any("I will bring coffee to Robert Brown" in line for line in heard), heard
+    assert any("I will bring the coffee to Robert Brown" in line for line in heard), heard
     log = CommandDialogLog(settings.run_dir / "commands")
     _, _, ready, outcomes = log.load("chatter")
     assert len(outcomes) == 1 and outcomes[0].success and not ready  # the policy waits for more dialogs

@@ -303,7 +303,7 @@ def test_command_dialogs_in_the_chat_view(web):
         first = client.get("/")
         assert "What should the robot do?" in first.text
         asked = answer_any(client, first, "bring robert a coffee")
-        assert any("bring coffee to Robert Brown" in q for q in asked) and "A few questions" in asked[-1]
+        assert any("bring the coffee to Robert Brown" in q for q in asked) and "A few questions" in asked[-1]
         assert 'class="chat"' in client.get("/").text  # the transcript
 
     def reported():

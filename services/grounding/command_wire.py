@@ -39,8 +39,12 @@ def act_text(act: Act, world) -> str:
         if entity in world.people:
             person = world.people[entity]
             return f"{person.first} {person.last}"
-        table = world.places if entity in world.places else world.items
-        return table[entity].names[0]
+        if entity in world.places:
+            place = world.places[entity]
+            owner = world.people.get(place.owner) if place.owner else None
+            # a person says "Carol Clark's office" and "the kitchen", not "carol's office" and "kitchen"
+            return f"{name(owner.id)}'s office" if owner else f"the {place.names[0]}"
+        return f"the {world.items[entity].names[0]}"
 
     def goal_text(goal: Goal) -> str:
         args = goal.arguments
