@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import stats
-from tqdm import tqdm
+from services.progress import progress_bar
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -62,7 +62,7 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     world_and_features(Settings(cache_dir=args.cache_dir, extractor=args.extractor), progress=True)
-    per_seed = [one_seed(seed, args) for seed in tqdm(args.seeds, desc="seeds", file=sys.stderr)]
+    per_seed = [one_seed(seed, args) for seed in progress_bar(args.seeds, desc="seeds", file=sys.stderr)]
     rows = []
     for r in range(1, args.rounds + 1):
         rates = {agent: np.array([s[(agent, r)] for s in per_seed]) for agent in AGENTS}

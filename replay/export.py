@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
-from tqdm import tqdm
+from services.progress import progress_bar
 
 from replay.play import INVALID, OPAL, ReplayError, classify, log_metadata_records, merged_records, record_count_hint
 from replay.reader import Record, log_files
@@ -90,7 +90,7 @@ def export_logs(paths: list, out: Path, progress: bool = False) -> ExportStats:
         raise ReplayError(f"--out {out} is one of the logs being exported")
     records = merged_records(files)
     if progress:
-        records = tqdm(records, total=record_count_hint(files), desc="export", unit="msg", file=sys.stderr)
+        records = progress_bar(records, total=record_count_hint(files), desc="export", unit="msg", file=sys.stderr)
     return export(records, out, log_metadata_records(files))
 
 

@@ -27,7 +27,7 @@ from collections.abc import Iterable
 from dataclasses import astuple, dataclass, field
 from pathlib import Path
 
-from tqdm import tqdm
+from services.progress import progress_bar
 
 from replay.play import ReplayError, classified, log_metadata_records
 from schemas.messages import Candidates, CommandReset, Label, Outcome, SystemAct, Understanding
@@ -174,7 +174,7 @@ def train(data: TrainingData, settings: Settings, out: Path, seed: int, progress
         for agent, predicates in sorted(data.heard.items()):
             store.hear(agent, sorted(predicates))
         agents = sorted(store.agents())
-        bar = tqdm(total=sum(len(store.heard(a)) for a in agents), desc="training", unit="predicate",
+        bar = progress_bar(total=sum(len(store.heard(a)) for a in agents), desc="training", unit="predicate",
                    file=sys.stderr, disable=not progress)
         hashes, details = {}, {}
         for agent in agents:
@@ -249,7 +249,7 @@ def train_policy(data: TrainingData, policy: str, epochs: int, progress: bool) -
         raise ReplayError("the log holds no complete dialog (Candidates, SystemAct and Outcome) to learn a policy from")
     learner = ReinforcePolicy()
     mean_return = 0.0
-    for _ in tqdm(range(epochs), desc="policy", unit="epoch", file=sys.stderr, disable=not progress):
+    for _ in progress_bar(range(epochs), desc="policy", unit="epoch", file=sys.stderr, disable=not progress):
         for start in range(0, len(episodes), POLICY_BATCH):
             mean_return = learner.update(episodes[start:start + POLICY_BATCH])
     return "policy.reinforce", learner, {"episodes": len(episodes), "steps": sum(len(e.steps) for e in episodes),

@@ -332,7 +332,7 @@ def cmd_replay_play(args) -> int:
     import math
     from collections import Counter
 
-    from tqdm import tqdm
+    from services.progress import progress_bar
 
     from replay.play import format_summary, merged_records, record_count_hint, run, schedule
     from replay.reader import log_files
@@ -343,7 +343,7 @@ def cmd_replay_play(args) -> int:
         print(f"opal replay play: --speed must be positive, got {args.speed}", file=sys.stderr)
         return 2
     published, skipped = Counter(), Counter()
-    records = tqdm(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg", file=sys.stderr)
+    records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg", file=sys.stderr)
     interrupted = False
     with ZenohBus(args.config, "client", args.endpoint) as bus:
         try:

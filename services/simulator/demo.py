@@ -8,7 +8,7 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
-from tqdm import tqdm
+from services.progress import progress_bar
 
 from services.runtime.service import Settings
 from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment, summarize, welch_last_round
@@ -47,7 +47,7 @@ def run_demo(args) -> int:
             from services.simulator.client import DialogClient
             client = DialogClient(bus, settings.ns)
             agents = {kind: f"{kind}-{stamp}" for kind in ("baseline", "inquisitive")}
-            bars = {kind: tqdm(total=config.rounds * config.dialogs_per_round, desc=f"{kind:12s}", unit="dialog",
+            bars = {kind: progress_bar(total=config.rounds * config.dialogs_per_round, desc=f"{kind:12s}", unit="dialog",
                                position=i, file=sys.stderr) for i, kind in enumerate(agents)}
             results = run_experiment(client, world, agents, config, run_id=stamp,
                                      on_dialog=lambda kind, r: bars[kind].update(1))

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
-from tqdm import tqdm
+from services.progress import progress_bar
 
 # Expected squared norm of the scaled visual block: the tabletop world's haptic width.
 _VISUAL_NORM2 = 16
@@ -72,7 +72,7 @@ def _standardise(block: np.ndarray) -> np.ndarray:
 
 def _batches(world, progress: bool, desc: str):
     """Yield the world's images in id order as uint8 batches (B, H, W, 3), with a progress bar on stderr."""
-    with tqdm(total=world.n_objects, desc=desc, unit="img", disable=not progress) as bar:
+    with progress_bar(total=world.n_objects, desc=desc, unit="img", disable=not progress) as bar:
         for start in range(0, world.n_objects, _BATCH):
             ids = range(start, min(start + _BATCH, world.n_objects))
             yield np.stack([world.render(i) for i in ids])

@@ -317,7 +317,7 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from tqdm import tqdm
+    from services.progress import progress_bar
 
     from services.worlds.office import OfficeError
 
@@ -333,7 +333,7 @@ def run_cli(args) -> int:
                                heldout_commands=sizes["heldout"], imitation_dialogs=sizes["imitation"],
                                seed=args.seed, agents=tuple(args.agents))
     total = len(config.agents) * (config.batches * config.batch_size + 2 * config.test_dialogs)
-    with tqdm(total=total + (config.imitation_dialogs if args.bus else 0), desc="dialogs", unit="dialog",
+    with progress_bar(total=total + (config.imitation_dialogs if args.bus else 0), desc="dialogs", unit="dialog",
               file=sys.stderr) as bar:
         results = (run_on_bus(args, world, config, lambda: bar.update(1)) if args.bus else
                    run_experiment(world, config, lambda: bar.update(1)))

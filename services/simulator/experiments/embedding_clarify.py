@@ -217,7 +217,7 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from tqdm import tqdm
+    from services.progress import progress_bar
 
     from services.grounding.text_encoder import TextEncoder
     from services.runtime.service import Settings
@@ -229,7 +229,7 @@ def run_cli(args) -> int:
     config = EmbeddingExperiment(contexts=args.contexts or (100 if args.quick else 1000), seed=args.seed,
                                  min_regions=args.min_regions, split_fractions=tuple(fractions),
                                  embedding=EmbeddingSettings(epochs=10 if args.quick else 30, seed=args.seed))
-    with tqdm(total=config.contexts, desc="contexts", unit="context", file=sys.stderr) as bar:
+    with progress_bar(total=config.contexts, desc="contexts", unit="context", file=sys.stderr) as bar:
         result = run_experiment(world, features, TextEncoder(settings.cache_dir), config, lambda: bar.update(1))
     rows = summary_rows(result["measured"])
     table = Table(title=f"Clarifications from the joint space ({settings.world}, {result['vocabulary']} words, "

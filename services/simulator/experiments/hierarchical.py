@@ -366,7 +366,7 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from tqdm import tqdm
+    from services.progress import progress_bar
 
     from services.runtime.service import Settings
     from services.worlds.context import world_and_features
@@ -394,7 +394,7 @@ def run_cli(args) -> int:
     if any(len(images) < 2 for sides in pools.values() for images in sides.values()):
         raise SystemExit("error: a policy split has fewer than 2 images left (too small a world, or too many "
                          "sensitive attributes)")
-    with tqdm(total=config.classifier.epochs, desc="pretraining", unit="epoch", file=sys.stderr) as bar:
+    with progress_bar(total=config.classifier.epochs, desc="pretraining", unit="epoch", file=sys.stderr) as bar:
         pretrained = pretrain(features, labels, pools, config.classifier, progress=lambda: bar.update(1))
     print(f"attribute-net: mean per-attribute F1 {pretrained.validation['mean_f1']:.3f} (val), "
           f"{pretrained.test['mean_f1']:.3f} (test)", file=sys.stderr)
@@ -413,7 +413,7 @@ def run_cli(args) -> int:
     results: dict[tuple[Condition, bool], list[list[HierarchicalDialog]]] = {}
     total = sum(configs[noise].dialogs(c) for c, noise in runs)
     started = time.monotonic()
-    with tqdm(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
+    with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
         if args.bus:
             results = run_on_services(args, settings, world, labels, pools, configs, runs, sensitive,
                                       lambda: bar.update(1))

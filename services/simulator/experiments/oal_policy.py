@@ -436,7 +436,7 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from tqdm import tqdm
+    from services.progress import progress_bar
 
     from services.worlds.context import feature_contexts, world_and_features
 
@@ -475,7 +475,7 @@ def run_cli(args) -> int:
         print(f"{len(conditions)} conditions x {len(seeds)} seed(s), batches {args.batches} of {config.batch_size} "
               f"dialogs, {settings.world} world", file=sys.stderr)
         total = len(conditions) * len(seeds) * sum(args.batches) * config.batch_size
-        with tqdm(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
+        with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
             rows = run_experiment(world, features, contexts, config, conditions, seeds,
                                   args.learner if args.learner != "static" else "reinforce", lambda: bar.update(1))
     wall_s = time.monotonic() - started
@@ -507,7 +507,7 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
     """Bring up the services in a fresh namespace, run the experiment through them, stop them."""
     import sys
 
-    from tqdm import tqdm
+    from services.progress import progress_bar
 
     from services.cli import _bus, bring_up
     from services.runtime.launch import stop_supervisor, wait_live
@@ -521,7 +521,7 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
         with _bus(settings) as bus:
             wait_live(bus, settings.ns, timeout=args.timeout)
             client = DialogClient(bus, settings.ns)
-            with tqdm(total=phases_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
+            with progress_bar(total=phases_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
                 rows = run_experiment_on_bus(client, world, config, seeds, stamp, args.concurrency,
                                              on_dialog=lambda: bar.update(1))
             client.shutdown()

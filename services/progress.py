@@ -1,0 +1,51 @@
+"""Progress of a long phase: a tqdm bar on a terminal; elsewhere (a pipe, a log file, CI) one line
+when the phase ends, so piped output is not flooded with carriage-return frames."""
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Iterable
+
+from tqdm import tqdm
+
+
+class _Line:
+    """tqdm's counting interface, printing `desc: N unit in T s` once, at close."""
+
+    def __init__(self, iterable: Iterable | None, desc: str, unit: str, file, disable: bool):
+        self.iterable, self.desc, self.unit, self.file, self.disable = iterable, desc.strip(), unit, file, disable
+        self.n, self.started, self.closed = 0, time.monotonic(), False
+
+    def __iter__(self):
+        for item in self.iterable:
+            yield item
+            self.n += 1
+        self.close()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+
+    def set_postfix_str(self, text: str) -> None:
+        """A bar's live note; the single closing line has no place for it."""
+
+    def close(self) -> None:
+        if self.closed or self.disable:
+            return
+        self.closed = True
+        print(f"{self.desc}: {self.n} {self.unit} in {time.monotonic() - self.started:.1f} s", file=self.file,
+              flush=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def progress_bar(iterable: Iterable | None = None, *, desc: str, unit: str = "it", total: int | None = None,
+             file=None, disable: bool = False, position: int | None = None):
+    """A progress bar for one phase on stderr (or file): tqdm on a terminal, one line otherwise."""
+    file = file or sys.stderr
+    if file.isatty():
+        return tqdm(iterable, total=total, desc=desc, unit=unit, file=file, disable=disable, position=position)
+    return _Line(iterable, desc, unit, file, disable)
