@@ -69,10 +69,25 @@ def iter_records(paths: list[str | Path], topics: list[str] | None = None) -> It
                 yield record
 
 
-def log_info(paths: list[str | Path]) -> dict:
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def not_mcap(paths: list[str | Path]) -> Path | None:
+    """The first of the files that does not begin with MCAP's magic bytes (even a torn log has them)."""
+    for path in log_files(paths):
+        with open(path, "rb") as stream:
+            if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                return path
+    return None
+
+
+def log_info(paths: list[str | Path], since_ns: int = 0) -> dict:
+    """Messages per channel and time range; since_ns: only messages logged from then on."""
     channels: Counter[str] = Counter()
     start = end = None
     for record in iter_records(paths):
+        if record.log_time < since_ns:
+            continue
         channels[record.topic] += 1
         start = record.log_time if start is None else min(start, record.log_time)
         end = record.log_time if end is None else max(end, record.log_time)

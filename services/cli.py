@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -28,25 +29,59 @@ def service_class(name: str):
     return getattr(importlib.import_module(module), cls)
 
 
+class NoServices(RuntimeError):
+    """Nothing serves the namespace: the one line a command prints instead of waiting."""
+
+    def __init__(self, ns: str, detail: str = ""):
+        super().__init__(f"no opal services in namespace '{ns}'{detail} — start them with `opal up --ns {ns}`")
+
+
 def _settings(args) -> Settings:
+    """Settings from the options. Without --config and --endpoint the endpoint stays None: a new
+    deployment then gets a free loopback port of its own (start_supervisor)."""
     from services.runtime.config import local_hub_endpoint
     settings = Settings.from_args(args)
-    # single host: the loopback hub the supervisor starts; several hosts: the config's router
-    settings.endpoint = local_hub_endpoint(settings.config, settings.endpoint) or settings.endpoint
+    if settings.config is not None or settings.endpoint is not None:
+        # single host: the loopback hub the supervisor starts; several hosts: the config's router
+        settings.endpoint = local_hub_endpoint(settings.config, settings.endpoint) or settings.endpoint
     return settings
 
 
 def _deployment_settings(args) -> Settings:
-    """The settings of the deployment running ns on this host (its config and endpoint),
-    unless the command names a config or endpoint itself."""
+    """The settings of the deployment running ns on this host (from its registry: endpoint, world, run
+    dir); a --config or --endpoint of the command replaces the registry's way to its router. Without a
+    registry, only a command naming a router (services on other hosts) has anywhere to go."""
     from services.runtime.launch import running_supervisor
-    running = running_supervisor(args.ns) if args.config is None and args.endpoint is None else None
-    return Settings.from_argv(running["settings"]) if running else _settings(args)
+    running = running_supervisor(args.ns)
+    if running is None and args.config is None and args.endpoint is None:
+        raise NoServices(args.ns)
+    settings = Settings.from_argv(running["settings"]) if running else _settings(args)
+    if running and (args.config or args.endpoint):
+        settings.config = args.config or settings.config
+        settings.endpoint = _settings(args).endpoint
+    return settings
 
 
-def _bus(settings: Settings, connect_timeout: float = 30.0):
+def _bus(settings: Settings, connect_timeout: float = 30.0, identity: str = "simulator"):
     from services.runtime.zenoh_bus import ZenohBus
-    return ZenohBus(settings.config, "client", settings.endpoint, connect_timeout, identity="simulator")
+    return ZenohBus(settings.config, "client", settings.endpoint, connect_timeout, identity=identity)
+
+
+def _reach(settings: Settings, identity: str = "simulator"):
+    """A bus to the deployment's router, or NoServices at once (a running router answers in milliseconds)."""
+    from services.runtime.zenoh_bus import BusUnreachable
+    try:
+        return _bus(settings, 2.0, identity)
+    except BusUnreachable as exc:
+        raise NoServices(settings.ns, f" ({exc})") from None
+
+
+def _wait_services(bus, settings: Settings, timeout: float) -> None:
+    """Wait for a deployment that is warming up; fail at once when none runs (no live service, no supervisor)."""
+    from services.runtime.launch import live_services, running_supervisor, wait_live
+    if not live_services(bus, settings.ns) and running_supervisor(settings.ns) is None:
+        raise NoServices(settings.ns)
+    wait_live(bus, settings.ns, timeout=timeout)
 
 
 def cmd_run(args) -> int:
@@ -63,12 +98,20 @@ def _cache_features(settings: Settings) -> None:
 
 
 def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SERVICES) -> tuple[int, dict]:
-    """Start a supervised deployment (features cached first, so services start warm)."""
-    from services.runtime.launch import start_supervisor, wait_live
+    """Start a supervised deployment (features cached first, so services start warm), on an endpoint of
+    its own unless the settings name a config or endpoint. If its services do not come up, or Ctrl-C
+    comes first, what was started is stopped again."""
+    from services.progress import progress_bar
+    from services.runtime.launch import start_supervisor, stop_supervisor, wait_live
     _cache_features(settings)
     pid = start_supervisor(settings, services)
-    with _bus(settings) as bus:
-        live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid)
+    try:
+        with _bus(settings) as bus, progress_bar(total=len(services), desc="services live", unit="service") as bar:
+            live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid,
+                             on_live=lambda count: bar.update(count - bar.n))
+    except BaseException:
+        stop_supervisor(settings.ns)
+        raise
     return pid, live
 
 
@@ -88,14 +131,19 @@ def _service_list(text: str) -> tuple[str, ...]:
 
 
 def cmd_up(args) -> int:
-    from services.runtime.launch import running_supervisor
+    from services.runtime.launch import running_deployments, running_supervisor, starting_lock
     settings = _settings(args)
-    running = running_supervisor(settings.ns)
-    if running:
-        print(f"ns {settings.ns} is already up (supervisor pid {running['pid']})")
-        return 0
-    pid, live = bring_up(settings, args.timeout, args.services)
-    print(f"ns {settings.ns} up: supervisor pid {pid}; run dir {settings.run_dir}")
+    with starting_lock(settings.ns):
+        running = running_supervisor(settings.ns)
+        if running:
+            print(f"ns {settings.ns} is already up (supervisor pid {running['pid']}, {running['endpoint']})")
+            return 0
+        shared = [s["ns"] for s in running_deployments() if settings.endpoint and s["endpoint"] == settings.endpoint]
+        if shared:  # asked for by --endpoint/--config: allowed, but not silently
+            print(f"note: {settings.endpoint} is the router of ns {shared[0]}; ns {settings.ns} loses its bus "
+                  f"when {shared[0]} goes down", file=sys.stderr)
+        pid, live = bring_up(settings, args.timeout, args.services)
+    print(f"ns {settings.ns} up: supervisor pid {pid}; endpoint {settings.endpoint}; run dir {settings.run_dir}")
     for name, instances in sorted(live.items()):
         print(f"  {name:10s} {', '.join(instances)}")
     return 0
@@ -106,7 +154,7 @@ def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
 
     from services.runtime.launch import live_services
     rows = []
-    with _bus(settings, connect_timeout=timeout) as bus:
+    with _reach(settings) as bus:
         for name, instances in sorted(live_services(bus, settings.ns).items()):
             for instance in instances:
                 replies = bus.query(f"opal/{settings.ns}/health/{name}/{instance}", timeout=timeout)
@@ -118,12 +166,17 @@ def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
 
 
 def cmd_status(args) -> int:
-    rows = status(_deployment_settings(args))
+    try:
+        rows = status(_deployment_settings(args))
+    except NoServices as exc:
+        rows, missing = [], str(exc)
+    else:
+        missing = str(NoServices(args.ns))
     if args.json:
         print(json.dumps({"services": rows}))
-        return 0
+        return 0 if rows else 1
     if not rows:
-        print(f"no live services in ns {args.ns}")
+        print(missing, file=sys.stderr)
         return 1
     print(f"{'service':10s} {'instance':24s} {'pid':>7s} {'uptime_s':>9s} {'handled':>8s} {'errors':>6s}  models")
     for row in rows:
@@ -135,25 +188,52 @@ def cmd_status(args) -> int:
 
 def cmd_down(args) -> int:
     from services.runtime.launch import stop_supervisor
-    if stop_supervisor(args.ns, timeout=args.timeout):
-        print(f"ns {args.ns} stopped")
+    stopped = stop_supervisor(args.ns, timeout=args.timeout)
+    print(f"ns {args.ns}: stopped {', '.join(stopped)}" if stopped else f"nothing to stop in ns {args.ns}")
+    return 0
+
+
+def cmd_ls(args) -> int:
+    """The deployments of this machine's $OPAL_HOME whose supervisor is alive."""
+    from services.runtime.launch import pid_alive, running_deployments
+    rows = [{"ns": state["ns"], "endpoint": state["endpoint"], "run_dir": state["run_dir"], "pid": state["pid"],
+             "services": sorted(name for name, child in state["children"].items()
+                                if name != "router" and child["pid"] and pid_alive(child["pid"]))}
+            for state in running_deployments()]
+    if args.json:
+        print(json.dumps({"deployments": rows}))
         return 0
-    print(f"no supervisor running for ns {args.ns}")
-    return 1
+    if not rows:
+        print("no opal deployments running (start one with `opal up --ns NAME`)", file=sys.stderr)
+        return 0
+    print(f"{'ns':16s} {'endpoint':22s} {'services':>8s}  run dir")
+    for row in rows:
+        print(f"{row['ns']:16s} {row['endpoint'] or '-':22s} {len(row['services']):>8d}  {row['run_dir']}")
+    return 0
 
 
 def cmd_log_info(args) -> int:
-    from replay.reader import log_info
+    from replay.reader import log_info, not_mcap
+    rejected = not_mcap(args.files)
+    if rejected:
+        print(f"opal log info: {rejected} is not an MCAP file", file=sys.stderr)
+        return 2
     info = log_info(args.files)
     if args.json:
         print(json.dumps({k: info[k] for k in ("messages", "channels", "start_ns", "end_ns")}))
         return 0
     print(f"{info['messages']} messages in {len(info['files'])} file(s)")
     if info["start_ns"] is not None:
-        print(f"time range: {info['start_ns']} .. {info['end_ns']} ns ({(info['end_ns'] - info['start_ns']) / 1e9:.3f} s)")
+        print(f"time range: {_utc(info['start_ns'])} .. {_utc(info['end_ns'])} "
+              f"({(info['end_ns'] - info['start_ns']) / 1e9:.3f} s)")
     for topic, count in info["channels"].items():
         print(f"  {topic:16s} {count}")
     return 0
+
+
+def _utc(ns: int) -> str:
+    from datetime import datetime, timezone
+    return datetime.fromtimestamp(ns / 1e9, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def cmd_router(args) -> int:
@@ -167,7 +247,8 @@ def cmd_swap(args) -> int:
     from services.runtime.swap import SwapError, swap
     settings = _deployment_settings(args)
     try:
-        with _bus(settings) as bus:
+        with _reach(settings) as bus:
+            _wait_services(bus, settings, args.timeout)
             result = swap(bus, settings.ns, args.service, timeout=args.timeout, margin_s=args.margin_s,
                           args=tuple(shlex.split(args.new_args)))
     except SwapError as exc:
@@ -260,10 +341,7 @@ def cmd_parse(args) -> int:
 
 def cmd_chat(args) -> int:
     """A terminal chat over the running services (start them with `opal up`)."""
-    from services.gateway.terminal import chat_commands, chat_objects
-    from services.runtime.launch import wait_live
-    from services.simulator.client import DialogClient
-    settings = _settings(args)
+    settings = _deployment_settings(args)
     agent = args.agent or ("commands" if args.domain == "commands" else "inquisitive-chat")
 
     def read(prompt: str) -> str:
@@ -275,8 +353,10 @@ def cmd_chat(args) -> int:
 
     def write(text: str) -> None:
         print(text, flush=True)
-    with _bus(settings) as bus:
-        wait_live(bus, settings.ns, timeout=args.timeout)
+    with _reach(settings) as bus:
+        _wait_services(bus, settings, args.timeout)  # before the imports: no services is said at once
+        from services.gateway.terminal import chat_commands, chat_objects
+        from services.simulator.client import DialogClient
         client = DialogClient(bus, settings.ns)
         try:
             if args.domain == "commands":
@@ -294,20 +374,23 @@ def cmd_chat(args) -> int:
 def cmd_web(args) -> int:
     """The web gateway in the foreground, until Ctrl-C or SIGTERM (the services: `opal up`)."""
     import logging
-    import os
     import signal
     import threading
 
+    settings = _deployment_settings(args)
+    bus = _reach(settings, identity="gateway")
+    try:  # before the imports and before serving pages that could only say the services are away
+        _wait_services(bus, settings, args.reply_timeout)
+    except BaseException:
+        bus.close()
+        raise
     from services.gateway.service import GatewayError, GatewayService, WebSettings
-    from services.runtime.zenoh_bus import ZenohBus
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"), format="%(asctime)s gateway %(levelname)s %(message)s")
-    settings = _settings(args)
     web = WebSettings(host=args.host, port=args.port, setup=args.setup, view=args.view, agent=args.agent,
                       reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
-    bus = ZenohBus(settings.config, "client", settings.endpoint, identity="gateway")
     service = GatewayService(bus, settings, web)
     try:
         service.start()
@@ -405,25 +488,48 @@ def cmd_study_export(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        from services.runtime.zenoh_bus import BusUnreachable
+        try:
+            return args.func(args)
+        except (BusUnreachable, TimeoutError, FileNotFoundError, RuntimeError) as exc:
+            print(f"opal {args.command}: {exc}", file=sys.stderr)
+            return 2
+    except KeyboardInterrupt:  # what the command started was stopped on the way out (finally blocks)
+        print("opal: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # `opal status | head`: the reader left; say nothing more to it
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="opal", description="opal: a dialog system that learns while it works.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     up = sub.add_parser("up", help="start every service as its own process under a supervisor")
-    Settings.add_arguments(up)
+    Settings.add_arguments(up)  # every group: the services get them all
     up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for all services to be live")
     up.add_argument("--services", "--only", type=_service_list, default=SERVICES,
                     help=f"comma-separated services to run on this host (default: {','.join(SERVICES)})")
     up.set_defaults(func=cmd_up)
 
     st = sub.add_parser("status", help="list live services (from liveliness) with their health")
-    Settings.add_arguments(st)
+    Settings.add_deployment_arguments(st)
     st.add_argument("--json", action="store_true", help="machine-readable output")
     st.set_defaults(func=cmd_status)
 
     down = sub.add_parser("down", help="stop the services of a namespace cleanly")
-    down.add_argument("--ns", default="default", help="key namespace (default: default)")
-    down.add_argument("--timeout", type=float, default=30.0)
+    Settings.add_ns_argument(down)
+    down.add_argument("--timeout", type=float, default=30.0,
+                      help="seconds the supervisor gets to stop its services before it is killed (default: 30)")
     down.set_defaults(func=cmd_down)
+
+    ls = sub.add_parser("ls", help="list the deployments running on this machine (this $OPAL_HOME)")
+    ls.add_argument("--json", action="store_true",
+                    help='print {"deployments": [{"ns", "endpoint", "services", "run_dir", "pid"}]}')
+    ls.set_defaults(func=cmd_ls)
 
     run = sub.add_parser("run", help="run one service in the foreground (what the supervisor starts)",
                          description="Run one service in the foreground; `opal run SERVICE --help` lists its options.")
@@ -447,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
 
     swap = sub.add_parser("swap", help="replace one service's instance live (make-before-break)")
     swap.add_argument("service", choices=sorted(SERVICE_CLASSES))
-    Settings.add_arguments(swap)
+    Settings.add_deployment_arguments(swap)
     swap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the new instance")
     swap.add_argument("--margin-s", type=float, default=1.0, help="how far ahead the handoff time is set")
     swap.add_argument("--new-args", default="",
@@ -569,7 +675,9 @@ def main(argv: list[str] | None = None) -> int:
 
     parse = sub.add_parser("parse", help="chapter 3: parse a command and show the beam with its groundings")
     parse.add_argument("text")
-    Settings.add_arguments(parse)  # --run-dir (the model store) and --office
+    Settings.add_ns_argument(parse)
+    Settings.add_run_dir_argument(parse)  # the model store
+    Settings.add_office_argument(parse)
     parse.add_argument("--agent", default="commands", help="whose trained parser (default: commands)")
     parse.add_argument("--beam", type=int, default=10, help="parses in the beam (default: 10)")
     parse.add_argument("--json", action="store_true",
@@ -579,7 +687,9 @@ def main(argv: list[str] | None = None) -> int:
     chat = sub.add_parser("chat", help="talk to the running services from a terminal (every turn is recorded)")
     chat.add_argument("--domain", default="commands", choices=["commands", "objects"],
                       help="chapter 3's commands, or chapters 4-5's object descriptions (default: commands)")
-    Settings.add_arguments(chat)
+    Settings.add_deployment_arguments(chat)
+    Settings.add_world_arguments(chat)  # services on other hosts: no registry here says their world
+    Settings.add_office_argument(chat)
     chat.add_argument("--agent", default=None,
                       help="whose models (default: commands; objects: inquisitive-chat, a chapter 4 agent kind)")
     chat.add_argument("--policy", default="learned", choices=["learned", "static"],
@@ -595,7 +705,9 @@ def main(argv: list[str] | None = None) -> int:
                           "(default: human-study)")
     web.add_argument("--view", default="pages", choices=["pages", "chat"],
                      help="one question per page, or the pages with the dialog as a chat (default: pages)")
-    Settings.add_arguments(web)
+    Settings.add_deployment_arguments(web)
+    Settings.add_world_arguments(web)  # services on other hosts: no registry here says their world
+    Settings.add_office_argument(web)
     web.add_argument("--agent", default="web", help="the agent whose models answer (default: web)")
     web.add_argument("--reply-timeout", type=float, default=30.0,
                      help="seconds to wait for the services before saying they are away (default: 30)")
@@ -613,7 +725,13 @@ def main(argv: list[str] | None = None) -> int:
     study_export.set_defaults(func=cmd_study_export)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
-    Settings.add_arguments(demo)
+    Settings.add_deployment_arguments(demo)
+    demo.set_defaults(ns=None)  # a fresh namespace, demo-<time>, unless --ns names one
+    demo.add_argument("--attach", metavar="NS", default=None,
+                      help="run on the services already running in NS (their world, run dir and log) "
+                           "instead of starting a deployment of its own")
+    Settings.add_run_dir_argument(demo)
+    Settings.add_world_arguments(demo)
     demo.add_argument("--quick", action="store_true", help="a small version (fewer dialogs)")
     demo.add_argument("--json", type=Path, default=None, help="also write results.json here")
     demo.add_argument("--rounds", type=int, default=3)
@@ -674,13 +792,7 @@ def main(argv: list[str] | None = None) -> int:
     dialogs.add_argument("--limit", type=int, default=None, metavar="N", help="at most N dialogs")
     dialogs.set_defaults(func=cmd_replay_dialogs)
 
-    args = parser.parse_args(argv)
-    from services.runtime.zenoh_bus import BusUnreachable
-    try:
-        return args.func(args)
-    except (BusUnreachable, TimeoutError, FileNotFoundError, RuntimeError) as exc:
-        print(f"opal {args.command}: {exc}", file=sys.stderr)
-        return 2
+    return parser
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ def test_a_command_dialog_is_executed_logged_and_learned_from(deployment):
 
 def test_the_cli_chat_reads_stdin_and_a_dialog_left_open_counts_as_given_up(deployment):
     settings = deployment["settings"]
-    done = subprocess.run([*deployment["cli"], "chat", "--domain", "commands", "--agent", "piped", *settings.to_argv()],
+    done = subprocess.run([*deployment["cli"], "chat", "--domain", "commands", "--agent", "piped", *settings.edge_argv()],
                           input="go to the kitchen\n", capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "robot>" in done.stdout and "bye (0 dialogs finished)" in done.stderr

@@ -43,7 +43,7 @@ def web(tmp_path_factory):
                          ("objects", ["--agent", "inquisitive-web"])):
         port = free_port()
         gateways.append(subprocess.Popen([*cli, "web", "--port", str(port), "--setup", setup, *extra,
-                                          *settings.to_argv()], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                                          *settings.edge_argv()], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         urls[setup] = f"http://127.0.0.1:{port}"
 
     def ready(url):
@@ -230,6 +230,6 @@ def test_bad_requests_get_short_4xx_answers(web):
 
 def test_a_port_in_use_is_a_clear_error(web):
     port = web["url"].rsplit(":", 1)[1]
-    done = subprocess.run([*web["cli"], "web", "--port", port, "--setup", "commands", *web["settings"].to_argv()],
+    done = subprocess.run([*web["cli"], "web", "--port", port, "--setup", "commands", *web["settings"].edge_argv()],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and f"cannot serve HTTP on 127.0.0.1:{port}" in done.stderr

@@ -12,10 +12,14 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from services.runtime.bus import Bus
 from services.runtime.service import Settings
-from services.runtime.supervisor import SERVICES, registry_path
+from services.runtime.supervisor import (GRACE_S, SERVICES, locked, opal_home, registries_lock, registry_path,
+                                         write_registry)
+
+FIRST_PORT = 7447  # Zenoh's usual port: the first deployment of a machine gets it
 
 
 def free_port() -> int:
@@ -53,14 +57,57 @@ def running_supervisor(ns: str) -> dict | None:
     return state
 
 
+def running_deployments() -> list[dict]:
+    """The registries of every live supervisor of $OPAL_HOME, by namespace."""
+    folder = opal_home() / "supervisors"
+    found = (running_supervisor(path.stem) for path in sorted(folder.glob("*.json"))) if folder.is_dir() else ()
+    return [state for state in found if state]
+
+
+def starting_lock(ns: str):
+    """Held by the command that brings ns up, from the check that nothing runs until its services
+    are live: a second `opal up --ns X` waits, then finds X running instead of starting a twin."""
+    return locked(opal_home() / "supervisors" / f"{ns}.lock", f"another command is starting ns {ns}; waiting for it")
+
+
+def _free_loopback_endpoint(taken: set[str]) -> str:
+    """The first free port from FIRST_PORT up that no deployment of $OPAL_HOME has chosen:
+    each deployment gets its own router, so none rides on (or is stranded by) another one's."""
+    for port in range(FIRST_PORT, FIRST_PORT + 100):
+        endpoint = f"tcp/127.0.0.1:{port}"
+        if endpoint in taken:
+            continue
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return endpoint
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
 def start_supervisor(settings: Settings, services: tuple[str, ...] = SERVICES) -> int:
-    settings.run_dir.mkdir(parents=True, exist_ok=True)
-    log = open(settings.run_dir / "supervisor.log", "ab")
-    process = subprocess.Popen([sys.executable, "-m", "services.runtime.supervisor", *settings.to_argv(),
-                                "--services", ",".join(services)],
-                               stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                               start_new_session=True)  # outlives the command that started it
-    log.close()
+    """Start the supervisor of settings.ns and write its first registry entry (pid, endpoint, run dir)
+    at once, so that the next command finds it. Settings naming neither config nor endpoint get a
+    free loopback endpoint of their own (settings.endpoint is set)."""
+    with registries_lock():  # one chooser of endpoints and run dirs at a time; the supervisor waits to write
+        others = running_deployments()
+        for state in others:
+            if state["ns"] == settings.ns:
+                raise RuntimeError(f"ns {settings.ns} is already running (supervisor pid {state['pid']})")
+            if Path(state["run_dir"]).resolve() == settings.run_dir.resolve():
+                raise RuntimeError(f"run dir {settings.run_dir} is in use by ns {state['ns']} (supervisor pid "
+                                   f"{state['pid']}); choose another --run-dir")
+        if settings.config is None and settings.endpoint is None:
+            settings.endpoint = _free_loopback_endpoint({state.get("endpoint") for state in others})
+        settings.run_dir.mkdir(parents=True, exist_ok=True)
+        log = open(settings.run_dir / "supervisor.log", "ab")
+        process = subprocess.Popen([sys.executable, "-m", "services.runtime.supervisor", *settings.to_argv(),
+                                    "--services", ",".join(services)],
+                                   stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                   start_new_session=True)  # outlives the command; a Ctrl-C reaches the command only
+        log.close()
+        write_registry(settings, process.pid, {}, {})
     return process.pid
 
 
@@ -75,11 +122,14 @@ def live_services(bus: Bus, ns: str) -> dict[str, list[str]]:
 
 
 def wait_live(bus: Bus, ns: str, services: tuple[str, ...] = SERVICES, timeout: float = 180.0,
-              supervisor_pid: int | None = None) -> dict[str, list[str]]:
+              supervisor_pid: int | None = None, on_live=None) -> dict[str, list[str]]:
+    """Until every service is live; on_live(count) hears how many are so far (a progress bar)."""
     deadline = time.time() + timeout
     while True:
         live = live_services(bus, ns)
         missing = [s for s in services if s not in live]
+        if on_live:
+            on_live(len(services) - len(missing))
         if not missing:
             return live
         if supervisor_pid is not None and not pid_alive(supervisor_pid):
@@ -89,42 +139,47 @@ def wait_live(bus: Bus, ns: str, services: tuple[str, ...] = SERVICES, timeout: 
         time.sleep(0.2)
 
 
-def _stop_orphans(state: dict) -> bool:
-    """The supervisor died without stopping its services (e.g. SIGKILL): stop them directly."""
-    stopped = False
-    for child in state.get("children", {}).values():
-        pid = child.get("pid")
-        try:
-            cmdline = open(f"/proc/{pid}/cmdline", "rb").read()
-        except (OSError, TypeError):
-            continue
-        if b"services." in cmdline and state["ns"].encode() in cmdline:  # still ours, not a reused pid
-            os.kill(pid, signal.SIGTERM)
-            stopped = True
-    return stopped
+def _ours(pid: int | None, ns: str) -> bool:
+    """pid still runs one of ns's opal processes (not a reused pid)."""
+    try:
+        cmdline = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
+    except (OSError, TypeError):
+        return False
+    return pid_alive(pid) and any(arg.startswith(b"services.") for arg in cmdline) and ns.encode() in cmdline
 
 
-def stop_supervisor(ns: str, timeout: float = 30.0) -> bool:
-    """SIGTERM the supervisor of ns and wait for it; False if nothing was running."""
+def _terminate(pids: list[int], timeout: float) -> None:
+    """SIGTERM, then SIGKILL what outlives timeout; returns once every one is gone."""
+    for pid in pids:
+        os.kill(pid, signal.SIGTERM)
+    deadline = time.time() + timeout
+    while any(pid_alive(pid) for pid in pids):
+        for pid in pids:
+            try:  # reap it if it is our child (opal demo)
+                os.waitpid(pid, os.WNOHANG)
+            except ChildProcessError:
+                pass
+            if time.time() > deadline and pid_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        time.sleep(0.1)
+
+
+def stop_supervisor(ns: str, timeout: float = 30.0) -> list[str]:
+    """Stop ns's supervisor (it stops its services cleanly), then whatever of ns it left running (it
+    was killed, or stuck), and wait until all of them are gone. Returns the names of the processes
+    that were running (empty: nothing to stop)."""
     try:
         recorded = json.loads(registry_path(ns).read_text())
     except (FileNotFoundError, json.JSONDecodeError):
-        recorded = None
-    state = running_supervisor(ns)
-    if state is None:
-        return bool(recorded) and _stop_orphans(recorded)
-    os.kill(state["pid"], signal.SIGTERM)
-    deadline = time.time() + timeout
-    while pid_alive(state["pid"]) and time.time() < deadline:
-        try:  # reap it if it is our child (opal demo)
-            os.waitpid(state["pid"], os.WNOHANG)
-        except ChildProcessError:
-            pass
-        time.sleep(0.1)
-    if pid_alive(state["pid"]):
-        raise TimeoutError(f"supervisor {state['pid']} of ns {ns} did not stop within {timeout:.0f}s")
-    _stop_orphans(state)  # anything it could not stop
-    return True
+        return []
+    pids = {"supervisor": recorded["pid"], **{name: child.get("pid") for name, child in recorded["children"].items()},
+            **{f"{name} (standby)": child.get("pid") for name, child in recorded.get("standby", {}).items()}}
+    running = {name: pid for name, pid in pids.items() if _ours(pid, ns)}
+    if "supervisor" in running:
+        _terminate([running["supervisor"]], timeout)
+    _terminate([pid for name, pid in running.items() if name != "supervisor" and pid_alive(pid)], GRACE_S)
+    registry_path(ns).unlink(missing_ok=True)
+    return list(running)
 
 
 def start_in_process(bus: Bus, settings: Settings, services: tuple[str, ...] = SERVICES) -> list:

@@ -17,7 +17,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -55,21 +55,40 @@ class Settings:
     grounding_backend: str = "classifier"  # chapter 4/5 dialogs: per-predicate SVMs, or chapter 8's joint embedding
     office: Path | None = None  # chapter 3's building (command dialogs); None = the Figure 3.1 office
 
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+    # Option groups: each subcommand includes the ones it uses, so its --help lists only those.
+    @staticmethod
+    def add_ns_argument(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--ns", default=os.environ.get("OPAL_NS", "default"), help="key namespace (default: default)")
+
+    @classmethod
+    def add_deployment_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Which deployment: its namespace and how to reach its Zenoh router."""
+        cls.add_ns_argument(parser)
         parser.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
         parser.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
+
+    @staticmethod
+    def add_run_dir_argument(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--run-dir", type=Path, default=None, help="models, labels and MCAP logs (default: runs/<ns>)")
+
+    @staticmethod
+    def add_world_arguments(parser: argparse.ArgumentParser) -> None:
+        """The objects' world and its cached image features."""
         parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"), help="feature cache (default: runs/cache)")
         parser.add_argument("--world", default="tabletop", choices=["tabletop", "emoji"], help="world (default: tabletop)")
         parser.add_argument("--n-objects", type=int, default=3000, help="objects in the world (default: 3000)")
         parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
         parser.add_argument("--extractor", default="efficientnet", choices=["efficientnet", "handcrafted"],
                             help="image features (default: efficientnet)")
-        parser.add_argument("--log-max-mb", type=float, default=512.0, help="split MCAP logs at this size (default: 512)")
-        parser.add_argument("--log-max-s", type=float, default=3600.0,
-                            help="split MCAP logs after this many seconds (default: 3600)")
+
+    @staticmethod
+    def add_office_argument(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--office", type=Path, default=None,
+                            help="command dialogs: the building, a JSON file of people, rooms and items "
+                                 "(default: the office of Figure 3.1)")
+
+    @staticmethod
+    def add_trainer_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--train-schedule", default="continuous", choices=["continuous", "barrier"],
                             help="trainer: retrain as labels arrive, or only at experiment barriers (default: continuous)")
         parser.add_argument("--train-min-labels", type=int, default=5,
@@ -80,20 +99,33 @@ class Settings:
                             help="how grounding and the trainer ground chapter 4/5 dialogs' words: one classifier per "
                                  "predicate, or one joint embedding (chapter 8; chapter 6 dialogs always use the "
                                  "attribute-net) (default: classifier)")
-        parser.add_argument("--office", type=Path, default=None,
-                            help="command dialogs: the building, a JSON file of people, rooms and items "
-                                 "(default: the office of Figure 3.1)")
         parser.add_argument("--confidence", default="kappa", choices=["kappa", "f1"],
                             help="trainer: C(p) as kappa (chapter 4) or F1 (chapter 5) of cross-validation (default: kappa)")
 
+    @staticmethod
+    def add_recorder_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--log-max-mb", type=float, default=512.0, help="split MCAP logs at this size (default: 512)")
+        parser.add_argument("--log-max-s", type=float, default=3600.0,
+                            help="split MCAP logs after this many seconds (default: 3600)")
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Every group: what a service, the supervisor and the experiments take."""
+        cls.add_deployment_arguments(parser)
+        cls.add_run_dir_argument(parser)
+        cls.add_world_arguments(parser)
+        cls.add_office_argument(parser)
+        cls.add_trainer_arguments(parser)
+        cls.add_recorder_arguments(parser)
+
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "Settings":
-        return cls(ns=args.ns, config=args.config, endpoint=args.endpoint,
-                   run_dir=args.run_dir or Path("runs") / args.ns, cache_dir=args.cache_dir,
-                   world=args.world, n_objects=args.n_objects, seed=args.seed, extractor=args.extractor,
-                   log_max_mb=args.log_max_mb, log_max_s=args.log_max_s, train_schedule=args.train_schedule,
-                   train_min_labels=args.train_min_labels, train_interval_s=args.train_interval_s,
-                   confidence=args.confidence, grounding_backend=args.grounding_backend, office=args.office)
+        """Settings from parsed options; a group the command did not include keeps its defaults."""
+        given = {f.name: getattr(args, f.name) for f in fields(cls) if getattr(args, f.name, None) is not None}
+        settings = cls(**given)
+        if getattr(args, "run_dir", None) is None:
+            settings.run_dir = Path("runs") / settings.ns
+        return settings
 
     @classmethod
     def from_argv(cls, argv: list[str]) -> "Settings":
@@ -101,20 +133,20 @@ class Settings:
         cls.add_arguments(parser)
         return cls.from_args(parser.parse_args(argv))
 
-    def to_argv(self) -> list[str]:
-        argv = ["--ns", self.ns, "--run-dir", str(self.run_dir), "--cache-dir", str(self.cache_dir),
-                "--world", self.world, "--n-objects", str(self.n_objects), "--seed", str(self.seed),
-                "--extractor", self.extractor, "--log-max-mb", str(self.log_max_mb), "--log-max-s", str(self.log_max_s),
-                "--train-schedule", self.train_schedule, "--train-min-labels", str(self.train_min_labels),
-                "--train-interval-s", str(self.train_interval_s), "--confidence", self.confidence,
-                "--grounding-backend", self.grounding_backend]
-        if self.config:
-            argv += ["--config", self.config]
-        if self.endpoint:
-            argv += ["--endpoint", self.endpoint]
-        if self.office:
-            argv += ["--office", str(self.office)]
+    def edge_argv(self) -> list[str]:
+        """The options of the commands at the edge (`opal chat`, `opal web`): deployment, world, building."""
+        argv = ["--ns", self.ns, "--cache-dir", str(self.cache_dir), "--world", self.world,
+                "--n-objects", str(self.n_objects), "--seed", str(self.seed), "--extractor", self.extractor]
+        for option, value in (("--config", self.config), ("--endpoint", self.endpoint), ("--office", self.office)):
+            argv += [option, str(value)] if value else []
         return argv
+
+    def to_argv(self) -> list[str]:
+        """Every option: what the supervisor and the services run with."""
+        return [*self.edge_argv(), "--run-dir", str(self.run_dir), "--log-max-mb", str(self.log_max_mb),
+                "--log-max-s", str(self.log_max_s), "--train-schedule", self.train_schedule,
+                "--train-min-labels", str(self.train_min_labels), "--train-interval-s", str(self.train_interval_s),
+                "--confidence", self.confidence, "--grounding-backend", self.grounding_backend]
 
 
 class Service:

@@ -11,6 +11,8 @@ the supervised one and retires the old one; "abort" stops a standby instance.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import ipaddress
 import json
 import os
@@ -40,6 +42,33 @@ def registry_path(ns: str) -> Path:
 
 def control_dir(ns: str) -> Path:
     return opal_home() / "supervisors" / f"{ns}.control"
+
+
+@contextlib.contextmanager
+def locked(path: Path, waiting: str | None = None):
+    """An exclusive flock on path, released when the block ends or the process dies (no stale locks)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if waiting:
+                print(waiting, file=sys.stderr, flush=True)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+
+
+def registries_lock():
+    """Held while a registry is written or a new deployment picks its endpoint and run dir."""
+    return locked(opal_home() / "supervisors" / ".lock")
+
+
+def write_registry(settings: Settings, pid: int, children: dict, standby: dict) -> None:
+    """$OPAL_HOME/supervisors/<ns>.json: how `opal status/chat/web/swap/down/ls` find the deployment
+    (the caller holds registries_lock)."""
+    _write_json(registry_path(settings.ns), {
+        "pid": pid, "ns": settings.ns, "endpoint": settings.endpoint, "run_dir": str(settings.run_dir),
+        "settings": settings.to_argv(), "children": children, "standby": standby})
 
 
 def _write_json(path: Path, value: dict) -> None:
@@ -176,18 +205,18 @@ def supervise(settings: Settings, names: list[str]) -> None:
     standby: dict[str, subprocess.Popen] = {}
     retiring = Retiring()
 
-    def write_registry():
-        _write_json(registry, {
-            "pid": os.getpid(), "ns": settings.ns, "run_dir": str(settings.run_dir), "settings": settings.to_argv(),
-            "children": {c.name: {"pid": c.process.pid if c.process else None, "restarts": c.restarts}
-                         for c in children},
-            "standby": {name: {"pid": process.pid} for name, process in standby.items()}})
+    def update_registry():
+        with registries_lock():  # after `opal up` wrote the first entry
+            write_registry(settings, os.getpid(),
+                           {c.name: {"pid": c.process.pid if c.process else None, "restarts": c.restarts}
+                            for c in children},
+                           {name: {"pid": process.pid} for name, process in standby.items()})
 
     for child in children:
         child.start()
         if child.name == "router":
             time.sleep(0.3)  # let the hub bind before clients connect
-    write_registry()
+    update_registry()
     while not stopping:
         time.sleep(0.1)
         changed = handle_commands(settings.ns, children, standby, retiring)
@@ -207,7 +236,7 @@ def supervise(settings: Settings, names: list[str]) -> None:
                 child.process = None
                 child.restart_at = time.time() + delay
         if changed:
-            write_registry()
+            update_registry()
     # stop services before the router so their sessions close cleanly
     services = [c.process for c in children if c.name != "router"] + list(standby.values()) + \
         [p for p, _ in retiring.processes]

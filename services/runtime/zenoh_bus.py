@@ -1,6 +1,7 @@
 """The Zenoh transport of the `Bus` (with `config.py`, the only code that imports zenoh)."""
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections.abc import Callable
@@ -21,10 +22,12 @@ def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
     while True:
         try:
             return zenoh.open(config)
-        except zenoh.ZError as exc:
+        except zenoh.ZError:
             if time.monotonic() >= deadline:
-                raise BusUnreachable(f"cannot reach the zenoh router ({exc}); is `opal up` running "
-                                     f"with the same --config/--endpoint?") from None
+                # zenoh's own message names its Rust source file: say where we looked instead
+                endpoints = json.loads(config.get_json("connect/endpoints"))
+                where = ", ".join(endpoints) if isinstance(endpoints, list) else json.dumps(endpoints)
+                raise BusUnreachable(f"no zenoh router answers at {where}") from None
             time.sleep(0.2)
 
 

@@ -17,38 +17,43 @@ THESIS_ROUND3 = {"baseline": 0.175, "inquisitive": 0.325}  # Table 4.1
 
 
 def run_demo(args) -> int:
-    from services.cli import _bus, _settings, bring_up, status
+    from services.cli import NoServices, _bus, _settings, bring_up, status
     from services.runtime.launch import running_supervisor, stop_supervisor, wait_live
     from services.worlds.context import world_and_features
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results_dir = args.run_dir or Path("runs") / stamp
-    running = running_supervisor(args.ns)
-    if running:  # use that deployment, with its world and features
+    if args.attach:  # asked for: that deployment's services, world and features; its run dir keeps the log
+        running = running_supervisor(args.attach)
+        if running is None:
+            raise NoServices(args.attach)
         settings = Settings.from_argv(running["settings"])
-        print(f"using the services already running in ns {settings.ns} (run dir {settings.run_dir})",
-              file=sys.stderr)
-    else:
-        if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
-            args.ns = f"demo-{stamp}"
+        print(f"using the services running in ns {settings.ns} (run dir {settings.run_dir}; results in "
+              f"{results_dir})", file=sys.stderr)
+    else:  # a deployment of its own: nothing learned before leaks into the experiment
+        args.ns = args.ns or f"demo-{stamp}"
+        if running_supervisor(args.ns):
+            raise RuntimeError(f"ns {args.ns} is already running; `--attach {args.ns}` runs the demo on its "
+                               f"services, or leave out --ns for a fresh one")
         args.run_dir = results_dir
         args.train_schedule = "barrier"  # experiments retrain after each batch and wait for it
         settings = _settings(args)
+        print(f"ns {settings.ns}; log, models, labels and results in {results_dir}", file=sys.stderr)
     config = RoundsConfig(rounds=args.rounds, dialogs_per_round=args.dialogs or (12 if args.quick else 80),
                           seed=args.seed, batch_size=args.batch_size)
-    started = time.time()
-    if not running:
+    started, started_ns = time.time(), time.time_ns()
+    if not args.attach:
         bring_up(settings, args.timeout)
-    world, _ = world_and_features(settings)
-    console = Console(width=max(100, Console().width))
     try:
+        world, _ = world_and_features(settings)
+        console = Console(width=max(100, Console().width))
         with _bus(settings) as bus:
             wait_live(bus, settings.ns, timeout=args.timeout)
             from services.simulator.client import DialogClient
             client = DialogClient(bus, settings.ns)
             agents = {kind: f"{kind}-{stamp}" for kind in ("baseline", "inquisitive")}
-            bars = {kind: progress_bar(total=config.rounds * config.dialogs_per_round, desc=f"{kind:12s}", unit="dialog",
-                               position=i, file=sys.stderr) for i, kind in enumerate(agents)}
+            bars = {kind: progress_bar(total=config.rounds * config.dialogs_per_round, desc=f"{kind:12s}",
+                                       unit="dialog", position=i, file=sys.stderr) for i, kind in enumerate(agents)}
             results = run_experiment(client, world, agents, config, run_id=stamp,
                                      on_dialog=lambda kind, r: bars[kind].update(1))
             for bar in bars.values():
@@ -58,13 +63,13 @@ def run_demo(args) -> int:
         recorder = [row for row in status(settings) if row["service"] == "recorder"]
         log_file = recorder[0].get("log_file") if recorder else None
     finally:
-        if not running:
+        if not args.attach:
             stop_supervisor(settings.ns)
     rows = summarize(results, config.rounds)
     p_value = welch_last_round(results, config.rounds, "baseline", "inquisitive")
     wall_s = time.time() - started
     from replay.reader import log_info
-    messages = log_info([Path(log_file).parent])["messages"] if log_file else None
+    messages = log_info([Path(log_file).parent], since_ns=started_ns)["messages"] if log_file else None
 
     table = Table(title=f"Opportunistic active learning, {settings.world} world, {settings.extractor} features "
                         f"(Table 4.1 analogue)")
@@ -76,7 +81,12 @@ def run_demo(args) -> int:
                       str(row["dialogs"]), f"{row['mean_questions']:.2f}",
                       f"{THESIS_ROUND3[row['agent']]:.3f}" if last and config.rounds == 3 else "")
     console.print(table)
-    console.print(f"Welch t-test, round {config.rounds}, inquisitive vs baseline: p = {p_value:.4f}")
+    console.print(f"success rate: share of dialogs whose guess was the described object, among {config.test_size} "
+                  f"candidates (chance {1 / config.test_size:.2f}); dialogs: per agent and round; questions / "
+                  f"dialog: label and example queries before the guess; thesis: Table 4.1's round-3 success; "
+                  f"round {config.rounds} (test) does not train.")
+    console.print(f"Welch t-test, round {config.rounds}, inquisitive vs baseline: p = {p_value:.4f} (the chance of a "
+                  f"gap this large between the agents if they were equally good; below 0.05 is the usual bar)")
     console.print(f"wall time {wall_s:.1f} s; {messages} messages logged in {log_file}")
 
     document = {"experiment": "oal-rounds", "rows": rows, "log": log_file, "p_value_last_round": p_value,
