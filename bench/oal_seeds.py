@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 from scipy import stats
-from services.progress import progress_bar
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from services.progress import progress_bar  # noqa: E402
 from services.runtime.bus import InMemoryBus  # noqa: E402
 from services.runtime.launch import start_in_process  # noqa: E402
 from services.runtime.service import Settings  # noqa: E402

@@ -18,12 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
-from services.progress import progress_bar
 
 from replay.play import INVALID, OPAL, ReplayError, classify, log_metadata_records, merged_records, record_count_hint
 from replay.reader import Record, log_files
 from schemas.codec import to_plain
 from schemas.jsonschema import message_schema
+from services.progress import progress_bar
 
 
 @dataclass

@@ -27,10 +27,9 @@ from collections.abc import Iterable
 from dataclasses import astuple, dataclass, field
 from pathlib import Path
 
-from services.progress import progress_bar
-
 from replay.play import ReplayError, classified, log_metadata_records
 from schemas.messages import Candidates, CommandReset, Label, Outcome, SystemAct, Understanding
+from services.progress import progress_bar
 from services.runtime.service import Settings
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer, labels_from_dialog

@@ -106,7 +106,7 @@ def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SER
     _cache_features(settings)
     pid = start_supervisor(settings, services)
     try:
-        with _bus(settings) as bus, progress_bar(total=len(services), desc="services live", unit="service") as bar:
+        with _bus(settings) as bus, progress_bar(total=len(services), desc="services live", unit="services") as bar:
             live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid,
                              on_live=lambda count: bar.update(count - bar.n))
     except BaseException:
@@ -415,10 +415,10 @@ def cmd_replay_play(args) -> int:
     import math
     from collections import Counter
 
-    from services.progress import progress_bar
-
     from replay.play import format_summary, merged_records, record_count_hint, run, schedule
     from replay.reader import log_files
+    from services.progress import progress_bar
+    from services.runtime.launch import running_supervisor
     from services.runtime.zenoh_bus import ZenohBus
     files = log_files(args.logs)  # a missing log fails before the bus is opened
     speed = math.inf if args.max_speed else args.speed
@@ -426,9 +426,11 @@ def cmd_replay_play(args) -> int:
         print(f"opal replay play: --speed must be positive, got {args.speed}", file=sys.stderr)
         return 2
     published, skipped = Counter(), Counter()
-    records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg", file=sys.stderr)
+    records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg")
     interrupted = False
-    with ZenohBus(args.config, "client", args.endpoint) as bus:
+    # into a deployment of this host: its own endpoint, from its registry
+    running = running_supervisor(args.ns) if args.config is None and args.endpoint is None else None
+    with ZenohBus(args.config, "client", running["endpoint"] if running else args.endpoint) as bus:
         try:
             run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped), bus.publish)
         except KeyboardInterrupt:

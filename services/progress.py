@@ -38,8 +38,9 @@ class _Line:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, kind, *_) -> None:
+        if kind is None:  # an interrupted phase has no total to report
+            self.close()
 
 
 def progress_bar(iterable: Iterable | None = None, *, desc: str, unit: str = "it", total: int | None = None,

@@ -73,7 +73,7 @@ def starting_lock(ns: str):
 def _free_loopback_endpoint(taken: set[str]) -> str:
     """The first free port from FIRST_PORT up that no deployment of $OPAL_HOME has chosen:
     each deployment gets its own router, so none rides on (or is stranded by) another one's."""
-    for port in range(FIRST_PORT, FIRST_PORT + 100):
+    for port in [FIRST_PORT, *range(FIRST_PORT + 2, FIRST_PORT + 100)]:  # 7448: deploy/tls's router
         endpoint = f"tcp/127.0.0.1:{port}"
         if endpoint in taken:
             continue

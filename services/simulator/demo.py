@@ -8,8 +8,8 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
-from services.progress import progress_bar
 
+from services.progress import progress_bar
 from services.runtime.service import Settings
 from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment, summarize, welch_last_round
 

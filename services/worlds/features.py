@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
+
 from services.progress import progress_bar
 
 # Expected squared norm of the scaled visual block: the tabletop world's haptic width.

@@ -317,8 +317,8 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from services.progress import progress_bar
 
+    from services.progress import progress_bar
     from services.worlds.office import OfficeError
 
     try:

@@ -217,9 +217,9 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from services.progress import progress_bar
 
     from services.grounding.text_encoder import TextEncoder
+    from services.progress import progress_bar
     from services.runtime.service import Settings
     from services.worlds.context import world_and_features
 

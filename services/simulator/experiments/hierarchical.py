@@ -366,8 +366,8 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from services.progress import progress_bar
 
+    from services.progress import progress_bar
     from services.runtime.service import Settings
     from services.worlds.context import world_and_features
 

@@ -436,8 +436,8 @@ def run_cli(args) -> int:
 
     from rich.console import Console
     from rich.table import Table
-    from services.progress import progress_bar
 
+    from services.progress import progress_bar
     from services.worlds.context import feature_contexts, world_and_features
 
     def refuse(message: str) -> int:
@@ -507,9 +507,8 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
     """Bring up the services in a fresh namespace, run the experiment through them, stop them."""
     import sys
 
-    from services.progress import progress_bar
-
     from services.cli import _bus, bring_up
+    from services.progress import progress_bar
     from services.runtime.launch import stop_supervisor, wait_live
     from services.simulator.client import DialogClient
 
