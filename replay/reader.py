@@ -72,12 +72,16 @@ def iter_records(paths: list[str | Path], topics: list[str] | None = None) -> It
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-def not_mcap(paths: list[str | Path]) -> Path | None:
-    """The first of the files that does not begin with MCAP's magic bytes (even a torn log has them)."""
+def not_logs(paths: list[str | Path]) -> str | None:
+    """Why the paths are not MCAP logs (a file without MCAP's magic bytes, which even a torn log
+    has; a directory without *.mcap), or None."""
+    for path in map(Path, paths):
+        if path.is_dir() and not any(path.glob("*.mcap")):
+            return f"no MCAP files in {path}"
     for path in log_files(paths):
         with open(path, "rb") as stream:
             if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-                return path
+                return f"{path} is not an MCAP file"
     return None
 
 

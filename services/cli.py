@@ -71,7 +71,7 @@ def _reach(settings: Settings, identity: str = "simulator"):
     """A bus to the deployment's router, or NoServices at once (a running router answers in milliseconds)."""
     from services.runtime.zenoh_bus import BusUnreachable
     try:
-        return _bus(settings, 2.0, identity)
+        return _bus(settings, 1.0, identity)
     except BusUnreachable as exc:
         raise NoServices(settings.ns, f" ({exc})") from None
 
@@ -213,10 +213,10 @@ def cmd_ls(args) -> int:
 
 
 def cmd_log_info(args) -> int:
-    from replay.reader import log_info, not_mcap
-    rejected = not_mcap(args.files)
-    if rejected:
-        print(f"opal log info: {rejected} is not an MCAP file", file=sys.stderr)
+    from replay.reader import log_info, not_logs
+    problem = not_logs(args.files)
+    if problem:
+        print(f"opal log info: {problem}", file=sys.stderr)
         return 2
     info = log_info(args.files)
     if args.json:
@@ -494,7 +494,9 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         from services.runtime.zenoh_bus import BusUnreachable
         try:
-            return args.func(args)
+            code = args.func(args)
+            sys.stdout.flush()  # here, where a closed pipe is caught, not at exit
+            return code
         except (BusUnreachable, TimeoutError, FileNotFoundError, RuntimeError) as exc:
             print(f"opal {args.command}: {exc}", file=sys.stderr)
             return 2
