@@ -83,12 +83,12 @@ def test_an_experiment_runs_across_three_hosts(hosts, tmp_path, transport):
         if transport == "tls":  # a process with a certificate from another CA is refused
             rogue = in_host(h1, tmp_path / "rogue", "status", "--config", str(config / "rogue.json5"), "--ns", "mh",
                             "--endpoint", f"tls/10.77.1.1:{port}", "--json")
-            assert rogue.returncode == 2 and "cannot reach the zenoh router" in rogue.stderr
+            assert rogue.returncode == 1 and "no zenoh router answers" in rogue.stderr
         for host, subnet, only in ((h1, 1, "nlu,grounding,selection"), (h2, 2, "policy,trainer,recorder")):
             up = in_host(host, tmp_path / host, "up", *common, "--endpoint", f"{transport}/10.77.{subnet}.1:{port}",
                          "--only", only, "--run-dir", str(tmp_path / f"{host}-run"))
             assert up.returncode == 0, up.stdout + up.stderr
-        demo = in_host(h2, tmp_path / h2, "demo", "--quick", "--ns", "mh", "--dialogs", "4", "--rounds", "2",
+        demo = in_host(h2, tmp_path / h2, "demo", "--quick", "--attach", "mh", "--dialogs", "4", "--rounds", "2",
                        "--run-dir", str(tmp_path / "results"), "--json", str(tmp_path / "results.json"))
         assert demo.returncode == 0, demo.stdout + demo.stderr
         results = json.loads((tmp_path / "results.json").read_text())
