@@ -1,5 +1,6 @@
 """Progress of a long phase: a tqdm bar on a terminal; elsewhere (a pipe, a log file, CI) one line
-when the phase ends, so piped output is not flooded with carriage-return frames."""
+when the phase ends, so piped output is not flooded with carriage-return frames. A phase that runs
+longer than a minute also says how far it got once a minute, so a log never falls silent for long."""
 from __future__ import annotations
 
 import sys
@@ -8,25 +9,35 @@ from collections.abc import Iterable
 
 from tqdm import tqdm
 
+HEARTBEAT_S = 60.0
+
 
 class _Line:
-    """tqdm's counting interface, printing `desc: N unit in T s` once, at close."""
+    """tqdm's counting interface, printing `desc: N unit in T s` at close."""
 
-    def __init__(self, iterable: Iterable | None, desc: str, unit: str, file, disable: bool):
-        self.iterable, self.desc, self.unit, self.file, self.disable = iterable, desc.strip(), unit, file, disable
+    def __init__(self, iterable: Iterable | None, total: int | None, desc: str, unit: str, file, disable: bool):
+        self.iterable, self.total, self.desc, self.unit = iterable, total, desc.strip(), unit
+        self.file, self.disable = file, disable
         self.n, self.started, self.closed = 0, time.monotonic(), False
+        self.said = self.started
 
     def __iter__(self):
         for item in self.iterable:
             yield item
-            self.n += 1
+            self.update(1)
         self.close()
 
     def update(self, n: int = 1) -> None:
         self.n += n
+        now = time.monotonic()
+        if not self.disable and now - self.said >= HEARTBEAT_S:
+            self.said = now
+            of = f"/{self.total}" if self.total else ""
+            print(f"{self.desc}: {self.n}{of} {self.unit} after {now - self.started:.0f} s", file=self.file,
+                  flush=True)
 
     def set_postfix_str(self, text: str) -> None:
-        """A bar's live note; the single closing line has no place for it."""
+        """A bar's live note; the closing line has no place for it."""
 
     def close(self) -> None:
         if self.closed or self.disable:
@@ -44,9 +55,9 @@ class _Line:
 
 
 def progress_bar(iterable: Iterable | None = None, *, desc: str, unit: str = "it", total: int | None = None,
-             file=None, disable: bool = False, position: int | None = None):
+                 file=None, disable: bool = False, position: int | None = None):
     """A progress bar for one phase on stderr (or file): tqdm on a terminal, one line otherwise."""
     file = file or sys.stderr
     if file.isatty():
         return tqdm(iterable, total=total, desc=desc, unit=unit, file=file, disable=disable, position=position)
-    return _Line(iterable, desc, unit, file, disable)
+    return _Line(iterable, total, desc, unit, file, disable)

@@ -213,7 +213,7 @@ def test_each_subcommand_lists_only_the_options_it_uses(home):
     assert "--world" not in helps["status"] and "--endpoint" not in helps["parse"]
 
 
-def test_progress_off_a_terminal_is_one_line_per_phase():
+def test_progress_off_a_terminal_is_one_line_per_phase_and_one_a_minute_in_long_ones(monkeypatch):
     out = io.StringIO()
     with progress_bar(total=40, desc="features", unit="img", file=out) as bar:
         for _ in range(4):
@@ -223,3 +223,7 @@ def test_progress_off_a_terminal_is_one_line_per_phase():
     lines = out.getvalue().splitlines()
     assert len(lines) == 2 and "\r" not in out.getvalue()
     assert lines[0].startswith("features: 40 img in ") and lines[1].startswith("dialogs: 3 dialog in ")
+    monkeypatch.setattr("services.progress.HEARTBEAT_S", 0.0)  # every update is "a minute later"
+    with progress_bar(total=2, desc="services live", unit="services", file=out) as bar:
+        bar.update(1)
+    assert out.getvalue().splitlines()[2].startswith("services live: 1/2 services after ")

@@ -64,6 +64,7 @@ def run_demo(args) -> int:
         log_file = recorder[0].get("log_file") if recorder else None
     finally:
         if not args.attach:
+            print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
             stop_supervisor(settings.ns)
     rows = summarize(results, config.rounds)
     p_value = welch_last_round(results, config.rounds, "baseline", "inquisitive")
