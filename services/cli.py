@@ -172,11 +172,12 @@ def cmd_status(args) -> int:
         rows, missing = [], str(exc)
     else:
         missing = str(NoServices(args.ns))
+    if not rows:
+        print(missing, file=sys.stderr)
     if args.json:
         print(json.dumps({"services": rows}))
         return 0 if rows else 1
     if not rows:
-        print(missing, file=sys.stderr)
         return 1
     print(f"{'service':10s} {'instance':24s} {'pid':>7s} {'uptime_s':>9s} {'handled':>8s} {'errors':>6s}  models")
     for row in rows:
@@ -729,16 +730,17 @@ def build_parser() -> argparse.ArgumentParser:
     study_export.set_defaults(func=cmd_study_export)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
-    Settings.add_deployment_arguments(demo)
-    demo.set_defaults(ns=None)  # a fresh namespace, demo-<time>, unless --ns names one
+    Settings.add_deployment_arguments(demo, default=None, help="key namespace of the deployment it starts "
+                                                               "(default: a fresh one, demo-<time>)")
     demo.add_argument("--attach", metavar="NS", default=None,
                       help="run on the services already running in NS (their world, run dir and log) "
                            "instead of starting a deployment of its own")
-    Settings.add_run_dir_argument(demo)
+    Settings.add_run_dir_argument(demo, help="its MCAP log, models, labels and results.json (default: "
+                                             "runs/<time>; with --attach only results.json)")
     Settings.add_world_arguments(demo)
     demo.add_argument("--quick", action="store_true", help="a small version (fewer dialogs)")
     demo.add_argument("--json", type=Path, default=None, help="also write results.json here")
-    demo.add_argument("--rounds", type=int, default=3)
+    demo.add_argument("--rounds", type=int, default=3, help="rounds; the last one is the test round (default: 3)")
     demo.add_argument("--dialogs", type=int, default=None, help="dialogs per agent per round (default 80; quick 12)")
     demo.add_argument("--batch-size", type=int, default=1,
                       help="dialogs run together between retrains (default: 1, retrain after every dialog)")

@@ -99,7 +99,8 @@ def test_an_experiment_runs_across_three_hosts(hosts, tmp_path, transport):
         fetched = list((tmp_path / f"{h1}-run" / "models").glob("*.classifiers/*/model.npz"))
         trained = list((tmp_path / f"{h2}-run" / "models").glob("*.classifiers/*/model.npz"))
         assert fetched and trained
-        status = in_host(h1, tmp_path / h1, "status", *common, "--endpoint", f"{transport}/10.77.1.1:{port}", "--json")
+        status = in_host(h1, tmp_path / h1, "status", *common[:4], "--endpoint", f"{transport}/10.77.1.1:{port}",
+                         "--json")  # status takes the deployment options only
         services = json.loads(status.stdout)["services"]
         assert sorted(s["service"] for s in services) == sorted(
             ["nlu", "grounding", "selection", "policy", "trainer", "recorder"])

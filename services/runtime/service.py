@@ -57,19 +57,21 @@ class Settings:
 
     # Option groups: each subcommand includes the ones it uses, so its --help lists only those.
     @staticmethod
-    def add_ns_argument(parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--ns", default=os.environ.get("OPAL_NS", "default"), help="key namespace (default: default)")
+    def add_ns_argument(parser: argparse.ArgumentParser, default: str | None = os.environ.get("OPAL_NS", "default"),
+                        help: str = "key namespace (default: default)") -> None:
+        parser.add_argument("--ns", default=default, help=help)
 
     @classmethod
-    def add_deployment_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        """Which deployment: its namespace and how to reach its Zenoh router."""
-        cls.add_ns_argument(parser)
+    def add_deployment_arguments(cls, parser: argparse.ArgumentParser, **ns) -> None:
+        """Which deployment: its namespace (ns: add_ns_argument's default and help) and how to reach its router."""
+        cls.add_ns_argument(parser, **ns)
         parser.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
         parser.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
 
     @staticmethod
-    def add_run_dir_argument(parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--run-dir", type=Path, default=None, help="models, labels and MCAP logs (default: runs/<ns>)")
+    def add_run_dir_argument(parser: argparse.ArgumentParser,
+                             help: str = "models, labels and MCAP logs (default: runs/<ns>)") -> None:
+        parser.add_argument("--run-dir", type=Path, default=None, help=help)
 
     @staticmethod
     def add_world_arguments(parser: argparse.ArgumentParser) -> None:
