@@ -76,12 +76,12 @@ def _reach(settings: Settings, identity: str = "simulator"):
         raise NoServices(settings.ns, f" ({exc})") from None
 
 
-def _wait_services(bus, settings: Settings, timeout: float) -> None:
+def _wait_services(bus, settings: Settings, timeout: float, services: tuple[str, ...] = SERVICES) -> None:
     """Wait for a deployment that is warming up; fail at once when none runs (no live service, no supervisor)."""
     from services.runtime.launch import live_services, running_supervisor, wait_live
     if not live_services(bus, settings.ns) and running_supervisor(settings.ns) is None:
         raise NoServices(settings.ns)
-    wait_live(bus, settings.ns, timeout=timeout)
+    wait_live(bus, settings.ns, services, timeout=timeout)
 
 
 def cmd_run(args) -> int:
@@ -136,9 +136,9 @@ def cmd_up(args) -> int:
     with starting_lock(settings.ns):
         running = running_supervisor(settings.ns)
         if running:
-            print(f"ns {settings.ns} is already up (supervisor pid {running['pid']}, {running['endpoint']})")
+            print(f"ns {settings.ns} is already up (supervisor pid {running['pid']}, {running.get('endpoint')})")
             return 0
-        shared = [s["ns"] for s in running_deployments() if settings.endpoint and s["endpoint"] == settings.endpoint]
+        shared = [s["ns"] for s in running_deployments() if settings.endpoint and s.get("endpoint") == settings.endpoint]
         if shared:  # asked for by --endpoint/--config: allowed, but not silently
             print(f"note: {settings.endpoint} is the router of ns {shared[0]}; ns {settings.ns} loses its bus "
                   f"when {shared[0]} goes down", file=sys.stderr)
@@ -167,24 +167,20 @@ def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
 
 def cmd_status(args) -> int:
     try:
-        rows = status(_deployment_settings(args))
+        rows, missing = status(_deployment_settings(args)), NoServices(args.ns)
     except NoServices as exc:
-        rows, missing = [], str(exc)
-    else:
-        missing = str(NoServices(args.ns))
+        rows, missing = [], exc
     if not rows:
         print(missing, file=sys.stderr)
     if args.json:
         print(json.dumps({"services": rows}))
-        return 0 if rows else 1
-    if not rows:
-        return 1
-    print(f"{'service':10s} {'instance':24s} {'pid':>7s} {'uptime_s':>9s} {'handled':>8s} {'errors':>6s}  models")
-    for row in rows:
-        models = ", ".join(f"{k}@{v}" for k, v in row["models"].items()) or "-"
-        print(f"{row['service']:10s} {row['instance']:24s} {row['pid'] or '?':>7} {row['uptime_s'] or 0:>9.1f} "
-              f"{row.get('handled', 0):>8} {row.get('errors', 0):>6}  {models}")
-    return 0
+    elif rows:
+        print(f"{'service':10s} {'instance':24s} {'pid':>7s} {'uptime_s':>9s} {'handled':>8s} {'errors':>6s}  models")
+        for row in rows:
+            models = ", ".join(f"{k}@{v}" for k, v in row["models"].items()) or "-"
+            print(f"{row['service']:10s} {row['instance']:24s} {row['pid'] or '?':>7} {row['uptime_s'] or 0:>9.1f} "
+                  f"{row.get('handled', 0):>8} {row.get('errors', 0):>6}  {models}")
+    return 0 if rows else 1
 
 
 def cmd_down(args) -> int:
@@ -197,7 +193,7 @@ def cmd_down(args) -> int:
 def cmd_ls(args) -> int:
     """The deployments of this machine's $OPAL_HOME whose supervisor is alive."""
     from services.runtime.launch import pid_alive, running_deployments
-    rows = [{"ns": state["ns"], "endpoint": state["endpoint"], "run_dir": state["run_dir"], "pid": state["pid"],
+    rows = [{"ns": state["ns"], "endpoint": state.get("endpoint"), "run_dir": state["run_dir"], "pid": state["pid"],
              "services": sorted(name for name, child in state["children"].items()
                                 if name != "router" and child["pid"] and pid_alive(child["pid"]))}
             for state in running_deployments()]
@@ -249,7 +245,7 @@ def cmd_swap(args) -> int:
     settings = _deployment_settings(args)
     try:
         with _reach(settings) as bus:
-            _wait_services(bus, settings, args.timeout)
+            _wait_services(bus, settings, args.timeout, (args.service,))
             result = swap(bus, settings.ns, args.service, timeout=args.timeout, margin_s=args.margin_s,
                           args=tuple(shlex.split(args.new_args)))
     except SwapError as exc:

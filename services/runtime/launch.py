@@ -5,6 +5,7 @@ opens any Zenoh session, so nothing is ever forked after zenoh was used.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -151,7 +152,8 @@ def _ours(pid: int | None, ns: str) -> bool:
 def _terminate(pids: list[int], timeout: float) -> None:
     """SIGTERM, then SIGKILL what outlives timeout; returns once every one is gone."""
     for pid in pids:
-        os.kill(pid, signal.SIGTERM)
+        with contextlib.suppress(ProcessLookupError):  # it may have just exited
+            os.kill(pid, signal.SIGTERM)
     deadline = time.time() + timeout
     while any(pid_alive(pid) for pid in pids):
         for pid in pids:
@@ -160,7 +162,8 @@ def _terminate(pids: list[int], timeout: float) -> None:
             except ChildProcessError:
                 pass
             if time.time() > deadline and pid_alive(pid):
-                os.kill(pid, signal.SIGKILL)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
         time.sleep(0.1)
 
 

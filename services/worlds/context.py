@@ -31,8 +31,19 @@ def _zscore(block: np.ndarray) -> np.ndarray:
     return (block - block.mean(axis=0)) / (block.std(axis=0) + 1e-6)
 
 
-@functools.cache
+_LOADED: dict[tuple, tuple] = {}
+
+
 def _load(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str, progress: bool):
+    """One load per process and world, whether or not it showed progress (progress is not part of the key:
+    `opal demo` shows it while caching, then asks again without)."""
+    key = (world, n_objects, seed, extractor, cache_dir)
+    if key not in _LOADED:
+        _LOADED[key] = _compute(*key, progress)
+    return _LOADED[key]
+
+
+def _compute(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str, progress: bool):
     if world not in WORLDS:
         raise ValueError(f"unknown world {world!r}; choose from {sorted(WORLDS)}")
     instance = WORLDS[world](n_objects=n_objects, seed=seed)
