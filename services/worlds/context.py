@@ -18,7 +18,7 @@ from sklearn.decomposition import PCA
 
 from services.worlds.attribute_splits import PoolCache, attribute_matrix
 from services.worlds.emoji import EmojiWorld
-from services.worlds.features import load_features
+from services.worlds.features import cache_path, load_features, save_atomic
 from services.worlds.office import OfficeWorld
 from services.worlds.tabletop import TabletopWorld
 
@@ -54,7 +54,13 @@ def _compute(world: str, n_objects: int, seed: int, extractor: str, cache_dir: s
     visual, haptic = raw[:, :split], raw[:, split:]
     if extractor == "efficientnet":
         components = min(CNN_DIMS, *visual.shape)
-        visual = PCA(components, whiten=True, svd_solver="full", random_state=0).fit_transform(visual)
+        # cached beside the features: the full SVD takes 5-20 s on 2 cores, in every service of a deployment
+        reduced = cache_path(instance, extractor, cache_dir).with_suffix(f".pca{components}.npy")
+        if reduced.exists():
+            visual = np.load(reduced, allow_pickle=False)
+        else:
+            visual = PCA(components, whiten=True, svd_solver="full", random_state=0).fit_transform(visual)
+            save_atomic(reduced, visual)
     else:
         visual = _zscore(visual)
     features = np.concatenate([visual, _zscore(haptic)], axis=1).astype(np.float32)

@@ -39,8 +39,7 @@ def load_features(world, extractor: str = "efficientnet", cache_dir: str | os.Pa
     ``n_objects``, ``render(id)`` and ``haptic(id)``), computed once and cached."""
     if extractor not in EXTRACTORS:
         raise ValueError(f"unknown extractor {extractor!r}; valid extractors: {', '.join(EXTRACTORS)}")
-    cache_dir = Path(cache_dir)
-    path = cache_dir / f"{world.name}-s{world.seed}-n{world.n_objects}-{extractor}-{_CACHE_VERSION}.npy"
+    path = cache_path(world, extractor, cache_dir)
     if path.exists():
         return np.load(path, allow_pickle=False)
 
@@ -48,21 +47,27 @@ def load_features(world, extractor: str = "efficientnet", cache_dir: str | os.Pa
     haptic = np.stack([world.haptic(i) for i in range(world.n_objects)])
     visual = _standardise(visual) * np.sqrt(_VISUAL_NORM2 / visual.shape[1])
     features = np.concatenate([visual, _standardise(haptic)], axis=1).astype(np.float32)
+    save_atomic(path, features)
+    return features
 
-    # Write to a temporary file in the same directory, then rename: a crash
-    # leaves either no cache or a complete one, never a torn file.
-    # The name is unique per process and thread, so concurrent writers never
-    # share a temporary file (and, unlike mkstemp, the file gets umask permissions).
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = cache_dir / f".{path.name}.{os.getpid()}-{threading.get_ident()}.tmp"
+
+def cache_path(world, extractor: str, cache_dir: str | os.PathLike) -> Path:
+    return Path(cache_dir) / f"{world.name}-s{world.seed}-n{world.n_objects}-{extractor}-{_CACHE_VERSION}.npy"
+
+
+def save_atomic(path: Path, array: np.ndarray) -> None:
+    """Write to a temporary file in the same directory, then rename: a crash leaves either no cache
+    or a complete one, never a torn file. The name is unique per process and thread, so concurrent
+    writers never share a temporary file (and, unlike mkstemp, the file gets umask permissions)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{os.getpid()}-{threading.get_ident()}.tmp"
     try:
         with open(tmp, "wb") as f:
-            np.save(f, features, allow_pickle=False)
+            np.save(f, array, allow_pickle=False)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return features
 
 
 def _standardise(block: np.ndarray) -> np.ndarray:
