@@ -79,6 +79,7 @@ def _free_loopback_endpoint(taken: set[str]) -> str:
         if endpoint in taken:
             continue
         with socket.socket() as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the router binds: TIME_WAIT is free
             try:
                 probe.bind(("127.0.0.1", port))
             except OSError:
@@ -101,6 +102,8 @@ def start_supervisor(settings: Settings, services: tuple[str, ...] = SERVICES) -
                                    f"{state['pid']}); choose another --run-dir")
         if settings.config is None and settings.endpoint is None:
             settings.endpoint = _free_loopback_endpoint({state.get("endpoint") for state in others})
+        # absolute, so that commands run from another directory find the same run dir and features
+        settings.run_dir, settings.cache_dir = settings.run_dir.resolve(), Path(settings.cache_dir).resolve()
         settings.run_dir.mkdir(parents=True, exist_ok=True)
         log = open(settings.run_dir / "supervisor.log", "ab")
         process = subprocess.Popen([sys.executable, "-m", "services.runtime.supervisor", *settings.to_argv(),
