@@ -287,7 +287,7 @@ def test_services_exit_when_their_supervisor_is_killed(tmp_path, opal_home):
     children = {name: child["pid"] for name, child in registry["children"].items()}
     assert set(children) == {"router", "nlu", "policy"}
     os.kill(registry["pid"], signal.SIGKILL)
-    for name in ("nlu", "policy"):  # --exit-with-parent: nothing is left running without its supervisor
+    for name in ("router", "nlu", "policy"):  # --exit-with-parent: nothing is left running without its supervisor
         wait_until(lambda: process_gone(children[name]), 15, message=f"{name} gone")
-    assert stop_supervisor(settings.ns)  # the orphaned router is found from the registry and stopped
-    wait_until(lambda: process_gone(children["router"]), 15, message="router gone")
+    assert stop_supervisor(settings.ns) == [], "nothing was left to stop"
+    assert running_supervisor(settings.ns) is None

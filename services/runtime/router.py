@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import threading
 
@@ -14,14 +15,18 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="opal run router", description="Run the Zenoh router session.")
     parser.add_argument("--config", default=None)
     parser.add_argument("--endpoint", default=None)
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="stop when the parent process (the supervisor) goes away")
     args, _ = parser.parse_known_args(argv)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
+    parent = os.getppid()
     with zenoh.open(zenoh_config(args.config, "router", args.endpoint)):
         print("router listening", flush=True)
         while not stop.wait(0.5):
-            pass
+            if args.exit_with_parent and os.getppid() != parent:  # a killed supervisor leaves no router behind
+                break
 
 
 if __name__ == "__main__":

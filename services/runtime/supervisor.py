@@ -181,7 +181,7 @@ def handle_commands(ns: str, children: list[Child], standby: dict[str, subproces
 
 def service_argv(name: str, settings: Settings) -> list[str]:
     if name == "router":
-        return [sys.executable, "-m", "services.runtime.router", *settings.to_argv()]
+        return [sys.executable, "-m", "services.runtime.router", *settings.to_argv(), "--exit-with-parent"]
     return [sys.executable, "-m", "services.cli", "run", name, *settings.to_argv(), "--exit-with-parent"]
 
 
