@@ -486,7 +486,15 @@ def cmd_study_export(args) -> int:
     return 0
 
 
+def _terminated(signum, frame):
+    """SIGTERM (`kill`, `timeout`) ends a command like Ctrl-C: through its finally blocks, which stop
+    what it started (its supervisor is in a session of its own and would otherwise outlive it)."""
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    signal.signal(signal.SIGTERM, _terminated)
     try:
         args = build_parser().parse_args(argv)
         from services.runtime.zenoh_bus import BusUnreachable

@@ -154,7 +154,8 @@ def test_without_services_a_command_fails_at_once_with_one_line_and_a_hint(home,
         assert_clean(done.stderr)
 
 
-def test_sigint_stops_a_demo_and_everything_it_started(home):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])  # Ctrl-C; kill or timeout
+def test_a_signal_stops_a_demo_and_everything_it_started(home, signum):
     env, cwd = home
     demo = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", "--quick", "--cache-dir", str(cwd / "cache"),
                              *SMALL], env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -168,7 +169,7 @@ def test_sigint_stops_a_demo_and_everything_it_started(home):
             assert lines[-1], "".join(lines)
         assert len(processes_of(ns)) >= 8  # supervisor, router and six services
         time.sleep(1.0)
-        demo.send_signal(signal.SIGINT)
+        demo.send_signal(signum)
         _, rest = demo.communicate(timeout=120)
     finally:
         if demo.poll() is None:
