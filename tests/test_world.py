@@ -286,3 +286,17 @@ def test_efficientnet_features(tmp_path, capsys):
     assert np.isfinite(x).all()
     assert capsys.readouterr().out == ""
     assert (tmp_path / "tabletop-s3-n16-efficientnet-v1.npy").exists()
+
+
+def test_the_efficientnet_pca_is_cached_beside_the_features_and_loads_the_same(tmp_path, monkeypatch):
+    from services.runtime.service import Settings
+    from services.worlds import context
+    settings = Settings(n_objects=16, seed=3, cache_dir=tmp_path)
+    monkeypatch.setattr(context, "_LOADED", {})
+    _, computed = context.world_and_features(settings)
+    reduced = tmp_path / "tabletop-s3-n16-efficientnet-v1.pca16.npy"
+    assert reduced.exists()
+    monkeypatch.setattr(context, "_LOADED", {})  # another process: the PCA is read, not recomputed
+    monkeypatch.setattr(context, "PCA", None)
+    _, loaded = context.world_and_features(settings)
+    assert np.array_equal(computed, loaded)
