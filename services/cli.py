@@ -20,6 +20,8 @@ SERVICE_CLASSES = {
     "policy": "services.policy.service:PolicyService",
     "trainer": "services.trainer.service:TrainerService",
 }
+WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
+                   "($OPAL_HOME/supervisors/<ns>.json)")
 # services.simulator.experiments.commands.AGENTS, named here so that `opal --help` imports no science stack
 COMMAND_AGENTS = ("initial", "parser", "dialog", "full", "batchwise")
 
@@ -697,8 +699,9 @@ def build_parser() -> argparse.ArgumentParser:
     chat.add_argument("--domain", default="commands", choices=["commands", "objects"],
                       help="chapter 3's commands, or chapters 4-5's object descriptions (default: commands)")
     Settings.add_deployment_arguments(chat)
-    Settings.add_world_arguments(chat)  # services on other hosts: no registry here says their world
-    Settings.add_office_argument(chat)
+    elsewhere = chat.add_argument_group("world", WORLD_ELSEWHERE)
+    Settings.add_world_arguments(elsewhere)
+    Settings.add_office_argument(elsewhere)
     chat.add_argument("--agent", default=None,
                       help="whose models (default: commands; objects: inquisitive-chat, a chapter 4 agent kind)")
     chat.add_argument("--policy", default="learned", choices=["learned", "static"],
@@ -715,8 +718,9 @@ def build_parser() -> argparse.ArgumentParser:
     web.add_argument("--view", default="pages", choices=["pages", "chat"],
                      help="one question per page, or the pages with the dialog as a chat (default: pages)")
     Settings.add_deployment_arguments(web)
-    Settings.add_world_arguments(web)  # services on other hosts: no registry here says their world
-    Settings.add_office_argument(web)
+    elsewhere = web.add_argument_group("world", WORLD_ELSEWHERE)
+    Settings.add_world_arguments(elsewhere)
+    Settings.add_office_argument(elsewhere)
     web.add_argument("--agent", default="web", help="the agent whose models answer (default: web)")
     web.add_argument("--reply-timeout", type=float, default=30.0,
                      help="seconds to wait for the services before saying they are away (default: 30)")
