@@ -69,10 +69,29 @@ def iter_records(paths: list[str | Path], topics: list[str] | None = None) -> It
                 yield record
 
 
-def log_info(paths: list[str | Path]) -> dict:
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def not_logs(paths: list[str | Path]) -> str | None:
+    """Why the paths are not MCAP logs (a file without MCAP's magic bytes, which even a torn log
+    has; a directory without *.mcap), or None."""
+    for path in map(Path, paths):
+        if path.is_dir() and not any(path.glob("*.mcap")):
+            return f"no MCAP files in {path}"
+    for path in log_files(paths):
+        with open(path, "rb") as stream:
+            if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                return f"{path} is not an MCAP file"
+    return None
+
+
+def log_info(paths: list[str | Path], since_ns: int = 0) -> dict:
+    """Messages per channel and time range; since_ns: only messages logged from then on."""
     channels: Counter[str] = Counter()
     start = end = None
     for record in iter_records(paths):
+        if record.log_time < since_ns:
+            continue
         channels[record.topic] += 1
         start = record.log_time if start is None else min(start, record.log_time)
         end = record.log_time if end is None else max(end, record.log_time)

@@ -51,7 +51,7 @@ def web(tmp_path_factory):
         outputs[setup] = root / f"{setup}.out"
         with open(outputs[setup], "w") as out:
             gateways.append(subprocess.Popen([*cli, "web", "--port", str(port), "--setup", setup, *extra,
-                                              *settings.to_argv()], stdout=out, stderr=subprocess.STDOUT))
+                                              *settings.edge_argv()], stdout=out, stderr=subprocess.STDOUT))
         urls[setup] = f"http://127.0.0.1:{port}"
 
     def ready(url):
@@ -382,6 +382,6 @@ def test_bad_requests_get_short_4xx_answers(web):
 
 def test_a_port_in_use_is_a_clear_error(web):
     port = web["url"].rsplit(":", 1)[1]
-    done = subprocess.run([*web["cli"], "web", "--port", port, "--setup", "commands", *web["settings"].to_argv()],
+    done = subprocess.run([*web["cli"], "web", "--port", port, "--setup", "commands", *web["settings"].edge_argv()],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and f"cannot serve HTTP on 127.0.0.1:{port}" in done.stderr

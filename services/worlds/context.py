@@ -18,7 +18,7 @@ from sklearn.decomposition import PCA
 
 from services.worlds.attribute_splits import PoolCache, attribute_matrix
 from services.worlds.emoji import EmojiWorld
-from services.worlds.features import load_features
+from services.worlds.features import cache_path, load_features, save_atomic
 from services.worlds.office import OfficeWorld
 from services.worlds.tabletop import TabletopWorld
 
@@ -31,8 +31,19 @@ def _zscore(block: np.ndarray) -> np.ndarray:
     return (block - block.mean(axis=0)) / (block.std(axis=0) + 1e-6)
 
 
-@functools.cache
+_LOADED: dict[tuple, tuple] = {}
+
+
 def _load(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str, progress: bool):
+    """One load per process and world, whether or not it showed progress (progress is not part of the key:
+    `opal demo` shows it while caching, then asks again without)."""
+    key = (world, n_objects, seed, extractor, cache_dir)
+    if key not in _LOADED:
+        _LOADED[key] = _compute(*key, progress)
+    return _LOADED[key]
+
+
+def _compute(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str, progress: bool):
     if world not in WORLDS:
         raise ValueError(f"unknown world {world!r}; choose from {sorted(WORLDS)}")
     instance = WORLDS[world](n_objects=n_objects, seed=seed)
@@ -43,7 +54,13 @@ def _load(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str,
     visual, haptic = raw[:, :split], raw[:, split:]
     if extractor == "efficientnet":
         components = min(CNN_DIMS, *visual.shape)
-        visual = PCA(components, whiten=True, svd_solver="full", random_state=0).fit_transform(visual)
+        # cached beside the features: the full SVD takes 5-20 s on 2 cores, in every service of a deployment
+        reduced = cache_path(instance, extractor, cache_dir).with_suffix(f".pca{components}.npy")
+        if reduced.exists():
+            visual = np.load(reduced, allow_pickle=False)
+        else:
+            visual = PCA(components, whiten=True, svd_solver="full", random_state=0).fit_transform(visual)
+            save_atomic(reduced, visual)
     else:
         visual = _zscore(visual)
     features = np.concatenate([visual, _zscore(haptic)], axis=1).astype(np.float32)
