@@ -360,10 +360,6 @@ def cmd_chat(args) -> int:
     """A terminal chat over the running services (start them with `opal up`)."""
     settings = _deployment_settings(args)
     agent = args.agent or ("commands" if args.domain == "commands" else "inquisitive-chat")
-    if args.domain == "commands":
-        world, speaker = _office_and_user(settings, args.user, "chat")
-        if world is None:
-            return 2
 
     def read(prompt: str) -> str:
         print(prompt, end="", flush=True)
@@ -378,6 +374,10 @@ def cmd_chat(args) -> int:
         _wait_services(bus, settings, args.timeout)  # before the imports: no services is said at once
         from services.gateway.terminal import chat_commands, chat_objects
         from services.simulator.client import DialogClient
+        if args.domain == "commands":  # after the services answered: without them the chat fails at once
+            world, speaker = _office_and_user(settings, args.user, "chat")
+            if world is None:
+                return 2
         client = DialogClient(bus, settings.ns)
         try:
             if args.domain == "commands":

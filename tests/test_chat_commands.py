@@ -106,7 +106,7 @@ def test_the_readmes_commands_are_executed_within_two_turns(deployment):
                 ("dave needs a stapler", bring("stapler", "dave")),
                 ("go to walters office", navigate("walter_office"))]
     chat = Chat([sys.executable, "-m", "services.cli", "chat", "--domain", "commands", "--agent", "readme",
-                 "--user", "carol", *deployment.to_argv()])
+                 "--user", "carol", *deployment.edge_argv()])
     assert "What should I do?" in chat.until_prompt()
     acts = command_dialogs(chat, [text for text, _ in examples])
     assert chat.close() == 0
@@ -116,7 +116,7 @@ def test_the_readmes_commands_are_executed_within_two_turns(deployment):
 
 def test_without_user_the_chat_asks_once_who_is_speaking(deployment):
     chat = Chat([sys.executable, "-m", "services.cli", "chat", "--domain", "commands", "--agent", "asked",
-                 *deployment.to_argv()])
+                 *deployment.edge_argv()])
     assert "Who are you?" in chat.until_prompt()
     chat.say("I'm Dr Parker")
     greeting = chat.until_prompt()

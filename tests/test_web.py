@@ -332,7 +332,7 @@ def test_idle_sessions_end_as_abandoned_are_logged_and_freed(web):
 
 def test_an_objects_agent_that_is_no_chapter_4_agent_is_a_clear_error(web):
     done = subprocess.run([*web["cli"], "web", "--port", str(free_port()), "--setup", "objects", "--agent", "web",
-                           *web["settings"].to_argv()], capture_output=True, text=True, timeout=120)
+                           *web["settings"].edge_argv()], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "unknown agent 'web'" in done.stderr and "Traceback" not in done.stderr
 
 
