@@ -12,12 +12,12 @@ $(STAMP): requirements.txt pyproject.toml
 	test -f /usr/share/fonts/truetype/noto/NotoColorEmoji.ttf || (apt-get update -qq && apt-get install -y -qq fonts-noto-color-emoji)
 	@# the web gateway's end-to-end tests drive Debian's Chromium with Playwright
 	test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq chromium)
-	@# pip is quiet: one line per step says what the minute of silence is
 	@echo "setup: creating .venv"
 	python3 -m venv .venv
 	@echo "setup: installing the pinned dependencies (torch, faiss, zenoh, ...; about a minute)"
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -r requirements.txt
+	@# not quiet: pip's lines (Collecting ..., Installing ...) are the minute's progress
+	$(PY) -m pip install -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 	@echo "setup: done"
