@@ -373,7 +373,7 @@ def cmd_chat(args) -> int:
     with _reach(settings) as bus:
         _wait_services(bus, settings, args.timeout)  # before the imports: no services is said at once
         from services.gateway.terminal import chat_commands, chat_objects
-        from services.simulator.client import DialogClient
+        from services.simulator.client import DialogClient, DialogTimeout
         if args.domain == "commands":  # after the services answered: without them the chat fails at once
             world, speaker = _office_and_user(settings, args.user, "chat")
             if world is None:
@@ -386,6 +386,10 @@ def cmd_chat(args) -> int:
                 from services.worlds.context import world_and_features
                 world, _ = world_and_features(settings)
                 finished = chat_objects(client, world, agent, read, write, settings.seed, timeout=args.timeout)
+        except DialogTimeout:
+            print(f"opal chat: the services did not answer within {args.timeout:g} s — see `opal status --ns "
+                  f"{settings.ns}`", file=sys.stderr)
+            return 1
         finally:
             client.shutdown()
     print(f"bye ({finished} dialog{'s' if finished != 1 else ''} finished)", file=sys.stderr)

@@ -2,7 +2,10 @@
 loopback), recorded and learned from like any other."""
 from __future__ import annotations
 
+import json
+import os
 import re
+import signal
 import subprocess
 import sys
 
@@ -87,6 +90,22 @@ def test_the_cli_chat_reads_stdin_and_a_dialog_left_open_counts_as_given_up(depl
     assert "robot>" in done.stdout and "bye (0 dialogs finished)" in done.stderr
     _, _, _, outcomes = CommandDialogLog(settings.run_dir / "commands").load("piped")
     assert len(outcomes) == 1 and outcomes[0].gave_up and outcomes[0].state.commands.turns[0].text == "go to the kitchen"
+
+
+def test_the_cli_chat_says_so_in_one_line_when_the_services_stop_answering(deployment):
+    settings = deployment["settings"]
+    status = subprocess.run([*deployment["cli"], "status", "--ns", settings.ns, "--endpoint", settings.endpoint,
+                             "--json"], capture_output=True, text=True, timeout=60)
+    nlu = next(s["pid"] for s in json.loads(status.stdout)["services"] if s["service"] == "nlu")
+    os.kill(nlu, signal.SIGSTOP)  # nlu hangs (for less than zenoh's 10 s lease, so it still looks live)
+    try:
+        done = subprocess.run([*deployment["cli"], "chat", "--domain", "commands", "--agent", "frozen", "--user",
+                               "alice", "--timeout", "3", *settings.edge_argv()],
+                              input="go to the kitchen\n", capture_output=True, text=True, timeout=120)
+    finally:
+        os.kill(nlu, signal.SIGCONT)
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert "did not answer within 3 s" in done.stderr and "Traceback" not in done.stderr, done.stderr[-2000:]
 
 
 def test_an_object_dialog_ends_in_a_guess_the_person_scores(deployment):

@@ -88,6 +88,9 @@ def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], w
                     write("robot> Thanks! What else can I do?" if right else "robot> Sorry. What should I do?")
                     break
                 text = ask("you> ")
+        except DialogFailed as exc:
+            write(f"robot> Sorry, something went wrong: {exc}.")
+            return finished
         except Left:
             client.report(Outcome(state=state, target=-1, guess=-1, success=False, gave_up=True), timeout=timeout)
             return finished
