@@ -44,9 +44,10 @@ class Entry:
 
 
 def tokenize(text: str) -> tuple[str, ...]:
-    """Lower case, the possessive 's split off, other punctuation dropped."""
-    text = re.sub(r"(\w)'s\b", r"\1 's", text.lower().replace("’", "'"))
-    return tuple(re.findall(r"'s|[a-z0-9]+", text))
+    """Lower case, the possessive 's and contractions ('m, 're, 'd, 'll, 've) split off, "->"
+    kept (it says "to" in terse commands: "stapler -> walter"), other punctuation dropped."""
+    text = re.sub(r"(\w)'(s|m|re|d|ll|ve)\b", r"\1 '\2", text.lower().replace("’", "'"))
+    return tuple(re.findall(r"'(?:s|m|re|d|ll|ve)\b|->|[a-z0-9]+", text))
 
 
 def _possessive() -> Term:
@@ -59,14 +60,19 @@ def _of() -> Term:
     return lam("yfx", And((App(Var("f"), Var("x")), pred("possess", "y", "x"), pred("person", "y"))))
 
 
-BRING = ("bring", "take", "deliver")
+BRING = ("bring", "take", "deliver", "get", "give", "hand", "drop off")
+TO = ("to", "for", "->")
 HONORIFICS = ("mr", "ms", "mrs", "miss")  # before any surname
 DOCTOR = ("dr", "doctor")  # before a PhD's surname
 # Words skipped at no cost: politeness, addressing the robot, and pronouns or phrases that only
 # point back at what the command already named ("bob wants a coffee, bring it to him").
 FILLERS = ("please", "could", "can", "would", "will", "you", "kindly", "hey", "hi", "hello", "robot", "thanks",
-           "thank", "just", "now", "it", "her", "him", "them", "so", "in")
-FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to")
+           "thank", "just", "now", "it", "her", "him", "them", "so", "in", "and", "really", "over",
+           # contractions and the words opening a side clause ("if you're free, go to the lab")
+           "'m", "'re", "'d", "'ll", "'ve", "if", "when", "once", "while")
+# ... and the subject of a side clause ("i'm thirsty, bring me water")
+FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to",
+                  "i 'm", "we 're", "it 's", "i am", "we are")
 
 
 def person_names(world: OfficeWorld) -> list[tuple[str, str]]:
@@ -125,13 +131,19 @@ def seed_entries(world: OfficeWorld) -> list[tuple[str, str, Term]]:
         ("the", "NP/N", Lam("f", The(Var("f")))),
         ("the", "NP/NP", identity), ("a", "NP/NP", identity), ("an", "NP/NP", identity),
         ("some", "NP/NP", identity),
-        ("to", "PP/NP", identity), ("for", "PP/NP", identity),
-        ("go", "S/PP", navigate),
-        ("walk", "S/PP", navigate),
-        *((verb, "S/NP", navigate) for verb in ("find", "visit")),  # a person: their office
+        *((word, "PP/NP", identity) for word in (*TO, "with")),
+        # verbless: "coffee for bob", "juice to the director"
+        *((word, "(S\\NP)/NP", lam("yx", pred("bring", "x", "y"))) for word in TO),
+        # "take me to the lab": the speaker is the one taken
+        *((verb, "S/PP", navigate) for verb in ("go", "walk", "head", "get", "take me", "walk me")),
+        *((verb, "S/NP", navigate) for verb in ("find", "visit", "see")),  # a person: their office
         *((verb, "(S/PP)/NP", lam("xy", pred("bring", "x", "y"))) for verb in BRING),  # bring a coffee | to dave
         *((verb, "(S/NP)/NP", lam("yx", pred("bring", "x", "y"))) for verb in BRING),  # bring dave | a coffee
-        *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "want", "wants", "would like", "needed")),
+        *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "want", "wants", "would like", "needed",
+                                                             "would love", "'d like", "'d love", "use")),
+        # a request for oneself: "could i get a coffee", "can i have some water"
+        *((f"{modal} i {verb}", "S/NP", Lam("x", pred("bring", "x", SPEAKER)))
+          for modal in ("can", "could", "may") for verb in ("get", "have")),
         ("yes", "S", Const("yes")),
         ("no", "S", Const("no")),
     ]
@@ -153,7 +165,10 @@ class Lexicon:
         for phrase, cat, meaning in seed_entries(world):
             words = tuple(phrase.split())
             key = (category(cat), meaning)
-            self.phrases.setdefault(words, []).append(self._entry(words, key[0], meaning))
+            # a seed phrase of several words is the more specific reading ("take me | to the lab" is
+            # navigate, not "take | me | to the lab"): the longest match is preferred, learnably
+            extra = (("phrase", float(len(words) - 1)),) if len(words) > 1 else ()
+            self.phrases.setdefault(words, []).append(self._entry(words, key[0], meaning, extra))
             meanings.setdefault(key, set()).update(words)
             self.carried.setdefault(key, set()).add(phrase)
         self.encoder = encoder

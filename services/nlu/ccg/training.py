@@ -108,6 +108,7 @@ def template_pairs(parser: SemanticParser, kb: KnowledgeBase, goals: list[Goal])
                 [f"{name}'s office" for name in person_names(place.owner)]
             for phrase in phrases:
                 add(f"go to {phrase}", Target(goal, "command"))
+                add(f"take me to {phrase}", Target(goal, "command"))  # navigate, not bring(speaker, ...)
                 add(phrase, Target(goal, "argument"))
         else:
             item = world.items[args["item"]].names[0]
