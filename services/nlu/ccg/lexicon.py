@@ -62,6 +62,7 @@ def _of() -> Term:
 
 BRING = ("bring", "take", "deliver", "get", "give", "hand", "drop off")
 TO = ("to", "for", "->")
+VERBLESS = "(S\\NP)/NP"  # "coffee | for bob": to / for as the verb
 HONORIFICS = ("mr", "ms", "mrs", "miss")  # before any surname
 DOCTOR = ("dr", "doctor")  # before a PhD's surname
 # Words skipped at no cost: politeness, addressing the robot, and pronouns or phrases that only
@@ -72,7 +73,8 @@ FILLERS = ("please", "could", "can", "would", "will", "you", "kindly", "hey", "h
            "'m", "'re", "'d", "'ll", "'ve", "if", "when", "once", "while")
 # ... and the subject of a side clause ("i'm thirsty, bring me water")
 FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to",
-                  "i 'm", "we 're", "it 's", "i am", "we are")
+                  "i 'm", "we 're", "it 's", "i am", "we are",
+                  "need you to", "want you to")  # "i need you to go to the lab": a request, not a need
 
 
 def person_names(world: OfficeWorld) -> list[tuple[str, str]]:
@@ -133,7 +135,7 @@ def seed_entries(world: OfficeWorld) -> list[tuple[str, str, Term]]:
         ("some", "NP/NP", identity),
         *((word, "PP/NP", identity) for word in (*TO, "with")),
         # verbless: "coffee for bob", "juice to the director"
-        *((word, "(S\\NP)/NP", lam("yx", pred("bring", "x", "y"))) for word in TO),
+        *((word, VERBLESS, lam("yx", pred("bring", "x", "y"))) for word in TO),
         # "take me to the lab": the speaker is the one taken
         *((verb, "S/PP", navigate) for verb in ("go", "walk", "head", "get", "take me", "walk me")),
         *((verb, "S/NP", navigate) for verb in ("find", "visit", "see")),  # a person: their office
@@ -168,6 +170,8 @@ class Lexicon:
             # a seed phrase of several words is the more specific reading ("take me | to the lab" is
             # navigate, not "take | me | to the lab"): the longest match is preferred, learnably
             extra = (("phrase", float(len(words) - 1)),) if len(words) > 1 else ()
+            if phrase in TO and str(key[0]) == VERBLESS:
+                extra += (("verbless", 1.0),)  # read only where no verb is: "go | to the lab" is not "X to Y"
             self.phrases.setdefault(words, []).append(self._entry(words, key[0], meaning, extra))
             meanings.setdefault(key, set()).update(words)
             self.carried.setdefault(key, set()).add(phrase)

@@ -36,7 +36,7 @@ DEFAULT_ENCODER = object()  # the process-wide MiniLM encoder
 def default_encoder():
     from services.grounding.text_encoder import TextEncoder
     return TextEncoder()
-INITIAL_WEIGHTS = {"unknown": -1.0, "similar": 2.0, "meaning": 4.0, "skip": -0.5, "phrase": 0.5}
+INITIAL_WEIGHTS = {"unknown": -1.0, "similar": 2.0, "meaning": 4.0, "skip": -0.5, "phrase": 0.5, "verbless": -0.25}
 
 
 @dataclass(frozen=True)
