@@ -74,7 +74,8 @@ FILLERS = ("please", "could", "can", "would", "will", "you", "kindly", "hey", "h
 # ... and the subject of a side clause ("i'm thirsty, bring me water")
 FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to",
                   "i 'm", "we 're", "it 's", "i am", "we are",
-                  "need you to", "want you to")  # "i need you to go to the lab": a request, not a need
+                  "need you to", "want you to",  # "i need you to go to the lab": a request, not a need
+                  "for me")  # a favour after a command ("take the mail to bob for me"), not its recipient
 
 
 def person_names(world: OfficeWorld) -> list[tuple[str, str]]:
