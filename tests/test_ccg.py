@@ -123,3 +123,60 @@ def test_logical_forms_read_back_to_the_same_meanings(parser):
             assert read_term(parse.logical_form) == parse.meaning
     with pytest.raises(ValueError):
         read_term("bring(calendar")
+
+
+def test_tokenize_splits_contractions_and_keeps_the_arrow():
+    assert tokenize("I'm thirsty, it's late") == ("i", "'m", "thirsty", "it", "'s", "late")
+    assert tokenize("stapler -> walter") == ("stapler", "->", "walter")
+
+
+@pytest.fixture(scope="module")
+def seed(world):
+    return seed_parser(world)[0]
+
+
+def bring(item, recipient):
+    return Goal("bring", (("item", item), ("recipient", recipient)))
+
+
+def navigate(location):
+    return Goal("navigate", (("location", location),))
+
+
+@pytest.mark.parametrize("text, speaker, goal", [
+    # verbless: the item, then to / for / -> the recipient
+    ("coffee for bob", None, bring("coffee", "robert")),
+    ("juice to the director", None, bring("juice", "mallory")),
+    ("stapler -> walter", None, bring("stapler", "walter")),
+    # "take me to": the speaker is the one taken
+    ("take me to the lab", "alice", navigate("lab")),
+    ("please take me to mr ward's office", "evelyn", navigate("walter_office")),
+    # contractions and side clauses
+    ("i'm thirsty, could you get me some water", "alice", bring("water", "alice")),
+    ("i'd like a cup of coffee", "mallory", bring("coffee", "mallory")),
+    ("i need you to go to dr parker's office", None, navigate("peggy_office")),
+    # questions and requests for oneself
+    ("can you get peggy some juice?", None, bring("juice", "peggy")),
+    ("could i get a coffee", "peggy", bring("coffee", "peggy")),
+    # more verbs: give, hand, drop off, see, head, could use
+    ("please give dave the pen", None, bring("pen", "dave")),
+    ("hand frannie the stapler", None, bring("stapler", "francis")),
+    ("drop off the mail with eve", None, bring("mail", "evelyn")),
+    ("go see the secretary", None, navigate("alice_office")),
+    ("head to walter ward's office", None, navigate("walter_office")),
+    ("walter could use a coffee", None, bring("coffee", "walter")),
+    # "for me" after a command is a favour, not the recipient
+    ("take the notebook to frannie for me", "dave", bring("notebook", "francis")),
+])
+def test_the_seed_parser_reads_how_people_phrase_commands(seed, kb, text, speaker, goal):
+    grounded = kb.ground(seed.parse(text)[0].meaning, speaker)
+    assert grounded is not None and grounded.kind == "command" and grounded.goal == goal
+
+
+def test_a_seed_phrase_outscores_its_words_and_verbless_yields_to_a_verb(seed):
+    take_me = seed.complete_parses("take me to the lab")
+    assert take_me[0].logical_form == "navigate(lab)"
+    assert [" ".join(leaf.words) for leaf in take_me[0].leaves][0] == "take me"
+    assert any(item.logical_form == "bring(speaker,lab)" for item in take_me)  # the word-by-word reading, lower
+    request = [item.logical_form for item in seed.complete_parses("i need you to go to the lab")]
+    assert request[0] == "navigate(lab)" and "bring(speaker,lab)" in request  # "i | to the lab", lower
