@@ -98,7 +98,7 @@ def test_dev_commands_are_understood_on_the_first_turn(world):
     assert len(dev) >= 30 and any(c.speaker for c in dev)
     result = evaluate(world, dev)
     (seed,) = result["rows"]
-    assert seed["agent"] == "seed" and seed["recall_at_1"] >= 0.75 and seed["first_turn"] >= 0.9
+    assert seed["agent"] == "seed" and seed["recall_at_1"] >= 0.85 and seed["first_turn"] >= 0.95
     assert 0 <= seed["recall_at_1"] <= seed["recall_at_10"] <= 1 and seed["dialog_success"] >= 0.9
 
 

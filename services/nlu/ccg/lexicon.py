@@ -6,11 +6,12 @@ name, nickname, honorific and surname ("dr parker", "ms ashcraft"), and the role
 names when only one person holds it ("the director"); rooms and items by each of their names.
 It knows `office`, the possessive with or without the apostrophe ("walter's office", "walters
 office"), "me" / "I" / "my" for the speaker (bound at grounding), a few determiners and
-prepositions, the verbs `go`, `walk`, `visit`, `find`, `bring`, `take` and `deliver`, requests
-phrased as needs ("dave needs a coffee", "I want a coffee"), and `yes` / `no`. Politeness and
-pronouns that only point back ("could you please", "hey robot", "in her office") are skipped at
-no cost. It does not know other verbs or misspellings: those are what the parser learns from
-dialogs.
+prepositions, the common verbs of going and bringing ("take me to" is going), requests phrased
+as needs ("dave needs a coffee", "I'd like a coffee") or for oneself ("could I get a coffee"),
+verbless commands ("coffee for bob"), and `yes` / `no`. Politeness, pronouns that only point
+back ("could you please", "hey robot", "in her office"), contractions and the openings of side
+clauses ("i'm thirsty, ...") are skipped at no cost. It does not know other verbs or
+misspellings: those are what the parser learns from dialogs.
 
 A word outside the seed gets a candidate entry for every (category, meaning) pair of the seed
 (so "carry" (S/PP)/NP like `bring`, "yeah" S : yes) and can be skipped; every word can be

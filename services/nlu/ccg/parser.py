@@ -1,7 +1,8 @@
 """Probabilistic CKY parsing with perceptron weights (sections 2.6 and 3.4).
 
 A parse's score is w · φ(parse), where φ sums the features of the lexical entries it uses
-(the entries themselves, skipped words, candidate entries' `unknown` and `similar`). CKY fills
+(the entries themselves, skipped words, candidate entries' `unknown` and `similar`, seed
+phrases' length and the verbless reading's prior). CKY fills
 the chart bottom-up: a span's items are its lexical entries and every combination of two
 adjacent spans by forward or backward application (β-reducing the meanings), a skipped word
 absorbed by its neighbour leaving the neighbour's category and meaning. Each cell keeps the
