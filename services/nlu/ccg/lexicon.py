@@ -143,8 +143,8 @@ def seed_entries(world: OfficeWorld) -> list[tuple[str, str, Term]]:
         *((verb, "S/NP", navigate) for verb in ("find", "visit", "see")),  # a person: their office
         *((verb, "(S/PP)/NP", lam("xy", pred("bring", "x", "y"))) for verb in BRING),  # bring a coffee | to dave
         *((verb, "(S/NP)/NP", lam("yx", pred("bring", "x", "y"))) for verb in BRING),  # bring dave | a coffee
-        *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "want", "wants", "would like", "needed",
-                                                             "would love", "'d like", "'d love", "use")),
+        *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "needed", "want", "wants", "would like",
+                                                  "would love", "'d like", "'d love", "use")),  # "could use"
         # a request for oneself: "could i get a coffee", "can i have some water"
         *((f"{modal} i {verb}", "S/NP", Lam("x", pred("bring", "x", SPEAKER)))
           for modal in ("can", "could", "may") for verb in ("get", "have")),
