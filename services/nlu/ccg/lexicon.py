@@ -6,11 +6,12 @@ name, nickname, honorific and surname ("dr parker", "ms ashcraft"), and the role
 names when only one person holds it ("the director"); rooms and items by each of their names.
 It knows `office`, the possessive with or without the apostrophe ("walter's office", "walters
 office"), "me" / "I" / "my" for the speaker (bound at grounding), a few determiners and
-prepositions, the verbs `go`, `walk`, `visit`, `find`, `bring`, `take` and `deliver`, requests
-phrased as needs ("dave needs a coffee", "I want a coffee"), and `yes` / `no`. Politeness and
-pronouns that only point back ("could you please", "hey robot", "in her office") are skipped at
-no cost. It does not know other verbs or misspellings: those are what the parser learns from
-dialogs.
+prepositions, the common verbs of going and bringing ("take me to" is going), requests phrased
+as needs ("dave needs a coffee", "I'd like a coffee") or for oneself ("could I get a coffee"),
+verbless commands ("coffee for bob"), and `yes` / `no`. Politeness, pronouns that only point
+back ("could you please", "hey robot", "in her office"), contractions and the openings of side
+clauses ("i'm thirsty, ...") are skipped at no cost. It does not know other verbs or
+misspellings: those are what the parser learns from dialogs.
 
 A word outside the seed gets a candidate entry for every (category, meaning) pair of the seed
 (so "carry" (S/PP)/NP like `bring`, "yeah" S : yes) and can be skipped; every word can be
@@ -44,9 +45,10 @@ class Entry:
 
 
 def tokenize(text: str) -> tuple[str, ...]:
-    """Lower case, the possessive 's split off, other punctuation dropped."""
-    text = re.sub(r"(\w)'s\b", r"\1 's", text.lower().replace("’", "'"))
-    return tuple(re.findall(r"'s|[a-z0-9]+", text))
+    """Lower case, the possessive 's and contractions ('m, 're, 'd, 'll, 've) split off, "->"
+    kept (it says "to" in terse commands: "stapler -> walter"), other punctuation dropped."""
+    text = re.sub(r"(\w)'(s|m|re|d|ll|ve)\b", r"\1 '\2", text.lower().replace("’", "'"))
+    return tuple(re.findall(r"'(?:s|m|re|d|ll|ve)\b|->|[a-z0-9]+", text))
 
 
 def _possessive() -> Term:
@@ -59,14 +61,22 @@ def _of() -> Term:
     return lam("yfx", And((App(Var("f"), Var("x")), pred("possess", "y", "x"), pred("person", "y"))))
 
 
-BRING = ("bring", "take", "deliver")
+BRING = ("bring", "take", "deliver", "get", "give", "hand", "drop off")
+TO = ("to", "for", "->")
+VERBLESS = "(S\\NP)/NP"  # "coffee | for bob": to / for as the verb
 HONORIFICS = ("mr", "ms", "mrs", "miss")  # before any surname
 DOCTOR = ("dr", "doctor")  # before a PhD's surname
 # Words skipped at no cost: politeness, addressing the robot, and pronouns or phrases that only
 # point back at what the command already named ("bob wants a coffee, bring it to him").
 FILLERS = ("please", "could", "can", "would", "will", "you", "kindly", "hey", "hi", "hello", "robot", "thanks",
-           "thank", "just", "now", "it", "her", "him", "them", "so", "in")
-FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to")
+           "thank", "just", "now", "it", "her", "him", "them", "so", "in", "and", "really", "over",
+           # contractions and the words opening a side clause ("if you're free, go to the lab")
+           "'m", "'re", "'d", "'ll", "'ve", "if", "when", "once", "while")
+# ... and the subject of a side clause ("i'm thirsty, bring me water")
+FILLER_PHRASES = ("in her office", "in his office", "in their office", "bring it to", "take it to",
+                  "i 'm", "we 're", "it 's", "i am", "we are",
+                  "need you to", "want you to",  # "i need you to go to the lab": a request, not a need
+                  "for me")  # a favour after a command ("take the mail to bob for me"), not its recipient
 
 
 def person_names(world: OfficeWorld) -> list[tuple[str, str]]:
@@ -125,13 +135,19 @@ def seed_entries(world: OfficeWorld) -> list[tuple[str, str, Term]]:
         ("the", "NP/N", Lam("f", The(Var("f")))),
         ("the", "NP/NP", identity), ("a", "NP/NP", identity), ("an", "NP/NP", identity),
         ("some", "NP/NP", identity),
-        ("to", "PP/NP", identity), ("for", "PP/NP", identity),
-        ("go", "S/PP", navigate),
-        ("walk", "S/PP", navigate),
-        *((verb, "S/NP", navigate) for verb in ("find", "visit")),  # a person: their office
+        *((word, "PP/NP", identity) for word in (*TO, "with")),
+        # verbless: "coffee for bob", "juice to the director"
+        *((word, VERBLESS, lam("yx", pred("bring", "x", "y"))) for word in TO),
+        # "take me to the lab": the speaker is the one taken
+        *((verb, "S/PP", navigate) for verb in ("go", "walk", "head", "get", "take me", "walk me")),
+        *((verb, "S/NP", navigate) for verb in ("find", "visit", "see")),  # a person: their office
         *((verb, "(S/PP)/NP", lam("xy", pred("bring", "x", "y"))) for verb in BRING),  # bring a coffee | to dave
         *((verb, "(S/NP)/NP", lam("yx", pred("bring", "x", "y"))) for verb in BRING),  # bring dave | a coffee
-        *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "want", "wants", "would like", "needed")),
+        *((verb, "(S\\NP)/NP", needs) for verb in ("need", "needs", "needed", "want", "wants", "would like",
+                                                  "would love", "'d like", "'d love", "use")),  # "could use"
+        # a request for oneself: "could i get a coffee", "can i have some water"
+        *((f"{modal} i {verb}", "S/NP", Lam("x", pred("bring", "x", SPEAKER)))
+          for modal in ("can", "could", "may") for verb in ("get", "have")),
         ("yes", "S", Const("yes")),
         ("no", "S", Const("no")),
     ]
@@ -153,7 +169,12 @@ class Lexicon:
         for phrase, cat, meaning in seed_entries(world):
             words = tuple(phrase.split())
             key = (category(cat), meaning)
-            self.phrases.setdefault(words, []).append(self._entry(words, key[0], meaning))
+            # a seed phrase of several words is the more specific reading ("take me | to the lab" is
+            # navigate, not "take | me | to the lab"): the longest match is preferred, learnably
+            extra = (("phrase", float(len(words) - 1)),) if len(words) > 1 else ()
+            if phrase in TO and str(key[0]) == VERBLESS:
+                extra += (("verbless", 1.0),)  # read only where no verb is: "go | to the lab" is not "X to Y"
+            self.phrases.setdefault(words, []).append(self._entry(words, key[0], meaning, extra))
             meanings.setdefault(key, set()).update(words)
             self.carried.setdefault(key, set()).add(phrase)
         self.encoder = encoder
