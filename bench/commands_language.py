@@ -40,12 +40,13 @@ def main() -> int:
         print(json.dumps(result, indent=2))
         return 0
     print(f"{result['commands']} commands from {args.set}")
-    print(f"{'agent':10s} {'Recall@1':>9s} {'Recall@10':>10s} {'first turn':>11s} {'dialog success':>15s} {'avg length':>11s}")
+    print(f"{'agent':10s} {'Recall@1':>9s} {'Recall@10':>10s} {'first turn':>11s} {'dialog success':>15s} {'avg length':>11s} {'static policy':>14s}")
     for row in result["rows"]:
         first = f"{row['first_turn']:.3f}" if "first_turn" in row else "-"
         length = "-" if row["avg_success_length"] is None else f"{row['avg_success_length']:.1f}"
+        static = f"{row['dialog_success_static_policy']:.3f}" if "dialog_success_static_policy" in row else "-"
         print(f"{row['agent']:10s} {row['recall_at_1']:9.3f} {row['recall_at_10']:10.3f} {first:>11s} "
-              f"{row['dialog_success']:15.3f} {length:>11s}")
+              f"{row['dialog_success']:15.3f} {length:>11s} {static:>14s}")
     return 0
 
 

@@ -8,7 +8,8 @@ line; "speaker" is the person saying it, whom "me" names, or null), measured as
 - first-turn understanding: the seed agent's (seed parser, static policy) first act after the
   opening sentence executes the right goal or confirms the whole right goal;
 - dialog success: a simulated user (services/simulator/command_users.py) opens with the
-  sentence, then answers the robot's questions as in the experiment.
+  sentence, then answers the robot's questions as in the experiment; for a trained agent also
+  with its parser under the static policy.
 
 Nothing is tuned on such a set: it is read only to score it.
 """
@@ -89,6 +90,10 @@ def evaluate(world: OfficeWorld, commands: list[Command], config: CommandExperim
         results = run_experiment(world, config, tick)
         for name, measured in results["agents"].items():
             agent = measured["agent"]
+            # the same parser under the static policy separates what the parser learned from what
+            # the policy learned
+            static = dialog_success(domain, CommandAgent(agent.parser, CommandPolicy(), static=True), commands)
             rows.append({"agent": name, **parser_recall(agent.parser, domain, commands),
-                         **dialog_success(domain, agent, commands)})
+                         **dialog_success(domain, agent, commands),
+                         "dialog_success_static_policy": static["dialog_success"]})
     return {"commands": len(commands), "rows": rows}
