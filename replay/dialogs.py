@@ -18,12 +18,19 @@ def _models(versions: dict[str, int]) -> str:
     return ", ".join(f"{name}@{version}" for name, version in sorted(versions.items())) or "none"
 
 
+def printable(text: str) -> str:
+    """Text as a terminal should show it: control characters (ESC, BEL, ...) escaped, never
+    interpreted, whatever a person or a forged message put in."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
+
+
 def format_line(message, source: str = "") -> str:
     if isinstance(message, UserTurn):
-        return f"user: {message.text}"
+        return f"user: {printable(message.text)}"
     if isinstance(message, SystemAct):
-        by = f"; by {source}" if source else ""
-        return f"system [{message.act}] {message.text} (models: {_models(message.model_versions)}{by})"
+        by = f"; by {printable(source)}" if source else ""
+        models = printable(_models(message.model_versions))
+        return f"system [{printable(message.act)}] {printable(message.text)} (models: {models}{by})"
     if isinstance(message, Outcome):
         verdict = "success" if message.success else "failure"
         return f"outcome: target {message.target}, guess {message.guess}, {verdict}"
@@ -55,7 +62,7 @@ def transcripts(messages: Iterable, sessions: Iterable[str] | None = None, limit
             order.append(session)
             lines[session], seen[session], repeated[session] = [], set(), 0
             mode = "training" if state.training else "test"
-            heads[session] = f"session {session} (agent {state.agent}, round {state.round}, {mode})"
+            heads[session] = printable(f"session {session} (agent {state.agent}, round {state.round}, {mode})")
         if not isinstance(message, SHOWN):
             continue
         identity = (type(message).KIND, repr(dataclasses.asdict(message)))

@@ -58,11 +58,25 @@ def ended(session: dict) -> str:
             "guessed" if session["outcome"] else "open")
 
 
+def spreadsheet_safe(cell):
+    """A cell a spreadsheet shows as text: one that starts like a formula ("=HYPERLINK(...", "+1",
+    "@SUM") gets a leading apostrophe (OWASP's CSV-injection advice)."""
+    return f"'{cell}" if isinstance(cell, str) and cell[:1] in ("=", "+", "-", "@", "\t", "\r") else cell
+
+
+class SafeWriter:
+    def __init__(self, f):
+        self.writer = csv.writer(f)
+
+    def writerow(self, row) -> None:
+        self.writer.writerow([spreadsheet_safe(cell) for cell in row])
+
+
 def export(sessions: list[dict], out: Path) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / f"{name}.csv" for name in ("sessions", "answers", "surveys")}
     with open(paths["sessions"], "w", newline="") as f:
-        writer = csv.writer(f)
+        writer = SafeWriter(f)
         writer.writerow(["session", "agent", "answers", "target", "guess", "success", "gave_up", "ended",
                          "completion_code"])
         for s in sessions:
@@ -71,14 +85,14 @@ def export(sessions: list[dict], out: Path) -> dict[str, Path]:
                              outcome.get("guess", ""), outcome.get("success", ""), outcome.get("gave_up", ""),
                              ended(s), survey.get("completion_code", "")])
     with open(paths["answers"], "w", newline="") as f:
-        writer = csv.writer(f)
+        writer = SafeWriter(f)
         writer.writerow(["session", "turn", "act", "property", "images", "question", "answer"])
         for s in sessions:
             for a in s["answers"]:
                 writer.writerow([s["session"], a["turn"], a["act"], a["property"], " ".join(map(str, a["images"])),
                                  a["question"], a["answer"]])
     with open(paths["surveys"], "w", newline="") as f:
-        writer = csv.writer(f)
+        writer = SafeWriter(f)
         writer.writerow(["session", "completion_code", "success", *SURVEY_KEYS, "comment"])
         for s in sessions:
             if s["survey"]:

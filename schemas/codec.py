@@ -158,5 +158,9 @@ def _from_wire(tp: Any, value: Any, path: str) -> Any:
                     raise DecodeError(f"{path}.{name}", "required field is missing")
                 continue
             kwargs[name] = _from_wire(hints[name], value[name], f"{path}.{name}")
-        return tp(**kwargs)
+        message = tp(**kwargs)
+        problem = message.problem() if hasattr(message, "problem") else None  # a message's own invariants
+        if problem:
+            raise DecodeError(path, problem)
+        return message
     raise TypeError(f"unsupported type {tp!r} at {path}")  # a bug in schemas/, not bad input

@@ -7,6 +7,7 @@ Each message class names its `KIND` (the MCAP channel) and its `VERSION`;
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -373,6 +374,23 @@ class ModelVersion:
 
     def key(self, ns: str) -> str:
         return f"opal/{ns}/models/{self.name}"
+
+    def problem(self) -> str | None:
+        """Why a received announcement is refused: its name becomes a folder of the model store."""
+        if not valid_model_name(self.name):
+            return f"model name {self.name[:80]!r} is not a name (letters, digits, '.', '_', '-'; no '..')"
+        if not 1 <= self.version <= MAX_MODEL_VERSION:
+            return f"model version {self.version} is outside 1..{MAX_MODEL_VERSION}"
+        return None
+
+
+MODEL_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+MAX_MODEL_VERSION = 2**31  # far beyond any run's, and safe in every receiver's int64 arithmetic
+
+
+def valid_model_name(name: str) -> bool:
+    """A model name is one folder name of the store: no separators, no '..' (path traversal)."""
+    return MODEL_NAME.fullmatch(name) is not None and ".." not in name
 
 
 @dataclass

@@ -155,6 +155,17 @@ def test_rejects_envelope_that_is_not_a_map():
     assert rejected(msgpack.packb({"type": "UserTurn", "v": 1, "body": turn_body()})).field == "$"  # no ts
 
 
+def test_rejects_a_model_announcement_whose_name_or_version_could_leave_the_model_store():
+    announced = ModelVersion(name="baseline.classifiers", version=3, content_hash="0" * 64, path="/x/model.npz")
+    assert decode(encode(announced)) == announced
+    for name in ("../../../../tmp/x/x.classifiers", "a/b.classifiers", "..classifiers", "", ".hidden"):
+        assert "is not a name" in str(rejected(packed(body_of(dataclasses.replace(announced, name=name)),
+                                                      kind="ModelVersion")))
+    for version in (0, -1, 2**63 - 1):
+        assert "outside" in str(rejected(packed(body_of(dataclasses.replace(announced, version=version)),
+                                                kind="ModelVersion")))
+
+
 def test_rejects_unknown_type_and_unsupported_version():
     assert rejected(packed(turn_body(), kind="DialogState")).field == "type"
     assert rejected(packed(turn_body(), kind=7)).field == "type"

@@ -14,7 +14,7 @@ from schemas.messages import BusError
 from services.gateway.dialogs import WebDialogs
 from services.gateway.sessions import MAX_SESSIONS, MAX_TEXT, SURVEY, BadInput, SessionStore, choice, clean_text, \
     image_choice, likert
-from services.gateway.web import admin_figure, create_app
+from services.gateway.web import admin_figure, create_app, plot_admin
 from services.runtime.bus import InMemoryBus
 from services.runtime.service import Settings
 from services.simulator.client import DialogClient
@@ -185,3 +185,8 @@ def test_a_double_submit_sends_the_turn_once(app):
         statuses = sorted(pool.map(lambda _: app.post("/answer", data=form).status_code, range(2)))
     assert statuses == [200, 400]  # the second found the first's page: no answer expected there
     assert app.get("/").text.count("bring dave a coffee") == 1
+
+
+def test_admin_plot_shows_a_predicate_as_typed_not_as_tex():
+    png = plot_admin({"outcomes": [1.0], "labels": [("$\\frac{$", 2), ("red", 1)]})
+    assert png.startswith(b"\x89PNG")

@@ -568,3 +568,25 @@ def test_study_export_writes_property_words_images_and_one_row_per_answer(tmp_pa
         sessions = {r["session"]: r for r in csv.DictReader(f)}
     assert sessions["web-1"]["ended"] == "surveyed" and sessions["web-1"]["answers"] == "4"
     assert sessions["web-2"]["ended"] == "abandoned" and sessions["web-2"]["target"] == ""
+
+
+def test_study_export_cells_that_start_like_a_formula_are_text(tmp_path):
+    hostile = '=HYPERLINK("http://x","click")'
+    messages = [StudyAnswer(session="web-1", agent="web", turn=0, act="description", question="Describe it",
+                            property="", images=[7], answer=hostile),
+                StudyAnswer(session="web-1", agent="web", turn=1, act="clarification", question="@SUM(1)?",
+                            property="-red", images=[7], answer="yes")]
+    export(study_sessions(messages), tmp_path)
+    with open(tmp_path / "answers.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["answer"] for r in rows] == ["'" + hostile, "yes"]
+    assert rows[1]["question"] == "'@SUM(1)?" and rows[1]["property"] == "'-red"
+    assert json.loads((tmp_path / "sessions.json").read_text())["sessions"][0]["answers"][0]["answer"] == hostile
+
+
+def test_transcripts_never_send_control_characters_to_the_terminal():
+    state = DialogState(session="s\x1b]0;x\x07", agent="a", round=1, training=False, test_objects=[1],
+                        train_objects=[])
+    (block,) = transcripts([UserTurn(state=state, text="red \x1b[2J\x07mug")])
+    assert "\x1b" not in block and "\x07" not in block
+    assert "user: red \\x1b[2J\\x07mug" in block

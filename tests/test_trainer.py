@@ -7,7 +7,7 @@ import sqlite3
 import numpy as np
 import pytest
 
-from schemas.messages import DialogState, Label, Query
+from schemas.messages import DialogState, Label, ModelVersion, Query
 from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer
@@ -132,6 +132,41 @@ def test_model_store_versions(tmp_path):
     assert store.versions(name) == [1, 2] and store.latest(name) == 2 and store.names() == [name]
     assert store.load(name, 1).content_hash() == first.content_hash()
     assert store.load(name, 2).content_hash() == second.content_hash() != first.content_hash()
+
+
+class ServingBus:
+    """A bus whose artifact queryable answers with fixed bytes (the trainer on another host, or a forger)."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def query(self, key, timeout):
+        return [(key, self.data)]
+
+
+def announcement(name: str, version: int, bank: ClassifierBank) -> ModelVersion:
+    return ModelVersion(name=name, version=version, content_hash=bank.content_hash(), path="/elsewhere/model.npz")
+
+
+def test_model_store_keeps_fetched_bytes_only_once_they_load_and_match_the_announcement(tmp_path):
+    trainer, here = ModelStore(tmp_path / "trainer"), ModelStore(tmp_path / "here")
+    name, bank = classifiers_model("a"), small_bank(0.0)
+    _, path = trainer.save(name, bank)
+    model = here.fetch_verified(announcement(name, 1, bank), ServingBus(path.read_bytes()), "t", ClassifierBank.load)
+    assert model.content_hash() == bank.content_hash() and here.latest(name) == 1
+    # junk bytes and a forged hash are refused and leave nothing in the store: v1 stays the latest
+    for data, announced in ((b"PK\x03\x04 not a zip", announcement(name, 2, bank)),
+                            (path.read_bytes(), dataclasses.replace(announcement(name, 3, bank), content_hash="0" * 64))):
+        with pytest.raises(Exception):
+            here.fetch_verified(announced, ServingBus(data), "t", ClassifierBank.load)
+        assert here.latest(name) == 1 and list((tmp_path / "here" / name).rglob("*.npz")) == [here.path(name, 1)]
+
+
+def test_model_store_refuses_names_that_are_not_one_folder(tmp_path):
+    store = ModelStore(tmp_path / "models")
+    for name in ("../../x.classifiers", "a/b", "..", ""):
+        with pytest.raises(ValueError):
+            store.path(name, 1)
 
 
 # -- train_bank ---------------------------------------------------------------

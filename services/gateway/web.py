@@ -225,7 +225,11 @@ def admin_figure(figures: dict):
     left.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
     top = figures["labels"][:15]
     if top:
-        right.barh([p for p, _ in top][::-1], [c for _, c in top][::-1])  # the most labelled on top
+        positions = np.arange(len(top))
+        right.barh(positions, [c for _, c in top][::-1])  # the most labelled on top
+        right.set_yticks(positions, [p for p, _ in top][::-1])
+        for label in right.get_yticklabels():
+            label.set_parse_math(False)  # a predicate is what a person typed ("$\frac{$"), not TeX
         right.set_xlim(0, max(c for _, c in top) * 1.1)
     else:
         right.text(0.5, 0.5, "no labels yet", ha="center", va="center", transform=right.transAxes)

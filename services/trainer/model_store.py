@@ -6,7 +6,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol, TypeVar
 
-from schemas.messages import ModelVersion, artifact_key
+from schemas.messages import ModelVersion, artifact_key, valid_model_name
 from services.grounding.classifiers import ClassifierBank
 
 
@@ -34,7 +34,9 @@ class ModelStore:
         return versions[-1] if versions else None
 
     def path(self, name: str, version: int) -> Path:
-        return self.root / name / str(version) / "model.npz"
+        if not valid_model_name(name):  # a name from the bus must not lead outside the store
+            raise ValueError(f"model name {name[:80]!r} is not a name")
+        return self.root / name / str(int(version)) / "model.npz"
 
     def save(self, name: str, model: Artifact) -> tuple[int, Path]:
         version = (self.latest(name) or 0) + 1
@@ -43,28 +45,35 @@ class ModelStore:
         model.save(path)
         return version, path
 
-    def fetch(self, announced: ModelVersion, bus, ns: str) -> Path:
-        """The announced model's file: from this store (the trainer's, on the same run dir), else
-        its bytes over the bus from the trainer's queryable, kept in this store."""
+    def fetch_verified(self, announced: ModelVersion, bus, ns: str, load: Callable[[Path], A]) -> A:
+        """The announced model: from this store (the trainer's, on the same run dir), else its bytes
+        over the bus from the trainer's queryable. Fetched bytes enter the store only once they
+        load and match the announced content hash, so a refused artifact never becomes its latest."""
         local = self.path(announced.name, announced.version)
-        if not local.is_file():
+        if local.is_file():
+            model = load(local)
+        else:
             replies = bus.query(artifact_key(ns, announced.name, announced.version), timeout=10.0)
             data = next((payload for _, payload in replies if payload), None)
             if data is None:
                 raise FileNotFoundError(f"no trainer serves {announced.name} v{announced.version}")
             local.parent.mkdir(parents=True, exist_ok=True)
-            tmp = local.with_suffix(".part")
-            tmp.write_bytes(data)
-            os.replace(tmp, local)
-        return local
-
-    def fetch_verified(self, announced: ModelVersion, bus, ns: str, load: Callable[[Path], A]) -> A:
-        """fetch + load, refusing (and deleting) a file whose content hash is not the announced one."""
-        model = load(self.fetch(announced, bus, ns))
-        if model.content_hash() != announced.content_hash:
-            self.path(announced.name, announced.version).unlink(missing_ok=True)
-            raise ValueError(f"{announced.name} v{announced.version}: content hash mismatch; the model in use is kept")
+            incoming = local.with_name("incoming.npz")
+            incoming.write_bytes(data)
+            try:
+                model = load(incoming)
+                self._check(announced, model)
+                os.replace(incoming, local)
+            finally:
+                incoming.unlink(missing_ok=True)
+            return model
+        self._check(announced, model)
         return model
+
+    @staticmethod
+    def _check(announced: ModelVersion, model: Artifact) -> None:
+        if model.content_hash() != announced.content_hash:
+            raise ValueError(f"{announced.name} v{announced.version}: content hash mismatch; the model in use is kept")
 
     def load(self, name: str, version: int) -> ClassifierBank:
         return ClassifierBank.load(self.path(name, version))

@@ -25,7 +25,7 @@ import numpy as np
 
 from schemas.codec import decode, encode
 from schemas.messages import (Candidates, CommandBarrier, CommandReset, Committed, HierarchyCandidates, HierarchyReset,
-                              Label, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding)
+                              Label, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding, valid_model_name)
 from services.grounding.attribute_net import AttributeNetSettings
 from services.grounding.embedding_bank import EmbeddingBank, bank_loader
 from services.grounding.text_encoder import TextEncoder
@@ -468,7 +468,7 @@ class TrainerService(Service):
     def _serve_artifact(self, key: str, payload: bytes) -> bytes:
         """opal/<ns>/artifacts/<name>/<version> -> the model file's bytes (b"" if unknown)."""
         parts = key.split("/")
-        if len(parts) != 5 or not parts[4].isdigit():
+        if len(parts) != 5 or not parts[4].isdigit() or not valid_model_name(parts[3]):
             return b""
         path = self.store.path(parts[3], int(parts[4]))
         return path.read_bytes() if path.is_file() and path.resolve().is_relative_to(self.store.root.resolve()) else b""
