@@ -141,3 +141,52 @@ def test_reads_a_foreign_mcap_file(tmp_path):
 def test_missing_log_is_an_error(tmp_path):
     with pytest.raises(FileNotFoundError):
         log_info([tmp_path / "nope.mcap"])
+
+
+class FullDisk:
+    """A file on a full disk: every write fails with ENOSPC."""
+
+    def write(self, data):
+        raise OSError(28, "No space left on device")
+
+    def tell(self):
+        return 0
+
+    def close(self):
+        pass
+
+
+def test_a_full_disk_pauses_recording_with_one_error_and_recording_resumes_in_a_new_file(tmp_path, monkeypatch):
+    import errno
+
+    from schemas.codec import decode
+    from services.recorder import mcap_log
+    from services.recorder.service import RecorderService
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.service import Settings
+    from tests.conftest import wait_until
+    bus = InMemoryBus()
+    errors = []
+    bus.subscribe("opal/t/errors", lambda key, payload: errors.append(decode(payload)))
+    recorder = RecorderService(bus, Settings(ns="t", run_dir=tmp_path / "run", cache_dir=tmp_path / "cache"))
+    recorder.start()
+    try:
+        bus.publish("opal/t/labels", encode(label(0)))
+        wait_until(lambda: recorder.log.messages == 1, message="the first label recorded")
+        recorder.log.close()  # the next write opens a new file: on the full disk
+        monkeypatch.setattr(mcap_log, "open", lambda path, mode: FullDisk(), raising=False)
+        for i in range(1, 200):  # each BusError is itself a message the recorder tries to record
+            bus.publish("opal/t/labels", encode(label(i)))
+        wait_until(lambda: recorder.failing and recorder.log.dropped > 0, message="recording paused")
+        mine = [e for e in errors if e.service == "recorder"]
+        assert len(mine) == 1 and "recording paused" in mine[0].error and str(errno.ENOSPC) in mine[0].error
+        monkeypatch.undo()  # space again: after the pause, a new file
+        wait_until(lambda: (bus.publish("opal/t/labels", encode(label(500))), not recorder.failing)[1],
+                   timeout=10, message="recording resumed")
+        assert len([e for e in errors if e.service == "recorder"]) == 1
+    finally:
+        recorder.stop()
+    records = [r for r in iter_records([tmp_path / "run"]) if r.topic == "Label"]
+    assert decode(records[0].data) == label(0)  # the file before the fill
+    assert decode(records[-1].data) == label(500)  # the file after it
+    assert len(list((tmp_path / "run").glob("*.mcap"))) == 2  # nothing half-written left behind

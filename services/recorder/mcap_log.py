@@ -18,6 +18,7 @@ from schemas.jsonschema import schema_text
 from schemas.messages import MESSAGE_TYPES
 
 INVALID_TOPIC = "opal.invalid"
+RETRY_S = 1.0  # after a failed write, how long recording pauses before a new file is tried
 PROFILE = "opal"
 
 
@@ -35,7 +36,9 @@ class McapLog:
         self.metadata = metadata or {}
         self.files: list[Path] = []
         self.messages = 0
+        self.dropped = 0  # while a failed write (a full disk) pauses recording
         self._writer: Writer | None = None
+        self._paused_until = 0.0
 
     @property
     def current(self) -> Path | None:
@@ -47,6 +50,7 @@ class McapLog:
         while path.exists():
             path = path.with_name(path.stem + "x.mcap")
         self._stream = open(path, "wb")
+        self.files.append(path)
         self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="opal")
         if self.metadata:
@@ -55,7 +59,6 @@ class McapLog:
         self._sequence = 0
         self._opened = time.monotonic()
         self._flushed = time.monotonic()
-        self.files.append(path)
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
@@ -66,8 +69,10 @@ class McapLog:
             self._channels[topic] = self._writer.register_channel(topic, "msgpack", schema_id)
         return self._channels[topic]
 
-    def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> str:
-        """Record one bus sample; returns the channel it went to."""
+    def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> str | None:
+        """Record one bus sample; returns the channel it went to (None: dropped while paused). A
+        failed write (OSError: a full or read-only disk) raises once, abandons the file (its flushed
+        chunks stay readable), and pauses recording for `RETRY_S`; then a new file is tried."""
         log_time_ns = time.time_ns() if log_time_ns is None else log_time_ns
         try:
             envelope = decode_envelope(payload)
@@ -76,20 +81,43 @@ class McapLog:
             topic, publish_time = INVALID_TOPIC, log_time_ns
             data = msgpack.packb({"key": key, "payload": bytes(payload)}, use_bin_type=True)
         if self._writer is None:
-            self._open()
-        self._writer.add_message(self._channel(topic), log_time=log_time_ns, data=data,
-                                 publish_time=publish_time, sequence=self._sequence)
+            if time.monotonic() < self._paused_until:
+                self.dropped += 1
+                return None
+            self._guard(self._open)
+        self._guard(lambda: self._writer.add_message(self._channel(topic), log_time=log_time_ns, data=data,
+                                                     publish_time=publish_time, sequence=self._sequence))
         self._sequence += 1
         self.messages += 1
         if self._stream.tell() >= self.max_bytes or time.monotonic() - self._opened >= self.max_duration_s:
-            self._finish()
+            self._guard(self._finish)
         return topic
 
     def tick(self) -> None:
         """Call often: closes the open chunk at least every flush interval so a crash loses < 1 s."""
         if self._writer is not None and time.monotonic() - self._flushed >= self.flush_interval_s:
-            self._writer.flush()
+            self._guard(self._writer.flush)
             self._flushed = time.monotonic()
+
+    def _guard(self, write) -> None:
+        try:
+            write()
+        except OSError:
+            self._abandon()
+            raise
+
+    def _abandon(self) -> None:
+        """Give up the file being written: a later write opens a new one, after the pause."""
+        stream, path = getattr(self, "_stream", None), self.files[-1] if self.files else None
+        self._writer, self._paused_until = None, time.monotonic() + RETRY_S
+        if stream is not None:
+            try:
+                stream.close()
+            except OSError:
+                pass
+        if path is not None and path.exists() and path.stat().st_size == 0:
+            path.unlink()  # nothing of it was written
+            self.files.pop()
 
     def _finish(self) -> None:
         self._writer.finish()
@@ -98,4 +126,7 @@ class McapLog:
 
     def close(self) -> None:
         if self._writer is not None:
-            self._finish()
+            try:
+                self._guard(self._finish)
+            except OSError:
+                pass  # abandoned: its flushed chunks stay readable

@@ -2,9 +2,13 @@
 from __future__ import annotations
 
 import json
+import logging
 
-from services.recorder.mcap_log import McapLog
+from services.recorder.mcap_log import RETRY_S, McapLog
 from services.runtime.service import RAW, Service
+
+
+log = logging.getLogger(__name__)
 
 
 class RecorderService(Service):
@@ -16,12 +20,32 @@ class RecorderService(Service):
                            metadata={"ns": self.ns, "settings": json.dumps(self.settings.to_argv())})
         self.on("**", RAW, self._record)
 
+    failing = False  # a write failed and recording is paused
+
     def _record(self, payload: bytes, key: str) -> None:
-        self.log.write(key, payload)
-        self.log.tick()
+        try:
+            topic = self.log.write(key, payload)
+            self.log.tick()
+        except OSError as exc:
+            self._failed(key, exc)
+            return
+        if topic is not None and self.failing:
+            self.failing = False
+            log.warning("recording resumed in %s (%d messages dropped while paused)", self.log.current,
+                        self.log.dropped)
 
     def idle(self) -> None:
-        self.log.tick()
+        try:
+            self.log.tick()
+        except OSError as exc:
+            self._failed("", exc)
+
+    def _failed(self, key: str, exc: OSError) -> None:
+        """One error per failure, not one per message: the error is itself a message the recorder
+        records, so reporting every failed write would feed a storm of errors."""
+        if not self.failing:
+            self.failing = True
+            self.report_error(key, f"recording paused: {exc}; retrying every {RETRY_S:g} s in a new file")
 
     def health(self) -> dict:
         return {**super().health(), "log_file": str(self.log.current.resolve()) if self.log.current else None,
