@@ -403,6 +403,11 @@ def cmd_web(args) -> int:
     import threading
 
     settings = _deployment_settings(args)
+    speaker = ""
+    if args.user is not None:  # before the bus: a refused --user leaves no session open
+        world, speaker = _office_and_user(settings, args.user, "web")
+        if world is None:
+            return 2
     bus = _reach(settings, identity="gateway")
     try:  # before the imports and before serving pages that could only say the services are away
         _wait_services(bus, settings, args.reply_timeout)
@@ -411,11 +416,6 @@ def cmd_web(args) -> int:
         raise
     from services.gateway.service import GatewayError, GatewayService, WebSettings
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"), format="%(asctime)s gateway %(levelname)s %(message)s")
-    speaker = ""
-    if args.user is not None:
-        world, speaker = _office_and_user(settings, args.user, "web")
-        if world is None:
-            return 2
     web = WebSettings(host=args.host, port=args.port, setup=args.setup, view=args.view, agent=args.agent or "",
                       reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs,
                       admin_token=args.admin_token or "", session_timeout=args.session_timeout, user=speaker)
@@ -546,6 +546,14 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `opal status | head`: the reader left; say nothing more to it
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+
+
+def _add_edge_arguments(parser: argparse.ArgumentParser) -> None:
+    """`opal chat` and `opal web`: which deployment, and its world for services on other hosts."""
+    Settings.add_deployment_arguments(parser)
+    elsewhere = parser.add_argument_group("world", WORLD_ELSEWHERE)
+    Settings.add_world_arguments(elsewhere)
+    Settings.add_office_argument(elsewhere)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -735,10 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
     chat = sub.add_parser("chat", help="talk to the running services from a terminal (every turn is recorded)")
     chat.add_argument("--domain", default="commands", choices=["commands", "objects"],
                       help="chapter 3's commands, or chapters 4-5's object descriptions (default: commands)")
-    Settings.add_deployment_arguments(chat)
-    elsewhere = chat.add_argument_group("world", WORLD_ELSEWHERE)
-    Settings.add_world_arguments(elsewhere)
-    Settings.add_office_argument(elsewhere)
+    _add_edge_arguments(chat)
     chat.add_argument("--agent", default=None,
                       help="whose models (default: commands; objects: inquisitive-chat, a chapter 4 agent kind)")
     chat.add_argument("--policy", default="learned", choices=["learned", "static"],
@@ -757,10 +762,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: human-study)")
     web.add_argument("--view", default="pages", choices=["pages", "chat"],
                      help="one question per page, or the pages with the dialog as a chat (default: pages)")
-    Settings.add_deployment_arguments(web)
-    elsewhere = web.add_argument_group("world", WORLD_ELSEWHERE)
-    Settings.add_world_arguments(elsewhere)
-    Settings.add_office_argument(elsewhere)
+    _add_edge_arguments(web)
     web.add_argument("--agent", default=None,
                      help="the agent whose models answer (default: web; objects: inquisitive-web, a chapter 4 agent "
                           "kind: baseline-NAME or inquisitive-NAME)")
