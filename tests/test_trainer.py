@@ -116,7 +116,8 @@ def test_label_store_persists_across_reopen(tmp_path):
 # -- ModelStore ---------------------------------------------------------------
 
 def small_bank(bias: float) -> ClassifierBank:
-    return ClassifierBank({"red": PredicateModel("red", 3, 3, 0.5, np.array([1.0, -1.0], dtype=np.float32), bias),
+    return ClassifierBank({"red": PredicateModel("red", 3, 3, 0.5, np.array([1.0, -1.0], dtype=np.float32),
+                                                 np.array([bias]), np.array([1.0])),
                            "new": PredicateModel("new", 1, 0)}, dim=2)
 
 

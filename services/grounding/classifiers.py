@@ -26,7 +26,7 @@ from sklearn.metrics import cohen_kappa_score, f1_score
 from sklearn.model_selection import StratifiedKFold, cross_val_predict
 from sklearn.svm import SVC
 
-from services.artifacts import content_hash, save_npz
+from services.artifacts import BOOL, FLOAT, INT, TEXT, check, content_hash, load_npz, require, require_optional, save_npz
 
 MIN_PER_CLASS = 2
 CV_FOLDS = 3
@@ -205,24 +205,62 @@ class ClassifierBank:
     def save(self, path: Path) -> None:
         save_npz(path, self.arrays())
 
+    @staticmethod
+    def validate(arrays: dict[str, np.ndarray], world: tuple[int, int] | None = None) -> None:
+        """Refuse (ArtifactError) arrays that are no bank: one row per predicate in every per-predicate
+        array, context ranges inside the features, counts never negative, C(p) in [0, 1], labelled
+        objects that exist. world: the (objects, feature dimensions) the bank must fit."""
+        predicates = require(arrays, "predicates", TEXT, (None,))
+        n = len(predicates)
+        check(len(set(predicates.tolist())) == n, "predicates: a predicate appears twice")
+        dim = int(require(arrays, "dim", INT, ()))
+        check(world is None or dim == world[1], f"dim {dim}: the world's features have {world and world[1]}")
+        contexts = len(require(arrays, "context_names", TEXT, (None,)))
+        ranges = require(arrays, "context_ranges", INT, (contexts, 2))
+        check(all(0 <= start <= end <= dim for start, end in ranges.tolist()), "context_ranges: outside the features")
+        for name in ("positives", "negatives"):
+            check((require(arrays, name, INT, (n,)) >= 0).all(), f"{name}: a negative count")
+        kappa = require(arrays, "kappa", FLOAT, (n,))
+        check(((kappa >= 0) & (kappa <= 1)).all(), "kappa: outside [0, 1]")
+        require(arrays, "has_classifier", BOOL, (n,))
+        require(arrays, "weights", FLOAT, (n, dim))
+        require(arrays, "biases", FLOAT, (n, contexts))
+        require(arrays, "context_kappa", FLOAT, (n, contexts))
+        counts = require_optional(arrays, "labeled_counts", INT, (n,))
+        labeled = require_optional(arrays, "labeled", INT, (None,))
+        if counts is not None:
+            check(labeled is not None and (counts >= 0).all() and int(counts.sum()) == len(labeled),
+                  "labeled_counts: do not add up to the labelled objects")
+        if labeled is not None:
+            check((labeled >= 0).all() and (world is None or (labeled < world[0]).all()),
+                  "labeled: an object the world does not have")
+        usage = require_optional(arrays, "usage", INT, (n, 2))
+        check(usage is None or (usage >= 0).all(), "usage: a negative count")
+        dialogs = require_optional(arrays, "dialogs", INT, ())
+        check(dialogs is None or int(dialogs) >= 0, "dialogs: a negative count")
+
     @classmethod
-    def load(cls, path: Path) -> "ClassifierBank":
-        with np.load(path, allow_pickle=False) as data:
-            contexts = {str(n): (int(s), int(e)) for n, (s, e) in zip(data["context_names"], data["context_ranges"])}
-            predicates = data["predicates"].tolist()
-            # files of earlier versions lack the labelled objects and the usage
-            counts = data["labeled_counts"] if "labeled_counts" in data else np.zeros(len(predicates), dtype=np.int64)
-            labeled = np.split(data["labeled"], np.cumsum(counts)[:-1]) if len(predicates) and "labeled" in data \
-                else [np.zeros(0, dtype=np.int64)] * len(predicates)
-            usage_rows = data["usage"] if "usage" in data else np.zeros((len(predicates), 2), dtype=np.int64)
-            models, usage = {}, {}
-            for i, predicate in enumerate(predicates):
-                trained = bool(data["has_classifier"][i])
-                models[predicate] = PredicateModel(
-                    predicate, int(data["positives"][i]), int(data["negatives"][i]), float(data["kappa"][i]),
-                    data["weights"][i].copy() if trained else None, data["biases"][i].copy() if trained else None,
-                    data["context_kappa"][i].copy() if trained else None, labeled[i].copy())
-                if usage_rows[i].any():
-                    usage[predicate] = Usage(int(usage_rows[i][0]), int(usage_rows[i][1]))
-            dialogs = int(data["dialogs"]) if "dialogs" in data else 0
-            return cls(models, int(data["dim"]), contexts, usage, dialogs)
+    def load(cls, path: Path, world: tuple[int, int] | None = None) -> "ClassifierBank":
+        return cls.from_arrays(load_npz(path), world)
+
+    @classmethod
+    def from_arrays(cls, data: dict[str, np.ndarray], world: tuple[int, int] | None = None) -> "ClassifierBank":
+        cls.validate(data, world)
+        contexts = {str(n): (int(s), int(e)) for n, (s, e) in zip(data["context_names"], data["context_ranges"])}
+        predicates = data["predicates"].tolist()
+        # files of earlier versions lack the labelled objects and the usage
+        counts = data["labeled_counts"] if "labeled_counts" in data else np.zeros(len(predicates), dtype=np.int64)
+        labeled = np.split(data["labeled"], np.cumsum(counts)[:-1]) if len(predicates) and "labeled" in data \
+            else [np.zeros(0, dtype=np.int64)] * len(predicates)
+        usage_rows = data["usage"] if "usage" in data else np.zeros((len(predicates), 2), dtype=np.int64)
+        models, usage = {}, {}
+        for i, predicate in enumerate(predicates):
+            trained = bool(data["has_classifier"][i])
+            models[predicate] = PredicateModel(
+                predicate, int(data["positives"][i]), int(data["negatives"][i]), float(data["kappa"][i]),
+                data["weights"][i].copy() if trained else None, data["biases"][i].copy() if trained else None,
+                data["context_kappa"][i].copy() if trained else None, labeled[i].copy())
+            if usage_rows[i].any():
+                usage[predicate] = Usage(int(usage_rows[i][0]), int(usage_rows[i][1]))
+        dialogs = int(data["dialogs"]) if "dialogs" in data else 0
+        return cls(models, int(data["dim"]), contexts, usage, dialogs)

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.artifacts import load_npz, module_arrays, module_state
+from services.artifacts import (BOOL, FLOAT, INT, TEXT, check, load_npz, module_arrays, module_state, require,
+                                require_module)
 from services.grounding.attribute_net import best_thresholds
 from services.grounding.classifiers import MIN_PER_CLASS, ClassifierBank, PredicateModel, Usage, agreement
 from services.grounding.embedding import EmbeddingSettings, JointEmbedding
@@ -148,9 +149,48 @@ class EmbeddingBank(ClassifierBank):
                 arrays.update({f"{name}.{key}": value for key, value in index.to_arrays().items()})
         return arrays  # ClassifierBank's content_hash and save use it
 
+    @staticmethod
+    def validate(arrays: dict[str, np.ndarray], world: tuple[int, int] | None = None) -> None:
+        """Refuse (ArtifactError) arrays that are no embedding bank: the embedding's parameters of
+        one consistent shape, one row per word, thresholds in [0, 1], indexes as stored by
+        `VectorIndex.to_arrays`. world: the (objects, feature dimensions) the bank must fit."""
+        f = require(arrays, "embedding.f.weight", FLOAT, (None, None))
+        g = require(arrays, "embedding.g.weight", FLOAT, (f.shape[0], None))
+        check(world is None or f.shape[1] == world[1], f"embedding: images of {f.shape[1]} features, "
+                                                       f"the world's have {world and world[1]}")
+        require_module(arrays, "embedding",
+                       JointEmbedding(f.shape[1], g.shape[1], EmbeddingSettings(dim=f.shape[0])).model)
+        words = require(arrays, "predicates", TEXT, (None,))
+        n = len(words)
+        check(len(set(words.tolist())) == n, "predicates: a word appears twice")
+        for name in ("positives", "negatives"):
+            check((require(arrays, name, INT, (n,)) >= 0).all(), f"{name}: a negative count")
+        for name in ("kappa", "thresholds"):
+            values = require(arrays, name, FLOAT, (n,))
+            check(((values >= 0) & (values <= 1)).all(), f"{name}: outside [0, 1]")
+        require(arrays, "has_classifier", BOOL, (n,))
+        require(arrays, "vectors", FLOAT, (n, g.shape[1]))
+        counts = require(arrays, "labeled_counts", INT, (n,))
+        labeled = require(arrays, "labeled", INT, (None,))
+        check((counts >= 0).all() and int(counts.sum()) == len(labeled), "labeled_counts: do not add up")
+        check((labeled >= 0).all() and (world is None or (labeled < world[0]).all()),
+              "labeled: an object the world does not have")
+        check((require(arrays, "usage", INT, (n, 2)) >= 0).all(), "usage: a negative count")
+        check(int(require(arrays, "dim", INT, ())) == f.shape[1], "dim: not the embedding's image features")
+        check(int(require(arrays, "dialogs", INT, ())) >= 0, "dialogs: a negative count")
+        for name in ("image_index", "word_index"):
+            if f"{name}.index" in arrays or f"{name}.ids" in arrays:
+                require(arrays, f"{name}.index", "u", (None,))
+                require(arrays, f"{name}.ids", INT, (None,))
+
     @classmethod
-    def load(cls, path: Path, encoder=None) -> "EmbeddingBank":
-        arrays = load_npz(path)
+    def load(cls, path: Path, encoder=None, world: tuple[int, int] | None = None) -> "EmbeddingBank":
+        return cls.from_arrays(load_npz(path), encoder, world)
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], encoder=None,
+                    world: tuple[int, int] | None = None) -> "EmbeddingBank":
+        cls.validate(arrays, world)
         state = module_state(arrays, "embedding")
         embedding = JointEmbedding(state["f.weight"].shape[1], state["g.weight"].shape[1],
                                    EmbeddingSettings(dim=state["f.weight"].shape[0]))
@@ -174,12 +214,14 @@ class EmbeddingBank(ClassifierBank):
         return bank
 
 
-def bank_loader(encoder=None):
+def bank_loader(encoder=None, world: tuple[int, int] | None = None):
     """How services read "<agent>.classifiers": as whichever kind the trainer wrote, so a
     deployment's backend follows its trainer's (switched live with `opal swap trainer`).
-    encoder: the TextEncoder an embedding bank grounds unheard words with."""
+    encoder: the TextEncoder an embedding bank grounds unheard words with; world: the
+    (objects, feature dimensions) of the features the bank grounds (checked when given)."""
     def load(path: Path) -> ClassifierBank:
-        with np.load(path, allow_pickle=False) as data:
-            embedded = "embedding.f.weight" in data.files
-        return EmbeddingBank.load(path, encoder) if embedded else ClassifierBank.load(path)
+        arrays = load_npz(path)
+        if "embedding.f.weight" in arrays:
+            return EmbeddingBank.from_arrays(arrays, encoder, world)
+        return ClassifierBank.from_arrays(arrays, world)
     return load

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.messages import CommandStep
-from services.artifacts import content_hash, load_npz, save_npz
+from services.artifacts import FLOAT, check, content_hash, load_npz, require, save_npz
 from services.policy.command_summary import DIM, SUMMARY_ACTS
 from services.policy.ktdq import KTDQ
 
@@ -102,9 +102,19 @@ class CommandPolicy:
     def save(self, path: Path | str) -> None:
         save_npz(Path(path), self.arrays())
 
+    @staticmethod
+    def validate(arrays: dict[str, np.ndarray]) -> None:
+        """Refuse (ArtifactError) arrays that are no KTD-Q policy: theta over every summary act's
+        features and a symmetric covariance P of the same size."""
+        dim = DIM * len(SUMMARY_ACTS)
+        require(arrays, "theta", FLOAT, (dim,))
+        covariance = require(arrays, "P", FLOAT, (dim, dim))
+        check(np.allclose(covariance, covariance.T), "P: not symmetric")
+
     @classmethod
     def load(cls, path: Path | str) -> CommandPolicy:
         arrays = load_npz(Path(path))
+        cls.validate(arrays)
         policy = cls()
         policy.learner.theta, policy.learner.P = arrays["theta"], arrays["P"]
         return policy

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.messages import Candidates
-from services.artifacts import content_hash, save_npz
+from services.artifacts import FLOAT, TEXT, check, content_hash, load_npz, require, save_npz
 from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
 
 # f(s, a) = [is_guess, guess features (guess only), is_label, is_example, query features (queries only)]
@@ -120,12 +120,22 @@ class ReinforcePolicy:
     def save(self, path: Path) -> None:
         save_npz(path, self.arrays())
 
+    @staticmethod
+    def validate(arrays: dict[str, np.ndarray]) -> None:
+        """Refuse (ArtifactError) arrays that are no policy of this code: theta over FEATURE_NAMES,
+        a positive learning rate and reward scale, gamma in [0, 1]."""
+        features = require(arrays, "features", TEXT, (None,))
+        check(tuple(features.tolist()) == FEATURE_NAMES,
+              f"policy features {features.tolist()[:8]} are not {FEATURE_NAMES[:8]} (another opal version?)")
+        require(arrays, "theta", FLOAT, (DIM,))
+        learning_rate, gamma, reward_scale = require(arrays, "hyper", FLOAT, (3,)).tolist()
+        check(learning_rate > 0 and reward_scale > 0 and 0 <= gamma <= 1, "hyper: out of range")
+
     @classmethod
     def load(cls, path: Path) -> "ReinforcePolicy":
-        with np.load(path, allow_pickle=False) as data:
-            if tuple(data["features"].tolist()) != FEATURE_NAMES:
-                raise ValueError(f"{path}: policy features {data['features'].tolist()} are not {FEATURE_NAMES}")
-            learning_rate, gamma, reward_scale = data["hyper"].tolist()
-            policy = cls(len(data["theta"]), learning_rate, gamma, reward_scale)
-            policy.theta = data["theta"].copy()
+        arrays = load_npz(path)
+        cls.validate(arrays)
+        learning_rate, gamma, reward_scale = arrays["hyper"].tolist()
+        policy = cls(DIM, learning_rate, gamma, reward_scale)
+        policy.theta = arrays["theta"].copy()
         return policy

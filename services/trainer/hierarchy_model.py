@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from services.artifacts import content_hash, load_npz, module_arrays, module_state, save_npz
+from services.artifacts import (BOOL, FLOAT, INT, TEXT, check, content_hash, load_npz, module_arrays, module_state,
+                                require, require_module, save_npz)
 from services.grounding.attribute_net import AttributeNet, AttributeNetSettings
-from services.policy.hierarchical_learned import Condition, HierarchicalPolicy
+from services.policy.hierarchical_learned import LEARNERS, Condition, HierarchicalPolicy
 from services.policy.hierarchical_static import StaticHierarchySettings
 from services.selection.hierarchical_candidates import DescriptionHistory
 from services.trainer.model_store import AnnouncedModels
@@ -52,9 +53,38 @@ class HierarchyModel:
     def save(self, path: Path) -> None:
         save_npz(path, self.arrays())
 
+    @staticmethod
+    def validate(arrays: dict[str, np.ndarray]) -> None:
+        """Refuse (ArtifactError) arrays that are no hierarchy model: the net's parameters of one
+        consistent shape, one threshold, F1 and history entry per attribute, a condition this code
+        knows, and exactly the parameters of its learned levels."""
+        first = require(arrays, "net.psi.0.weight", FLOAT, (None, None))
+        attributes = require(arrays, "net.psi.2.weight", FLOAT, (None, first.shape[0])).shape[0]
+        require_module(arrays, "net", AttributeNet(first.shape[1], attributes,
+                                                   AttributeNetSettings(hidden=first.shape[0])).network)
+        for name in ("net_thresholds", "f1", "history_used", "history_succeeded"):
+            values = require(arrays, name, FLOAT, (attributes,))
+            check(name.startswith("history") or ((values >= 0) & (values <= 1)).all(), f"{name}: outside [0, 1]")
+        used, succeeded = arrays["history_used"], arrays["history_succeeded"]
+        dialogs = int(require(arrays, "history_dialogs", INT, ()))
+        check(((0 <= succeeded) & (succeeded <= used) & (used <= dialogs)).all(), "history: counts disagree")
+        require(arrays, "known", BOOL, (None, attributes))
+        decision, clarification, al = require(arrays, "condition", TEXT, (3,)).tolist()
+        levels = ("static", *LEARNERS)
+        check(decision in levels and clarification in (*levels, "none") and al in levels,
+              f"condition {(decision, clarification, al)} is not one this code knows")
+        policy = Condition(decision, clarification, al).policy(StaticHierarchySettings(), seed=0)
+        expected = {f"level.{name}.{i}": p.shape for name in LEVELS if getattr(policy, name) is not None
+                    for i, p in enumerate(getattr(policy, name).parameters())}
+        given = {name for name in arrays if name.startswith("level.")}
+        check(given == set(expected), f"levels: parameters {sorted(given)[:8]} are not {sorted(expected)[:8]}")
+        for name, shape in expected.items():
+            require(arrays, name, FLOAT, shape)
+
     @classmethod
     def load(cls, path: Path) -> "HierarchyModel":
         arrays = load_npz(path)
+        cls.validate(arrays)
         state = module_state(arrays, "net")
         net = AttributeNet(state["psi.0.weight"].shape[1], state["psi.2.weight"].shape[0],
                            AttributeNetSettings(hidden=state["psi.0.weight"].shape[0]))

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.artifacts import content_hash, load_npz, save_npz
+from services.artifacts import FLOAT, TEXT, check, content_hash, load_npz, require, save_npz
 from services.nlu.ccg.categories import Category, category, combine
 from services.nlu.ccg.lexicon import CANDIDATES_PER_CATEGORY, MAX_PHRASE, SKIP, Entry, Lexicon, tokenize
 from services.nlu.ccg.logic import Term, apply
@@ -215,7 +215,15 @@ class SemanticParser:
     def save(self, path: Path | str) -> None:
         save_npz(Path(path), self.arrays())
 
+    @staticmethod
+    def validate(arrays: dict[str, np.ndarray]) -> None:
+        """Refuse (ArtifactError) arrays that are no parser: one finite weight per distinct feature name."""
+        names = require(arrays, "names", TEXT, (None,))
+        require(arrays, "values", FLOAT, (len(names),))
+        check(len(set(names.tolist())) == len(names), "names: a feature appears twice")
+
     @classmethod
     def load(cls, world: OfficeWorld, path: Path | str, **kwargs) -> SemanticParser:
         arrays = load_npz(Path(path))
+        cls.validate(arrays)
         return cls(world, dict(zip(arrays["names"].tolist(), arrays["values"].tolist())), **kwargs)
