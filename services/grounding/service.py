@@ -8,7 +8,7 @@ import dataclasses
 
 import numpy as np
 
-from schemas.messages import AttributeGrounding, Grounding, ModelVersion, PredicateInfo, Understanding
+from schemas.messages import AttributeGrounding, Grounding, PredicateInfo, Understanding
 from services.grounding.attribute_belief import guess as best_image
 from services.grounding.attribute_belief import active_sets, log_belief
 from services.grounding.classifiers import ClassifierBank, Usage
@@ -21,7 +21,7 @@ from services.runtime.seeding import turn_rng
 from services.runtime.service import Service
 from services.selection.neighbours import NEIGHBOURS, ObjectIndex, unlabeled_among
 from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
-from services.trainer.model_store import ModelStore, agent_of, classifiers_model
+from services.trainer.model_store import AnnouncedModels, ModelStore, agent_of
 from services.worlds.context import feature_contexts, office_world, policy_pool_cache, world_and_features
 
 
@@ -92,29 +92,19 @@ class GroundingService(Service):
         self.contexts = feature_contexts(self.settings)
         self.index = ObjectIndex(self.features)
         self.store = ModelStore(self.settings.run_dir / "models")
-        self.banks: dict[str, ClassifierBank] = {}
         self.hierarchies = HierarchyModels(self, self.store)
-        self.load_bank = bank_loader(TextEncoder(self.settings.cache_dir))  # MiniLM loads at its first use
-        for name in self.store.names():  # warm start after a restart: latest version on disk
-            version = self.store.latest(name) if name.endswith(".classifiers") else None
-            if version is not None:
-                self._swap(name, version, self.load_bank(self.store.path(name, version)))
+        # MiniLM loads at its first use; a bank must fit this world's features
+        load_bank = bank_loader(TextEncoder(self.settings.cache_dir), self.features.shape)
+        self.classifiers = AnnouncedModels(self, self.store, ".classifiers", load_bank, warm_start=True)
         office = office_world(self.settings)
         self.office_kb, self.goal_space = KnowledgeBase(office), GoalSpace(office)
-        self.on_models(self._on_model)
+        self.on_models(lambda announced: self.hierarchies.take(announced) or self.classifiers.take(announced))
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
 
-    def _swap(self, name: str, version: int, bank: ClassifierBank) -> None:
-        self.banks[agent_of(name)] = bank
-        self.models[name] = version
-
-    def _on_model(self, announced: ModelVersion) -> None:
-        if self.hierarchies.take(announced):
-            return
-        if not announced.name.endswith(".classifiers") or announced.version <= self.models.get(announced.name, 0):
-            return
-        bank = self.store.fetch_verified(announced, self.bus, self.ns, self.load_bank)
-        self._swap(announced.name, announced.version, bank)
+    @property
+    def banks(self) -> dict[str, ClassifierBank]:
+        """Each agent's classifier bank in use."""
+        return {agent_of(name): bank for name, bank in self.classifiers.loaded.items()}
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:
         agent = understanding.state.agent
@@ -127,10 +117,8 @@ class GroundingService(Service):
             pools = policy_pool_cache(self.settings).pools(h.split_seed, h.split_fractions, h.sensitive)
             self.emit(ground_attributes(understanding, model, self.features, pools, versions))
             return
-        bank = self.banks.get(agent) or self.empty_bank()
-        name = classifiers_model(agent)
-        versions = {name: self.models[name]} if name in self.models else {}
-        self.emit(ground(understanding, bank, self.features, versions, self.index))
+        bank, versions = self.classifiers.get(agent)
+        self.emit(ground(understanding, bank or self.empty_bank(), self.features, versions, self.index))
 
     def empty_bank(self) -> ClassifierBank:
         """An agent the trainer has not trained yet: grounds nothing, whichever the backend."""

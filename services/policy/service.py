@@ -76,12 +76,7 @@ class PolicyService(Service):
 
     def setup(self) -> None:
         self.store = ModelStore(self.settings.run_dir / "models")
-        self.policies: dict[str, ReinforcePolicy] = {}
-        for name in self.store.names():  # warm start after a restart: latest version on disk
-            version = self.store.latest(name) if name.endswith(".policy") else None
-            if version is not None:
-                self.policies[name] = ReinforcePolicy.load(self.store.path(name, version))
-                self.models[name] = version
+        self.learned = AnnouncedModels(self, self.store, ".policy", ReinforcePolicy.load, warm_start=True)
         self.hierarchies = HierarchyModels(self, self.store)
         self.office = office_world(self.settings)
         self.command_policies = AnnouncedModels(self, self.store, ".command-policy", CommandPolicy.load,
@@ -101,12 +96,7 @@ class PolicyService(Service):
         self.emit(decide_command(candidates, policy, self.office, versions))
 
     def _on_model(self, announced: ModelVersion) -> None:
-        if self.hierarchies.take(announced) or self.command_policies.take(announced):
-            return
-        if not announced.name.endswith(".policy") or announced.version <= self.models.get(announced.name, 0):
-            return
-        self.policies[announced.name] = self.store.fetch_verified(announced, self.bus, self.ns, ReinforcePolicy.load)
-        self.models[announced.name] = announced.version
+        self.hierarchies.take(announced) or self.command_policies.take(announced) or self.learned.take(announced)
 
     def _on_candidates(self, candidates: Candidates, key: str) -> None:
         state = candidates.state
@@ -116,5 +106,5 @@ class PolicyService(Service):
             return
         learned = None
         if state.policy != "static" and state.phase != "initialisation":
-            learned = self.policies.get(state.policy) or ReinforcePolicy()  # not updated yet: uniform
+            learned = self.learned.loaded.get(state.policy) or ReinforcePolicy()  # not updated yet: uniform
         self.emit(decide_oal(candidates, learned, rng))

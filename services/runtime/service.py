@@ -31,6 +31,7 @@ log = logging.getLogger("opal")
 
 Handler = Callable[[Any, str], None]
 RAW = object()  # route marker: the handler gets the undecoded bytes (the recorder keeps even bad input)
+CALL = object()  # inbox marker: work handed to the worker (`call_soon`)
 
 
 @dataclass
@@ -195,6 +196,11 @@ class Service:
     def on_models(self, handler: Callable[[ModelVersion], None]) -> None:
         self.on("models/**", ModelVersion, lambda msg, key: handler(msg), shared=True)
 
+    def call_soon(self, key: str, work: Callable[[], None]) -> None:
+        """Run `work` on the worker thread, in order with the messages (e.g. a model fetched in the
+        background is swapped in between two turns); its failure is a BusError about `key`."""
+        self._inbox.put((key, b"", CALL, work, True, time.time_ns()))
+
     def emit(self, message: Any) -> None:
         self.bus.publish(message.key(self.ns), encode(message, source=f"{self.name}/{self.instance}"), reliable=True)
 
@@ -269,6 +275,9 @@ class Service:
                 key, payload, message_type, handler, shared, received_ns = self._inbox.get(timeout=0.2)
             except queue.Empty:
                 self._guarded("idle", self.idle)
+                continue
+            if message_type is CALL:
+                self._guarded(key, handler)
                 continue
             try:
                 envelope = decode_envelope(payload)

@@ -1,13 +1,29 @@
-"""Versioned model artifacts on disk: <run_dir>/models/<name>/<version>/model.npz (no pickle)."""
+"""Versioned model artifacts on disk: <run_dir>/models/<name>/<version>/model.npz (no pickle).
+
+A version the trainer wrote is a folder with its model.npz; one fetched over the bus (a trainer
+on another host, or a forger) carries a `fetched` file beside it too, so the trainer numbers its
+next version only from versions it wrote itself. Fetched bytes arrive in models/.incoming/,
+and enter the store only once they load, pass their model class's checks and match the
+announced hash. A version found corrupt (on disk at start, or when announced) is moved to
+models/.quarantine/<name>.<version>.<time> and the previous valid one is used.
+"""
 from __future__ import annotations
 
+import logging
 import os
+import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Protocol, TypeVar
 
-from schemas.messages import ModelVersion, artifact_key, valid_model_name
+from schemas.messages import MAX_MODEL_VERSION, ModelVersion, artifact_key, valid_model_name
+from services.artifacts import MAX_ARTIFACT_BYTES, ArtifactError
 from services.grounding.classifiers import ClassifierBank
+
+log = logging.getLogger("opal")
+
+ANNOUNCEMENT_TIMEOUT_S = 5.0  # an artifact query without a reply by then is given up (off the worker thread)
 
 
 class Artifact(Protocol):
@@ -20,14 +36,27 @@ A = TypeVar("A", bound=Artifact)
 
 
 class ModelStore:
+    FETCHED = "fetched"  # marker beside the model.npz of a version fetched over the bus
+    INCOMING = ".incoming"
+    QUARANTINE = ".quarantine"
+
     def __init__(self, root: Path):
         self.root = Path(root)
 
     def versions(self, name: str) -> list[int]:
+        """Every version of `name` in the store (only folders named by a version in bounds count)."""
         folder = self.root / name
-        if not folder.is_dir():
+        if not valid_model_name(name) or not folder.is_dir():
             return []
-        return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and (p / "model.npz").exists())
+        found = (int(p.name) for p in folder.iterdir() if p.name.isdigit() and len(p.name) <= 10)
+        return sorted(v for v in found if 1 <= v <= MAX_MODEL_VERSION and self.path(name, v).exists())
+
+    def own_versions(self, name: str) -> list[int]:
+        """The versions written here (by the trainer), not fetched from the bus."""
+        return [v for v in self.versions(name) if not self.fetched(name, v)]
+
+    def fetched(self, name: str, version: int) -> bool:
+        return (self.path(name, version).parent / self.FETCHED).exists()
 
     def latest(self, name: str) -> int | None:
         versions = self.versions(name)
@@ -39,41 +68,91 @@ class ModelStore:
         return self.root / name / str(int(version)) / "model.npz"
 
     def save(self, name: str, model: Artifact) -> tuple[int, Path]:
-        version = (self.latest(name) or 0) + 1
+        """The trainer's next version: after the last it wrote itself, never after a fetched one
+        (a forged announcement must not move the trainer's numbering)."""
+        own = self.own_versions(name)
+        version = (own[-1] if own else 0) + 1
+        if version > MAX_MODEL_VERSION:
+            raise ValueError(f"{name}: no version left after {own[-1]} (bound {MAX_MODEL_VERSION})")
         path = self.path(name, version)
         path.parent.mkdir(parents=True, exist_ok=True)
         model.save(path)
+        (path.parent / self.FETCHED).unlink(missing_ok=True)  # a fetched (forged) one of that number is replaced
         return version, path
 
-    def fetch_verified(self, announced: ModelVersion, bus, ns: str, load: Callable[[Path], A]) -> A:
-        """The announced model: from this store (the trainer's, on the same run dir), else its bytes
-        over the bus from the trainer's queryable. Fetched bytes enter the store only once they
-        load and match the announced content hash, so a refused artifact never becomes its latest."""
-        local = self.path(announced.name, announced.version)
-        if local.is_file():
-            model = load(local)
-        else:
-            replies = bus.query(artifact_key(ns, announced.name, announced.version), timeout=10.0)
-            data = next((payload for _, payload in replies if payload), None)
-            if data is None:
-                raise FileNotFoundError(f"no trainer serves {announced.name} v{announced.version}")
-            local.parent.mkdir(parents=True, exist_ok=True)
-            incoming = local.with_name("incoming.npz")
-            incoming.write_bytes(data)
+    def quarantine(self, name: str, version: int, why: str) -> Path:
+        """Move a version out of the store (kept for a look, never loaded again)."""
+        folder = self.path(name, version).parent
+        target = self.root / self.QUARANTINE / f"{name}.{version}.{time.time_ns()}"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.replace(folder, target)
+            (target / "why.txt").write_text(why + "\n")
+        except FileNotFoundError:  # another service of this run dir moved it first
+            pass
+        log.warning("%s v%d quarantined to %s: %s", name, version, target, why)
+        return target
+
+    def load_latest(self, name: str, load: Callable[[Path], A], refused: Callable[[str], None],
+                    own: bool = False) -> tuple[int, A] | None:
+        """The newest version that loads (warm start): each corrupt one is quarantined and said
+        once to `refused`. Versions the trainer wrote here come first (`own`: only those): a
+        fetched version above them on the trainer's own host can only be forged."""
+        written = self.own_versions(name)
+        for version in reversed(written if own or written else self.versions(name)):
             try:
+                return version, load(self.path(name, version))
+            except Exception as exc:  # junk on disk: never the latest again
+                why = f"{name} v{version} on disk: {refusal(exc)}"
+                self.quarantine(name, version, why)
+                refused(f"refused: {why}; the previous valid version is used")
+        return None
+
+    def fetch_verified(self, announced: ModelVersion, bus, ns: str, load: Callable[[Path], A],
+                       timeout: float = ANNOUNCEMENT_TIMEOUT_S) -> A:
+        """The announced model: from this store (the trainer's, on the same run dir), else its bytes
+        over the bus from the trainer's queryable (within `timeout`). Fetched bytes enter the store
+        only once they load, pass their checks and match the announced content hash."""
+        name, version = announced.name, announced.version
+        local = self.path(name, version)
+        if local.is_file():
+            try:
+                model = load(local)
+            except Exception as exc:
+                self.quarantine(name, version, f"{name} v{version} on disk: {refusal(exc)}")
+                raise
+            self._check(announced, model)
+            return model
+        replies = bus.query(artifact_key(ns, name, version), timeout=timeout)
+        answers = [payload for _, payload in replies if payload]
+        if not answers:
+            raise TimeoutError(f"no reply with {name} v{version} within {timeout:g}s; the model in use is kept")
+        problems = []
+        for data in answers:  # a forger may answer beside the trainer: the first that checks out
+            if len(data) > MAX_ARTIFACT_BYTES:
+                problems.append(f"{len(data)} bytes exceed the {MAX_ARTIFACT_BYTES}-byte bound")
+                continue
+            incoming = self.root / self.INCOMING / f"{name}.{version}.{os.getpid()}.{time.time_ns()}.npz"
+            incoming.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                incoming.write_bytes(data)
                 model = load(incoming)
                 self._check(announced, model)
+                local.parent.mkdir(parents=True, exist_ok=True)
+                (local.parent / self.FETCHED).touch()
                 os.replace(incoming, local)
+                return model
+            except Exception as exc:
+                problems.append(refusal(exc))
             finally:
                 incoming.unlink(missing_ok=True)
-            return model
-        self._check(announced, model)
-        return model
+        raise ArtifactError(f"{name} v{version} refused: {'; '.join(problems)}; the model in use is kept")
 
     @staticmethod
     def _check(announced: ModelVersion, model: Artifact) -> None:
         if model.content_hash() != announced.content_hash:
-            raise ValueError(f"{announced.name} v{announced.version}: content hash mismatch; the model in use is kept")
+            raise ArtifactError(f"{announced.name} v{announced.version}: content hash mismatch; "
+                                f"the model in use is kept")
 
     def load(self, name: str, version: int) -> ClassifierBank:
         return ClassifierBank.load(self.path(name, version))
@@ -81,7 +160,11 @@ class ModelStore:
     def names(self) -> list[str]:
         if not self.root.is_dir():
             return []
-        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and valid_model_name(p.name))
+
+
+def refusal(exc: Exception) -> str:
+    return str(exc) if isinstance(exc, ArtifactError) else f"{type(exc).__name__}: {exc}"
 
 
 def classifiers_model(agent: str) -> str:
@@ -105,31 +188,69 @@ def command_policy_model(agent: str) -> str:
 
 class AnnouncedModels:
     """The models of one kind (names ending in `suffix`) a service acts with: each agent's latest
-    announced version, fetched from the trainer when not on this host, its content hash checked.
-    With `warm_start`, the latest version in the store is in use from the start (after a restart)."""
+    announced version. An announcement is fetched and checked off the worker thread (a silent or
+    slow announcer cannot stall dialogs); the checked model is then swapped in on the worker
+    (`Service.call_soon`), so a swap still lands between two turns. A version not newer than the
+    one in use is ignored; one refused, or not fetched within ANNOUNCEMENT_TIMEOUT_S, is one
+    BusError and the one in use stays. With `warm_start`, the latest valid version in the store
+    is in use from the start (after a restart)."""
 
     def __init__(self, service, store: ModelStore, suffix: str, load: Callable[[Path], object],
-                 warm_start: bool = False):
+                 warm_start: bool = False, timeout: float = ANNOUNCEMENT_TIMEOUT_S):
         self.service = service
         self.store = store
         self.suffix = suffix
         self.load = load
+        self.timeout = timeout
         self.loaded: dict[str, object] = {}
+        self.fetching: dict[str, ModelVersion] = {}  # name -> the announcement being fetched
+        self.waiting: dict[str, ModelVersion] = {}  # name -> the newest announcement after it
+        self._fetcher = ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"{service.name}-fetch")
         for name in store.names() if warm_start else ():
-            version = store.latest(name) if name.endswith(suffix) else None
-            if version is not None:
-                self.loaded[name] = load(store.path(name, version))
-                service.models[name] = version
+            if name.endswith(suffix):
+                found = store.load_latest(name, load, lambda error, n=name: service.report_error(
+                    f"models/{n}", error))
+                if found is not None:
+                    service.models[name], self.loaded[name] = found
 
-    def take(self, announced) -> bool:
-        """Load an announced newer version; whether the announcement was one of these models."""
-        if not announced.name.endswith(self.suffix):
+    def take(self, announced: ModelVersion) -> bool:
+        """Fetch an announced newer version; whether the announcement was one of these models."""
+        name = announced.name
+        if not name.endswith(self.suffix):
             return False
-        service = self.service
-        if announced.version > service.models.get(announced.name, 0):
-            self.loaded[announced.name] = self.store.fetch_verified(announced, service.bus, service.ns, self.load)
-            service.models[announced.name] = announced.version
+        if announced.version <= self.service.models.get(name, 0):
+            return True
+        if name in self.fetching:  # one fetch per model at a time; the newest waits for it
+            if name not in self.waiting or announced.version > self.waiting[name].version:
+                self.waiting[name] = announced
+            return True
+        self._fetch(announced)
         return True
+
+    def _fetch(self, announced: ModelVersion) -> None:
+        self.fetching[announced.name] = announced
+        service = self.service
+
+        def fetch() -> None:  # on a fetcher thread
+            try:
+                result = self.store.fetch_verified(announced, service.bus, service.ns, self.load, self.timeout)
+            except Exception as exc:
+                result = exc
+            service.call_soon(f"models/{announced.name}", lambda: self._fetched(announced, result))
+        self._fetcher.submit(fetch)
+
+    def _fetched(self, announced: ModelVersion, result) -> None:
+        """On the worker: swap the checked model in, or report why not; then the next waiting."""
+        name = announced.name
+        del self.fetching[name]
+        if isinstance(result, Exception):
+            self.service.report_error(f"models/{name}", f"refused: {refusal(result)}")
+        elif announced.version > self.service.models.get(name, 0):
+            self.loaded[name] = result
+            self.service.models[name] = announced.version
+        following = self.waiting.pop(name, None)
+        if following is not None and following.version > self.service.models.get(name, 0):
+            self._fetch(following)
 
     def get(self, agent: str) -> tuple[object | None, dict[str, int]]:
         """The agent's model and its version (for the messages' model_versions), or None before any."""
@@ -145,3 +266,5 @@ class AnnouncedModels:
             raise LookupError(f"no model {agent}{self.suffix} announced yet")
         return model, versions
 
+    def close(self) -> None:
+        self._fetcher.shutdown(wait=False, cancel_futures=True)

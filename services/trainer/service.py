@@ -89,12 +89,12 @@ class TrainerService(Service):
         self.decisions: OrderedDict[str, dict] = OrderedDict()  # open policy-learning dialogs' messages
         self.last_turns: OrderedDict[str, int] = OrderedDict()  # finished ones: the turn of their guess
         self.encoder = TextEncoder(self.settings.cache_dir)  # MiniLM loads at its first use
+        load_bank = bank_loader(self.encoder, self.features.shape)
         for agent in self.labels.agents():  # resume after a restart
             name = classifiers_model(agent)
-            version = self.store.latest(name)
-            if version is not None:
-                self.banks[agent] = bank_loader(self.encoder)(self.store.path(name, version))
-                self.models[name] = version
+            found = self._load_latest(name, load_bank)
+            if found is not None:
+                self.models[name], self.banks[agent] = found
             # labels may have been stored after the last saved version: refit everything once
             self.changed[agent] = set(self.labels.heard(agent))
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
@@ -123,6 +123,11 @@ class TrainerService(Service):
             self._resume_command_agent(agent)
         self.on("trainer/command-reset", CommandReset, lambda reset, key: self._on_command_reset(reset))
         self.on("trainer/command-barrier", CommandBarrier, lambda barrier, key: self._on_command_barrier(barrier))
+
+    def _load_latest(self, name: str, load):
+        """(version, model) of the newest version this trainer wrote that loads, or None; a
+        corrupt one is quarantined with one BusError (never a crash loop)."""
+        return self.store.load_latest(name, load, lambda error: self.report_error(f"models/{name}", error), own=True)
 
     # -- labels ---------------------------------------------------------------
     def _learn(self, labels: list[Label], publish: bool) -> None:
@@ -254,9 +259,8 @@ class TrainerService(Service):
             self.emit(announced)
             return announced
         if name not in self.policies:
-            latest = self.store.latest(name)
-            self.policies[name] = ReinforcePolicy.load(self.store.path(name, latest)) if latest else \
-                ReinforcePolicy(learning_rate=LEARNING_RATE)
+            found = self._load_latest(name, ReinforcePolicy.load)
+            self.policies[name] = found[1] if found else ReinforcePolicy(learning_rate=LEARNING_RATE)
         messages = [decode(payload) for payload in self.labels.decisions(barrier.sessions)]
         episodes = episodes_from_messages(messages)
         policy = self.policies[name]
@@ -277,12 +281,10 @@ class TrainerService(Service):
         models = CommandAgentModels.fresh(self.office, goals)
         models.policy_ready = ready
         parser, policy = parser_model(agent), command_policy_model(agent)
-        if (version := self.store.latest(parser)) is not None:
-            models.parser = SemanticParser.load(self.office, self.store.path(parser, version))
-            self.models[parser] = version
-        if (version := self.store.latest(policy)) is not None:
-            models.policy = CommandPolicy.load(self.store.path(policy, version))
-            self.models[policy] = version
+        if (found := self._load_latest(parser, lambda path: SemanticParser.load(self.office, path))) is not None:
+            self.models[parser], models.parser = found
+        if (found := self._load_latest(policy, CommandPolicy.load)) is not None:
+            self.models[policy], models.policy = found
         models.dialogs = {o.state.session: o for o in outcomes}
         self.command_agents[agent] = models
 
@@ -470,8 +472,10 @@ class TrainerService(Service):
         parts = key.split("/")
         if len(parts) != 5 or not parts[4].isdigit() or not valid_model_name(parts[3]):
             return b""
-        path = self.store.path(parts[3], int(parts[4]))
-        return path.read_bytes() if path.is_file() and path.resolve().is_relative_to(self.store.root.resolve()) else b""
+        name, version = parts[3], int(parts[4])
+        path = self.store.path(name, version)
+        own = path.is_file() and not self.store.fetched(name, version)  # never pass on what others announced
+        return path.read_bytes() if own and path.resolve().is_relative_to(self.store.root.resolve()) else b""
 
     def teardown(self) -> None:
         self.labels.close()
