@@ -192,6 +192,128 @@ def test_trainer_publishes_models_that_grounding_uses(deployment):
     wait_until(grounding_version, 10, message="grounding on the latest model")
 
 
+def health_of(bus, ns: str, service: str) -> dict:
+    import msgpack
+    (instance,) = live_services(bus, ns)[service]
+    return msgpack.unpackb(bus.query(f"opal/{ns}/health/{service}/{instance}")[0][1])
+
+
+def grounding_errors(bus, ns: str) -> list[BusError]:
+    errors: list[BusError] = []
+    bus.subscribe(f"opal/{ns}/errors", lambda key, payload: errors.append(decode(payload)))
+    return errors
+
+
+def forged(name: str, version: int) -> ModelVersion:
+    return ModelVersion(name=name, version=version, content_hash="0" * 64, path="/nowhere/model.npz")
+
+
+def test_a_silent_announcer_does_not_stall_dialogs_and_is_one_bus_error(deployment):
+    """Its artifact query never replies: grounding fetches off its worker thread, so dialogs go on
+    while the fetch waits; after the announcement timeout, one BusError and the model in use stays."""
+    from services.trainer.model_store import ANNOUNCEMENT_TIMEOUT_S
+    bus, ns = deployment["bus"], deployment["settings"].ns
+    name, version = "inquisitive-it.classifiers", 10**6
+    in_use = health_of(bus, ns, "grounding")["models"].get(name, 0)
+    errors = grounding_errors(bus, ns)
+    held = []  # queries kept unanswered until the asker gives up
+    silent = bus.session.declare_queryable(f"opal/{ns}/artifacts/{name}/{version}", held.append)
+    try:
+        announced = forged(name, version)
+        bus.publish(announced.key(ns), encode(announced))
+        wait_until(lambda: held, 10, message="grounding asking for the artifact")
+        outcomes = run_dialogs(deployment, 1, "silent", first=30)
+        assert len(outcomes) == 1 and not [e for e in errors if e.service == "grounding"], \
+            "the dialog completed while the fetch still waited"
+        wait_until(lambda: [e for e in errors if e.service == "grounding"], ANNOUNCEMENT_TIMEOUT_S + 15,
+                   message="a BusError for the silent announcement")
+        time.sleep(0.5)
+        (error,) = [e for e in errors if e.service == "grounding"]
+        assert "no reply" in error.error and f"v{version}" in error.error
+        # the forged version is not in use (a version the trainer announced meanwhile may be)
+        assert in_use <= health_of(bus, ns, "grounding")["models"].get(name, 0) < version
+    finally:
+        held.clear()
+        silent.undeclare()
+
+
+def zip_bomb(megabytes: int) -> bytes:
+    """An npz of one uint8 array of `megabytes` MB of zeros, deflated to about 1/1000 of that."""
+    import io
+    import zipfile
+
+    import numpy as np
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        with archive.open("weights.npy", "w", force_zip64=True) as member:
+            np.lib.format.write_array_header_1_0(member, {"descr": "|u1", "fortran_order": False,
+                                                          "shape": (megabytes * 2**20,)})
+            for _ in range(megabytes):
+                member.write(bytes(2**20))
+    return buffer.getvalue()
+
+
+def memory_kb(pid: int, field: str) -> int:
+    line, = [row for row in Path(f"/proc/{pid}/status").read_text().splitlines() if row.startswith(field + ":")]
+    return int(line.split()[1])
+
+
+def test_a_zip_bomb_artifact_is_refused_without_growing_memory(deployment):
+    from services.artifacts import MAX_UNCOMPRESSED_BYTES
+    bus, ns = deployment["bus"], deployment["settings"].ns
+    name, version = "inquisitive-it.classifiers", 2 * 10**6
+    bomb = zip_bomb(2 * MAX_UNCOMPRESSED_BYTES // 2**20)
+    assert len(bomb) < 2**20
+    pid = service_pids(bus, ns)["grounding"]
+    rss, peak = memory_kb(pid, "VmRSS"), memory_kb(pid, "VmHWM")
+    errors = grounding_errors(bus, ns)
+    serving = bus.declare_queryable(f"opal/{ns}/artifacts/{name}/{version}", lambda key, payload: bomb)
+    try:
+        announced = forged(name, version)
+        bus.publish(announced.key(ns), encode(announced))
+        wait_until(lambda: [e for e in errors if e.service == "grounding"], 30, message="the bomb refused")
+        (error,) = [e for e in errors if e.service == "grounding"]
+        assert "refused" in error.error and "exceed" in error.error
+        # never decompressed: the peak stays below what the bomb's array alone would take
+        assert memory_kb(pid, "VmHWM") < max(peak, rss + MAX_UNCOMPRESSED_BYTES // 1024)
+        assert not (deployment["settings"].run_dir / "models" / name / str(version)).exists()
+        assert len(run_dialogs(deployment, 1, "bomb", first=31)) == 1
+    finally:
+        serving()
+
+
+def test_a_corrupt_latest_version_on_disk_is_skipped_at_start(deployment):
+    """grounding restarts onto a truncated latest model.npz: it quarantines it with one BusError,
+    uses the previous version, and stays up (no crash loop)."""
+    from services.trainer.model_store import ModelStore
+    bus, settings = deployment["bus"], deployment["settings"]
+    ns, store = settings.ns, ModelStore(settings.run_dir / "models")
+    trained = "inquisitive-it.classifiers"
+    if store.latest(trained) is None:
+        run_dialogs(deployment, 2, "before-corrupt", first=32)
+        wait_until(lambda: store.latest(trained), 30, message="a version on disk")
+    # an agent the trainer does not retrain meanwhile: v1 valid, v2 (the latest) truncated
+    name, good = "warm-it.classifiers", 1
+    valid = store.path(trained, store.latest(trained)).read_bytes()
+    for version, data in ((good, valid), (good + 1, valid[:1000])):
+        store.path(name, version).parent.mkdir(parents=True)
+        store.path(name, version).write_bytes(data)
+    corrupt = store.path(name, good + 1)
+    errors = grounding_errors(bus, ns)
+    before = service_pids(bus, ns)["grounding"]
+    os.kill(before, signal.SIGKILL)
+    wait_until(lambda: service_pids(bus, ns).get("grounding") not in (None, before), 60, message="grounding back")
+    assert health_of(bus, ns, "grounding")["models"][name] == good
+    wait_until(lambda: [e for e in errors if e.service == "grounding"], 10, message="the BusError")
+    (error,) = [e for e in errors if e.service == "grounding"]
+    assert f"{name} v{good + 1} on disk" in error.error and "previous valid version" in error.error
+    assert store.versions(name)[-1] == good and not corrupt.parent.exists()
+    assert any(p.name.startswith(f"{name}.{good + 1}.") for p in (store.root / ".quarantine").iterdir())
+    outcome, = run_dialogs(deployment, 1, "after-corrupt", first=33)
+    assert service_pids(bus, ns).get("grounding") not in (None, before)
+    assert running_supervisor(ns)["children"]["grounding"]["restarts"] >= 1
+
+
 def test_live_swap_loses_and_duplicates_no_turn(deployment):
     from services.runtime.swap import swap
     bus, ns = deployment["bus"], deployment["settings"].ns
