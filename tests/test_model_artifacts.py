@@ -171,7 +171,8 @@ CORRUPT = {
                   lambda a: changed(a, "thresholds", np.array([0.5, 1.5])),
                   lambda a: changed(a, "embedding.f.weight", np.zeros((64, 4), np.float32)),
                   lambda a: {k: v for k, v in a.items() if k != "embedding.g.bias"},
-                  lambda a: changed(a, "image_index.index", np.zeros(4, np.float32))],
+                  lambda a: changed(a, "image_index.index", np.zeros(4, np.float32)),
+                  lambda a: changed(a, "word_index.index", np.zeros(64, np.uint8))],  # no faiss index
     "hierarchy": [lambda a: changed(a, "net_thresholds", np.full(3, 0.5)),
                   lambda a: changed(a, "known", np.ones((5, 3), bool)),
                   lambda a: changed(a, "condition", np.array(["q", "static", "evil"])),

@@ -118,3 +118,27 @@ def test_npz_round_trip_searches_identically(tmp_path, threshold):
         np.testing.assert_array_equal(got, expected)
     if threshold == 0:
         assert loaded.index.hnsw.efSearch == 20  # search effort is part of the stored index
+
+
+def test_serialized_indexes_whose_sizes_or_graph_disagree_are_refused():
+    """Index bytes may come from the bus: faiss would allocate what they declare and follow their ids."""
+    import struct
+
+    from services.selection import vector_index
+    vectors = clustered(200, 8, 5, 0)
+    flat = bytes(VectorIndex(vectors).to_arrays()["index"])
+    hnsw = bytes(VectorIndex(vectors, hnsw_threshold=0).to_arrays()["index"])
+    for blob in (flat, hnsw):
+        vector_index.check_serialized(blob)
+    inflated = bytearray(flat)
+    struct.pack_into("<q", inflated, 8, 10**12)  # ntotal: a terabyte of vectors
+    _, _, at = vector_index._header(hnsw, 0)
+    for width in ("<f8", "<i4", "<i4", "<u8"):
+        _, at = vector_index._vector(hnsw, at, width)
+    stray = bytearray(hnsw)
+    struct.pack_into("<i", stray, at + 8, 200 + 5)  # the first neighbour: a vector that does not exist
+    for blob in (bytes(inflated), bytes(stray), flat + b"\0", flat[:-3], b"IxPQ" + flat[4:], b""):
+        with pytest.raises(ValueError, match="index"):
+            vector_index.check_serialized(blob)
+        with pytest.raises(ValueError):
+            VectorIndex.from_arrays({"index": np.frombuffer(blob, np.uint8), "ids": np.arange(200)})

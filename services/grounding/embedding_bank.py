@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from services.artifacts import (BOOL, FLOAT, INT, TEXT, check, load_npz, module_arrays, module_state, require,
-                                require_module)
+from services.artifacts import (BOOL, FLOAT, INT, TEXT, ArtifactError, check, load_npz, module_arrays, module_state,
+                                require, require_module)
 from services.grounding.attribute_net import best_thresholds
 from services.grounding.classifiers import MIN_PER_CLASS, ClassifierBank, PredicateModel, Usage, agreement
 from services.grounding.embedding import EmbeddingSettings, JointEmbedding
-from services.selection.vector_index import VectorIndex
+from services.selection.vector_index import VectorIndex, check_serialized
 
 GROUNDED = np.zeros(0, dtype=np.float32)  # PredicateModel.weights of a word the embedding grounds
 STEPS = 300  # gradient steps of a refit, at least
@@ -180,8 +180,12 @@ class EmbeddingBank(ClassifierBank):
         check(int(require(arrays, "dialogs", INT, ())) >= 0, "dialogs: a negative count")
         for name in ("image_index", "word_index"):
             if f"{name}.index" in arrays or f"{name}.ids" in arrays:
-                require(arrays, f"{name}.index", "u", (None,))
+                blob = require(arrays, f"{name}.index", "u", (None,))
                 require(arrays, f"{name}.ids", INT, (None,))
+                try:
+                    check_serialized(blob.tobytes())
+                except ValueError as exc:
+                    raise ArtifactError(f"{name}: {exc}") from None
 
     @classmethod
     def load(cls, path: Path, encoder=None, world: tuple[int, int] | None = None) -> "EmbeddingBank":

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import struct
+
 import faiss
 import numpy as np
 
@@ -80,13 +82,73 @@ class VectorIndex:
 
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> VectorIndex:
-        """The index `to_arrays` gave (a dict or an np.load of its .npz); searches exactly as it did."""
+        """The index `to_arrays` gave (a dict or an np.load of its .npz); searches exactly as it did.
+        The bytes are checked first (`check_serialized`): they may come from the bus."""
         self = cls.__new__(cls)
-        self.index = faiss.deserialize_index(np.ascontiguousarray(arrays["index"], dtype=np.uint8))
+        blob = np.ascontiguousarray(arrays["index"], dtype=np.uint8)
+        check_serialized(blob.tobytes())
+        self.index = faiss.deserialize_index(blob)
         self.ids = np.array(arrays["ids"], dtype=np.int64)
         if self.ids.shape != (len(self),):
             raise ValueError(f"ids of shape {self.ids.shape} for an index of {len(self)} vectors")
         return self
+
+
+def check_serialized(blob: bytes) -> None:
+    """Raise ValueError unless `blob` is a flat or HNSW index as faiss serialises them whose sizes
+    and graph agree: faiss trusts the sizes it reads (allocating them) and the graph's ids."""
+    try:
+        ntotal, end = _checked_index(blob, 0)
+    except struct.error:
+        raise ValueError("index: truncated") from None
+    if end != len(blob):
+        raise ValueError(f"index: {len(blob) - end} bytes after its end")
+
+
+def _header(blob: bytes, at: int) -> tuple[int, int, int]:
+    """(d, ntotal, end of the header) of the index at `at` (fourcc, d, ntotal, 2 dummies, is_trained, metric)."""
+    d, ntotal = struct.unpack_from("<iq", blob, at + 4)
+    metric = struct.unpack_from("<i", blob, at + 33)[0]
+    if d <= 0 or ntotal < 0:
+        raise ValueError(f"index: d {d}, ntotal {ntotal}")
+    return d, ntotal, at + 37 + (4 if metric > 1 else 0)  # metrics beyond L2 and IP carry an argument
+
+
+def _vector(blob: bytes, at: int, dtype: str) -> tuple[np.ndarray, int]:
+    (size,) = struct.unpack_from("<Q", blob, at)
+    width = np.dtype(dtype).itemsize
+    if size * width > len(blob) - at - 8:
+        raise ValueError(f"index: a vector of {size} items in {len(blob) - at - 8} bytes")
+    return np.frombuffer(blob, dtype=dtype, count=size, offset=at + 8), at + 8 + size * width
+
+
+def _checked_index(blob: bytes, at: int) -> tuple[int, int]:
+    """(ntotal, end) of the flat (IxFI) or HNSW (IHNf) index at `at`."""
+    fourcc = blob[at:at + 4]
+    d, ntotal, at = _header(blob, at)
+    if fourcc == b"IxFI":
+        codes, end = _vector(blob, at, "<f4")
+        if len(codes) != d * ntotal:
+            raise ValueError(f"index: {len(codes)} values for {ntotal} vectors of {d}")
+        return ntotal, end
+    if fourcc != b"IHNf":
+        raise ValueError(f"index: kind {fourcc!r} is not one this code builds")
+    _, at = _vector(blob, at, "<f8")  # assign_probas
+    cumulative, at = _vector(blob, at, "<i4")  # neighbours before each level
+    levels, at = _vector(blob, at, "<i4")
+    offsets, at = _vector(blob, at, "<u8")
+    neighbours, at = _vector(blob, at, "<i4")
+    entry, max_level = struct.unpack_from("<ii", blob, at)
+    if len(levels) != ntotal or len(offsets) != ntotal + 1 or not len(cumulative) or \
+            ((levels < 1) | (levels >= len(cumulative))).any() or offsets[0] != 0 or \
+            (np.diff(offsets.astype(np.int64)) != cumulative[levels]).any() or offsets[-1] != len(neighbours) or \
+            ((neighbours < -1) | (neighbours >= ntotal)).any() or not -1 <= entry < max(ntotal, 1) or \
+            (ntotal and max_level != levels.max() - 1):
+        raise ValueError("index: an HNSW graph whose sizes or ids disagree")
+    stored, end = _checked_index(blob, at + 5 * 4)  # entry point, max level, efConstruction, efSearch, upper beam
+    if stored != ntotal:
+        raise ValueError(f"index: a graph of {ntotal} over {stored} vectors")
+    return ntotal, end
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
