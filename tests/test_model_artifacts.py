@@ -324,3 +324,43 @@ def test_a_silent_announcer_does_not_stall_turns_and_the_swap_lands_on_the_worke
     finally:
         release.set()
         receiver.stop()
+
+
+def test_a_forged_version_in_the_shared_store_moves_neither_the_trainers_numbering_nor_a_restart(tmp_path):
+    """Trainer and grounding on one run dir; a forger announces v10^6 and serves it with a matching
+    hash (only the ACL keeps forgers off the bus): grounding takes it, but the trainer numbers on
+    from its own v1, never serves the forged bytes, and a restarted grounding starts on v2."""
+    from schemas.messages import TrainBarrier
+    from services.grounding.service import GroundingService
+    from services.trainer.service import TrainerService
+    from tests.test_trainer_schedules import answered_dialog, collect, publish, settings
+    bus = InMemoryBus()
+    config = settings(tmp_path, "run", train_schedule="barrier")
+    trainer, grounding = TrainerService(bus, config), GroundingService(bus, config)
+    trainer.start()
+    grounding.start()
+    versions = collect(bus, "opal/t/models/**")
+    name = "baseline.classifiers"
+    try:
+        publish(bus, answered_dialog("s1"))
+        publish(bus, TrainBarrier(agent="baseline", batch="b1", sessions=["s1"]))
+        wait_until(lambda: grounding.models.get(name) == 1, message="grounding on v1")
+        forged = ClassifierBank({}, grounding.features.shape[1])
+        forger = ModelStore(tmp_path / "forger")
+        data = forger.path(name, forger.save(name, forged)[0]).read_bytes()
+        bus.declare_queryable(f"opal/t/artifacts/{name}/{10**6}", lambda key, payload: data)
+        publish(bus, ModelVersion(name=name, version=10**6, content_hash=forged.content_hash(), path="/x"))
+        wait_until(lambda: grounding.models.get(name) == 10**6, message="the forged version taken")
+        assert trainer.store.fetched(name, 10**6)
+        assert trainer._serve_artifact(f"opal/t/artifacts/{name}/{10**6}", b"") == b""
+        publish(bus, answered_dialog("s2"))
+        publish(bus, TrainBarrier(agent="baseline", batch="b2", sessions=["s2"]))
+        wait_until(lambda: [v for v in versions if v.barrier == "b2"], message="the version of b2")
+        assert [v.version for v in versions if v.barrier == "b2"] == [2]
+        grounding.stop()
+        grounding = GroundingService(bus, config)
+        grounding.start()
+        assert grounding.models[name] == 2
+    finally:
+        grounding.stop()
+        trainer.stop()
