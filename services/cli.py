@@ -320,7 +320,8 @@ def cmd_parse(args) -> int:
     world, speaker = _office_and_user(settings, args.user, "parse")
     if world is None:
         return 2
-    parser, version = current_parser(world, settings.run_dir / "models", args.agent)
+    parser, version = current_parser(world, settings.run_dir / "models", args.agent,
+                                     lambda error: print(f"opal parse: {error}", file=sys.stderr))
     result = beam_json(parser.parse(args.text, args.beam), KnowledgeBase(world), speaker)
     if args.json:
         print(json.dumps(result, ensure_ascii=False))

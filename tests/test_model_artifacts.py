@@ -364,3 +364,18 @@ def test_a_forged_version_in_the_shared_store_moves_neither_the_trainers_numberi
     finally:
         grounding.stop()
         trainer.stop()
+
+
+def test_opal_parse_skips_a_corrupt_parser_with_one_line(tmp_path):
+    import subprocess
+    import sys
+    junk = tmp_path / "run" / "models" / "commands.parser" / "1" / "model.npz"
+    junk.parent.mkdir(parents=True)
+    junk.write_bytes(b"PK\x03\x04 not a parser")
+    out = subprocess.run([sys.executable, "-m", "services.cli", "parse", "bring robert a coffee",
+                          "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("parser: seed-initialised")
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith("opal parse: refused: commands.parser v1 on disk") and "Traceback" not in out.stderr
+    assert not junk.exists()

@@ -3,6 +3,7 @@ its beam with groundings (what `opal parse` prints and nlu sends on)."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 from schemas.messages import CommandParse, CommandTurn, Understanding, UserTurn
@@ -25,15 +26,17 @@ def seed_parser(world: OfficeWorld, goals: list[Goal] | None = None) -> tuple[Se
     return parser, pairs
 
 
-def current_parser(world: OfficeWorld, models_root: Path, agent: str) -> tuple[SemanticParser, int]:
-    """The latest trained parser of `agent` in a model store, else the seed-initialised one
-    (version 0)."""
+def current_parser(world: OfficeWorld, models_root: Path, agent: str,
+                   refused: Callable[[str], None] = lambda error: None) -> tuple[SemanticParser, int]:
+    """The latest trained parser of `agent` in a model store that loads, else the seed-initialised
+    one (version 0); a corrupt version is quarantined and said to `refused`."""
     from services.trainer.model_store import ModelStore
-    store = ModelStore(models_root)
-    version = store.latest(parser_model(agent))
-    if version is None:
+    found = ModelStore(models_root).load_latest(parser_model(agent), lambda path: SemanticParser.load(world, path),
+                                                refused)
+    if found is None:
         return seed_parser(world)[0], 0
-    return SemanticParser.load(world, store.path(parser_model(agent), version)), version
+    version, parser = found
+    return parser, version
 
 
 def grounding_json(grounded: Grounded | None) -> tuple[str | None, dict[str, str]]:

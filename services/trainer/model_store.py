@@ -9,7 +9,6 @@ models/.quarantine/<name>.<version>.<time> and the previous valid one is used.
 """
 from __future__ import annotations
 
-import logging
 import os
 import time
 from collections.abc import Callable
@@ -20,8 +19,6 @@ from typing import Protocol, TypeVar
 from schemas.messages import MAX_MODEL_VERSION, ModelVersion, artifact_key, valid_model_name
 from services.artifacts import MAX_ARTIFACT_BYTES, ArtifactError
 from services.grounding.classifiers import ClassifierBank
-
-log = logging.getLogger("opal")
 
 ANNOUNCEMENT_TIMEOUT_S = 5.0  # an artifact query without a reply by then is given up (off the worker thread)
 
@@ -90,7 +87,6 @@ class ModelStore:
             (target / "why.txt").write_text(why + "\n")
         except FileNotFoundError:  # another service of this run dir moved it first
             pass
-        log.warning("%s v%d quarantined to %s: %s", name, version, target, why)
         return target
 
     def load_latest(self, name: str, load: Callable[[Path], A], refused: Callable[[str], None],
