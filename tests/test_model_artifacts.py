@@ -239,6 +239,12 @@ def test_the_trainer_numbers_from_its_own_versions_never_a_fetched_or_out_of_bou
     assert store.save(name, bank())[0] == 2
     # a fetched version is never preferred over the trainer's own where both exist
     assert store.load_latest(name, ClassifierBank.load, pytest.fail)[0] == 2
+    # and no version beyond the bound is ever written
+    last = store.path(name, MAX_MODEL_VERSION)
+    last.parent.mkdir()
+    save_npz(last, bank().arrays())
+    with pytest.raises(ValueError, match="no version left"):
+        store.save(name, bank())
 
 
 class ServingBus:

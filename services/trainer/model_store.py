@@ -110,19 +110,21 @@ class ModelStore:
         over the bus from the trainer's queryable (within `timeout`). Fetched bytes enter the store
         only once they load, pass their checks and match the announced content hash."""
         name, version = announced.name, announced.version
+        kept = "the model in use is kept"
         local = self.path(name, version)
         if local.is_file():
             try:
                 model = load(local)
             except Exception as exc:
                 self.quarantine(name, version, f"{name} v{version} on disk: {refusal(exc)}")
-                raise
-            self._check(announced, model)
+                raise ArtifactError(f"{name} v{version} on disk: {refusal(exc)}; {kept}") from None
+            if model.content_hash() != announced.content_hash:  # the file stays: it may be the trainer's
+                raise ArtifactError(f"{name} v{version}: content hash mismatch; {kept}")
             return model
         replies = bus.query(artifact_key(ns, name, version), timeout=timeout)
         answers = [payload for _, payload in replies if payload]
         if not answers:
-            raise TimeoutError(f"no reply with {name} v{version} within {timeout:g}s; the model in use is kept")
+            raise TimeoutError(f"no reply with {name} v{version} within {timeout:g}s; {kept}")
         problems = []
         for data in answers:  # a forger may answer beside the trainer: the first that checks out
             if len(data) > MAX_ARTIFACT_BYTES:
@@ -133,7 +135,8 @@ class ModelStore:
             try:
                 incoming.write_bytes(data)
                 model = load(incoming)
-                self._check(announced, model)
+                if model.content_hash() != announced.content_hash:
+                    raise ArtifactError("content hash mismatch")
                 local.parent.mkdir(parents=True, exist_ok=True)
                 (local.parent / self.FETCHED).touch()
                 os.replace(incoming, local)
@@ -142,13 +145,7 @@ class ModelStore:
                 problems.append(refusal(exc))
             finally:
                 incoming.unlink(missing_ok=True)
-        raise ArtifactError(f"{name} v{version} refused: {'; '.join(problems)}; the model in use is kept")
-
-    @staticmethod
-    def _check(announced: ModelVersion, model: Artifact) -> None:
-        if model.content_hash() != announced.content_hash:
-            raise ArtifactError(f"{announced.name} v{announced.version}: content hash mismatch; "
-                                f"the model in use is kept")
+        raise ArtifactError(f"{name} v{version}: {'; '.join(problems)}; {kept}")
 
     def load(self, name: str, version: int) -> ClassifierBank:
         return ClassifierBank.load(self.path(name, version))
@@ -261,6 +258,3 @@ class AnnouncedModels:
         if model is None:
             raise LookupError(f"no model {agent}{self.suffix} announced yet")
         return model, versions
-
-    def close(self) -> None:
-        self._fetcher.shutdown(wait=False, cancel_futures=True)
