@@ -98,7 +98,7 @@ class GroundingService(Service):
         self.classifiers = AnnouncedModels(self, self.store, ".classifiers", load_bank, warm_start=True)
         office = office_world(self.settings)
         self.office_kb, self.goal_space = KnowledgeBase(office), GoalSpace(office)
-        self.on_models(lambda announced: self.hierarchies.take(announced) or self.classifiers.take(announced))
+        self.on_models(lambda announced: self.hierarchies.take(announced) or self.classifiers.take(announced))  # by name
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
 
     @property

@@ -96,7 +96,9 @@ class PolicyService(Service):
         self.emit(decide_command(candidates, policy, self.office, versions))
 
     def _on_model(self, announced: ModelVersion) -> None:
-        self.hierarchies.take(announced) or self.command_policies.take(announced) or self.learned.take(announced)
+        for models in (self.hierarchies, self.command_policies, self.learned):
+            if models.take(announced):  # each kind takes only its own names
+                return
 
     def _on_candidates(self, candidates: Candidates, key: str) -> None:
         state = candidates.state
