@@ -105,6 +105,8 @@ def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SER
     comes first, what was started is stopped again."""
     from services.progress import progress_bar
     from services.runtime.launch import start_supervisor, stop_supervisor, wait_live
+    from services.runtime.supervisor import check_run_dir
+    check_run_dir(settings.run_dir)  # one line (RunDirUnusable), not a traceback of a service
     _cache_features(settings)
     pid = start_supervisor(settings, services)
     try:

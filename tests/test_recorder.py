@@ -190,3 +190,86 @@ def test_a_full_disk_pauses_recording_with_one_error_and_recording_resumes_in_a_
     assert decode(records[0].data) == label(0)  # the file before the fill
     assert decode(records[-1].data) == label(500)  # the file after it
     assert len(list((tmp_path / "run").glob("*.mcap"))) == 2  # nothing half-written left behind
+
+
+class FreeSpace:
+    """os.statvfs of a disk with `free` bytes available."""
+
+    def __init__(self, free: int):
+        self.free = free
+
+    def __call__(self, path):
+        import types
+        return types.SimpleNamespace(f_bavail=self.free // 4096, f_frsize=4096)
+
+
+def test_below_the_free_space_minimum_the_file_is_finished_and_recording_resumes_in_a_new_one(tmp_path, monkeypatch):
+    import errno
+
+    from schemas.codec import decode
+    from services.recorder import mcap_log
+    disk = FreeSpace(100 * 2**20)
+    monkeypatch.setattr(mcap_log.os, "statvfs", disk)
+    monkeypatch.setattr(mcap_log, "RETRY_S", 0.05)
+    log = McapLog(tmp_path, min_free_bytes=10 * 2**20, flush_interval_s=0.0)
+    log.write("opal/t/labels", encode(label(0)))
+    log.tick()
+    disk.free = 2**20
+    log.write("opal/t/labels", encode(label(1)))
+    with pytest.raises(OSError) as raised:
+        log.tick()
+    assert raised.value.errno == errno.ENOSPC and "--min-free-mb" in str(raised.value)
+    (first,) = log.files
+    with open(first, "rb") as stream:
+        assert make_reader(stream).get_summary() is not None  # finished: readable by any MCAP tool
+    assert log.write("opal/t/labels", encode(label(2))) is None and log.dropped == 1  # paused
+    import time
+    time.sleep(0.06)
+    with pytest.raises(OSError):  # still low: no new file
+        log.write("opal/t/labels", encode(label(3)))
+    assert log.files == [first]
+    disk.free = 100 * 2**20
+    time.sleep(0.06)
+    assert log.write("opal/t/labels", encode(label(4))) == "Label"
+    log.close()
+    assert len(log.files) == 2
+    assert [decode(r.data).object_id for r in iter_records([tmp_path])] == [0, 1, 4]
+
+
+def test_the_recorder_service_reports_low_space_once_and_resumes(tmp_path, monkeypatch):
+    from schemas.codec import decode
+    from services.recorder import mcap_log
+    from services.recorder.service import RecorderService
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.service import Settings
+    from tests.conftest import wait_until
+    disk = FreeSpace(100 * 2**20)
+    monkeypatch.setattr(mcap_log.os, "statvfs", disk)
+    bus = InMemoryBus()
+    errors = []
+    bus.subscribe("opal/t/errors", lambda key, payload: errors.append(decode(payload)))
+    recorder = RecorderService(bus, Settings(ns="t", run_dir=tmp_path / "run", cache_dir=tmp_path / "cache",
+                                             min_free_mb=10))
+    recorder.start()
+    try:
+        bus.publish("opal/t/labels", encode(label(0)))
+        wait_until(lambda: recorder.log.messages == 1, message="the first label recorded")
+        disk.free = 2**20
+        for i in range(1, 100):
+            bus.publish("opal/t/labels", encode(label(i)))
+        wait_until(lambda: recorder.failing, timeout=5, message="recording paused")
+        mine = [e for e in errors if e.service == "recorder"]
+        assert len(mine) == 1 and "below the 10 MB minimum" in mine[0].error
+        assert recorder.health()["paused"] is True
+        disk.free = 100 * 2**20
+        wait_until(lambda: (bus.publish("opal/t/labels", encode(label(500))), not recorder.failing)[1],
+                   timeout=10, message="recording resumed")
+        assert len([e for e in errors if e.service == "recorder"]) == 1
+    finally:
+        recorder.stop()
+    files = sorted((tmp_path / "run").glob("*.mcap"))
+    assert len(files) == 2
+    with open(files[0], "rb") as stream:
+        assert make_reader(stream).get_summary() is not None
+    labels = [decode(r.data) for r in iter_records(files) if r.topic == "Label"]
+    assert labels[0] == label(0) and labels[-1] == label(500)

@@ -261,3 +261,40 @@ def test_a_policy_barrier_waits_for_a_guess_that_comes_after_its_outcome(tmp_pat
         assert versions[0].metrics["episodes"] == 1.0
     finally:
         trainer.stop()
+
+
+def test_a_failed_save_keeps_the_refits_pending_for_the_next_version(tmp_path, bus):
+    """A full disk fails one save: the predicates it was to refit are refit by the next version,
+    not kept stale from the version before (they used to be dropped before the save)."""
+    trainer = started(TrainerService(bus, settings(tmp_path, "run", train_schedule="barrier")))
+    versions = collect(bus, "opal/t/models/**")
+    errors = collect(bus, "opal/t/errors")
+    more = answered_dialog("s1")
+    more = dataclasses.replace(more, state=dataclasses.replace(more.state, train_objects=list(range(6, 12)), asked=[
+        Query("label", "red", True, object_id=o, label=o % 2 == 0) for o in range(6, 12)]))
+    try:
+        publish(bus, answered_dialog("s0"))
+        publish(bus, TrainBarrier(agent="baseline", batch="b0", sessions=["s0"]))
+        wait_until(lambda: versions, message="the first version")
+        assert trainer.banks["baseline"].models["red"].positives == 3
+        real_save = trainer.store.save
+        failures = []
+
+        def save_once_on_a_full_disk(name, model):
+            if not failures:
+                failures.append(name)
+                raise OSError(28, "No space left on device")
+            return real_save(name, model)
+        trainer.store.save = save_once_on_a_full_disk
+        publish(bus, more)
+        publish(bus, TrainBarrier(agent="baseline", batch="b1", sessions=["s1"]))
+        wait_until(lambda: any("No space left" in e.error for e in errors), message="the failed save reported")
+        assert len(versions) == 1 and failures == ["baseline.classifiers"]
+        publish(bus, TrainBarrier(agent="baseline", batch="b2", sessions=["s1"]))
+        wait_until(lambda: len(versions) == 2, message="the next version")
+        assert versions[1].version == 2 and versions[1].barrier == "b2"
+        red = trainer.banks["baseline"].models["red"]
+        assert (red.positives, red.negatives) == (6, 6)  # s1's labels are in: refit, not kept from v1
+        assert trainer.changed["baseline"] == set()
+    finally:
+        trainer.stop()

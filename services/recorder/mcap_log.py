@@ -7,6 +7,8 @@ Undecodable payloads are kept too, on channel `opal.invalid`, as msgpack
 """
 from __future__ import annotations
 
+import errno
+import os
 import time
 from pathlib import Path
 
@@ -25,7 +27,7 @@ PROFILE = "opal"
 class McapLog:
     def __init__(self, directory: Path, prefix: str = "opal", max_bytes: int = 512 * 1024 * 1024,
                  max_duration_s: float = 3600.0, flush_interval_s: float = 1.0, chunk_size: int = 256 * 1024,
-                 metadata: dict[str, str] | None = None):
+                 metadata: dict[str, str] | None = None, min_free_bytes: int = 0):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.prefix = prefix
@@ -34,6 +36,8 @@ class McapLog:
         self.flush_interval_s = flush_interval_s
         self.chunk_size = chunk_size
         self.metadata = metadata or {}
+        self.min_free_bytes = min_free_bytes
+        self._unchecked = 0  # bytes given to the writer since free space was last checked
         self.files: list[Path] = []
         self.messages = 0
         self.dropped = 0  # while a failed write (a full disk) pauses recording
@@ -44,7 +48,20 @@ class McapLog:
     def current(self) -> Path | None:
         return self.files[-1] if self._writer else None
 
+    def _check_free_space(self) -> None:
+        """Raise ENOSPC while the disk has less than `min_free_bytes` free: recording stops while the
+        file can still be finished (its summary written), instead of tearing it on a full disk."""
+        self._unchecked = 0
+        if self.min_free_bytes <= 0:
+            return
+        stats = os.statvfs(self.directory)
+        free = stats.f_bavail * stats.f_frsize
+        if free < self.min_free_bytes:
+            raise OSError(errno.ENOSPC, f"{free / 2**20:.1f} MB free in {self.directory}, "
+                                        f"below the {self.min_free_bytes / 2**20:g} MB minimum (--min-free-mb)")
+
     def _open(self) -> None:
+        self._check_free_space()
         stamp = time.strftime("%Y%m%dT%H%M%S")
         path = self.directory / f"{self.prefix}-{stamp}-{len(self.files):03d}.mcap"
         while path.exists():
@@ -89,8 +106,11 @@ class McapLog:
                                                      publish_time=publish_time, sequence=self._sequence))
         self._sequence += 1
         self.messages += 1
+        self._unchecked += len(data)
         if self._stream.tell() >= self.max_bytes or time.monotonic() - self._opened >= self.max_duration_s:
             self._guard(self._finish)
+        elif self.min_free_bytes and self._unchecked >= self.min_free_bytes // 4:  # long before the margin is used up
+            self._stop_if_low_on_space()
         return topic
 
     def tick(self) -> None:
@@ -98,6 +118,15 @@ class McapLog:
         if self._writer is not None and time.monotonic() - self._flushed >= self.flush_interval_s:
             self._guard(self._writer.flush)
             self._flushed = time.monotonic()
+            self._stop_if_low_on_space()
+
+    def _stop_if_low_on_space(self) -> None:
+        try:
+            self._check_free_space()
+        except OSError:
+            self.close()  # finished, while there is still room for its summary
+            self._paused_until = time.monotonic() + RETRY_S
+            raise
 
     def _guard(self, write) -> None:
         try:

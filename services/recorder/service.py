@@ -17,6 +17,7 @@ class RecorderService(Service):
     def setup(self) -> None:
         self.log = McapLog(self.settings.run_dir, max_bytes=int(self.settings.log_max_mb * 1024 * 1024),
                            max_duration_s=self.settings.log_max_s,
+                           min_free_bytes=int(self.settings.min_free_mb * 1024 * 1024),
                            metadata={"ns": self.ns, "settings": json.dumps(self.settings.to_argv())})
         self.on("**", RAW, self._record)
 
@@ -49,7 +50,7 @@ class RecorderService(Service):
 
     def health(self) -> dict:
         return {**super().health(), "log_file": str(self.log.current.resolve()) if self.log.current else None,
-                "recorded": self.log.messages}
+                "recorded": self.log.messages, "paused": self.failing, "dropped": self.log.dropped}
 
     def teardown(self) -> None:
         self.log.close()

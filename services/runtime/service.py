@@ -14,6 +14,7 @@ import os
 import queue
 import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -48,6 +49,7 @@ class Settings:
     extractor: str = "efficientnet"
     log_max_mb: float = 512.0  # the recorder starts a new MCAP file after this size ...
     log_max_s: float = 3600.0  # ... or this duration
+    min_free_mb: float = 64.0  # the recorder pauses while its disk has less free space than this
     train_schedule: str = "continuous"  # or "barrier": retrain only when an experiment says a batch is over
     train_min_labels: int = 5  # continuous: retrain once this many new labels arrived ...
     train_interval_s: float = 2.0  # ... and at most this often
@@ -109,6 +111,9 @@ class Settings:
         parser.add_argument("--log-max-mb", type=float, default=512.0, help="split MCAP logs at this size (default: 512)")
         parser.add_argument("--log-max-s", type=float, default=3600.0,
                             help="split MCAP logs after this many seconds (default: 3600)")
+        parser.add_argument("--min-free-mb", type=float, default=64.0,
+                            help="the recorder finishes its file and pauses while the run dir's disk has less "
+                                 "free space than this, and resumes in a new file when there is (default: 64)")
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -146,7 +151,7 @@ class Settings:
     def to_argv(self) -> list[str]:
         """Every option: what the supervisor and the services run with."""
         return [*self.edge_argv(), "--run-dir", str(self.run_dir), "--log-max-mb", str(self.log_max_mb),
-                "--log-max-s", str(self.log_max_s), "--train-schedule", self.train_schedule,
+                "--log-max-s", str(self.log_max_s), "--min-free-mb", str(self.min_free_mb), "--train-schedule", self.train_schedule,
                 "--train-min-labels", str(self.train_min_labels), "--train-interval-s", str(self.train_interval_s),
                 "--confidence", self.confidence, "--grounding-backend", self.grounding_backend]
 
@@ -325,6 +330,12 @@ def run_service(service_class: type[Service], argv: list[str] | None = None) -> 
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"),
                         format=f"%(asctime)s {service_class.name} %(levelname)s %(message)s")
     settings = Settings.from_args(args)
+    from services.runtime.supervisor import RunDirUnusable, check_run_dir
+    try:
+        check_run_dir(settings.run_dir)
+    except RunDirUnusable as exc:
+        print(f"opal run {service_class.name}: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())

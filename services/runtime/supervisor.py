@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import fcntl
 import ipaddress
 import json
@@ -30,6 +31,34 @@ SERVICES = ("recorder", "nlu", "grounding", "selection", "policy", "trainer")
 MAX_BACKOFF_S = 30.0
 HEALTHY_AFTER_S = 30.0  # a run this long resets the backoff
 GRACE_S = 10.0
+
+
+PROBE_BYTES = 64 * 1024  # written and removed at start: a disk this close to full cannot run a deployment
+
+
+class RunDirUnusable(RuntimeError):
+    """The run dir cannot be written: the one line a command prints instead of a traceback."""
+
+
+def check_run_dir(run_dir: Path) -> None:
+    """Create the run dir and write a probe file in it (what every service does at once: logs, labels,
+    models); RunDirUnusable says why it cannot be used (read-only, no permission, full disk)."""
+    probe = Path(run_dir) / f".write-probe-{os.getpid()}"
+    try:
+        probe.parent.mkdir(parents=True, exist_ok=True)
+        with open(probe, "wb") as stream:
+            stream.write(b"\0" * PROBE_BYTES)
+            stream.flush()
+            os.fsync(stream.fileno())
+    except OSError as exc:
+        reason = {errno.EROFS: "it is on a read-only file system", errno.EACCES: "permission denied",
+                  errno.EPERM: "permission denied", errno.ENOSPC: "its disk is full",
+                  errno.EDQUOT: "the disk quota is used up"}.get(exc.errno, exc.strerror or str(exc))
+        raise RunDirUnusable(f"run dir {run_dir} cannot be written: {reason} (choose another --run-dir or "
+                             f"free space)") from None
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink()
 
 
 def opal_home() -> Path:
@@ -259,7 +288,13 @@ def main(argv: list[str] | None = None) -> None:
     Settings.add_arguments(parser)
     parser.add_argument("--services", default=",".join(SERVICES))
     args = parser.parse_args(argv)
-    supervise(Settings.from_args(args), [s for s in args.services.split(",") if s])
+    settings = Settings.from_args(args)
+    try:
+        check_run_dir(settings.run_dir)
+    except RunDirUnusable as exc:
+        print(f"opal-supervisor: {exc}", file=sys.stderr)
+        sys.exit(2)
+    supervise(settings, [s for s in args.services.split(",") if s])
 
 
 if __name__ == "__main__":

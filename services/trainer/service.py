@@ -435,10 +435,11 @@ class TrainerService(Service):
     def retrain(self, agent: str, barrier: str | None = None) -> ModelVersion | None:
         """Refit what changed and announce it; at a barrier, announce even if nothing changed."""
         name = classifiers_model(agent)
-        changed = self.changed.pop(agent, set())
-        self.new_labels[agent] = 0
+        # what to refit stays pending until its version is saved: a failed save (a full disk) retries it
+        changed = set(self.changed.get(agent, ()))
         self.last_trained[agent] = time.monotonic()
         if not changed and name in self.announced:
+            self.new_labels[agent] = 0
             if barrier is None:
                 return None
             announced = dataclasses.replace(self.announced[name], barrier=barrier)
@@ -453,6 +454,8 @@ class TrainerService(Service):
             bank = train_bank(self.labels, agent, self.features, self.contexts, self.banks.get(agent), changed,
                               self.settings.seed, self.settings.confidence)
         version, path = self.store.save(name, bank)
+        self.changed[agent] = self.changed.get(agent, set()) - changed
+        self.new_labels[agent] = 0
         self.banks[agent] = bank
         self.models[name] = version
         with_classifier = [m for m in bank.models.values() if m.has_classifier]
