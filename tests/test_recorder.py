@@ -1,6 +1,7 @@
 """services/recorder/mcap_log.py (writing) and replay/reader.py (reading, also torn and foreign files)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 
@@ -273,3 +274,56 @@ def test_the_recorder_service_reports_low_space_once_and_resumes(tmp_path, monke
         assert make_reader(stream).get_summary() is not None
     labels = [decode(r.data) for r in iter_records(files) if r.topic == "Label"]
     assert labels[0] == label(0) and labels[-1] == label(500)
+
+
+@contextlib.contextmanager
+def tmpfs(where, options: str):
+    """A real small file system (root only: services run as root in a container)."""
+    import os
+    import subprocess
+    where.mkdir(parents=True)
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=True)
+
+
+def start_alone(command: str, run_dir) -> "subprocess.CompletedProcess":
+    import subprocess
+    import sys
+
+    from tests.conftest import free_port
+    return subprocess.run([sys.executable, "-m", "services.cli", *command.split(), "--ns", "unwritable",
+                           "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run_dir),
+                           "--cache-dir", str(run_dir.parent / "cache")],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("command", ["run recorder", "up"])
+def test_an_unwritable_run_dir_is_one_line_at_start(tmp_path, opal_home, command):
+    (tmp_path / "a-file").write_text("")
+    done = start_alone(command, tmp_path / "a-file" / "run")
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert "a-file/run cannot be written" in line and not (opal_home / "supervisors" / "unwritable.json").exists()
+
+
+def test_a_read_only_or_full_run_dir_is_refused_with_its_reason(tmp_path):
+    from services.runtime.supervisor import RunDirUnusable, check_run_dir
+    with tmpfs(tmp_path / "ro", "ro,size=1m") as read_only:
+        with pytest.raises(RunDirUnusable, match="read-only file system"):
+            check_run_dir(read_only / "run")
+        done = start_alone("run recorder", read_only / "run")
+        assert done.returncode == 2 and "read-only file system" in done.stderr and "Traceback" not in done.stderr
+    with tmpfs(tmp_path / "full", "size=1m") as full:
+        check_run_dir(full / "run")  # writable while there is room
+        with open(full / "filler", "wb") as filler, pytest.raises(OSError):
+            while True:
+                filler.write(b"\0" * 65536)
+                filler.flush()
+        with pytest.raises(RunDirUnusable, match="disk is full"):
+            check_run_dir(full / "run")
+        assert list((full / "run").iterdir()) == []  # no probe left behind
