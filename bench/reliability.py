@@ -12,9 +12,10 @@ over Zenoh on loopback, started by the supervisor as `opal up` would.
    Target: 0 failed dialogs and 0 lost labels.
 2. the recorder SIGKILLed while Labels with unique ids are published at a steady rate on
    opal/<ns>/bench/recorder; publishing goes on until a new recorder is live. Counts how
-   many of the ids are in the run's MCAP files (the killed writer's torn file included).
-   Messages published while no recorder runs cannot be recorded (the restart gap); the
-   killed writer's unflushed chunk (at most ~1 s) is lost too.
+   many of the ids are in the run's MCAP files (the killed writer's torn file and the
+   recorder-backup's files included, read as `opal replay` reads them: deduplicated), and
+   ids read more than once. `--no-recorder-backup` runs without the backup (the figure
+   before it: the restart gap and the killed writer's unflushed chunk are lost).
 3. malformed messages (default 10,000 per key: random bytes, valid msgpack of wrong shapes,
    valid envelopes of the wrong message type) on every subscribed key; then crashes
    (target 0), BusErrors received on opal/<ns>/errors, the services' error counters from
@@ -24,6 +25,7 @@ Progress goes to stderr; the result is printed as a table and one JSON line (`--
 only the JSON).
 
   python bench/reliability.py [--dialogs 8] [--json]
+  python bench/reliability.py --only-recorder [--no-recorder-backup]   # phase 2 alone (~30 s)
 """
 from __future__ import annotations
 
@@ -277,23 +279,23 @@ def recorder_phase(bus, ns: str, rate: float, kill_after_s: float, tail_s: float
     watcher.join(timeout=5)
     progress(f"  recorder back after {back['restart_s']:.2f}s; published {len(published)}")
     return {"published_ids": published, "t_kill": t_kill, "t_live": t_live, "restart_s": back["restart_s"],
-            "rate": rate}
+            "rate": rate, "backup": "recorder-backup" in instances(bus, ns)}
 
 
-def recorded_probe_ids(run_dir: Path) -> set[str]:
+def recorded_probe_ids(run_dir: Path) -> Counter[str]:
     from replay.reader import iter_records
-    found = set()
+    found: Counter[str] = Counter()
     for record in iter_records([run_dir], topics=["Label"]):
         try:
             message = decode(record.data)
         except DecodeError:
             continue
         if isinstance(message, Label) and message.label_id.startswith(RECORDER_TOPIC_ID):
-            found.add(message.label_id)
+            found[message.label_id] += 1
     return found
 
 
-def recorder_summary(phase: dict, recovered_ids: set[str]) -> dict:
+def recorder_summary(phase: dict, recovered_ids: Counter[str]) -> dict:
     published = phase["published_ids"]
     t_kill, t_live = phase["t_kill"], phase["t_live"]
     lost = [(label_id, t) for label_id, t in published if label_id not in recovered_ids]
@@ -307,7 +309,8 @@ def recorder_summary(phase: dict, recovered_ids: set[str]) -> dict:
             "unflushed_window_s": round(t_kill - min(before), 3) if before else 0.0,
             "published_while_down": down_published, "lost_while_down": len(down),
             "lost_after_restart": len(after), "restart_s": round(phase["restart_s"], 3),
-            "rate_per_s": phase["rate"]}
+            "rate_per_s": phase["rate"], "read_twice": sum(1 for n in recovered_ids.values() if n > 1),
+            "backup": phase["backup"]}
 
 
 # -- 3. malformed messages -----------------------------------------------------------
@@ -497,6 +500,20 @@ def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args) -> di
 
 # -- main ------------------------------------------------------------------------------
 
+def print_recorder(rec: dict) -> None:
+    print(f"2. recorder SIGKILLed while publishing {rec['rate_per_s']:g} Labels/s on opal/<ns>/bench/recorder "
+          f"({'with' if rec['backup'] else 'without'} recorder-backup)")
+    print(f"   published {rec['published']}, recovered from MCAP (torn file included) {rec['recovered']}, "
+          f"lost {rec['lost_while_down_or_unflushed']}, read twice {rec['read_twice']}")
+    print(f"   lost before the kill (unflushed chunk): {rec['lost_unflushed_before_kill']} "
+          f"(the last {rec['unflushed_window_s']:.2f} s before the kill)")
+    print(f"   published while no recorder was live ({rec['restart_s']:.2f} s): {rec['published_while_down']}, "
+          f"of which lost {rec['lost_while_down']}; lost after the restart: {rec['lost_after_restart']}")
+    if not rec["backup"]:
+        print("   Without the backup, messages published while no recorder runs cannot be recorded (Zenoh keeps no")
+        print("   history for a subscriber that does not exist yet), and the killed writer loses its open chunk.")
+
+
 def print_table(summary: dict, args) -> None:
     kill_rows = summary["kill"]
     print(f"1. SIGKILL of each service while dialogs run ({args.threads} threads, agent {AGENT}, "
@@ -513,18 +530,8 @@ def print_table(summary: dict, args) -> None:
     if any(row["labels_lost"] for row in kill_rows.values()):
         print("   A dialog's labels are lost when its answers and its Outcome are all published while no trainer")
         print("   is subscribed (its restart gap): the trainer learns only from live publications; nothing re-sends them.")
-    rec = summary["recorder_kill"]
     print()
-    print(f"2. recorder SIGKILLed while publishing {rec['rate_per_s']:g} Labels/s on opal/<ns>/bench/recorder")
-    print(f"   published {rec['published']}, recovered from MCAP (torn file included) {rec['recovered']}, "
-          f"lost {rec['lost_while_down_or_unflushed']}")
-    print(f"   lost before the kill (unflushed chunk): {rec['lost_unflushed_before_kill']} "
-          f"(the last {rec['unflushed_window_s']:.2f} s before the kill)")
-    print(f"   published while no recorder was live ({rec['restart_s']:.2f} s): {rec['published_while_down']}, "
-          f"of which lost {rec['lost_while_down']}; lost after the restart: {rec['lost_after_restart']}")
-    print("   Messages published while no recorder runs cannot be recorded (the restart gap: Zenoh keeps no")
-    print("   history for a subscriber that does not exist yet), and the killed writer loses its open chunk:")
-    print("   at most ~1 s of messages (chunks are closed at least once a second). Everything else is recovered.")
+    print_recorder(summary["recorder_kill"])
     mal = summary["malformed"]
     print()
     print(f"3. {mal['per_key']} malformed messages on each of {mal['keys']} keys ({mal['published']} in all; "
@@ -546,6 +553,10 @@ def print_table(summary: dict, args) -> None:
     print(f"total {summary['elapsed_s']:.0f} s")
 
 
+class _PhaseTwoOnly(Exception):
+    """--only-recorder: leaves the phases' block once the recorder phase is done."""
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dialogs", type=int, default=8, help="dialogs completed at least per killed service (8)")
@@ -557,7 +568,13 @@ def main() -> None:
     parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
     parser.add_argument("--keep", type=Path, default=None, help="keep the run here (run dir, logs) for inspection")
     parser.add_argument("--json", action="store_true", help="print only the summary JSON")
+    parser.add_argument("--only-recorder", action="store_true",
+                        help="only phase 2 (the recorder killed), with only the recorders running")
+    parser.add_argument("--no-recorder-backup", action="store_true",
+                        help="run without the recorder-backup service (the figure before it)")
     args = parser.parse_args()
+    services = tuple(s for s in (("recorder", "recorder-backup") if args.only_recorder else SERVICES)
+                     if not (args.no_recorder_backup and s == "recorder-backup"))
     args.warmup_s, args.after_s, args.drain_timeout = 1.5, 1.5, 180.0
 
     started = time.monotonic()
@@ -569,7 +586,7 @@ def main() -> None:
     progress(f"run dir {settings.run_dir}, ns {settings.ns}, endpoint {settings.endpoint}")
     from services.worlds.context import world_and_features
     world, _ = world_and_features(settings, progress=True)
-    supervisor = start_supervisor(settings)  # before this process opens any zenoh session
+    supervisor = start_supervisor(settings, services)  # before this process opens any zenoh session
     summary: dict = {}
     recorder_phase_result = None
     try:
@@ -579,7 +596,12 @@ def main() -> None:
         from services.simulator.users import SimulatedUser
         with ZenohBus(endpoint=settings.endpoint) as bus:
             progress("waiting for every service to be live")
-            wait_live(bus, settings.ns, SERVICES, timeout=180, supervisor_pid=supervisor)
+            wait_live(bus, settings.ns, services, timeout=180, supervisor_pid=supervisor)
+            if args.only_recorder:
+                time.sleep(1.0)
+                recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0,
+                                                       tail_s=2.0)
+                raise _PhaseTwoOnly
             client = DialogClient(bus, settings.ns)
             user = SimulatedUser(world)
             plans = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=200))
@@ -588,7 +610,7 @@ def main() -> None:
             kills = {}
             for service in KILL_ORDER:
                 progress(f"1. kill {service}")
-                wait_live(bus, settings.ns, SERVICES, timeout=120, supervisor_pid=supervisor)
+                wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
                 kills[service] = kill_phase(bus, settings.ns, service, client, user, plans, args)
             all_outcomes = [o for row in kills.values() for o in row["outcomes"]]
             expected = expected_labels(all_outcomes)
@@ -617,17 +639,19 @@ def main() -> None:
 
             # 2. the recorder, killed while messages flow
             progress("2. recorder killed while publishing")
-            wait_live(bus, settings.ns, SERVICES, timeout=120, supervisor_pid=supervisor)
+            wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
             time.sleep(1.0)
             recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0)
 
             # 3. malformed messages
             progress("3. malformed messages")
-            wait_live(bus, settings.ns, SERVICES, timeout=120, supervisor_pid=supervisor)
+            wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
             time.sleep(1.0)
             summary["malformed"] = malformed_phase(bus, settings.ns, args.malformed, client, user, plans, args)
             summary["restarts"] = {s: c.get("restarts", 0) for s, c in registry_children(settings.ns).items()}
             client.shutdown()
+    except _PhaseTwoOnly:
+        pass
     finally:
         progress("stopping the supervisor")
         try:
@@ -643,6 +667,9 @@ def main() -> None:
         summary["elapsed_s"] = round(time.monotonic() - started, 1)
         summary["dialogs_per_service_min"] = args.dialogs
         if args.json:
+            print(json.dumps(summary))
+        elif args.only_recorder:
+            print_recorder(summary["recorder_kill"])
             print(json.dumps(summary))
         else:
             print_table(summary, args)

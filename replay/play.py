@@ -22,7 +22,7 @@ from typing import Any
 import msgpack
 from mcap.reader import NonSeekingReader, make_reader
 
-from replay.reader import Record, iter_records, log_files
+from replay.reader import Record, deduplicated, iter_records, log_files
 from schemas.codec import DecodeError, Envelope, decode_envelope
 from schemas.messages import MESSAGE_TYPES
 from services.recorder.mcap_log import INVALID_TOPIC
@@ -75,7 +75,7 @@ def merged_records(paths: list) -> Iterator[Record]:
     merged by log time across files; within a file in the reader's order (log time for a
     complete file, file order, which is arrival order, for a torn one)."""
     files = log_files(paths)
-    return heapq.merge(*(iter_records([path]) for path in files), key=lambda r: r.log_time)
+    return deduplicated(heapq.merge(*(iter_records([path]) for path in files), key=lambda r: r.log_time), files)
 
 
 def classified(records: Iterable[Record], counts: Counter | None = None) -> Iterator[Classified]:

@@ -1,18 +1,25 @@
 """Reading MCAP logs, opal's or any other tool's, including files whose writer was killed.
 
 An unfinished file (no footer/summary) is read with the non-seeking reader in file order
-and stops cleanly at the torn end, so every flushed chunk is recovered.
+and stops cleanly at the torn end, so every flushed chunk is recovered. The recorder's backup
+writes across the recorder's restarts, overlapping it: its copies of messages the recorder also
+wrote are left out (`deduplicated`).
 """
 from __future__ import annotations
 
+import hashlib
 import struct
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+
+from services.recorder.backup import BACKUP_PREFIX
+
+OVERLAP_MARGIN_NS = 10 * 10**9  # the two recorders stamp a message's log time apart by far less
 
 
 @dataclass
@@ -62,11 +69,37 @@ def _iter_file(path: Path) -> Iterator[Record]:
             return  # the torn end of a killed writer's file (even inside a record header): all before it was read
 
 
+def is_backup(path: Path) -> bool:
+    return path.name.startswith(f"{BACKUP_PREFIX}-")
+
+
+def deduplicated(records: Iterable[Record], files: list[Path]) -> Iterator[Record]:
+    """The records without the copies one recorder (the recorder, its backup) wrote of a message the
+    other wrote too. A message is its bytes: the envelope holds its publisher and its send time in ns.
+    Only the backup's time spans are compared, so memory stays bounded by the gaps it covered; a
+    message one recorder wrote twice (a re-sent message) is kept as it was."""
+    spans = []
+    for path in filter(is_backup, files):
+        times = [record.log_time for record in _iter_file(path)]
+        if times:
+            spans.append((min(times) - OVERLAP_MARGIN_NS, max(times) + OVERLAP_MARGIN_NS))
+    if not spans:
+        yield from records
+        return
+    first_by: dict[bytes, bool] = {}  # digest -> whether the backup wrote it first
+    for record in records:
+        if any(start <= record.log_time <= end for start, end in spans):
+            backup = is_backup(record.path)
+            if first_by.setdefault(hashlib.blake2b(record.data, digest_size=16).digest(), backup) != backup:
+                continue
+        yield record
+
+
 def iter_records(paths: list[str | Path], topics: list[str] | None = None) -> Iterator[Record]:
-    for path in log_files(paths):
-        for record in _iter_file(path):
-            if topics is None or record.topic in topics:
-                yield record
+    files = log_files(paths)
+    for record in deduplicated((record for path in files for record in _iter_file(path)), files):
+        if topics is None or record.topic in topics:
+            yield record
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"

@@ -14,6 +14,7 @@ from services.runtime.supervisor import SERVICES
 
 SERVICE_CLASSES = {
     "recorder": "services.recorder.service:RecorderService",
+    "recorder-backup": "services.recorder.service:RecorderBackupService",
     "nlu": "services.nlu.service:NluService",
     "grounding": "services.grounding.service:GroundingService",
     "selection": "services.selection.service:SelectionService",

@@ -327,3 +327,50 @@ def test_a_read_only_or_full_run_dir_is_refused_with_its_reason(tmp_path):
         with pytest.raises(RunDirUnusable, match="disk is full"):
             check_run_dir(full / "run")
         assert list((full / "run").iterdir()) == []  # no probe left behind
+
+
+def test_the_backup_writes_its_window_and_the_gap_until_a_new_recorder_settled(tmp_path):
+    from services.recorder.backup import BACKUP_PREFIX, RecorderBackup
+    backup = RecorderBackup(McapLog(tmp_path, prefix=BACKUP_PREFIX))
+    backup.recorder("r1", True, now=0.0)
+    for i in range(20):  # t = 0 .. 19 s; the window keeps the last 10 s
+        backup.receive("opal/t/labels", encode(label(i)), log_time_ns=i, now=float(i))
+    assert not backup.covering and list(tmp_path.glob("*.mcap")) == []
+    backup.recorder("r1", False, now=19.5)  # killed
+    backup.receive("opal/t/labels", encode(label(20)), log_time_ns=20, now=19.8)  # not yet: it may be a blip
+    backup.tick(now=20.0)
+    assert backup.covering and backup.covered == 1
+    backup.receive("opal/t/labels", encode(label(21)), log_time_ns=21, now=21.0)
+    backup.recorder("r2", True, now=22.0)  # restarted: written until it has flushed
+    backup.receive("opal/t/labels", encode(label(22)), log_time_ns=22, now=24.0)
+    backup.receive("opal/t/labels", encode(label(23)), log_time_ns=23, now=25.5)
+    assert not backup.covering
+    backup.receive("opal/t/labels", encode(label(24)), log_time_ns=24, now=26.0)
+    (written,) = tmp_path.glob(f"{BACKUP_PREFIX}-*.mcap")
+    with open(written, "rb") as stream:
+        assert make_reader(stream).get_summary() is not None  # finished once the new recorder settled
+    assert [decode_label(r).object_id for r in iter_records([tmp_path])] == list(range(10, 23))
+
+
+def decode_label(record) -> Label:
+    from schemas.codec import decode
+    return decode(record.data)
+
+
+def test_readers_leave_out_the_backups_copies_of_what_the_recorder_wrote(tmp_path):
+    from services.recorder.backup import BACKUP_PREFIX
+    payloads = [encode(label(i), sent_ns=1000 + i) for i in range(10)]
+    recorder = McapLog(tmp_path, prefix="opal")
+    for i in (0, 1, 2, 3, 7, 8, 9):  # 4-6 published while it restarted
+        recorder.write("opal/t/labels", payloads[i], log_time_ns=10**9 + i)
+    recorder.write("opal/t/labels", payloads[9], log_time_ns=10**9 + 10)  # re-sent: the same bytes again
+    recorder.close()
+    backup = McapLog(tmp_path, prefix=BACKUP_PREFIX)
+    for i in range(2, 9):
+        backup.write("opal/t/labels", payloads[i], log_time_ns=10**9 + i)
+    backup.close()
+    ids = [decode_label(r).object_id for r in iter_records([tmp_path])]
+    assert sorted(ids) == [*range(10), 9]
+    assert log_info([tmp_path])["messages"] == 11
+    from replay.play import merged_records
+    assert [decode_label(r).object_id for r in merged_records([tmp_path])] == [*range(10), 9]  # in log time order

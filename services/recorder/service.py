@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
 
+from services.recorder.backup import BACKUP_PREFIX, RecorderBackup
 from services.recorder.mcap_log import RETRY_S, McapLog
 from services.runtime.service import RAW, Service
 
@@ -54,3 +56,53 @@ class RecorderService(Service):
 
     def teardown(self) -> None:
         self.log.close()
+
+
+class RecorderBackupService(RecorderService):
+    """Covers the recorder's restarts (services/recorder/backup.py): writes only while no recorder
+    is live, and until a new one has settled."""
+
+    name = "recorder-backup"
+    bus_identity = "recorder"  # the same rights on the bus: it hears all, publishes only errors
+
+    def setup(self) -> None:
+        self.log = McapLog(self.settings.run_dir, prefix=BACKUP_PREFIX,
+                           max_bytes=int(self.settings.log_max_mb * 1024 * 1024),
+                           max_duration_s=self.settings.log_max_s,
+                           min_free_bytes=int(self.settings.min_free_mb * 1024 * 1024),
+                           metadata={"ns": self.ns, "role": "backup", "settings": json.dumps(self.settings.to_argv())})
+        self.backup = RecorderBackup(self.log)
+        self._liveliness: queue.SimpleQueue = queue.SimpleQueue()  # filled on the transport's thread
+        self._undeclare.append(self.bus.subscribe_liveliness(
+            f"opal/{self.ns}/alive/recorder/*", lambda key, alive: self._liveliness.put((key, alive))))
+        self.on("**", RAW, self._record)
+
+    def _recorders_changed(self) -> None:
+        while not self._liveliness.empty():
+            key, alive = self._liveliness.get()
+            self.backup.recorder(key.rsplit("/", 1)[-1], alive)
+            log.info("recorder %s %s", key.rsplit("/", 1)[-1], "live" if alive else "gone")
+
+    def _record(self, payload: bytes, key: str) -> None:
+        self._recorders_changed()
+        self._guard_writes(key, lambda: self.backup.receive(key, payload))
+
+    def idle(self) -> None:
+        self._recorders_changed()
+        self._guard_writes("", self.backup.tick)
+
+    def _guard_writes(self, key: str, work) -> None:
+        covering = self.backup.covering
+        try:
+            work()
+        except OSError as exc:
+            self._failed(key, exc)
+            return
+        if self.backup.covering and not covering:
+            log.warning("no recorder live: the backup records in %s", self.log.current)
+        if self.failing and self.log.current is not None:
+            self.failing = False
+            log.warning("backup recording resumed in %s", self.log.current)
+
+    def health(self) -> dict:
+        return {**super().health(), "covering": self.backup.covering, "gaps_covered": self.backup.covered}

@@ -160,6 +160,7 @@ class Service:
     """Subclasses set `name`, register handlers with `on(...)` in `setup()`, and publish with `emit`."""
 
     name = "service"
+    bus_identity: str | None = None  # who it is on the bus (credentials, ACL), when not its name
 
     def __init__(self, bus: Bus, settings: Settings, instance: str | None = None, standby: bool = False):
         self.bus = bus
@@ -340,7 +341,7 @@ def run_service(service_class: type[Service], argv: list[str] | None = None) -> 
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
     parent = os.getppid()
-    bus = ZenohBus(settings.config, "client", settings.endpoint, identity=service_class.name)
+    bus = ZenohBus(settings.config, "client", settings.endpoint, identity=service_class.bus_identity or service_class.name)
     service = service_class(bus, settings, args.instance, standby=args.standby)
     try:
         service.start()

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from services.runtime.service import Settings
 
-SERVICES = ("recorder", "nlu", "grounding", "selection", "policy", "trainer")
+SERVICES = ("recorder", "recorder-backup", "nlu", "grounding", "selection", "policy", "trainer")
 MAX_BACKOFF_S = 30.0
 HEALTHY_AFTER_S = 30.0  # a run this long resets the backoff
 GRACE_S = 10.0
