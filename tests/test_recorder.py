@@ -374,3 +374,54 @@ def test_readers_leave_out_the_backups_copies_of_what_the_recorder_wrote(tmp_pat
     assert log_info([tmp_path])["messages"] == 11
     from replay.play import merged_records
     assert [decode_label(r).object_id for r in merged_records([tmp_path])] == [*range(10), 9]  # in log time order
+
+
+def test_a_killed_recorder_loses_no_message_with_its_backup_running(tmp_path, opal_home):
+    """Real processes: the recorder SIGKILLed while Labels are published at a steady rate; every id
+    is in the logs once (the backup covers the gap and the killed writer's unflushed chunk)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from collections import Counter
+
+    from schemas.codec import decode
+    from services.runtime.launch import live_services, stop_supervisor
+    from services.runtime.service import Settings
+    from tests.conftest import free_port, wait_until
+    settings = Settings(ns=f"rbk{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=tmp_path / "run",
+                        cache_dir=tmp_path / "cache", n_objects=50, extractor="handcrafted")
+    up = subprocess.run([sys.executable, "-m", "services.cli", "up", *settings.to_argv(),
+                         "--services", "recorder,recorder-backup", "--timeout", "120"],
+                        capture_output=True, text=True, timeout=200)
+    assert up.returncode == 0, up.stdout + up.stderr
+    from services.runtime.zenoh_bus import ZenohBus
+    published = 0
+    try:
+        with ZenohBus(endpoint=settings.endpoint) as bus:
+            def recorder_pid():
+                import msgpack
+                instances = live_services(bus, settings.ns).get("recorder", [])
+                replies = bus.query(f"opal/{settings.ns}/health/recorder/{instances[0]}") if instances else []
+                return msgpack.unpackb(replies[0][1])["pid"] if replies else None
+
+            def publish_for(seconds: float) -> None:
+                nonlocal published
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    bus.publish(f"opal/{settings.ns}/labels", encode(label(published)))
+                    published += 1
+                    time.sleep(0.005)
+            old = wait_until(recorder_pid, 10, message="the recorder's pid")
+            publish_for(1.5)
+            os.kill(old, signal.SIGKILL)
+            wait_until(lambda: (publish_for(0.1), recorder_pid() not in (None, old))[1], 30,
+                       message="a new recorder")
+            publish_for(1.0)
+            time.sleep(1.5)  # flushed
+    finally:
+        stop_supervisor(settings.ns)
+    ids = Counter(decode(r.data).object_id for r in iter_records([settings.run_dir]) if r.topic == "Label")
+    assert published > 300 and ids == Counter(range(published))  # each once: none lost, none twice
+    assert any(p.name.startswith("opal-backup-") for p in settings.run_dir.glob("*.mcap"))
