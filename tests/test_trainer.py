@@ -215,3 +215,66 @@ def test_an_answer_seen_in_its_understanding_and_in_the_outcome_is_one_label():
     live = labels_from_answer(after_first, first) + labels_from_answer(at_the_end, second)
     assert sorted(l.label_id for l in labels_from_dialog(at_the_end)) == sorted(l.label_id for l in live)
     assert len({l.label_id for l in live}) == 1 + len(STATE.train_objects)
+
+
+def small_hierarchy_agent(seed: int = 1):
+    """A chapter 6 agent on random features: a small pretrained attribute-net and learned levels."""
+    from services.grounding.attribute_net import AttributeNet, AttributeNetSettings
+    from services.policy.hierarchical_learned import Condition
+    from services.trainer.attribute_updates import Pretrained
+    from services.trainer.hierarchy_learning import HierarchyAgent
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(60, 6)).astype(np.float32)
+    labels = (rng.random((60, 4)) < 0.4).astype(np.int8)
+    pools = {"pretrain": {"classifier-train": np.arange(0, 30)}, "val": {"classifier-test": np.arange(30, 40)}}
+    net = AttributeNet(6, 4, AttributeNetSettings(hidden=8, epochs=2, batch_size=8))
+    net.fit(features[:30], labels[:30])
+    validation = net.calibrate(features[30:40], labels[30:40])
+    agent = HierarchyAgent.reset(Pretrained(net, validation, {}, []), labels, pools, Condition("q", "q", "a3c"),
+                                 seed, [20.0, -20.0, -1.0])
+    return agent, features
+
+
+def learn_one_batch(agent, features, number: int) -> None:
+    """What a barrier does to the agent: answers taught to the net, episodes to the levels."""
+    from services.policy.hierarchical_learned import Step
+    from services.trainer.attribute_updates import update_classifier
+    rng = np.random.default_rng(number)
+    answers = [(int(i), int(rng.integers(4)), bool(rng.random() < 0.5)) for i in rng.integers(40, 60, size=6)]
+    changed = agent.knowledge.add(answers, rng)
+    agent.f1 = update_classifier(agent.net, features, agent.knowledge, changed)["f1"]
+    for level in agent.policy.learners:
+        rows = rng.normal(size=(3, level.dim))
+        level.batch.append(([Step(0, rows, 1), Step(1, rows, 2)], [-1.0, 20.0]))
+    agent.history.record([0, 2], True)
+    agent.policy.update()
+
+
+def test_a_checkpointed_chapter_6_agent_continues_as_if_never_stopped(tmp_path):
+    from services.trainer.hierarchy_checkpoint import agent_arrays, load_agents, save_agent
+    agent, features = small_hierarchy_agent()
+    learn_one_batch(agent, features, 1)
+    save_agent(tmp_path, "h", agent)
+    (zipfile,) = tmp_path.iterdir()
+    with np.load(zipfile, allow_pickle=False) as data:  # no pickle anywhere in it
+        assert "optimiser.0.square_avg" in data.files and "net_generator" in data.files
+    resumed, problems = load_agents(tmp_path)
+    assert problems == [] and list(resumed) == ["h"]
+    before = {name: array.copy() for name, array in agent_arrays(agent).items()}  # the net's share its tensors
+    learn_one_batch(agent, features, 2)
+    learn_one_batch(resumed["h"], features, 2)
+    after, after_resumed = agent_arrays(agent), agent_arrays(resumed["h"])
+    assert after.keys() == after_resumed.keys()
+    for name in after:  # the same next batch gives the same net, optimiser, shuffles, levels and history
+        np.testing.assert_array_equal(after[name], after_resumed[name], err_msg=name)
+    assert not np.array_equal(before["net.psi.0.weight"], after["net.psi.0.weight"])  # the batch did change it
+    assert not np.array_equal(before["level.decision.0"], after["level.decision.0"])
+
+
+def test_a_torn_checkpoint_is_reported_not_loaded(tmp_path):
+    from services.trainer.hierarchy_checkpoint import checkpoint_path, load_agents
+    checkpoint_path(tmp_path, "h").write_bytes(b"PK\x03\x04 torn")
+    agents, problems = load_agents(tmp_path)
+    assert agents == {} and len(problems) == 1 and "h.hierarchy.npz" in problems[0]
+    with pytest.raises(ValueError):
+        checkpoint_path(tmp_path, "../elsewhere")

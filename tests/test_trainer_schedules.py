@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from schemas.codec import decode, encode
@@ -298,3 +299,40 @@ def test_a_failed_save_keeps_the_refits_pending_for_the_next_version(tmp_path, b
         assert trainer.changed["baseline"] == set()
     finally:
         trainer.stop()
+
+
+def test_a_restarted_trainer_resumes_its_chapter_6_agents_from_their_checkpoints(tmp_path, bus):
+    """The agent is checkpointed at its reset; a trainer restarted afterwards answers the re-sent
+    reset with the same version, and the testing phase keeps the levels it had (not fresh ones)."""
+    from schemas.messages import HierarchyReset
+    from services.trainer.hierarchy_checkpoint import agent_arrays
+    run = dataclasses.replace(settings(tmp_path, "run"), n_objects=800)
+
+    def reset(phase: str, seed: int) -> HierarchyReset:
+        return HierarchyReset(agent="h", request=f"h/reset/{phase}", phase=phase, levels=["q", "q", "a3c"],
+                              seed=seed, split_seed=0, split_fractions=[0.03, 0.03, 0.03], pretrain_epochs=1)
+    versions = collect(bus, "opal/t/models/**")
+    trainer = started(TrainerService(bus, run))
+    try:
+        publish(bus, reset("initialisation", seed=1))
+        wait_until(lambda: versions, timeout=60, message="the reset's version")
+        learned = {name: array.copy() for name, array in agent_arrays(trainer.hierarchy_agents["h"]).items()}
+    finally:
+        trainer.stop()
+    assert (run.run_dir / "hierarchy" / "h.hierarchy.npz").is_file()
+    restarted = started(TrainerService(bus, run))
+    try:
+        resumed = agent_arrays(restarted.hierarchy_agents["h"])
+        assert resumed.keys() == learned.keys()
+        assert all(np.array_equal(resumed[name], learned[name]) for name in learned)
+        assert restarted.models == {"h.hierarchy": 1}
+        publish(bus, reset("initialisation", seed=1))  # re-sent: answered again, not reset again
+        wait_until(lambda: len(versions) == 2, message="the re-sent reset answered")
+        assert versions[1] == versions[0]
+        publish(bus, reset("testing", seed=2))  # a fresh agent would take seed 2's levels
+        wait_until(lambda: len(versions) == 3, timeout=60, message="the testing reset's version")
+        testing = restarted.hierarchy_agents["h"]
+        assert versions[2].version == 2 and not testing.policy.decision.training
+        np.testing.assert_array_equal(testing.policy.decision.parameters()[0], learned["level.decision.0"])
+    finally:
+        restarted.stop()

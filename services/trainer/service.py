@@ -17,13 +17,16 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
+import logging
+import os
 import re
 import time
 from collections import OrderedDict
 
 import numpy as np
 
-from schemas.codec import decode, encode
+from schemas.codec import decode, encode, to_plain
 from schemas.messages import (Candidates, CommandBarrier, CommandReset, Committed, HierarchyCandidates, HierarchyReset,
                               Label, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding, valid_model_name)
 from services.grounding.attribute_net import AttributeNetSettings
@@ -41,12 +44,15 @@ from services.policy.reinforce import ReinforcePolicy
 from services.runtime.service import Service
 from services.trainer.attribute_updates import pretrain
 from services.trainer.command_learning import CommandAgentModels, CommandDialogLog, learn_continuously
+from services.trainer.hierarchy_checkpoint import load_agents, save_agent
 from services.trainer.hierarchy_learning import HierarchyAgent, LoggedDialog
 from services.trainer.hierarchy_model import hierarchy_model
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer, labels_from_dialog, labels_from_hierarchy
 from services.trainer.model_store import ModelStore, classifiers_model, command_policy_model
 from services.worlds.context import feature_contexts, office_world, policy_pool_cache, world_and_features
+
+log = logging.getLogger(__name__)
 
 
 def train_bank(store: LabelStore, agent: str, features: np.ndarray, contexts: Contexts,
@@ -104,12 +110,20 @@ class TrainerService(Service):
         self.on("dialog/*/candidates", Candidates, self._on_decision)
         self.on("dialog/*/system", SystemAct, self._on_decision)
         self.serve("artifacts/**", self._serve_artifact)
-        # chapter 6, in memory: a trainer restarted mid-experiment starts the experiment over
-        self.hierarchy_agents: dict[str, HierarchyAgent] = {}
+        # chapter 6: each agent's state is checkpointed at every reset and barrier, and resumed here;
+        # the turns of a batch not yet served are in memory only
+        self.hierarchy_dir = self.settings.run_dir / "hierarchy"
+        self.hierarchy_agents, problems = load_agents(self.hierarchy_dir)
+        for problem in problems:
+            log.warning("chapter 6 checkpoint not resumed: %s", problem)
         self.pretrained: dict[tuple, object] = {}
         self.hierarchy_turns: dict[str, dict[int, dict]] = {}  # session -> turn -> candidates / act
         self.hierarchy_outcomes: dict[str, Outcome] = {}
-        self.hierarchy_served: dict[str, ModelVersion] = {}  # reset request or batch -> its announcement
+        self.hierarchy_served: dict[str, ModelVersion] = self._served_hierarchy()  # reset request or batch -> its announcement
+        for agent in self.hierarchy_agents:
+            name = hierarchy_model(agent)
+            if self.store.latest(name) is not None:
+                self.models[name] = self.store.latest(name)
         self.on("trainer/hierarchy-reset", HierarchyReset, lambda reset, key: self._on_hierarchy_reset(reset))
         self.on("dialog/*/hierarchy", HierarchyCandidates, self._on_hierarchy_turn)
         # chapter 3: every command dialog is in a durable log; the models resume from the store
@@ -171,17 +185,39 @@ class TrainerService(Service):
         agent = HierarchyAgent.reset(self.pretrained[key], labels, pools, Condition(*reset.levels), reset.seed,
                                      reset.rewards, keep)
         self.hierarchy_agents[reset.agent] = agent
-        self.hierarchy_served[reset.request] = self._announce_hierarchy(reset.agent, reset.request, {})
+        self._announce_hierarchy(reset.agent, reset.request, reset.request, {})
 
-    def _announce_hierarchy(self, agent: str, barrier: str, metrics: dict[str, float]) -> ModelVersion:
+    def _announce_hierarchy(self, agent: str, served: str, barrier: str, metrics: dict[str, float]) -> ModelVersion:
+        """Save the agent's model and its checkpoint, then announce: a trainer restarted after this
+        resumes the agent as announced, and answers the request or batch `served` again."""
         name = hierarchy_model(agent)
         model = self.hierarchy_agents[agent].model()
         version, path = self.store.save(name, model)
         self.models[name] = version
         announced = ModelVersion(name=name, version=version, content_hash=model.content_hash(),
                                  path=str(path.resolve()), barrier=barrier, metrics=metrics)
+        save_agent(self.hierarchy_dir, agent, self.hierarchy_agents[agent])
+        self.hierarchy_served[served] = announced
+        self._keep_served_hierarchy()
         self.emit(announced)
         return announced
+
+    def _served_hierarchy(self) -> dict[str, ModelVersion]:
+        path = self.hierarchy_dir / "served.json"
+        if not path.is_file():
+            return {}
+        try:
+            return {key: ModelVersion(**value) for key, value in json.loads(path.read_text()).items()}
+        except (ValueError, TypeError) as exc:
+            log.warning("chapter 6: %s not resumed: %s", path, exc)
+            return {}
+
+    def _keep_served_hierarchy(self) -> None:
+        path = self.hierarchy_dir / "served.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({key: to_plain(value) for key, value in self.hierarchy_served.items()}))
+        os.replace(tmp, path)
 
     def _on_hierarchy_turn(self, message: HierarchyCandidates | SystemAct, key: str = "") -> None:
         state = message.state
@@ -211,11 +247,9 @@ class TrainerService(Service):
             logged = [(turns[t]["candidates"], turns[t]["act"]) for t in range(outcome.state.turn + 1)]
             dialogs.append(LoggedDialog(logged, outcome))
         transitions = agent.learn(dialogs, barrier.batch, self.features)
-        announced = self._announce_hierarchy(barrier.agent, barrier.batch, {
+        return self._announce_hierarchy(barrier.agent, served, barrier.batch, {
             "dialogs": float(len(dialogs)), "transitions": float(transitions),
             "mean_f1": float(np.mean(agent.f1)), "success": float(np.mean([d.outcome.success for d in dialogs]))})
-        self.hierarchy_served[served] = announced
-        return announced
 
     def _on_decision(self, message: Candidates | SystemAct, key: str) -> None:
         """Held in memory until the dialog's Outcome, then committed with it in one transaction
