@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from services.runtime.service import Settings
-from services.runtime.supervisor import SERVICES
+from services.runtime.supervisor import REQUIRED_SERVICES, SERVICES
 
 SERVICE_CLASSES = {
     "recorder": "services.recorder.service:RecorderService",
@@ -79,7 +79,7 @@ def _reach(settings: Settings, identity: str = "simulator"):
         raise NoServices(settings.ns, f" ({exc})") from None
 
 
-def _wait_services(bus, settings: Settings, timeout: float, services: tuple[str, ...] = SERVICES) -> None:
+def _wait_services(bus, settings: Settings, timeout: float, services: tuple[str, ...] = REQUIRED_SERVICES) -> None:
     """Wait for a deployment that is warming up; fail at once when none runs (no live service, no supervisor)."""
     from services.runtime.launch import live_services, running_supervisor, wait_live
     if not live_services(bus, settings.ns) and running_supervisor(settings.ns) is None:

@@ -265,7 +265,9 @@ def test_opal_up_with_a_tls_folder_runs_dialogs(tls):
                             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert status.returncode == 0, status.stderr
     services = json.loads(status.stdout)["services"]
-    assert sorted(row["service"] for row in services) == sorted(set(IDENTITIES) - {"router", "simulator"})
+    # every service runs under TLS, recorder-backup with the recorder's identity
+    assert sorted(row["service"] for row in services) == sorted(set(IDENTITIES) - {"router", "simulator"}
+                                                                 | {"recorder-backup"})
     settings = Settings.from_argv(tls.settings)
     world, _ = world_and_features(settings)
     with bus(tls.deployment, identity="simulator") as edge:

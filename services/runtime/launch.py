@@ -17,8 +17,8 @@ from pathlib import Path
 
 from services.runtime.bus import Bus
 from services.runtime.service import Settings
-from services.runtime.supervisor import (GRACE_S, SERVICES, locked, opal_home, registries_lock, registry_path,
-                                         write_registry)
+from services.runtime.supervisor import (GRACE_S, REQUIRED_SERVICES, SERVICES, locked, opal_home, registries_lock,
+                                         registry_path, write_registry)
 
 FIRST_PORT = 7447  # Zenoh's usual port: the first deployment of a machine gets it
 
@@ -125,7 +125,7 @@ def live_services(bus: Bus, ns: str) -> dict[str, list[str]]:
     return live
 
 
-def wait_live(bus: Bus, ns: str, services: tuple[str, ...] = SERVICES, timeout: float = 180.0,
+def wait_live(bus: Bus, ns: str, services: tuple[str, ...] = REQUIRED_SERVICES, timeout: float = 180.0,
               supervisor_pid: int | None = None, on_live=None) -> dict[str, list[str]]:
     """Until every service is live; on_live(count) hears how many are so far (a progress bar)."""
     deadline = time.time() + timeout
