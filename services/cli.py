@@ -10,10 +10,11 @@ import sys
 from pathlib import Path
 
 from services.runtime.service import Settings
-from services.runtime.supervisor import SERVICES
+from services.runtime.supervisor import REQUIRED_SERVICES, SERVICES
 
 SERVICE_CLASSES = {
     "recorder": "services.recorder.service:RecorderService",
+    "recorder-backup": "services.recorder.service:RecorderBackupService",
     "nlu": "services.nlu.service:NluService",
     "grounding": "services.grounding.service:GroundingService",
     "selection": "services.selection.service:SelectionService",
@@ -78,7 +79,7 @@ def _reach(settings: Settings, identity: str = "simulator"):
         raise NoServices(settings.ns, f" ({exc})") from None
 
 
-def _wait_services(bus, settings: Settings, timeout: float, services: tuple[str, ...] = SERVICES) -> None:
+def _wait_services(bus, settings: Settings, timeout: float, services: tuple[str, ...] = REQUIRED_SERVICES) -> None:
     """Wait for a deployment that is warming up; fail at once when none runs (no live service, no supervisor)."""
     from services.runtime.launch import live_services, running_supervisor, wait_live
     if not live_services(bus, settings.ns) and running_supervisor(settings.ns) is None:
@@ -105,6 +106,8 @@ def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SER
     comes first, what was started is stopped again."""
     from services.progress import progress_bar
     from services.runtime.launch import start_supervisor, stop_supervisor, wait_live
+    from services.runtime.supervisor import check_run_dir
+    check_run_dir(settings.run_dir)  # one line (RunDirUnusable), not a traceback of a service
     _cache_features(settings)
     pid = start_supervisor(settings, services)
     try:

@@ -1,6 +1,7 @@
 """services/recorder/mcap_log.py (writing) and replay/reader.py (reading, also torn and foreign files)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 
@@ -190,3 +191,237 @@ def test_a_full_disk_pauses_recording_with_one_error_and_recording_resumes_in_a_
     assert decode(records[0].data) == label(0)  # the file before the fill
     assert decode(records[-1].data) == label(500)  # the file after it
     assert len(list((tmp_path / "run").glob("*.mcap"))) == 2  # nothing half-written left behind
+
+
+class FreeSpace:
+    """os.statvfs of a disk with `free` bytes available."""
+
+    def __init__(self, free: int):
+        self.free = free
+
+    def __call__(self, path):
+        import types
+        return types.SimpleNamespace(f_bavail=self.free // 4096, f_frsize=4096)
+
+
+def test_below_the_free_space_minimum_the_file_is_finished_and_recording_resumes_in_a_new_one(tmp_path, monkeypatch):
+    import errno
+
+    from schemas.codec import decode
+    from services.recorder import mcap_log
+    disk = FreeSpace(100 * 2**20)
+    monkeypatch.setattr(mcap_log.os, "statvfs", disk)
+    monkeypatch.setattr(mcap_log, "RETRY_S", 0.05)
+    log = McapLog(tmp_path, min_free_bytes=10 * 2**20, flush_interval_s=0.0)
+    log.write("opal/t/labels", encode(label(0)))
+    log.tick()
+    disk.free = 2**20
+    log.write("opal/t/labels", encode(label(1)))
+    with pytest.raises(OSError) as raised:
+        log.tick()
+    assert raised.value.errno == errno.ENOSPC and "--min-free-mb" in str(raised.value)
+    (first,) = log.files
+    with open(first, "rb") as stream:
+        assert make_reader(stream).get_summary() is not None  # finished: readable by any MCAP tool
+    assert log.write("opal/t/labels", encode(label(2))) is None and log.dropped == 1  # paused
+    import time
+    time.sleep(0.06)
+    with pytest.raises(OSError):  # still low: no new file
+        log.write("opal/t/labels", encode(label(3)))
+    assert log.files == [first]
+    disk.free = 100 * 2**20
+    time.sleep(0.06)
+    assert log.write("opal/t/labels", encode(label(4))) == "Label"
+    log.close()
+    assert len(log.files) == 2
+    assert [decode(r.data).object_id for r in iter_records([tmp_path])] == [0, 1, 4]
+
+
+def test_the_recorder_service_reports_low_space_once_and_resumes(tmp_path, monkeypatch):
+    from schemas.codec import decode
+    from services.recorder import mcap_log
+    from services.recorder.service import RecorderService
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.service import Settings
+    from tests.conftest import wait_until
+    disk = FreeSpace(100 * 2**20)
+    monkeypatch.setattr(mcap_log.os, "statvfs", disk)
+    bus = InMemoryBus()
+    errors = []
+    bus.subscribe("opal/t/errors", lambda key, payload: errors.append(decode(payload)))
+    recorder = RecorderService(bus, Settings(ns="t", run_dir=tmp_path / "run", cache_dir=tmp_path / "cache",
+                                             min_free_mb=10))
+    recorder.start()
+    try:
+        bus.publish("opal/t/labels", encode(label(0)))
+        wait_until(lambda: recorder.log.messages == 1, message="the first label recorded")
+        disk.free = 2**20
+        for i in range(1, 100):
+            bus.publish("opal/t/labels", encode(label(i)))
+        wait_until(lambda: recorder.failing, timeout=5, message="recording paused")
+        mine = [e for e in errors if e.service == "recorder"]
+        assert len(mine) == 1 and "below the 10 MB minimum" in mine[0].error
+        assert recorder.health()["paused"] is True
+        disk.free = 100 * 2**20
+        wait_until(lambda: (bus.publish("opal/t/labels", encode(label(500))), not recorder.failing)[1],
+                   timeout=10, message="recording resumed")
+        assert len([e for e in errors if e.service == "recorder"]) == 1
+    finally:
+        recorder.stop()
+    files = sorted((tmp_path / "run").glob("*.mcap"))
+    assert len(files) == 2
+    with open(files[0], "rb") as stream:
+        assert make_reader(stream).get_summary() is not None
+    labels = [decode(r.data) for r in iter_records(files) if r.topic == "Label"]
+    assert labels[0] == label(0) and labels[-1] == label(500)
+
+
+@contextlib.contextmanager
+def tmpfs(where, options: str):
+    """A real small file system (root only: services run as root in a container)."""
+    import os
+    import subprocess
+    where.mkdir(parents=True)
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=True)
+
+
+def start_alone(command: str, run_dir) -> "subprocess.CompletedProcess":
+    import subprocess
+    import sys
+
+    from tests.conftest import free_port
+    return subprocess.run([sys.executable, "-m", "services.cli", *command.split(), "--ns", "unwritable",
+                           "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run_dir),
+                           "--cache-dir", str(run_dir.parent / "cache")],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("command", ["run recorder", "up"])
+def test_an_unwritable_run_dir_is_one_line_at_start(tmp_path, opal_home, command):
+    (tmp_path / "a-file").write_text("")
+    done = start_alone(command, tmp_path / "a-file" / "run")
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert "a-file/run cannot be written" in line and not (opal_home / "supervisors" / "unwritable.json").exists()
+
+
+def test_a_read_only_or_full_run_dir_is_refused_with_its_reason(tmp_path):
+    from services.runtime.supervisor import RunDirUnusable, check_run_dir
+    with tmpfs(tmp_path / "ro", "ro,size=1m") as read_only:
+        with pytest.raises(RunDirUnusable, match="read-only file system"):
+            check_run_dir(read_only / "run")
+        done = start_alone("run recorder", read_only / "run")
+        assert done.returncode == 2 and "read-only file system" in done.stderr and "Traceback" not in done.stderr
+    with tmpfs(tmp_path / "full", "size=1m") as full:
+        check_run_dir(full / "run")  # writable while there is room
+        with open(full / "filler", "wb") as filler, pytest.raises(OSError):
+            while True:
+                filler.write(b"\0" * 65536)
+                filler.flush()
+        with pytest.raises(RunDirUnusable, match="disk is full"):
+            check_run_dir(full / "run")
+        assert list((full / "run").iterdir()) == []  # no probe left behind
+
+
+def test_the_backup_writes_its_window_and_the_gap_until_a_new_recorder_settled(tmp_path):
+    from services.recorder.backup import BACKUP_PREFIX, RecorderBackup
+    backup = RecorderBackup(McapLog(tmp_path, prefix=BACKUP_PREFIX))
+    backup.recorder("r1", True, now=0.0)
+    for i in range(20):  # t = 0 .. 19 s; the window keeps the last 10 s
+        backup.receive("opal/t/labels", encode(label(i)), log_time_ns=i, now=float(i))
+    assert not backup.covering and list(tmp_path.glob("*.mcap")) == []
+    backup.recorder("r1", False, now=19.5)  # killed
+    backup.receive("opal/t/labels", encode(label(20)), log_time_ns=20, now=19.8)  # not yet: it may be a blip
+    backup.tick(now=20.0)
+    assert backup.covering and backup.covered == 1
+    backup.receive("opal/t/labels", encode(label(21)), log_time_ns=21, now=21.0)
+    backup.recorder("r2", True, now=22.0)  # restarted: written until it has flushed
+    backup.receive("opal/t/labels", encode(label(22)), log_time_ns=22, now=24.0)
+    backup.receive("opal/t/labels", encode(label(23)), log_time_ns=23, now=25.5)
+    assert not backup.covering
+    backup.receive("opal/t/labels", encode(label(24)), log_time_ns=24, now=26.0)
+    (written,) = tmp_path.glob(f"{BACKUP_PREFIX}-*.mcap")
+    with open(written, "rb") as stream:
+        assert make_reader(stream).get_summary() is not None  # finished once the new recorder settled
+    assert [decode_label(r).object_id for r in iter_records([tmp_path])] == list(range(10, 23))
+
+
+def decode_label(record) -> Label:
+    from schemas.codec import decode
+    return decode(record.data)
+
+
+def test_readers_leave_out_the_backups_copies_of_what_the_recorder_wrote(tmp_path):
+    from services.recorder.backup import BACKUP_PREFIX
+    payloads = [encode(label(i), sent_ns=1000 + i) for i in range(10)]
+    recorder = McapLog(tmp_path, prefix="opal")
+    for i in (0, 1, 2, 3, 7, 8, 9):  # 4-6 published while it restarted
+        recorder.write("opal/t/labels", payloads[i], log_time_ns=10**9 + i)
+    recorder.write("opal/t/labels", payloads[9], log_time_ns=10**9 + 10)  # re-sent: the same bytes again
+    recorder.close()
+    backup = McapLog(tmp_path, prefix=BACKUP_PREFIX)
+    for i in range(2, 9):
+        backup.write("opal/t/labels", payloads[i], log_time_ns=10**9 + i)
+    backup.close()
+    ids = [decode_label(r).object_id for r in iter_records([tmp_path])]
+    assert sorted(ids) == [*range(10), 9]
+    assert log_info([tmp_path])["messages"] == 11
+    from replay.play import merged_records
+    assert [decode_label(r).object_id for r in merged_records([tmp_path])] == [*range(10), 9]  # in log time order
+
+
+def test_a_killed_recorder_loses_no_message_with_its_backup_running(tmp_path, opal_home):
+    """Real processes: the recorder SIGKILLed while Labels are published at a steady rate; every id
+    is in the logs once (the backup covers the gap and the killed writer's unflushed chunk)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from collections import Counter
+
+    from schemas.codec import decode
+    from services.runtime.launch import live_services, stop_supervisor
+    from services.runtime.service import Settings
+    from tests.conftest import free_port, wait_until
+    settings = Settings(ns=f"rbk{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=tmp_path / "run",
+                        cache_dir=tmp_path / "cache", n_objects=50, extractor="handcrafted")
+    up = subprocess.run([sys.executable, "-m", "services.cli", "up", *settings.to_argv(),
+                         "--services", "recorder,recorder-backup", "--timeout", "120"],
+                        capture_output=True, text=True, timeout=200)
+    assert up.returncode == 0, up.stdout + up.stderr
+    from services.runtime.zenoh_bus import ZenohBus
+    published = 0
+    try:
+        with ZenohBus(endpoint=settings.endpoint) as bus:
+            def recorder_pid():
+                import msgpack
+                instances = live_services(bus, settings.ns).get("recorder", [])
+                replies = bus.query(f"opal/{settings.ns}/health/recorder/{instances[0]}") if instances else []
+                return msgpack.unpackb(replies[0][1])["pid"] if replies else None
+
+            def publish_for(seconds: float) -> None:
+                nonlocal published
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    bus.publish(f"opal/{settings.ns}/labels", encode(label(published)))
+                    published += 1
+                    time.sleep(0.005)
+            old = wait_until(recorder_pid, 10, message="the recorder's pid")
+            publish_for(1.5)
+            os.kill(old, signal.SIGKILL)
+            wait_until(lambda: (publish_for(0.1), recorder_pid() not in (None, old))[1], 30,
+                       message="a new recorder")
+            publish_for(1.0)
+            time.sleep(1.5)  # flushed
+    finally:
+        stop_supervisor(settings.ns)
+    ids = Counter(decode(r.data).object_id for r in iter_records([settings.run_dir]) if r.topic == "Label")
+    assert published > 300 and ids == Counter(range(published))  # each once: none lost, none twice
+    assert any(p.name.startswith("opal-backup-") for p in settings.run_dir.glob("*.mcap"))
