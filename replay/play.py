@@ -7,11 +7,12 @@ on an opal channel name, or a foreign record (another tool's channel). Only the 
 are ever used; the others are counted and skipped.
 
 `schedule` is the pure timing logic: records in, `(delay_s, key, payload)` out; `run`
-waits and publishes. Neither knows about zenoh.
+waits and publishes, and counts what no subscriber took. Neither knows about zenoh.
 """
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 import time
 from collections import Counter
@@ -23,14 +24,15 @@ import msgpack
 from mcap.reader import NonSeekingReader, make_reader
 
 from replay.reader import Record, iter_records, log_files
-from schemas.codec import DecodeError, Envelope, decode_envelope
+from schemas.codec import DecodeError, Envelope, decode_envelope, mark_replayed
 from schemas.messages import MESSAGE_TYPES
 from services.recorder.mcap_log import INVALID_TOPIC
 
 OPAL, INVALID, UNDECODABLE, FOREIGN = "opal", "invalid", "undecodable", "foreign"
 SKIP_LABELS = {INVALID: "opal.invalid records", UNDECODABLE: "undecodable records on opal channels",
                FOREIGN: "foreign records", "unroutable": "opal.invalid records without an opal/<ns>/... key",
-               "window": "records outside --start/--end", "topics": "records of other topics"}
+               "window": "records outside --start/--end", "topics": "records of other topics",
+               "unmarkable": "opal.invalid records (not into a live namespace: bad bytes cannot carry the replay mark)"}
 
 
 class ReplayError(RuntimeError):
@@ -99,7 +101,8 @@ def renamespace(key: str, ns: str) -> str | None:
 
 def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Iterable[str] | None = None,
              start_s: float | None = None, end_s: float | None = None,
-             published: Counter | None = None, skipped: Counter | None = None) -> Iterator[tuple[float, str, bytes]]:
+             published: Counter | None = None, skipped: Counter | None = None,
+             mark: bool = False) -> Iterator[tuple[float, str, bytes]]:
     """(delay_s, key, payload) for each record to republish into `ns`, in the given order.
 
     `delay_s` is the wait after the previous published message: the log-time gap divided by
@@ -108,7 +111,9 @@ def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Ite
     inclusive; `topics` keeps only those channels (opal kinds or "opal.invalid").
     An opal message goes to `message.key(ns)` with its recorded bytes; an opal.invalid record
     to its recorded key with the namespace segment replaced. `published` counts per channel,
-    `skipped` per reason (keys of SKIP_LABELS).
+    `skipped` per reason (keys of SKIP_LABELS). `mark` (into a live namespace) sets each message's
+    replay flag, so that services there record but do not answer it; opal.invalid records are then
+    skipped (their bytes are no envelope to mark).
     """
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed}")
@@ -128,7 +133,10 @@ def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Ite
             continue
         item = classify(record)
         if item.kind == OPAL:
-            key, payload = item.message.key(ns), record.data
+            key, payload = item.message.key(ns), mark_replayed(record.data) if mark else record.data
+        elif item.kind == INVALID and mark:
+            skipped["unmarkable"] += 1
+            continue
         elif item.kind == INVALID:
             key, payload = renamespace(item.key, ns), item.payload
             if key is None:
@@ -147,16 +155,33 @@ def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Ite
 
 
 def run(plan: Iterable[tuple[float, str, bytes]], publish: Callable[[str, bytes], None],
-        sleep: Callable[[float], None] = time.sleep, clock: Callable[[], float] = time.monotonic) -> int:
+        sleep: Callable[[float], None] = time.sleep, clock: Callable[[], float] = time.monotonic,
+        subscribed: Callable[[str], bool] | None = None, wait_s: float = 0.0,
+        undelivered: Counter | None = None) -> int:
     """Publish each planned message once its delay has passed. Deadlines accumulate, so the
-    schedule does not drift by the time publishing takes; a late message goes at once."""
+    schedule does not drift by the time publishing takes; a late message goes at once.
+
+    `subscribed(key)` says whether a subscriber takes key now: the first message waits up to
+    `wait_s` for one (a fresh session hears of the subscribers a moment after it opens, and
+    publishes into the void until then); every message that no subscriber took is counted in
+    `undelivered` by key. The schedule starts after that wait."""
     count = 0
+    plan = iter(plan)
+    first = next(plan, None)
+    if first is None:
+        return 0
+    if subscribed is not None:
+        give_up = clock() + wait_s
+        while not subscribed(first[1]) and clock() < give_up:
+            sleep(0.01)
     due = clock()
-    for delay, key, payload in plan:
+    for delay, key, payload in itertools.chain([first], plan):
         due += delay
         wait = due - clock()
         if wait > 0:
             sleep(wait)
+        if subscribed is not None and not subscribed(key) and undelivered is not None:
+            undelivered[key] += 1
         publish(key, payload)
         count += 1
     return count
@@ -203,8 +228,14 @@ def log_metadata_records(paths: list) -> list[tuple[str, dict[str, str]]]:
     return found
 
 
-def format_summary(published: Counter, skipped: Counter, ns: str) -> str:
-    lines = [f"published {sum(published.values())} messages into ns {ns}"]
+def format_summary(published: Counter, skipped: Counter, ns: str, undelivered: Counter | None = None,
+                   marked: bool = False) -> str:
+    lines = [f"published {sum(published.values())} messages into ns {ns}"
+             + (", marked as replayed (its services record them and do not answer)" if marked else "")]
     lines += [f"  {kind:16s} {count}" for kind, count in sorted(published.items())]
+    if undelivered:
+        examples = ", ".join(key for key, _ in undelivered.most_common(3))
+        lines.append(f"not delivered: {sum(undelivered.values())} of them had no subscriber when published (e.g. "
+                     f"{examples})")
     lines += [f"skipped {count} {SKIP_LABELS.get(reason, reason)}" for reason, count in sorted(skipped.items())]
     return "\n".join(lines)

@@ -1,7 +1,8 @@
 """msgpack codec with validation on decode; never eval or pickle.
 
 Wire format: a msgpack map ``{"type": KIND, "v": VERSION, "ts": ns, "src": publisher, "body": {...}}``
-("src", "<service>/<instance>", is optional).
+("src", "<service>/<instance>", is optional; so is "replay": true, set by `opal replay play --into-live` on
+messages it republishes into a live namespace, which services then do not answer).
 Decoding checks the envelope, the message type and version, every field's type
 (recursively, from the dataclass type hints), required fields, unknown fields
 and size limits, and raises `DecodeError` naming the offending field.
@@ -40,6 +41,7 @@ class Envelope:
     message: Any
     sent_ns: int
     source: str = ""  # "<service>/<instance>" that published it, when known
+    replayed: bool = False  # republished from a log into a live namespace: recorded, never answered
 
 
 def encode(message: Any, sent_ns: int | None = None, source: str = "") -> bytes:
@@ -51,6 +53,15 @@ def encode(message: Any, sent_ns: int | None = None, source: str = "") -> bytes:
     if source:
         envelope["src"] = source
     return msgpack.packb(envelope, use_bin_type=True)
+
+
+def mark_replayed(data: bytes) -> bytes:
+    """The encoded message with the envelope's replay flag set (the body and its bytes untouched)."""
+    raw = msgpack.unpackb(bytes(data), raw=False)
+    if not isinstance(raw, dict):
+        raise DecodeError("$", f"expected a map envelope, got {type(raw).__name__}")
+    raw["replay"] = True
+    return msgpack.packb(raw, use_bin_type=True)
 
 
 def decode(data: bytes) -> Any:
@@ -85,10 +96,13 @@ def decode_envelope(data: bytes) -> Envelope:
     source = raw.get("src", "")
     if not isinstance(source, str) or len(source) > 256:
         raise DecodeError("src", "expected the publisher as a short string")
-    unknown = raw.keys() - {"type", "v", "ts", "src", "body"}
+    replayed = raw.get("replay", False)
+    if not isinstance(replayed, bool):
+        raise DecodeError("replay", "expected a bool")
+    unknown = raw.keys() - {"type", "v", "ts", "src", "body", "replay"}
     if unknown:
         raise DecodeError(sorted(unknown)[0], "unknown envelope field")
-    return Envelope(_from_wire(cls, raw["body"], kind), raw["ts"], source)
+    return Envelope(_from_wire(cls, raw["body"], kind), raw["ts"], source, replayed)
 
 
 def to_plain(message: Any) -> dict:

@@ -65,6 +65,8 @@ def message_schema(cls: type) -> dict:
                            "ts": {"type": "integer", "description": "publish time, ns since the epoch"},
                            "src": {"type": "string", "maxLength": 256,
                                    "description": "the publishing <service>/<instance>, when known"},
+                           "replay": {"type": "boolean",
+                                      "description": "republished from a log into a live namespace: not answered"},
                            "body": {"$ref": f"#/$defs/{cls.KIND}"}},
             "$defs": dict(sorted(defs.items()))}
 

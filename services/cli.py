@@ -450,26 +450,36 @@ def cmd_replay_play(args) -> int:
     from replay.play import format_summary, merged_records, record_count_hint, run, schedule
     from replay.reader import log_files
     from services.progress import progress_bar
-    from services.runtime.launch import running_supervisor
+    from services.runtime.launch import live_services, running_supervisor
     from services.runtime.zenoh_bus import ZenohBus
     files = log_files(args.logs)  # a missing log fails before the bus is opened
     speed = math.inf if args.max_speed else args.speed
     if not speed > 0:
         print(f"opal replay play: --speed must be positive, got {args.speed}", file=sys.stderr)
         return 2
-    published, skipped = Counter(), Counter()
-    records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg")
+    published, skipped, undelivered = Counter(), Counter(), Counter()
     interrupted = False
+    running = running_supervisor(args.ns)
     # into a deployment of this host: its own endpoint, from its registry
-    running = running_supervisor(args.ns) if args.config is None and args.endpoint is None else None
-    with ZenohBus(args.config, "client", running["endpoint"] if running else args.endpoint) as bus:
+    endpoint = running["endpoint"] if running and args.config is None and args.endpoint is None else args.endpoint
+    with ZenohBus(args.config, "client", endpoint) as bus:
+        live = sorted(live_services(bus, args.ns))
+        if (live or running) and not args.into_live:
+            print(f"opal replay play: ns {args.ns} is live ({', '.join(live) or 'its supervisor runs'}): its services "
+                  f"would answer the recorded dialogs again; replay into another --ns, or pass --into-live to mark "
+                  f"the messages as replayed (its services then record them and do not answer)", file=sys.stderr)
+            return 2
+        records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg")
         try:
-            run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped), bus.publish)
+            run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped,
+                         mark=args.into_live), bus.publish, subscribed=bus.has_subscribers,
+                wait_s=args.wait_subscribers, undelivered=undelivered)
         except KeyboardInterrupt:
             interrupted = True
-    records.close()
-    print(format_summary(published, skipped, args.ns) + ("\ninterrupted" if interrupted else ""))
-    return 130 if interrupted else 0
+        records.close()
+    print(format_summary(published, skipped, args.ns, undelivered, marked=args.into_live)
+          + ("\ninterrupted" if interrupted else ""))
+    return 130 if interrupted else 1 if undelivered else 0
 
 
 def cmd_replay_train(args) -> int:
@@ -823,6 +833,12 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("--ns", default="replay", help="namespace to publish into (default: replay)")
     play.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
     play.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
+    play.add_argument("--into-live", action="store_true",
+                      help="allow a namespace whose services run; the messages are marked as replayed, so they are "
+                           "recorded but not answered")
+    play.add_argument("--wait-subscribers", type=float, default=5.0, metavar="S",
+                      help="seconds to wait for a subscriber before the first message (default: 5); messages no "
+                           "subscriber took are reported, and the exit status is then 1")
     play.set_defaults(func=cmd_replay_play)
 
     train_help = "rebuild every agent's classifiers offline from a log's labels and answers"

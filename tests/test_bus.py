@@ -7,7 +7,7 @@ import time
 import msgpack
 import pytest
 
-from schemas.codec import decode, encode
+from schemas.codec import decode, encode, mark_replayed
 from schemas.messages import BusError, Label
 from services.runtime.bus import InMemoryBus, key_matches
 from services.runtime.service import Service, Settings
@@ -171,3 +171,15 @@ def test_liveliness_token_from_start_to_stop(running):
     assert bus.alive("opal/t/alive/**") == []
     assert liveliness[-1] == ("opal/t/alive/echo/i1", False)
     assert bus.query("opal/t/health/**") == []
+
+
+def test_a_replayed_message_is_recorded_but_not_answered(running):
+    bus, service, out, errors, _ = running
+    recorded = []
+    bus.subscribe("opal/t/in", lambda key, payload: recorded.append(payload))  # as the recorder does: raw bytes
+    bus.publish("opal/t/in", mark_replayed(encode(make_label(1))))
+    bus.publish("opal/t/in", encode(make_label(2)))
+    assert wait_for(lambda: len(out) == 1) and out == [make_label(2)]
+    assert service.replayed == 1 and service.handled == 1 and errors == [] and len(recorded) == 2
+    health = msgpack.unpackb(bus.query("opal/t/health/**")[0][1])
+    assert health["replayed"] == 1

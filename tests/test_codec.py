@@ -9,7 +9,7 @@ import jsonschema
 import msgpack
 import pytest
 
-from schemas.codec import MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, decode_envelope, encode
+from schemas.codec import MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, decode_envelope, encode, mark_replayed
 from schemas.jsonschema import SCHEMA_DIR, message_schema, write_all
 from schemas.messages import (
     MESSAGES, AttributeGrounding, BusError, CandidateQuery, Candidates, CommandAct, CommandBarrier, CommandCandidates,
@@ -304,3 +304,14 @@ def test_deep_tamper_fails_schema():
     wire = msgpack.unpackb(encode(instances()[0]))
     wire["body"]["state"]["asked"][0]["object_id"] = "21"
     assert not checked_in_validator("UserTurn").is_valid(wire)
+
+
+def test_a_replay_mark_keeps_the_message_and_old_envelopes_decode_unmarked():
+    label = Label("s/1", "a", "red", 1, True, "s", 1)
+    plain = encode(label, sent_ns=5, source="trainer/t1")
+    assert decode_envelope(plain).replayed is False  # what every log before the mark holds
+    marked = decode_envelope(mark_replayed(plain))
+    assert (marked.message, marked.sent_ns, marked.source, marked.replayed) == (label, 5, "trainer/t1", True)
+    checked_in_validator("Label").validate(msgpack.unpackb(mark_replayed(plain)))
+    with pytest.raises(DecodeError, match="replay"):
+        decode(msgpack.packb({**msgpack.unpackb(plain), "replay": "yes"}))

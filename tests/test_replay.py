@@ -21,7 +21,7 @@ from replay.play import classified, merged_records, renamespace, run, schedule
 from replay.reader import Record, iter_records
 from replay.study import export, study_sessions
 from replay.train import collect, combined_hash
-from schemas.codec import decode, encode, to_plain
+from schemas.codec import decode, decode_envelope, encode, to_plain
 from schemas.messages import (BusError, CandidateQuery, Candidates, DialogState, Grounding, Label, ModelVersion,
                               Outcome, PredicateInfo, Query, SessionAbandoned, StudyAnswer, SurveyResponse, SystemAct,
                               Understanding, UserTurn)
@@ -240,6 +240,82 @@ def test_run_waits_by_deadlines_without_drift():
     assert run(plan, publish, sleep=sleep, clock=lambda: now[0]) == 4
     assert sent == [(0.0, "a"), (0.5, "b"), (0.6, "c"), (1.55, "d")]  # c was due at 0.55: sent at once
     assert sleeps == [0.4, 0.85]
+
+
+def test_run_waits_for_a_subscriber_first_and_counts_what_none_took():
+    now = [0.0]
+
+    def sleep(seconds):
+        now[0] += seconds
+    joined_at = 0.3  # the subscribers a fresh session hears of a moment after it opens
+    subscribed = lambda key: key != "nobody" and now[0] >= joined_at  # noqa: E731
+    sent, undelivered = [], Counter()
+    plan = [(0.0, "a", b""), (0.0, "nobody", b""), (0.0, "a", b"")]
+    assert run(plan, lambda k, p: sent.append((round(now[0], 2), k)), sleep=sleep, clock=lambda: now[0],
+               subscribed=subscribed, wait_s=5.0, undelivered=undelivered) == 3
+    assert sent[0] == (0.3, "a") and [k for _, k in sent] == ["a", "nobody", "a"]
+    assert undelivered == {"nobody": 1}
+    now[0], undelivered = 0.0, Counter()  # nobody ever subscribes: it gives up after wait_s and says so
+    assert run([(0.0, "nobody", b"")] * 2, lambda k, p: None, sleep=sleep, clock=lambda: now[0],
+               subscribed=lambda key: False, wait_s=1.0, undelivered=undelivered) == 2
+    assert 1.0 <= now[0] < 1.1 and undelivered == {"nobody": 2}
+
+
+def test_schedule_into_a_live_namespace_marks_every_message_and_skips_bad_bytes():
+    invalid = msgpack.packb({"key": "opal/old/dialog/s1/user", "payload": BAD_PAYLOAD}, use_bin_type=True)
+    records = [record("Label", T0, encode(label(1))), record(INVALID_TOPIC, T0 + 1, invalid)]
+    skipped = Counter()
+    (plan,) = list(schedule(records, "live", mark=True, skipped=skipped))
+    envelope = decode_envelope(plan[2])
+    assert plan[1] == "opal/live/labels" and envelope.replayed and envelope.message == label(1)
+    assert skipped == {"unmarkable": 1}
+    assert not any(decode_envelope(p).replayed for _, _, p in schedule(records[:1], "other"))
+
+
+COUNTER = """
+import signal, sys, time
+from services.runtime.zenoh_bus import ZenohBus
+count, stop = [0], []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+with ZenohBus(None, "client", sys.argv[1], connect_timeout=10) as bus:
+    bus.subscribe(sys.argv[2], lambda key, payload: (time.sleep(0.002), count.__setitem__(0, count[0] + 1)))
+    print("ready", flush=True)
+    seen = -1
+    while not (stop and seen == count[0]):  # after SIGTERM, until nothing more arrives
+        seen = count[0]
+        time.sleep(0.3)
+print(count[0], flush=True)
+"""
+
+
+def test_play_waits_for_a_subscriber_process_and_reports_what_none_took(tmp_path):
+    """A subscriber in a process of its own, slower than the replay, counts what it got."""
+    messages = [label(i) for i in range(400)]
+    log = write_log(tmp_path / "many", messages, extra=False)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert router.stdout.readline().strip() == "router listening"
+        ns = f"count{free_port()}"
+        counter = subprocess.Popen([sys.executable, "-c", COUNTER, endpoint, f"opal/{ns}/**"], stdout=subprocess.PIPE,
+                                   text=True)
+        assert counter.stdout.readline().strip() == "ready"
+        played = subprocess.run([sys.executable, "-m", "services.cli", "replay", "play", str(log), "--max-speed",
+                                 "--ns", ns, "--endpoint", endpoint], capture_output=True, text=True, timeout=60)
+        counter.terminate()
+        assert int(counter.stdout.readline()) == 400
+        assert played.returncode == 0 and f"published 400 messages into ns {ns}" in played.stdout, played.stderr
+        assert "not delivered" not in played.stdout
+        alone = subprocess.run([sys.executable, "-m", "services.cli", "replay", "play", str(log), "--max-speed",
+                                "--ns", "nobody-listens", "--endpoint", endpoint, "--wait-subscribers", "0.5"],
+                               capture_output=True, text=True, timeout=60)
+        assert alone.returncode == 1, alone.stderr
+        assert "not delivered: 400 of them had no subscriber when published (e.g. opal/nobody-listens/labels)" \
+            in alone.stdout
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
 
 
 # -- play: over a real zenoh router on loopback --------------------------------

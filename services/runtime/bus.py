@@ -63,6 +63,10 @@ class Bus(ABC):
         """handler(key, alive) for tokens present now (history) and every later change."""
 
     @abstractmethod
+    def has_subscribers(self, key: str) -> bool:
+        """Whether a subscriber of the bus takes messages published on key now."""
+
+    @abstractmethod
     def close(self) -> None: ...
 
     def __enter__(self):
@@ -102,6 +106,10 @@ class InMemoryBus(Bus):
 
     def subscribe(self, key_expr: str, handler: SampleHandler) -> Callable[[], None]:
         return self._add(self._subscribers, (key_expr, handler))
+
+    def has_subscribers(self, key: str) -> bool:
+        with self._lock:
+            return any(key_matches(expr, key) for expr, _ in self._subscribers.values())
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Callable[[], None]:
         return self._add(self._queryables, (key, handler))

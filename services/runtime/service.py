@@ -166,6 +166,7 @@ class Service:
         self.handled = 0
         self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
         self.skipped = 0  # messages left to the other instance during a live swap
+        self.replayed = 0  # messages `opal replay play --into-live` marked as replayed: never answered
         # live swap: this instance handles owned messages published in [active_from, active_until)
         self.active_from_ns = math.inf if standby else -math.inf
         self.active_until_ns = math.inf
@@ -207,7 +208,7 @@ class Service:
         return {"service": self.name, "instance": self.instance, "pid": os.getpid(),
                 "host": socket.gethostname(), "uptime_s": round(time.time() - self.started, 3),
                 "models": dict(self.models), "handled": self.handled, "errors": self.errors,
-                "skipped": self.skipped, "inbox": self._inbox.qsize(), "standby": self.active_from_ns == math.inf,
+                "skipped": self.skipped, "replayed": self.replayed, "inbox": self._inbox.qsize(), "standby": self.active_from_ns == math.inf,
                 "active_from_ns": stamp(self.active_from_ns), "active_until_ns": stamp(self.active_until_ns)}
 
     # -- lifecycle ------------------------------------------------------------
@@ -275,6 +276,9 @@ class Service:
             except DecodeError as exc:
                 envelope = exc
             published_ns = envelope.sent_ns if not isinstance(envelope, DecodeError) else received_ns
+            if message_type is not RAW and not isinstance(envelope, DecodeError) and envelope.replayed:
+                self.replayed += 1  # a recorded dialog played again: answering it would re-enter the pipeline
+                continue
             if not shared and not self.owns(published_ns):
                 self.skipped += 1
                 continue

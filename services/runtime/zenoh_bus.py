@@ -56,6 +56,9 @@ class ZenohBus(Bus):
     def publish(self, key: str, payload: bytes, reliable: bool = True) -> None:
         self._publisher(key, reliable).put(payload)
 
+    def has_subscribers(self, key: str) -> bool:
+        return self._publisher(key, True).matching_status.matching
+
     def _track(self, entity) -> Callable[[], None]:
         done = threading.Event()
 

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import msgpack
 
-from schemas.codec import DecodeError, decode, encode
+from schemas.codec import DecodeError, decode_envelope, encode
 from schemas.messages import BusError, Committed, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, UserTurn
 from services.runtime.bus import Bus
 from services.trainer.model_store import classifiers_model
@@ -43,12 +43,14 @@ class DialogClient:
                            bus.subscribe(f"opal/{ns}/errors", self._on_error)]
 
     def _decoded(self, payload: bytes):
-        """The message, or None (counted as rejected) for bytes that are not one."""
+        """The message, or None for bytes that are not one (counted as rejected) and for a replayed
+        one (`opal replay play --into-live`: a recorded dialog, not an answer to this client)."""
         try:
-            return decode(payload)
+            envelope = decode_envelope(payload)
         except DecodeError:
             self.rejected += 1
             return None
+        return None if envelope.replayed else envelope.message
 
     def _on_committed(self, key: str, payload: bytes) -> None:
         committed = self._decoded(payload)
@@ -70,10 +72,9 @@ class DialogClient:
             inbox = self._inboxes.get(session)
         if inbox is None:
             return  # another client's session
-        try:
-            inbox.put(decode(payload))
-        except DecodeError:
-            self.rejected += 1
+        act = self._decoded(payload)
+        if act is not None:
+            inbox.put(act)
 
     def _on_error(self, key: str, payload: bytes) -> None:
         """A service's error about an open session's message ends that session's wait at once."""
