@@ -228,3 +228,35 @@ def test_progress_off_a_terminal_is_one_line_per_phase_and_one_a_minute_in_long_
     with progress_bar(total=2, desc="services live", unit="services", file=out) as bar:
         bar.update(1)
     assert out.getvalue().splitlines()[2].startswith("services live: 1/2 services after ")
+
+
+def test_replay_into_a_live_namespace_is_refused_unless_marked_and_then_not_answered(home):
+    from schemas.codec import encode
+    from schemas.messages import DialogState, UserTurn
+    from services.recorder.mcap_log import McapLog
+    env, cwd = home
+    ns = f"live{os.getpid()}"
+    log = McapLog(cwd / "old")
+    for i in range(30):
+        turn = UserTurn(state=DialogState(f"old{i}", "baseline-x", 1, True, [1, 2, 3, 4], [5, 6, 7, 8]), text="a red mug")
+        log.write(turn.key("rec"), encode(turn), log_time_ns=1_700_000_000_000_000_000 + i)
+    log.close()
+    up = opal(env, cwd, "up", "--ns", ns, "--only", "recorder,nlu", "--cache-dir", cwd / "cache", *SMALL)
+    assert up.returncode == 0, up.stdout + up.stderr
+
+    def health(service: str) -> dict:
+        rows = json.loads(opal(env, cwd, "status", "--ns", ns, "--json", timeout=60).stdout)["services"]
+        return next(row for row in rows if row["service"] == service)
+    try:
+        refused = opal(env, cwd, "replay", "play", cwd / "old", "--max-speed", "--ns", ns, timeout=60)
+        assert refused.returncode == 2 and "--into-live" in refused.stderr and refused.stderr.count("\n") == 1
+        assert_clean(refused.stderr)
+        before = health("recorder")["recorded"]
+        played = opal(env, cwd, "replay", "play", cwd / "old", "--max-speed", "--ns", ns, "--into-live", timeout=60)
+        assert played.returncode == 0 and "published 30 messages" in played.stdout, played.stdout + played.stderr
+        wait_until(lambda: health("nlu")["replayed"] == 30, timeout=20, message="nlu saw every replayed turn")
+        time.sleep(1.0)  # what nlu would have answered has had time to arrive
+        assert health("recorder")["recorded"] - before == 30  # the turns, marked; no Understanding came of them
+        assert health("nlu")["handled"] == 0
+    finally:
+        opal(env, cwd, "down", "--ns", ns, timeout=60)
