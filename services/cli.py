@@ -813,6 +813,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--batch-size", type=int, default=1,
                       help="dialogs run together between retrains (default: 1, retrain after every dialog)")
     demo.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for services")
+    demo.add_argument("--trainer-timeout", type=float, default=600.0,
+                      help="seconds a stalled trainer is waited for (saying so every 10 s) before the demo gives up "
+                           "and writes results.json with the dialogs that finished, marked incomplete (default: 600)")
     demo.set_defaults(func=cmd_demo)
 
     from schemas.messages import MESSAGE_TYPES

@@ -3,6 +3,7 @@ reports outcomes. It keeps only the latest state of its open sessions (DESIGN.md
 from __future__ import annotations
 
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -19,6 +20,18 @@ class DialogTimeout(TimeoutError):
     pass
 
 
+class NotCommitted(DialogTimeout):
+    """The dialog ended (its outcome stands) but no trainer stored its labels in time."""
+
+    def __init__(self, message: str, outcome: Outcome):
+        super().__init__(message)
+        self.outcome = outcome
+
+
+TRAINER_TIMEOUT_S = 600.0  # how long a stalled trainer is waited for before an experiment gives up
+NOTICE_S = 10.0  # while waiting that long, say so this often
+
+
 class DialogFailed(RuntimeError):
     """A service reported an error on this dialog's message (its BusError): no act will come."""
 
@@ -28,9 +41,16 @@ class DialogFailed(RuntimeError):
 
 
 class DialogClient:
-    def __init__(self, bus: Bus, ns: str):
+    """`trainer_timeout`: how long report and barrier waits last by default; `on_wait(what, waited_s,
+    timeout_s)` hears of a wait longer than NOTICE_S, every NOTICE_S (default: a line on stderr)."""
+
+    def __init__(self, bus: Bus, ns: str, trainer_timeout: float = TRAINER_TIMEOUT_S,
+                 on_wait: Callable[[str, float, float], None] | None = None):
         self.bus = bus
         self.ns = ns
+        self.trainer_timeout = trainer_timeout
+        self.on_wait = on_wait or self._say_waiting
+        self._noticed = 0.0  # when a wait was last reported (one line per NOTICE_S for all waiters)
         self._lock = threading.Lock()
         self._inboxes: dict[str, queue.Queue] = {}
         self.rejected = 0
@@ -114,32 +134,48 @@ class DialogClient:
             raise DecodeError("type", f"expected SystemAct, got {type(act).__name__}")
         return act
 
-    def report(self, outcome: Outcome, timeout: float = 60.0, resend_s: float = 2.0) -> None:
+    @staticmethod
+    def _say_waiting(what: str, waited_s: float, timeout_s: float) -> None:
+        print(f"waiting for the trainer: {what}, {waited_s:.0f} s so far (giving up after {timeout_s:.0f} s)",
+              file=sys.stderr, flush=True)
+
+    def report(self, outcome: Outcome, timeout: float | None = None, resend_s: float = 2.0) -> None:
         """Publish the outcome and wait until the trainer has committed its labels, re-sending
-        it (labels deduplicate) while no trainer answers, e.g. during a restart."""
+        it (labels deduplicate) while no trainer answers, e.g. during a restart or a stall.
+        NotCommitted (with the outcome) after `timeout` (default: trainer_timeout)."""
         session = outcome.state.session
+        timeout = self.trainer_timeout if timeout is None else timeout
         with self._changed:
-            self._resend_until(lambda: session in self._committed,
-                               lambda: self.bus.publish(outcome.key(self.ns), encode(outcome)), resend_s,
-                               time.monotonic() + timeout,
-                               f"no trainer committed the labels of {session} within {timeout:.0f}s")
+            try:
+                self._resend_until(lambda: session in self._committed,
+                                   lambda: self.bus.publish(outcome.key(self.ns), encode(outcome)), resend_s,
+                                   timeout, f"the labels of {session} are not committed",
+                                   f"no trainer committed the labels of {session} within {timeout:.0f}s")
+            except DialogTimeout as exc:
+                raise NotCommitted(str(exc), outcome) from None
             self._committed.discard(session)
 
     def _resend_until(self, done: Callable[[], bool], publish: Callable[[], None], resend_s: float,
-                      deadline: float, failure: str) -> None:
+                      timeout: float, waiting: str, failure: str) -> None:
         """Publish, and again every `resend_s` (not on every wake-up: every commit and model
-        announcement wakes every waiter) until `done()`. Called holding `self._changed`."""
+        announcement wakes every waiter) until `done()`; a long wait is reported (on_wait).
+        Called holding `self._changed`."""
         sent = -float("inf")
+        started = time.monotonic()
+        deadline = started + timeout
         while not done():
             now = time.monotonic()
             if now > deadline:
                 raise DialogTimeout(failure)
+            if now - started >= NOTICE_S and now - self._noticed >= NOTICE_S:
+                self._noticed = now
+                self.on_wait(waiting, now - started, timeout)
             if now - sent >= resend_s:
                 publish()
                 sent = now
-            self._changed.wait(timeout=max(0.0, min(sent + resend_s, deadline) - now))
+            self._changed.wait(timeout=max(0.0, min(sent + resend_s, deadline, now + NOTICE_S) - now))
 
-    def barrier(self, agent: str, batch: str, sessions: list[str], timeout: float = 60.0,
+    def barrier(self, agent: str, batch: str, sessions: list[str], timeout: float | None = None,
                 policy: str = "") -> ModelVersion:
         """Barrier schedule: ask the trainer to retrain on the finished batch (and, with `policy`,
         to update that learned policy from its episodes) and wait until the new versions are
@@ -149,15 +185,17 @@ class DialogClient:
         expected = {classifiers_model(agent): ["grounding"], **({policy: ["policy"]} if policy else {})}
         return self.await_versions(request, batch, expected, timeout)[classifiers_model(agent)]
 
-    def await_versions(self, request, batch: str, expected: dict[str, list[str]], timeout: float = 60.0
+    def await_versions(self, request, batch: str, expected: dict[str, list[str]], timeout: float | None = None
                        ) -> dict[str, ModelVersion]:
         """Publish `request` (again after a while, in case a trainer restarted) until the trainer
         announces a version of each expected model answering `batch`, then wait until every live
-        instance of the services listed for it uses that version."""
+        instance of the services listed for it uses that version (default timeout: trainer_timeout)."""
+        timeout = self.trainer_timeout if timeout is None else timeout
         deadline = time.monotonic() + timeout
         with self._changed:
             self._resend_until(lambda: all((batch, name) in self._versions for name in expected),
-                               lambda: self.bus.publish(request.key(self.ns), encode(request)), 5.0, deadline,
+                               lambda: self.bus.publish(request.key(self.ns), encode(request)), 5.0, timeout,
+                               f"no model version for barrier {batch} yet",
                                f"no model version for barrier {batch} within {timeout:.0f}s")
             announced = {name: self._versions.pop((batch, name)) for name in expected}
         for name, services in expected.items():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -11,7 +12,8 @@ from rich.table import Table
 
 from services.progress import progress_bar
 from services.runtime.service import Settings
-from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment, summarize, welch_last_round
+from services.simulator.experiments.oal_rounds import (Incomplete, RoundsConfig, run_experiment, summarize,
+                                                       welch_last_round)
 
 THESIS_ROUND3 = {"baseline": 0.175, "inquisitive": 0.325}  # Table 4.1
 
@@ -42,6 +44,7 @@ def run_demo(args) -> int:
     config = RoundsConfig(rounds=args.rounds, dialogs_per_round=args.dialogs or (12 if args.quick else 80),
                           seed=args.seed, batch_size=args.batch_size)
     started, started_ns = time.time(), time.time_ns()
+    gave_up: Incomplete | None = None
     if not args.attach:
         bring_up(settings, args.timeout)
     try:
@@ -50,12 +53,15 @@ def run_demo(args) -> int:
         with _bus(settings) as bus:
             wait_live(bus, settings.ns, timeout=args.timeout)
             from services.simulator.client import DialogClient
-            client = DialogClient(bus, settings.ns)
+            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
             agents = {kind: f"{kind}-{stamp}" for kind in ("baseline", "inquisitive")}
             bars = {kind: progress_bar(total=config.rounds * config.dialogs_per_round, desc=f"{kind:12s}",
                                        unit="dialog", position=i, file=sys.stderr) for i, kind in enumerate(agents)}
-            results = run_experiment(client, world, agents, config, run_id=stamp,
-                                     on_dialog=lambda kind, r: bars[kind].update(1))
+            try:
+                results = run_experiment(client, world, agents, config, run_id=stamp,
+                                         on_dialog=lambda kind, r: bars[kind].update(1))
+            except Incomplete as exc:  # the services stopped answering: keep and report what finished
+                results, gave_up = exc.results, exc
             for bar in bars.values():
                 bar.close()
             client.shutdown()
@@ -90,15 +96,26 @@ def run_demo(args) -> int:
                   f"gap this large between the agents if they were equally good; below 0.05 is the usual bar)")
     console.print(f"wall time {wall_s:.1f} s; {messages} messages logged in {log_file}")
 
-    document = {"experiment": "oal-rounds", "rows": rows, "log": log_file, "p_value_last_round": p_value,
+    if gave_up is not None:
+        console.print(f"INCOMPLETE: gave up ({gave_up}); the table has the {sum(map(len, results.values()))} dialogs "
+                      f"that finished")
+    document = {"experiment": "oal-rounds", "complete": gave_up is None, "rows": rows, "log": log_file,
+                "p_value_last_round": None if math.isnan(p_value) else p_value,
                 "wall_time_s": wall_s, "messages": messages, "ns": settings.ns,
                 "config": {"rounds": config.rounds, "dialogs_per_round": config.dialogs_per_round,
                            "test_size": config.test_size, "train_size": config.train_size, "seed": config.seed,
                            "world": settings.world, "n_objects": settings.n_objects, "extractor": settings.extractor}}
+    if gave_up is not None:
+        document["gave_up"] = str(gave_up)
+        document["unstored_label_sessions"] = sorted(gave_up.unstored)  # ended, but no trainer stored their labels
     results_dir.mkdir(parents=True, exist_ok=True)
     targets = [results_dir / "results.json"] + ([args.json] if args.json else [])
     for target in targets:
         Path(target).parent.mkdir(parents=True, exist_ok=True)
         Path(target).write_text(json.dumps(document, indent=2))
     console.print(f"results: {', '.join(map(str, targets))}")
+    if gave_up is not None:
+        print(f"opal demo: gave up ({gave_up}); {results_dir / 'results.json'} has the dialogs that finished, "
+              f"marked incomplete", file=sys.stderr)
+        return 1
     return 0

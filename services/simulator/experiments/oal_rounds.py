@@ -9,6 +9,7 @@ agent learning only from its own answers. The last round is the test round.
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -18,10 +19,19 @@ import numpy as np
 from scipy import stats
 
 from schemas.messages import DialogState, Outcome
-from services.simulator.client import DialogClient, DialogTimeout
+from services.simulator.client import DialogClient, DialogTimeout, NotCommitted
 from services.simulator.users import SimulatedUser
 
 MAX_TURNS = 30
+
+
+class Incomplete(RuntimeError):
+    """The experiment gave up (the services stopped answering in time). `results` holds every dialog
+    that ended, as run_experiment's; `unstored` the sessions among them whose labels no trainer stored."""
+
+    def __init__(self, cause: BaseException, results: dict[str, list[Outcome]], unstored: list[str]):
+        super().__init__(f"{cause}")
+        self.cause, self.results, self.unstored = cause, results, unstored
 
 
 @dataclass(frozen=True)
@@ -115,19 +125,28 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
     user = SimulatedUser(world)
     plans = plan_dialogs(world, config)
     results: dict[str, list[Outcome]] = {kind: [] for kind in agents}
+    unstored: list[str] = []
     failures: list[BaseException] = []
+    lock = threading.Lock()
 
     def run_agent(kind: str, name: str) -> None:
         def one(plan: DialogPlan) -> Outcome:
             session = f"{run_id}-{kind}-r{plan.round}-d{plan.index:03d}"
-            outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds)
+            try:
+                outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds)
+            except NotCommitted as exc:  # the dialog ended; its result stands, its labels are not stored
+                with lock:
+                    results[kind].append(exc.outcome)
+                    unstored.append(session)
+                raise
+            with lock:  # kept as each dialog ends: an experiment that gives up keeps what finished
+                results[kind].append(outcome)
             on_dialog(kind, plan.round)
             return outcome
         try:
             with ThreadPoolExecutor(config.batch_size) as pool:
                 for start in range(0, len(plans), config.batch_size):
                     batch = list(pool.map(one, plans[start:start + config.batch_size]))
-                    results[kind].extend(batch)
                     if config.barrier:
                         client.barrier(name, f"{run_id}-{kind}-b{start // config.batch_size:04d}",
                                        [o.state.session for o in batch])
@@ -139,6 +158,8 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
     for thread in threads:
         thread.join()
     if failures:
+        if isinstance(failures[0], DialogTimeout):
+            raise Incomplete(failures[0], results, unstored)
         raise failures[0]
     return results
 
@@ -158,6 +179,8 @@ def welch_last_round(results: dict[str, list[Outcome]], rounds: int, a: str, b: 
     """Welch's t-test p-value of per-dialog success, agent b vs a, in the last round."""
     xs = [float(o.success) for o in results[a] if o.state.round == rounds]
     ys = [float(o.success) for o in results[b] if o.state.round == rounds]
+    if not xs or not ys:  # an experiment that gave up before its last round
+        return math.nan
     if np.var(xs) == 0 and np.var(ys) == 0:
         return 1.0 if np.mean(xs) == np.mean(ys) else 0.0
     return float(stats.ttest_ind(ys, xs, equal_var=False).pvalue)
