@@ -183,3 +183,27 @@ def test_a_replayed_message_is_recorded_but_not_answered(running):
     assert service.replayed == 1 and service.handled == 1 and errors == [] and len(recorded) == 2
     health = msgpack.unpackb(bus.query("opal/t/health/**")[0][1])
     assert health["replayed"] == 1
+
+
+def test_a_client_waits_for_a_stalled_trainer_saying_so_and_gives_up_with_the_outcome(monkeypatch):
+    import threading
+
+    from schemas.messages import Committed, DialogState, Outcome
+    from services.simulator import client as client_module
+    monkeypatch.setattr(client_module, "NOTICE_S", 0.2)
+    bus = InMemoryBus()
+    waits = []
+    client = client_module.DialogClient(bus, "t", trainer_timeout=30.0, on_wait=lambda *a: waits.append(a))
+    outcomes = []
+    bus.subscribe("opal/t/dialog/*/outcome", lambda key, payload: outcomes.append(decode(payload)))
+    outcome = Outcome(state=DialogState("s1", "a", 1, True, [1], [2]), target=1, guess=1, success=True)
+    resumed = threading.Timer(1.0, lambda: bus.publish(Committed(session="s1", labels=1).key("t"),
+                                                       encode(Committed(session="s1", labels=1))))
+    resumed.start()  # the trainer answers after a while
+    client.report(outcome, resend_s=0.3)
+    assert waits and waits[0][0] == "the labels of s1 are not committed" and waits[0][2] == 30.0
+    assert len(outcomes) >= 3 and outcome in outcomes  # re-sent while it waited
+    with pytest.raises(client_module.NotCommitted) as gave_up:  # and now no trainer at all
+        client.report(outcome, timeout=0.5)
+    assert gave_up.value.outcome == outcome
+    client.shutdown()

@@ -260,3 +260,33 @@ def test_replay_into_a_live_namespace_is_refused_unless_marked_and_then_not_answ
         assert health("nlu")["handled"] == 0
     finally:
         opal(env, cwd, "down", "--ns", ns, timeout=60)
+
+
+def test_a_demo_whose_trainer_stalls_gives_up_writing_what_finished_marked_incomplete(home):
+    env, cwd = home
+    demo = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", "--rounds", "2", "--dialogs", "20",
+                             "--trainer-timeout", "4", "--run-dir", str(cwd / "run"), "--cache-dir", str(cwd / "cache"),
+                             *SMALL], env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    trainer = None
+    try:
+        lines = [demo.stderr.readline()]
+        ns = lines[0].split(";")[0].removeprefix("ns ")
+        while not any(line.startswith("services live:") for line in lines):
+            lines.append(demo.stderr.readline())
+            assert lines[-1], "".join(lines)
+        trainer = json.loads((cwd / "home" / "supervisors" / f"{ns}.json").read_text())["children"]["trainer"]["pid"]
+        os.kill(trainer, signal.SIGSTOP)  # stalled, not dead: the supervisor sees nothing wrong
+        out, rest = demo.communicate(timeout=120)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+    stderr = "".join(lines) + rest
+    assert demo.returncode == 1, stderr
+    assert_clean(stderr)
+    assert stderr.strip().splitlines()[-1].startswith("opal demo: gave up (no trainer committed the labels of")
+    results = json.loads((cwd / "run" / "results.json").read_text())
+    finished = sum(row["dialogs"] for row in results["rows"])
+    assert results["complete"] is False and "no trainer committed" in results["gave_up"]
+    assert 2 <= finished < 80  # each agent's first dialog ended; its labels were never stored
+    assert len(results["unstored_label_sessions"]) >= 2 and "INCOMPLETE" in out
+    assert processes_of(ns) == []  # the stopped trainer too
