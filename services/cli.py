@@ -108,13 +108,34 @@ def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SER
     _cache_features(settings)
     pid = start_supervisor(settings, services)
     try:
-        with _bus(settings) as bus, progress_bar(total=len(services), desc="services live", unit="services") as bar:
+        with _supervised_bus(settings, pid, timeout) as bus, progress_bar(total=len(services), desc="services live", unit="services") as bar:
             live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid,
-                             on_live=lambda count: bar.update(count - bar.n))
+                             on_live=lambda count: bar.update(count - bar.n),
+                             supervisor_log=settings.run_dir / "supervisor.log")
     except BaseException:
         stop_supervisor(settings.ns)
         raise
     return pid, live
+
+
+def _supervised_bus(settings: Settings, supervisor_pid: int, timeout: float):
+    """A bus to the router a new supervisor is starting; the supervisor's own last word if it exits first
+    (another supervisor holds the namespace or the run dir)."""
+    import time
+
+    from services.runtime.launch import last_line, pid_alive
+    from services.runtime.zenoh_bus import BusUnreachable
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return _bus(settings, 1.0)
+        except BusUnreachable:
+            if not pid_alive(supervisor_pid):
+                said = last_line(settings.run_dir / "supervisor.log")
+                raise RuntimeError(said.removeprefix("opal-supervisor: ") if said.startswith("opal-supervisor: ")
+                                   else "the supervisor exited; see its log") from None
+            if time.monotonic() > deadline:
+                raise
 
 
 def _add_bus_arguments(parser: argparse.ArgumentParser, bus_help: str) -> None:
@@ -142,8 +163,8 @@ def cmd_up(args) -> int:
             return 0
         shared = [s["ns"] for s in running_deployments() if settings.endpoint and s.get("endpoint") == settings.endpoint]
         if shared:  # asked for by --endpoint/--config: allowed, but not silently
-            print(f"note: {settings.endpoint} is the router of ns {shared[0]}; ns {settings.ns} loses its bus "
-                  f"when {shared[0]} goes down", file=sys.stderr)
+            print(f"note: ns {settings.ns} shares the router at {settings.endpoint} with ns {', '.join(shared)}; "
+                  f"it runs until the last of them is down", file=sys.stderr)
         pid, live = bring_up(settings, args.timeout, args.services)
     print(f"ns {settings.ns} up: supervisor pid {pid}; endpoint {settings.endpoint}; run dir {settings.run_dir}")
     for name, instances in sorted(live.items()):

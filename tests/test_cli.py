@@ -290,3 +290,44 @@ def test_a_demo_whose_trainer_stalls_gives_up_writing_what_finished_marked_incom
     assert 2 <= finished < 80  # each agent's first dialog ended; its labels were never stored
     assert len(results["unstored_label_sessions"]) >= 2 and "INCOMPLETE" in out
     assert processes_of(ns) == []  # the stopped trainer too
+
+
+def test_a_second_supervisor_of_a_namespace_or_run_dir_exits_with_one_line(two):
+    env, root, names = two
+    registry = json.loads((root / "home" / "supervisors" / f"{names[1]}.json").read_text())
+    twin = subprocess.run([sys.executable, "-m", "services.runtime.supervisor", *registry["settings"],
+                           "--services", "nlu"], env=env, cwd=root, capture_output=True, text=True, timeout=60)
+    assert twin.returncode == 2 and twin.stdout == ""
+    assert twin.stderr == f"opal-supervisor: ns {names[1]} already has a supervisor (pid {registry['pid']}; lock " \
+                          f"{root / 'home' / 'supervisors' / (names[1] + '.supervisor.lock')})\n"
+    elsewhere = {**env, "OPAL_HOME": str(root / "another-home")}  # its registry knows nothing of the others
+    up = opal(elsewhere, root, "up", "--ns", "other", "--only", "nlu", "--run-dir", root / names[1],
+              "--cache-dir", root / "cache", *SMALL)
+    assert up.returncode == 2 and f"run dir {root / names[1]} already has a supervisor (pid {registry['pid']}" \
+        in up.stderr, up.stderr
+    assert up.stderr.strip().splitlines()[-1].startswith("opal up: run dir") and "Traceback" not in up.stderr
+    rows = json.loads(opal(env, root, "ls", "--json").stdout)["deployments"]
+    assert [row["services"] for row in rows if row["ns"] == names[1]] == [["nlu", "policy"]]  # untouched
+
+
+def test_a_router_shared_by_two_namespaces_runs_until_the_last_is_down(home):
+    env, cwd = home
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    first, second = f"first{os.getpid()}", f"second{os.getpid()}"
+    try:
+        for ns in (first, second):
+            up = opal(env, cwd, "up", "--ns", ns, "--only", "nlu", "--endpoint", endpoint, "--cache-dir", cwd / "cache",
+                      *SMALL)
+            assert up.returncode == 0, up.stdout + up.stderr
+        assert f"shares the router at {endpoint} with ns {first}" in up.stderr
+        down = opal(env, cwd, "down", "--ns", first, timeout=60)
+        assert down.returncode == 0 and f"router (left running for ns {second})" in down.stdout
+        assert processes_of(first) == []
+        status = opal(env, cwd, "status", "--ns", second, "--json", timeout=60)  # its bus is still there
+        assert status.returncode == 0 and [row["service"] for row in json.loads(status.stdout)["services"]] == ["nlu"]
+        last = opal({**env, "OPAL_NS": second}, cwd, "down", timeout=60)  # OPAL_NS, as up and status honour it
+        assert last.returncode == 0 and f"ns {second}: stopped" in last.stdout and "shared router" in last.stdout
+        assert processes_of(second) == [] and processes_of(endpoint.rsplit(":", 1)[1]) == []
+    finally:
+        for ns in (first, second):
+            opal(env, cwd, "down", "--ns", ns, timeout=60)

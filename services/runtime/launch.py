@@ -17,8 +17,8 @@ from pathlib import Path
 
 from services.runtime.bus import Bus
 from services.runtime.service import Settings
-from services.runtime.supervisor import (GRACE_S, SERVICES, locked, opal_home, registries_lock, registry_path,
-                                         write_registry)
+from services.runtime.supervisor import (GRACE_S, SERVICES, deployments_on, locked, opal_home, pid_alive,  # noqa: F401
+                                         registries_lock, registry_path, write_registry)
 
 FIRST_PORT = 7447  # Zenoh's usual port: the first deployment of a machine gets it
 
@@ -28,21 +28,6 @@ def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
-
-
-def pid_alive(pid: int) -> bool:
-    """True for a running process; an exited one not yet reaped (a zombie) counts as gone."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/status") as status:
-            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in status)
-    except FileNotFoundError:
-        return False
 
 
 def running_supervisor(ns: str) -> dict | None:
@@ -126,7 +111,8 @@ def live_services(bus: Bus, ns: str) -> dict[str, list[str]]:
 
 
 def wait_live(bus: Bus, ns: str, services: tuple[str, ...] = SERVICES, timeout: float = 180.0,
-              supervisor_pid: int | None = None, on_live=None) -> dict[str, list[str]]:
+              supervisor_pid: int | None = None, on_live=None, supervisor_log: Path | None = None
+              ) -> dict[str, list[str]]:
     """Until every service is live; on_live(count) hears how many are so far (a progress bar)."""
     deadline = time.time() + timeout
     while True:
@@ -137,10 +123,21 @@ def wait_live(bus: Bus, ns: str, services: tuple[str, ...] = SERVICES, timeout: 
         if not missing:
             return live
         if supervisor_pid is not None and not pid_alive(supervisor_pid):
+            said = last_line(supervisor_log) if supervisor_log else ""
+            if said.startswith("opal-supervisor: "):  # it said why (another supervisor has the namespace)
+                raise RuntimeError(said.removeprefix("opal-supervisor: "))
             raise RuntimeError(f"the supervisor exited; see its log (services missing: {missing})")
         if time.time() > deadline:
             raise TimeoutError(f"services not live after {timeout:.0f}s: {missing}")
         time.sleep(0.2)
+
+
+def last_line(path: Path) -> str:
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return lines[-1] if lines else ""
 
 
 def _ours(pid: int | None, ns: str) -> bool:
@@ -170,22 +167,84 @@ def _terminate(pids: list[int], timeout: float) -> None:
         time.sleep(0.1)
 
 
+def _cmdlines() -> dict[int, list[str]]:
+    found = {}
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                found[int(proc.name)] = (proc / "cmdline").read_bytes().decode(errors="replace").split("\0")
+            except OSError:
+                continue
+    return found
+
+
+def _has(argv: list[str], option: str, value: str) -> bool:
+    return any(a == option and b == value for a, b in zip(argv, argv[1:]))
+
+
+def _strays(ns: str, run_dir: str) -> list[int]:
+    """Processes of ns (its run dir) the registry did not name: a supervisor, services or standbys
+    started while the registry was being rewritten."""
+    found = []
+    for pid, argv in _cmdlines().items():
+        ours = "services.runtime.supervisor" in argv or "services.runtime.router" in argv or \
+            argv[2:4] == ["services.cli", "run"]
+        if ours and pid != os.getpid() and _has(argv, "--ns", ns) and _has(argv, "--run-dir", run_dir) \
+                and _same_home(pid) and pid_alive(pid):
+            found.append(pid)
+    return found
+
+
+def _same_home(pid: int) -> bool:
+    """pid runs with this $OPAL_HOME (another home's deployment of the same ns is not ours to stop)."""
+    try:
+        environ = open(f"/proc/{pid}/environ", "rb").read().split(b"\0")
+    except OSError:
+        return False
+    home = next((item.split(b"=", 1)[1].decode(errors="replace") for item in environ if item.startswith(b"OPAL_HOME=")),
+                None)
+    return Path(home or Path.home() / ".opal") == opal_home()
+
+
+def _left_routers(endpoint: str | None) -> list[int]:
+    """Once no namespace of $OPAL_HOME uses endpoint any more: the router a supervisor left running
+    there for another namespace (it would end by itself; `opal down` waits for it)."""
+    return [] if not endpoint or deployments_on(endpoint) else _routers_on(endpoint)
+
+
+def _routers_on(endpoint: str | None) -> list[int]:
+    """The routers supervisors of this $OPAL_HOME started on endpoint."""
+    return [pid for pid, argv in _cmdlines().items()
+            if "services.runtime.router" in argv and "--exit-with-parent" in argv and _has(argv, "--endpoint", endpoint)
+            and _same_home(pid) and pid_alive(pid)] if endpoint else []
+
+
 def stop_supervisor(ns: str, timeout: float = 30.0) -> list[str]:
     """Stop ns's supervisor (it stops its services cleanly), then whatever of ns it left running (it
-    was killed, or stuck), and wait until all of them are gone. Returns the names of the processes
-    that were running (empty: nothing to stop)."""
+    was killed, or stuck, or a process was not yet in the registry), and wait until all of them are
+    gone; only then is the registry removed. A router shared with another namespace stays (it ends
+    with the last one). Returns the names of the processes that were running (empty: nothing to stop)."""
     try:
         recorded = json.loads(registry_path(ns).read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return []
     pids = {"supervisor": recorded["pid"], **{name: child.get("pid") for name, child in recorded["children"].items()},
             **{f"{name} (standby)": child.get("pid") for name, child in recorded.get("standby", {}).items()}}
-    running = {name: pid for name, pid in pids.items() if _ours(pid, ns)}
+    endpoint = recorded.get("endpoint")
+    running = {name: pid for name, pid in pids.items()
+               if _ours(pid, ns) or (name == "router" and pid in _routers_on(endpoint))}
     if "supervisor" in running:
         _terminate([running["supervisor"]], timeout)
-    _terminate([pid for name, pid in running.items() if name != "supervisor" and pid_alive(pid)], GRACE_S)
+    shared = endpoint and deployments_on(endpoint, other_than=ns)  # their bus: the router stays
+    _terminate([pid for name, pid in running.items() if name != "supervisor" and pid_alive(pid)
+                and not (name == "router" and shared)], GRACE_S)
+    strays = _strays(ns, recorded["run_dir"])
+    _terminate(strays, GRACE_S)
     registry_path(ns).unlink(missing_ok=True)
-    return list(running)
+    left = _left_routers(recorded.get("endpoint"))  # this was the last namespace on a router left for it
+    _terminate(left, GRACE_S)
+    return [f"{name} (left running for ns {', '.join(shared)})" if name == "router" and shared else name
+            for name in running] + [f"unregistered pid {pid}" for pid in strays] + ["shared router"] * bool(left)
 
 
 def start_in_process(bus: Bus, settings: Settings, services: tuple[str, ...] = SERVICES) -> list:

@@ -9,6 +9,7 @@ import threading
 import zenoh
 
 from services.runtime.config import zenoh_config
+from services.runtime.supervisor import deployments_on
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -16,7 +17,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--config", default=None)
     parser.add_argument("--endpoint", default=None)
     parser.add_argument("--exit-with-parent", action="store_true",
-                        help="stop when the parent process (the supervisor) goes away")
+                        help="stop when the parent process (the supervisor) goes away and no other namespace of "
+                             "$OPAL_HOME uses this endpoint")
     args, _ = parser.parse_known_args(argv)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
@@ -25,7 +27,8 @@ def main(argv: list[str] | None = None) -> None:
     with zenoh.open(zenoh_config(args.config, "router", args.endpoint)):
         print("router listening", flush=True)
         while not stop.wait(0.5):
-            if args.exit_with_parent and os.getppid() != parent:  # a killed supervisor leaves no router behind
+            # a killed supervisor leaves no router behind, unless another namespace still rides on it
+            if args.exit_with_parent and os.getppid() != parent and not deployments_on(args.endpoint):
                 break
 
 

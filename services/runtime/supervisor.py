@@ -58,6 +58,56 @@ def locked(path: Path, waiting: str | None = None):
         yield
 
 
+def pid_alive(pid: int) -> bool:
+    """True for a running process; an exited one not yet reaped (a zombie) counts as gone."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/status") as status:
+            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in status)
+    except FileNotFoundError:
+        return False
+
+
+def deployments_on(endpoint: str, other_than: str = "") -> list[str]:
+    """The namespaces of $OPAL_HOME whose live supervisor uses endpoint (except other_than)."""
+    found = []
+    for path in sorted((opal_home() / "supervisors").glob("*.json")):
+        try:
+            state = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if state.get("endpoint") == endpoint and state.get("ns") != other_than and pid_alive(state.get("pid", 0)):
+            found.append(state["ns"])
+    return found
+
+
+class AlreadySupervised(RuntimeError):
+    pass
+
+
+def hold_lock(path: Path, what: str):
+    """An exclusive flock on path for the rest of this process's life (the open file is returned: keep
+    it); AlreadySupervised names the holder when another process has it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle = open(path, "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "?"
+        handle.close()
+        raise AlreadySupervised(f"{what} already has a supervisor (pid {holder}; lock {path})") from None
+    handle.truncate(0)
+    handle.write(str(os.getpid()))
+    handle.flush()
+    return handle
+
+
 def registries_lock():
     """Held while a registry is written or a new deployment picks its endpoint and run dir."""
     return locked(opal_home() / "supervisors" / ".lock")
@@ -180,12 +230,16 @@ def handle_commands(ns: str, children: list[Child], standby: dict[str, subproces
 
 
 def service_argv(name: str, settings: Settings) -> list[str]:
-    if name == "router":
-        return [sys.executable, "-m", "services.runtime.router", *settings.to_argv(), "--exit-with-parent"]
+    if name == "router":  # no namespace in its options: it may outlive this one, for another one on its endpoint
+        return [sys.executable, "-m", "services.runtime.router", *(["--config", settings.config] if settings.config else []),
+                "--endpoint", settings.endpoint, "--exit-with-parent"]
     return [sys.executable, "-m", "services.cli", "run", name, *settings.to_argv(), "--exit-with-parent"]
 
 
 def supervise(settings: Settings, names: list[str]) -> None:
+    # one supervisor per namespace and per run dir, whoever starts it (held until this process ends)
+    locks = [hold_lock(registry_path(settings.ns).with_suffix(".supervisor.lock"), f"ns {settings.ns}"),
+             hold_lock(settings.run_dir / "supervisor.lock", f"run dir {settings.run_dir}")]
     stopping = False
 
     def request_stop(*_):
@@ -240,7 +294,12 @@ def supervise(settings: Settings, names: list[str]) -> None:
     # stop services before the router so their sessions close cleanly
     services = [c.process for c in children if c.name != "router"] + list(standby.values()) + \
         [p for p, _ in retiring.processes]
-    for group in (services, [c.process for c in children if c.name == "router"]):
+    sharing = deployments_on(settings.endpoint, other_than=settings.ns) if settings.endpoint else []
+    routers = [c.process for c in children if c.name == "router"]
+    if sharing and routers:  # another namespace rides on this router: it stays, and ends with the last of them
+        print(f"leaving the router of {settings.endpoint} running for ns {', '.join(sharing)}", flush=True)
+        routers = []
+    for group in (services, routers):
         running = [p for p in group if p and p.poll() is None]
         for process in running:
             process.terminate()
@@ -252,6 +311,8 @@ def supervise(settings: Settings, names: list[str]) -> None:
                 process.kill()
                 process.wait()
     registry.unlink(missing_ok=True)
+    for handle in locks:
+        handle.close()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -259,7 +320,11 @@ def main(argv: list[str] | None = None) -> None:
     Settings.add_arguments(parser)
     parser.add_argument("--services", default=",".join(SERVICES))
     args = parser.parse_args(argv)
-    supervise(Settings.from_args(args), [s for s in args.services.split(",") if s])
+    try:
+        supervise(Settings.from_args(args), [s for s in args.services.split(",") if s])
+    except AlreadySupervised as exc:  # a second `opal up` (or supervisor) of the same namespace or run dir
+        print(f"opal-supervisor: {exc}", file=sys.stderr, flush=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":
