@@ -167,7 +167,8 @@ def test_a_signal_stops_a_demo_and_everything_it_started(home, signum):
         while not any(line.startswith("services live:") for line in lines):  # then the dialogs run
             lines.append(demo.stderr.readline())
             assert lines[-1], "".join(lines)
-        assert len(processes_of(ns)) >= 8  # supervisor, router and six services
+        endpoint = json.loads((cwd / "home" / "supervisors" / f"{ns}.json").read_text())["endpoint"]
+        assert len(processes_of(ns)) >= 7 and len(processes_of(endpoint)) >= 8  # supervisor, six services; and router
         time.sleep(1.0)
         demo.send_signal(signum)
         _, rest = demo.communicate(timeout=120)
@@ -177,7 +178,7 @@ def test_a_signal_stops_a_demo_and_everything_it_started(home, signum):
     stderr = "".join(lines) + rest
     assert demo.returncode == 130 and "interrupted" in stderr
     assert_clean(stderr)
-    assert processes_of(ns) == []
+    assert processes_of(ns) == [] and processes_of(endpoint) == []
     assert not (cwd / "home" / "supervisors" / f"{ns}.json").exists()
     listed = opal(env, cwd, "ls", "--json", timeout=60)
     assert json.loads(listed.stdout) == {"deployments": []}
