@@ -111,13 +111,34 @@ def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SER
     _cache_features(settings)
     pid = start_supervisor(settings, services)
     try:
-        with _bus(settings) as bus, progress_bar(total=len(services), desc="services live", unit="services") as bar:
+        with _supervised_bus(settings, pid, timeout) as bus, progress_bar(total=len(services), desc="services live", unit="services") as bar:
             live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid,
-                             on_live=lambda count: bar.update(count - bar.n))
+                             on_live=lambda count: bar.update(count - bar.n),
+                             supervisor_log=settings.run_dir / "supervisor.log")
     except BaseException:
         stop_supervisor(settings.ns)
         raise
     return pid, live
+
+
+def _supervised_bus(settings: Settings, supervisor_pid: int, timeout: float):
+    """A bus to the router a new supervisor is starting; the supervisor's own last word if it exits first
+    (another supervisor holds the namespace or the run dir)."""
+    import time
+
+    from services.runtime.launch import last_line, pid_alive
+    from services.runtime.zenoh_bus import BusUnreachable
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return _bus(settings, 1.0)
+        except BusUnreachable:
+            if not pid_alive(supervisor_pid):
+                said = last_line(settings.run_dir / "supervisor.log")
+                raise RuntimeError(said.removeprefix("opal-supervisor: ") if said.startswith("opal-supervisor: ")
+                                   else "the supervisor exited; see its log") from None
+            if time.monotonic() > deadline:
+                raise
 
 
 def _add_bus_arguments(parser: argparse.ArgumentParser, bus_help: str) -> None:
@@ -145,8 +166,8 @@ def cmd_up(args) -> int:
             return 0
         shared = [s["ns"] for s in running_deployments() if settings.endpoint and s.get("endpoint") == settings.endpoint]
         if shared:  # asked for by --endpoint/--config: allowed, but not silently
-            print(f"note: {settings.endpoint} is the router of ns {shared[0]}; ns {settings.ns} loses its bus "
-                  f"when {shared[0]} goes down", file=sys.stderr)
+            print(f"note: ns {settings.ns} shares the router at {settings.endpoint} with ns {', '.join(shared)}; "
+                  f"it runs until the last of them is down", file=sys.stderr)
         pid, live = bring_up(settings, args.timeout, args.services)
     print(f"ns {settings.ns} up: supervisor pid {pid}; endpoint {settings.endpoint}; run dir {settings.run_dir}")
     for name, instances in sorted(live.items()):
@@ -454,26 +475,36 @@ def cmd_replay_play(args) -> int:
     from replay.play import format_summary, merged_records, record_count_hint, run, schedule
     from replay.reader import log_files
     from services.progress import progress_bar
-    from services.runtime.launch import running_supervisor
+    from services.runtime.launch import live_services, running_supervisor
     from services.runtime.zenoh_bus import ZenohBus
     files = log_files(args.logs)  # a missing log fails before the bus is opened
     speed = math.inf if args.max_speed else args.speed
     if not speed > 0:
         print(f"opal replay play: --speed must be positive, got {args.speed}", file=sys.stderr)
         return 2
-    published, skipped = Counter(), Counter()
-    records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg")
+    published, skipped, undelivered = Counter(), Counter(), Counter()
     interrupted = False
+    running = running_supervisor(args.ns)
     # into a deployment of this host: its own endpoint, from its registry
-    running = running_supervisor(args.ns) if args.config is None and args.endpoint is None else None
-    with ZenohBus(args.config, "client", running["endpoint"] if running else args.endpoint) as bus:
+    endpoint = running["endpoint"] if running and args.config is None and args.endpoint is None else args.endpoint
+    with ZenohBus(args.config, "client", endpoint) as bus:
+        live = sorted(live_services(bus, args.ns))
+        if (live or running) and not args.into_live:
+            print(f"opal replay play: ns {args.ns} is live ({', '.join(live) or 'its supervisor runs'}): its services "
+                  f"would answer the recorded dialogs again; replay into another --ns, or pass --into-live to mark "
+                  f"the messages as replayed (its services then record them and do not answer)", file=sys.stderr)
+            return 2
+        records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg")
         try:
-            run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped), bus.publish)
+            run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped,
+                         mark=args.into_live), bus.publish, subscribed=bus.has_subscribers,
+                wait_s=args.wait_subscribers, undelivered=undelivered)
         except KeyboardInterrupt:
             interrupted = True
-    records.close()
-    print(format_summary(published, skipped, args.ns) + ("\ninterrupted" if interrupted else ""))
-    return 130 if interrupted else 0
+        records.close()
+    print(format_summary(published, skipped, args.ns, undelivered, marked=args.into_live)
+          + ("\ninterrupted" if interrupted else ""))
+    return 130 if interrupted else 1 if undelivered else 0
 
 
 def cmd_replay_train(args) -> int:
@@ -807,6 +838,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--batch-size", type=int, default=1,
                       help="dialogs run together between retrains (default: 1, retrain after every dialog)")
     demo.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for services")
+    demo.add_argument("--trainer-timeout", type=float, default=600.0,
+                      help="seconds a stalled trainer is waited for (saying so every 10 s) before the demo gives up "
+                           "and writes results.json with the dialogs that finished, marked incomplete (default: 600)")
     demo.set_defaults(func=cmd_demo)
 
     from schemas.messages import MESSAGE_TYPES
@@ -827,6 +861,12 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("--ns", default="replay", help="namespace to publish into (default: replay)")
     play.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
     play.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
+    play.add_argument("--into-live", action="store_true",
+                      help="allow a namespace whose services run; the messages are marked as replayed, so they are "
+                           "recorded but not answered")
+    play.add_argument("--wait-subscribers", type=float, default=5.0, metavar="S",
+                      help="seconds to wait for a subscriber before the first message (default: 5); messages no "
+                           "subscriber took are reported, and the exit status is then 1")
     play.set_defaults(func=cmd_replay_play)
 
     train_help = "rebuild every agent's classifiers offline from a log's labels and answers"

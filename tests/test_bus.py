@@ -7,7 +7,7 @@ import time
 import msgpack
 import pytest
 
-from schemas.codec import decode, encode
+from schemas.codec import decode, encode, mark_replayed
 from schemas.messages import BusError, Label
 from services.runtime.bus import InMemoryBus, key_matches
 from services.runtime.service import Service, Settings
@@ -171,3 +171,39 @@ def test_liveliness_token_from_start_to_stop(running):
     assert bus.alive("opal/t/alive/**") == []
     assert liveliness[-1] == ("opal/t/alive/echo/i1", False)
     assert bus.query("opal/t/health/**") == []
+
+
+def test_a_replayed_message_is_recorded_but_not_answered(running):
+    bus, service, out, errors, _ = running
+    recorded = []
+    bus.subscribe("opal/t/in", lambda key, payload: recorded.append(payload))  # as the recorder does: raw bytes
+    bus.publish("opal/t/in", mark_replayed(encode(make_label(1))))
+    bus.publish("opal/t/in", encode(make_label(2)))
+    assert wait_for(lambda: len(out) == 1) and out == [make_label(2)]
+    assert service.replayed == 1 and service.handled == 1 and errors == [] and len(recorded) == 2
+    health = msgpack.unpackb(bus.query("opal/t/health/**")[0][1])
+    assert health["replayed"] == 1
+
+
+def test_a_client_waits_for_a_stalled_trainer_saying_so_and_gives_up_with_the_outcome(monkeypatch):
+    import threading
+
+    from schemas.messages import Committed, DialogState, Outcome
+    from services.simulator import client as client_module
+    monkeypatch.setattr(client_module, "NOTICE_S", 0.2)
+    bus = InMemoryBus()
+    waits = []
+    client = client_module.DialogClient(bus, "t", trainer_timeout=30.0, on_wait=lambda *a: waits.append(a))
+    outcomes = []
+    bus.subscribe("opal/t/dialog/*/outcome", lambda key, payload: outcomes.append(decode(payload)))
+    outcome = Outcome(state=DialogState("s1", "a", 1, True, [1], [2]), target=1, guess=1, success=True)
+    resumed = threading.Timer(1.0, lambda: bus.publish(Committed(session="s1", labels=1).key("t"),
+                                                       encode(Committed(session="s1", labels=1))))
+    resumed.start()  # the trainer answers after a while
+    client.report(outcome, resend_s=0.3)
+    assert waits and waits[0][0] == "the labels of s1 are not committed" and waits[0][2] == 30.0
+    assert len(outcomes) >= 3 and outcome in outcomes  # re-sent while it waited
+    with pytest.raises(client_module.NotCommitted) as gave_up:  # and now no trainer at all
+        client.report(outcome, timeout=0.5)
+    assert gave_up.value.outcome == outcome
+    client.shutdown()

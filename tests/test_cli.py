@@ -167,7 +167,8 @@ def test_a_signal_stops_a_demo_and_everything_it_started(home, signum):
         while not any(line.startswith("services live:") for line in lines):  # then the dialogs run
             lines.append(demo.stderr.readline())
             assert lines[-1], "".join(lines)
-        assert len(processes_of(ns)) >= 8  # supervisor, router and six services
+        endpoint = json.loads((cwd / "home" / "supervisors" / f"{ns}.json").read_text())["endpoint"]
+        assert len(processes_of(ns)) >= 7 and len(processes_of(endpoint)) >= 8  # supervisor, six services; and router
         time.sleep(1.0)
         demo.send_signal(signum)
         _, rest = demo.communicate(timeout=120)
@@ -177,7 +178,7 @@ def test_a_signal_stops_a_demo_and_everything_it_started(home, signum):
     stderr = "".join(lines) + rest
     assert demo.returncode == 130 and "interrupted" in stderr
     assert_clean(stderr)
-    assert processes_of(ns) == []
+    assert processes_of(ns) == [] and processes_of(endpoint) == []
     assert not (cwd / "home" / "supervisors" / f"{ns}.json").exists()
     listed = opal(env, cwd, "ls", "--json", timeout=60)
     assert json.loads(listed.stdout) == {"deployments": []}
@@ -228,3 +229,106 @@ def test_progress_off_a_terminal_is_one_line_per_phase_and_one_a_minute_in_long_
     with progress_bar(total=2, desc="services live", unit="services", file=out) as bar:
         bar.update(1)
     assert out.getvalue().splitlines()[2].startswith("services live: 1/2 services after ")
+
+
+def test_replay_into_a_live_namespace_is_refused_unless_marked_and_then_not_answered(home):
+    from schemas.codec import encode
+    from schemas.messages import DialogState, UserTurn
+    from services.recorder.mcap_log import McapLog
+    env, cwd = home
+    ns = f"live{os.getpid()}"
+    log = McapLog(cwd / "old")
+    for i in range(30):
+        turn = UserTurn(state=DialogState(f"old{i}", "baseline-x", 1, True, [1, 2, 3, 4], [5, 6, 7, 8]), text="a red mug")
+        log.write(turn.key("rec"), encode(turn), log_time_ns=1_700_000_000_000_000_000 + i)
+    log.close()
+    up = opal(env, cwd, "up", "--ns", ns, "--only", "recorder,nlu", "--cache-dir", cwd / "cache", *SMALL)
+    assert up.returncode == 0, up.stdout + up.stderr
+
+    def health(service: str) -> dict:
+        rows = json.loads(opal(env, cwd, "status", "--ns", ns, "--json", timeout=60).stdout)["services"]
+        return next(row for row in rows if row["service"] == service)
+    try:
+        refused = opal(env, cwd, "replay", "play", cwd / "old", "--max-speed", "--ns", ns, timeout=60)
+        assert refused.returncode == 2 and "--into-live" in refused.stderr and refused.stderr.count("\n") == 1
+        assert_clean(refused.stderr)
+        before = health("recorder")["recorded"]
+        played = opal(env, cwd, "replay", "play", cwd / "old", "--max-speed", "--ns", ns, "--into-live", timeout=60)
+        assert played.returncode == 0 and "published 30 messages" in played.stdout, played.stdout + played.stderr
+        wait_until(lambda: health("nlu")["replayed"] == 30, timeout=20, message="nlu saw every replayed turn")
+        time.sleep(1.0)  # what nlu would have answered has had time to arrive
+        assert health("recorder")["recorded"] - before == 30  # the turns, marked; no Understanding came of them
+        assert health("nlu")["handled"] == 0
+    finally:
+        opal(env, cwd, "down", "--ns", ns, timeout=60)
+
+
+def test_a_demo_whose_trainer_stalls_gives_up_writing_what_finished_marked_incomplete(home):
+    env, cwd = home
+    demo = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", "--rounds", "2", "--dialogs", "20",
+                             "--trainer-timeout", "4", "--run-dir", str(cwd / "run"), "--cache-dir", str(cwd / "cache"),
+                             *SMALL], env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    trainer = None
+    try:
+        lines = [demo.stderr.readline()]
+        ns = lines[0].split(";")[0].removeprefix("ns ")
+        while not any(line.startswith("services live:") for line in lines):
+            lines.append(demo.stderr.readline())
+            assert lines[-1], "".join(lines)
+        trainer = json.loads((cwd / "home" / "supervisors" / f"{ns}.json").read_text())["children"]["trainer"]["pid"]
+        os.kill(trainer, signal.SIGSTOP)  # stalled, not dead: the supervisor sees nothing wrong
+        out, rest = demo.communicate(timeout=120)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+    stderr = "".join(lines) + rest
+    assert demo.returncode == 1, stderr
+    assert_clean(stderr)
+    assert stderr.strip().splitlines()[-1].startswith("opal demo: gave up (no trainer committed the labels of")
+    results = json.loads((cwd / "run" / "results.json").read_text())
+    finished = sum(row["dialogs"] for row in results["rows"])
+    assert results["complete"] is False and "no trainer committed" in results["gave_up"]
+    assert 2 <= finished < 80  # each agent's first dialog ended; its labels were never stored
+    assert len(results["unstored_label_sessions"]) >= 2 and "INCOMPLETE" in out
+    assert processes_of(ns) == []  # the stopped trainer too
+
+
+def test_a_second_supervisor_of_a_namespace_or_run_dir_exits_with_one_line(two):
+    env, root, names = two
+    registry = json.loads((root / "home" / "supervisors" / f"{names[1]}.json").read_text())
+    twin = subprocess.run([sys.executable, "-m", "services.runtime.supervisor", *registry["settings"],
+                           "--services", "nlu"], env=env, cwd=root, capture_output=True, text=True, timeout=60)
+    assert twin.returncode == 2 and twin.stdout == ""
+    assert twin.stderr == f"opal-supervisor: ns {names[1]} already has a supervisor (pid {registry['pid']}; lock " \
+                          f"{root / 'home' / 'supervisors' / (names[1] + '.supervisor.lock')})\n"
+    elsewhere = {**env, "OPAL_HOME": str(root / "another-home")}  # its registry knows nothing of the others
+    up = opal(elsewhere, root, "up", "--ns", "other", "--only", "nlu", "--run-dir", root / names[1],
+              "--cache-dir", root / "cache", *SMALL)
+    assert up.returncode == 2 and f"run dir {root / names[1]} already has a supervisor (pid {registry['pid']}" \
+        in up.stderr, up.stderr
+    assert up.stderr.strip().splitlines()[-1].startswith("opal up: run dir") and "Traceback" not in up.stderr
+    rows = json.loads(opal(env, root, "ls", "--json").stdout)["deployments"]
+    assert [row["services"] for row in rows if row["ns"] == names[1]] == [["nlu", "policy"]]  # untouched
+
+
+def test_a_router_shared_by_two_namespaces_runs_until_the_last_is_down(home):
+    env, cwd = home
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    first, second = f"first{os.getpid()}", f"second{os.getpid()}"
+    try:
+        for ns in (first, second):
+            up = opal(env, cwd, "up", "--ns", ns, "--only", "nlu", "--endpoint", endpoint, "--cache-dir", cwd / "cache",
+                      *SMALL)
+            assert up.returncode == 0, up.stdout + up.stderr
+        assert f"shares the router at {endpoint} with ns {first}" in up.stderr
+        down = opal(env, cwd, "down", "--ns", first, timeout=60)
+        assert down.returncode == 0 and f"router (left running for ns {second})" in down.stdout
+        assert processes_of(first) == []
+        status = opal(env, cwd, "status", "--ns", second, "--json", timeout=60)  # its bus is still there
+        assert status.returncode == 0 and [row["service"] for row in json.loads(status.stdout)["services"]] == ["nlu"]
+        last = opal({**env, "OPAL_NS": second}, cwd, "down", timeout=60)  # OPAL_NS, as up and status honour it
+        assert last.returncode == 0 and f"ns {second}: stopped" in last.stdout and "shared router" in last.stdout
+        assert processes_of(second) == [] and processes_of(endpoint.rsplit(":", 1)[1]) == []
+    finally:
+        for ns in (first, second):
+            opal(env, cwd, "down", "--ns", ns, timeout=60)
