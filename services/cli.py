@@ -9,6 +9,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.service import Settings
 from services.runtime.supervisor import SERVICES
 
@@ -414,19 +415,26 @@ def cmd_web(args) -> int:
     except BaseException:
         bus.close()
         raise
-    from services.gateway.service import GatewayError, GatewayService, WebSettings
+    from services.gateway.service import GatewayError, GatewayService, WebSettings, escape_log_controls
     logging.basicConfig(level=os.environ.get("OPAL_LOG", "INFO"), format="%(asctime)s gateway %(levelname)s %(message)s")
+    escape_log_controls()
     web = WebSettings(host=args.host, port=args.port, setup=args.setup, view=args.view, agent=args.agent or "",
                       reply_timeout=args.reply_timeout, pretrain_epochs=args.pretrain_epochs,
-                      admin_token=args.admin_token or "", session_timeout=args.session_timeout, user=speaker)
+                      admin_token=args.admin_token or "", session_timeout=args.session_timeout, user=speaker,
+                      max_sessions=args.max_sessions, max_connections=args.max_connections,
+                      allow_hosts=args.allow_host, behind_https=args.behind_https)
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
     service = GatewayService(bus, settings, web)
     try:
         service.start()
-        print(f"opal web: http://{args.host}:{args.port}/ ({args.setup}, {args.view}, agent {web.agent})", flush=True)
-        print(f"opal web: admin page: http://{args.host}:{args.port}/admin?token={web.admin_token}", flush=True)
+        scheme = "https" if args.behind_https else "http"
+        print(f"opal web: {scheme}://{args.host}:{args.port}/ ({args.setup}, {args.view}, agent {web.agent})", flush=True)
+        for warning in web.warnings():
+            print(f"opal web: warning: {warning}", file=sys.stderr, flush=True)
+        if web.admin_token:
+            print(f"opal web: admin page: {scheme}://{args.host}:{args.port}/admin?token={web.admin_token}", flush=True)
         while not stop.wait(0.5):
             pass
     except GatewayError as exc:
@@ -554,6 +562,12 @@ def _add_edge_arguments(parser: argparse.ArgumentParser) -> None:
     elsewhere = parser.add_argument_group("world", WORLD_ELSEWHERE)
     Settings.add_world_arguments(elsewhere)
     Settings.add_office_argument(elsewhere)
+
+
+def _positive_int(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return int(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -770,6 +784,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the token /admin needs (?token=...; default: a random one, printed at start)")
     web.add_argument("--session-timeout", type=float, default=1800.0,
                      help="seconds without a request after which a session ends as abandoned (default: 1800)")
+    web.add_argument("--max-sessions", type=_positive_int, default=MAX_WEB_SESSIONS,
+                     help=f"sessions open at once; beyond it a new visitor gets a 'busy, try later' page "
+                          f"(default: {MAX_WEB_SESSIONS})")
+    web.add_argument("--max-connections", type=_positive_int, default=MAX_WEB_CONNECTIONS,
+                     help=f"HTTP connections open at once; one more gets a 503 (default: {MAX_WEB_CONNECTIONS})")
+    web.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                     help="a Host name the pages answer to besides 127.0.0.1, localhost, ::1 and --host "
+                          "(repeatable; others get a 400)")
+    web.add_argument("--behind-https", action="store_true",
+                     help="a TLS proxy in front serves the pages over HTTPS: cookies are sent only over HTTPS")
     web.add_argument("--user", default=None,
                      help='commands: who is speaking, a person of the building ("me" and "my" name them)')
     web.add_argument("--reply-timeout", type=float, default=30.0,

@@ -62,9 +62,11 @@ def test_sessions_have_unguessable_ids_and_the_oldest_finished_are_forgotten():
 
 def test_idle_sessions_are_forgotten_and_the_unfinished_returned_as_abandoned():
     store = SessionStore()
-    idle, done, busy, fresh = (store.new("commands", None) for _ in range(4))
+    idle, done, busy, fresh, viewed = (store.new("commands", None) for _ in range(5))
     done.survey = {"again": 3}
-    for session in (idle, done, busy):
+    for session in (idle, done, busy, fresh):
+        session.answered = True
+    for session in (idle, done, busy, viewed):  # viewed: a page nobody answered, not an abandoned dialog
         session.seen -= 100
     taken = threading.Event()
     release = threading.Event()
@@ -82,6 +84,7 @@ def test_idle_sessions_are_forgotten_and_the_unfinished_returned_as_abandoned():
         release.set()
         worker.join()
     assert store.get(idle.id) is None and store.get(done.id) is None  # memory freed, finished or not
+    assert store.get(viewed.id) is None
     assert store.get(fresh.id) is fresh and store.get(busy.id) is busy  # and get() marks it seen again
     assert store.expire(60) == []
 
@@ -110,7 +113,7 @@ def served(tmp_path):
     settings = Settings(ns="unit", run_dir=tmp_path / "run")
     dialogs = WebDialogs(DialogClient(bus, "unit"), settings, "commands", "web", world=None, reply_timeout=0.2)
     client = TestClient(create_app(dialogs, SessionStore(), "chat", admin=lambda: FIGURES, admin_token="s3cret"),
-                        raise_server_exceptions=False)
+                        raise_server_exceptions=False, base_url="http://localhost:8000")
     yield client, bus
     bus.close()
 

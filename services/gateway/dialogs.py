@@ -13,7 +13,9 @@ Form answers become the utterances a simulated user would type ("yes", "this one
 "none of these", "I can't tell"), so every human answer travels, is recorded and is learned
 from exactly like a simulated one; each is also logged as a StudyAnswer with the property word
 and the images its page showed. A turn the services do not answer in time is kept and re-sent;
-a service's error on it is shown as what it is.
+a service's error on it is shown as what it is. The guess's answer (the dialog's Outcome) is
+kept in the session until the trainer has stored it: if the trainer is slow, the survey page
+says so and the gateway sends it again in the background (`deliver`).
 """
 from __future__ import annotations
 
@@ -260,14 +262,32 @@ class WebDialogs:
         act, state = session.act, session.act.state
         guess = act.guess if act.guess is not None else -1
         right = said_right if self.setup == "commands" else guess == session.target
-        self.client.report(Outcome(state=state, target=session.target if self.setup != "commands" else -1,
-                                   guess=guess, success=right), timeout=self.reply_timeout)
+        session.unreported = Outcome(state=state, target=session.target if self.setup != "commands" else -1,
+                                     guess=guess, success=right)
         session.outcome = right
         session.transcript.append(("you", "yes" if said_right else "no"))
+        self.deliver(session, self.reply_timeout)
+
+    def deliver(self, session: WebSession, timeout: float) -> bool:
+        """Report the session's kept Outcome and wait up to `timeout` for the trainer to store its
+        labels; True once stored (then a human-study dialog's one-dialog TrainBarrier follows).
+        The Outcome stays kept (and is sent again by the next call) until then: labels
+        deduplicate, so sending it twice stores nothing twice."""
+        outcome = session.unreported
+        if outcome is None:
+            return True
+        try:
+            self.client.report(outcome, timeout=timeout)
+        except DialogTimeout:
+            log.warning("session %s: the trainer has not stored the outcome yet; kept, sent again later",
+                        outcome.state.session)
+            return False
+        session.unreported = None
         if self.setup == "human-study":
-            barrier = TrainBarrier(agent=self.agent, batch=f"{state.session}/learn", sessions=[state.session],
-                                   policy=hierarchy_model(self.agent))
+            barrier = TrainBarrier(agent=self.agent, batch=f"{outcome.state.session}/learn",
+                                   sessions=[outcome.state.session], policy=hierarchy_model(self.agent))
             self.client.bus.publish(barrier.key(self.client.ns), encode(barrier))
+        return True
 
     def survey(self, session: WebSession, answers: dict[str, int], comment: str) -> None:
         session.completion_code = secrets.token_hex(4).upper()

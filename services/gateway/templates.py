@@ -34,6 +34,7 @@ BASE = """<!doctype html>
  .thinking { font-weight: bold; color: #3b6ea5; }
  body.busy form { opacity: .5; pointer-events: none; }
  .result { font-size: 1.2rem; font-weight: bold; } .result.right { color: #161; } .result.wrong { color: #a11; }
+ .kept { background: #fff8e1; border-left: 4px solid #c90; padding: .5rem 1rem; }
  .chat p { margin: .2rem 0; } .chat .you { color: #3b6ea5; } .error { color: #b00; }
  table { border-collapse: collapse; } td, th { border: 1px solid #ccc; padding: .2rem .5rem; }
 </style></head><body>
@@ -74,6 +75,9 @@ PAGE = """{% extends "base" %}{% block body %}
 <div class="layout"><div class="main">
 <div class="instructions" id="question">{{ page.text }}</div>
 {% if page.note %}<p>{{ page.note }}</p>{% endif %}
+{% if unreported and page.kind in ("survey", "done") %}<p class="kept" id="kept" role="status">Your answer is
+ kept. The system is slow to store it right now and sends it again by itself: nothing is lost.{% if page.kind ==
+ "survey" %} You can fill in the survey meanwhile.{% endif %}</p>{% endif %}
 {% if page.kind == "pick" %}
  <form method="post" action="/answer" class="pick"><input type="hidden" name="csrf" value="{{ csrf }}">
  <p><button type="submit" name="answer" value="none" class="none">None of these</button></p>

@@ -1,13 +1,16 @@
 """The gateway's HTTP side (Starlette): pages, answers, images, the survey and the admin page.
 
 Every POST carries the session's CSRF token; the session id is a random value in an HttpOnly,
-SameSite=Strict cookie; answers are checked against what the page offered; images are served
-only by integer id and only those the session's page shows (anything else, `../` included,
-is a 404); errors show a short message, never a stack trace. /admin and its plot need the
-admin token (`?token=`, then an HttpOnly cookie), compared in constant time.
+SameSite=Strict cookie (Secure behind HTTPS); answers are checked against what the page offered;
+images are served only by integer id and only those the session's page shows (anything else,
+`../` included, is a 404); errors show a short message, never a stack trace. /admin and its plot
+need the admin token (`?token=`, then an HttpOnly cookie), compared in constant time. Before any
+of that, `Guard` answers only the Host names allowed, and reads a request's body (chunked or not)
+only up to MAX_BODY bytes and BODY_TIMEOUT seconds.
 """
 from __future__ import annotations
 
+import asyncio
 import hmac
 import io
 import logging
@@ -17,39 +20,111 @@ import numpy as np
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
+from starlette.datastructures import Headers
 from starlette.middleware import Middleware
-from starlette.middleware.base import BaseHTTPMiddleware
 from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
 from starlette.routing import Route
 
 from services.gateway.dialogs import WebDialogs
-from services.gateway.sessions import CANNOT_TELL, LIKERT, MAX_TEXT, SURVEY, BadInput, SessionStore, WebSession, \
-    choice, clean_text, image_choice, likert
+from services.gateway.limits import BODY_TIMEOUT, MAX_BODY
+from services.gateway.sessions import CANNOT_TELL, LIKERT, MAX_TEXT, SURVEY, BadInput, SessionsFull, SessionStore, \
+    WebSession, choice, clean_text, image_choice, likert
 from services.gateway.templates import SCRIPT, render
 
 log = logging.getLogger("gateway")
 COOKIE = "opal_session"
 ADMIN_COOKIE = "opal_admin"
-MAX_BODY = 16_384  # bytes of a form
 
 
-class SecurityHeaders(BaseHTTPMiddleware):
-    async def dispatch(self, request: Request, call_next):
-        if int(request.headers.get("content-length") or 0) > MAX_BODY:
-            return HTMLResponse(render("not-ready", message="That request is too large."), status_code=413)
-        response = await call_next(request)
-        response.headers["Content-Security-Policy"] = "default-src 'self'; style-src 'self' 'unsafe-inline'"
-        response.headers["X-Frame-Options"] = "DENY"
-        response.headers["X-Content-Type-Options"] = "nosniff"
-        response.headers["Referrer-Policy"] = "no-referrer"
-        return response
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+SECURITY_HEADERS = [(b"content-security-policy", b"default-src 'self'; style-src 'self' 'unsafe-inline'"),
+                    (b"x-frame-options", b"DENY"), (b"x-content-type-options", b"nosniff"),
+                    (b"referrer-policy", b"no-referrer")]
+
+
+def host_name(header: str) -> str:
+    """The name of a Host header, without its port ("[::1]:8000" -> "::1"), lower case."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[1:header.find("]")] if "]" in header else ""
+    return header.rsplit(":", 1)[0] if header.count(":") == 1 else header
+
+
+class TooLarge(Exception):
+    pass
+
+
+class Guard:
+    """ASGI middleware in front of every route: a Host outside `allowed_hosts` gets a 400 (a
+    page served under any name helps DNS rebinding); the body is read here, whole, before the
+    app sees it, and refused with a 413 beyond MAX_BODY bytes whether it came with a
+    Content-Length or chunked, or with a 408 when it takes longer than BODY_TIMEOUT; both close
+    the connection. Every response gets the security headers."""
+
+    def __init__(self, app, allowed_hosts: frozenset[str] = frozenset(LOOPBACK_NAMES)):
+        self.app, self.allowed_hosts = app, frozenset(h.lower() for h in allowed_hosts)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = Headers(scope=scope)
+        if host_name(headers.get("host", "")) not in self.allowed_hosts:
+            return await self.refuse(send, 400, "This server does not answer to that address.")
+        declared = headers.get("content-length", "0")
+        if not declared.isdigit() or int(declared) > MAX_BODY:
+            return await self.refuse(send, 413, "That request is too large.")
+        try:
+            async with asyncio.timeout(BODY_TIMEOUT):
+                body = await self.read_body(receive)
+        except TooLarge:
+            return await self.refuse(send, 413, "That request is too large.")
+        except TimeoutError:
+            return await self.refuse(send, 408, "That request took too long to arrive.")
+        if body is None:  # the client left
+            return
+        sent = False
+
+        async def replay():
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()  # after the body: only the disconnect is left
+
+        async def secured(message):
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), *SECURITY_HEADERS]}
+            await send(message)
+        await self.app(scope, replay, secured)
+
+    @staticmethod
+    async def read_body(receive) -> bytes | None:
+        chunks, size = [], 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return None
+            chunks.append(message.get("body", b""))
+            size += len(chunks[-1])
+            if size > MAX_BODY:
+                raise TooLarge
+            if not message.get("more_body", False):
+                return b"".join(chunks)
+
+    @staticmethod
+    async def refuse(send, status: int, message: str) -> None:
+        headers = {"connection": "close", **{k.decode(): v.decode() for k, v in SECURITY_HEADERS}}
+        await HTMLResponse(render("not-ready", message=message), status_code=status, headers=headers)(
+            {"type": "http"}, None, send)
 
 
 def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", admin=None,
-               admin_token: str = "") -> Starlette:
+               admin_token: str = "", allowed_hosts=LOOPBACK_NAMES, secure_cookies: bool = False) -> Starlette:
     """`admin()` returns the admin page's figures (see GatewayService.admin_figures); the admin
-    pages answer only requests that carry `admin_token`."""
+    pages answer only requests that carry `admin_token` (none: the admin pages are off).
+    `secure_cookies`: the pages are served over HTTPS (by a proxy in front), so the cookies
+    travel only there."""
 
     def session_of(request: Request) -> WebSession | None:
         return store.get(request.cookies.get(COOKIE))
@@ -58,12 +133,12 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
         html = render("page", page=dialogs.page(session), csrf=session.csrf, error=error, max_text=MAX_TEXT,
                       survey=SURVEY, likert=LIKERT, chat=view == "chat" or dialogs.setup == "commands",
                       transcript=session.transcript, title=dialogs.setup,
-                      noun="object" if dialogs.setup == "objects" else "image")
+                      noun="object" if dialogs.setup == "objects" else "image", unreported=session.unreported)
         return HTMLResponse(html, status_code=status)
 
     def home(session: WebSession) -> RedirectResponse:
         response = RedirectResponse("/", status_code=303)
-        response.set_cookie(COOKIE, session.id, httponly=True, samesite="strict")
+        response.set_cookie(COOKIE, session.id, httponly=True, samesite="strict", secure=secure_cookies)
         return response
 
     async def script(request: Request) -> Response:
@@ -112,6 +187,8 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
                 store.finished(session)
             else:
                 raise BadInput("this page takes no answer")
+            session.answered = True
+            store.save(session)
 
     async def answer(request: Request) -> Response:
         session, form = await posted(request)
@@ -124,6 +201,7 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
         def again() -> None:
             with session.lock:
                 dialogs.retry(session)
+                store.save(session)
         await run_in_threadpool(again)
         return home(session)
 
@@ -136,6 +214,7 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
                 if dialogs.page(session)["kind"] != "survey":
                     raise BadInput("there is no survey to fill in now")
                 dialogs.survey(session, likert(form), clean_text(comment) if comment.strip() else "")
+                store.save(session)
         await run_in_threadpool(fill)
         return home(session)
 
@@ -164,12 +243,16 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
         return bool(admin_token) and hmac.compare_digest(given.encode(), admin_token.encode())
 
     async def admin_page(request: Request) -> Response:
+        if not admin_token:
+            return HTMLResponse(render("not-ready", message="The admin page is off: this gateway serves beyond this "
+                                       "machine, and was started without --admin-token."), status_code=403)
         if not authorised(request):
             return HTMLResponse(render("not-ready", message="The admin page needs its token: open the address "
                                        "`opal web` printed at start (/admin?token=...)."), status_code=403)
         if "token" in request.query_params:  # into a cookie, out of the address bar and the history
             response = RedirectResponse("/admin", status_code=303)
-            response.set_cookie(ADMIN_COOKIE, admin_token, httponly=True, samesite="strict", path="/admin")
+            response.set_cookie(ADMIN_COOKIE, admin_token, httponly=True, samesite="strict", path="/admin",
+                                secure=secure_cookies)
             return response
         return HTMLResponse(render("admin", title="admin", **admin()))
 
@@ -188,6 +271,11 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
             return HTMLResponse(render("not-ready", message=str(exc)), status_code=400)
         return page_response(session, error=str(exc), status=400)
 
+    async def busy(request: Request, exc: SessionsFull) -> Response:
+        log.warning("new session refused: %s", exc)
+        return HTMLResponse(render("not-ready", message="The study is busy right now: every place is taken. Please "
+                                   "try again in a few minutes."), status_code=503, headers={"Retry-After": "120"})
+
     async def http_error(request: Request, exc: HTTPException) -> Response:
         return HTMLResponse(render("not-ready", message="Not found." if exc.status_code == 404 else "Not allowed."),
                             status_code=exc.status_code)
@@ -202,8 +290,9 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
               Route("/survey", survey, methods=["POST"]), Route("/new", new, methods=["POST"]),
               Route("/image/{image_id:int}", image), Route("/admin", admin_page), Route("/admin/plot.png", admin_plot),
               Route("/healthz", healthz)]
-    return Starlette(routes=routes, middleware=[Middleware(SecurityHeaders)],
-                     exception_handlers={BadInput: bad_input, HTTPException: http_error, Exception: server_error})
+    return Starlette(routes=routes, middleware=[Middleware(Guard, allowed_hosts=frozenset(allowed_hosts))],
+                     exception_handlers={BadInput: bad_input, SessionsFull: busy, HTTPException: http_error,
+                                         Exception: server_error})
 
 
 def admin_figure(figures: dict):
