@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import logging
 import re
+import sqlite3
 import threading
+import time
 
 import pytest
 from starlette.testclient import TestClient
 
-from schemas.codec import encode
-from schemas.messages import BusError
+from schemas.codec import decode, encode
+from schemas.messages import BusError, CommandAct, Committed, Outcome, SystemAct
 from services.gateway.dialogs import WebDialogs
+from services.gateway.service import PrintableLog, WebSettings
 from services.gateway.sessions import MAX_SESSIONS, MAX_TEXT, SURVEY, BadInput, SessionStore, choice, clean_text, \
-    image_choice, likert
-from services.gateway.web import admin_figure, create_app, plot_admin
+    image_choice, likert, printable
+from services.gateway.web import admin_figure, create_app, host_name, plot_admin
+from services.simulator.experiments.commands import dialog_state as command_state
 from services.runtime.bus import InMemoryBus
 from services.runtime.service import Settings
 from services.simulator.client import DialogClient
@@ -112,8 +116,10 @@ def served(tmp_path):
     bus = InMemoryBus()
     settings = Settings(ns="unit", run_dir=tmp_path / "run")
     dialogs = WebDialogs(DialogClient(bus, "unit"), settings, "commands", "web", world=None, reply_timeout=0.2)
-    client = TestClient(create_app(dialogs, SessionStore(), "chat", admin=lambda: FIGURES, admin_token="s3cret"),
+    store = SessionStore()
+    client = TestClient(create_app(dialogs, store, "chat", admin=lambda: FIGURES, admin_token="s3cret"),
                         raise_server_exceptions=False, base_url="http://localhost:8000")
+    client.store, client.dialogs = store, dialogs
     yield client, bus
     bus.close()
 
@@ -193,3 +199,235 @@ def test_a_double_submit_sends_the_turn_once(app):
 def test_admin_plot_shows_a_predicate_as_typed_not_as_tex():
     png = plot_admin({"outcomes": [1.0], "labels": [("$\\frac{$", 2), ("red", 1)]})
     assert png.startswith(b"\x89PNG")
+
+
+def test_new_sessions_beyond_the_cap_get_the_busy_page_and_finished_ones_make_room(tmp_path):
+    bus = InMemoryBus()
+    dialogs = WebDialogs(DialogClient(bus, "unit"), Settings(ns="unit", run_dir=tmp_path), "commands", "web",
+                         world=None, reply_timeout=0.2)
+    store = SessionStore(cap=3)
+    app = create_app(dialogs, store, "chat")
+    visitors = [TestClient(app, raise_server_exceptions=False, base_url="http://localhost") for _ in range(4)]
+    assert [v.get("/").status_code for v in visitors[:3]] == [200, 200, 200]
+    busy = visitors[3].get("/")
+    assert busy.status_code == 503 and "busy" in busy.text and busy.headers["retry-after"]
+    assert "Traceback" not in busy.text and len(store.all()) == 3  # no growth
+    assert visitors[0].get("/").status_code == 200  # the sessions already open carry on
+    store.all()[0].outcome = True  # a finished dialog makes room for one more
+    assert visitors[3].get("/").status_code == 200 and len(store.all()) == 3
+    bus.close()
+
+
+def test_bodies_are_limited_when_chunked_too(app):
+    page = app.get("/")
+
+    def chunks():  # no Content-Length: the body arrives chunked
+        for _ in range(64):
+            yield b"x" * 16_384
+    chunked = app.post("/answer", content=chunks(), headers={"content-type": "application/x-www-form-urlencoded"})
+    assert chunked.status_code == 413 and "too large" in chunked.text
+    assert chunked.headers["connection"] == "close"
+    bogus = app.post("/answer", content=b"csrf=x", headers={"content-length": "-5",
+                                                           "content-type": "application/x-www-form-urlencoded"})
+    assert bogus.status_code in (400, 413)
+    small = app.post("/answer", content=iter([f"csrf={csrf_of(page)}&".encode(), b"text=bring+dave+a+coffee"]),
+                     headers={"content-type": "application/x-www-form-urlencoded"})
+    assert small.status_code == 200 and "bring dave a coffee" in small.text  # a small chunked form still works
+
+
+def test_only_the_allowed_host_names_are_answered(app):
+    assert host_name("LocalHost:8000") == "localhost" and host_name("[::1]:8000") == "::1"
+    assert host_name("::1") == "::1" and host_name("example.org") == "example.org"
+    for host in ("localhost:8000", "127.0.0.1:8000", "[::1]:8000"):
+        assert app.get("/healthz", headers={"host": host}).status_code == 200
+    for host in ("evil.example", "evil.example:8000", "localhost.evil.example", ""):
+        refused = app.get("/", headers={"host": host})
+        assert refused.status_code == 400 and "does not answer to that address" in refused.text
+        assert refused.headers["x-frame-options"] == "DENY"
+
+
+def test_web_settings_beyond_loopback_warn_and_need_an_explicit_admin_token():
+    local = WebSettings()
+    assert local.loopback and local.admin_token and not local.warnings()
+    assert local.allowed_hosts == {"127.0.0.1", "localhost", "::1"}
+    public = WebSettings(host="0.0.0.0", allow_hosts=["Study.Example.org"])
+    assert not public.loopback and public.admin_token == ""  # the admin pages are off
+    assert public.allowed_hosts == {"127.0.0.1", "localhost", "::1", "study.example.org"}  # not "0.0.0.0"
+    first, admin = public.warnings()
+    assert "beyond this machine" in first and "study.example.org" in first and "admin pages are off" in admin
+    named = WebSettings(host="192.0.2.7", admin_token="given-token-xyz")
+    assert "192.0.2.7" in named.allowed_hosts and "admin pages are on" in named.warnings()[1]
+    assert WebSettings(host="::1").loopback and WebSettings(host="127.0.0.2").loopback
+
+
+def test_admin_pages_are_off_without_a_token_and_cookies_are_secure_behind_https(tmp_path):
+    bus = InMemoryBus()
+    dialogs = WebDialogs(DialogClient(bus, "unit"), Settings(ns="unit", run_dir=tmp_path), "commands", "web",
+                         world=None, reply_timeout=0.2)
+    app = TestClient(create_app(dialogs, SessionStore(), admin=lambda: FIGURES, admin_token="",
+                                allowed_hosts=("study.example.org",), secure_cookies=True),
+                     raise_server_exceptions=False, base_url="https://study.example.org")
+    for path in ("/admin", "/admin?token=", "/admin/plot.png"):
+        assert app.get(path).status_code == 403
+    assert "admin page is off" in app.get("/admin").text
+    first = app.get("/", follow_redirects=False)
+    cookie = first.headers["set-cookie"].lower()
+    assert first.status_code == 303 and "secure" in cookie and "httponly" in cookie and "samesite=strict" in cookie
+    bus.close()
+
+
+def test_control_characters_never_reach_a_terminal_or_a_log(caplog):
+    assert clean_text("red\x1b[31m\x07 mug\u202e\x7f\x9b") == "red[31m mug"
+    assert clean_text("bring\tdave\na coffee") == "bring dave a coffee"  # whitespace stays a space
+    assert clean_text("=HYPERLINK(\"x\") 🙂") == "=HYPERLINK(\"x\") 🙂"  # printable text is kept as typed
+    with pytest.raises(BadInput):
+        clean_text("\x1b\x07")
+    assert printable("a\x1b[2Jb\x07\u202e") == "a\\x1b[2Jb\\x07\\u202e"
+    record = logging.LogRecord("gateway", logging.WARNING, __file__, 1, "session %s: %s", ("web-1", "\x1b]0;owned\x07"),
+                               None)
+    assert PrintableLog().filter(record) and record.getMessage() == "session web-1: \\x1b]0;owned\\x07"
+
+
+class FakeServices:
+    """A policy that executes every command at once, and a trainer that acknowledges outcomes
+    (from another thread, as over a real bus) unless stopped."""
+
+    def __init__(self, bus):
+        self.bus, self.trainer_stopped, self.outcomes = bus, True, []
+        bus.subscribe("opal/unit/dialog/*/user", self.act)
+        bus.subscribe("opal/unit/dialog/*/outcome", self.outcome)
+
+    def act(self, key, payload):
+        turn = decode(payload)
+        act = SystemAct(state=turn.state, act="execute", text="I will bring the coffee to Dave.",
+                        command=CommandAct(kind="execute", action="bring", args={"patient": "coffee"}))
+        self.bus.publish(act.key("unit"), encode(act))
+
+    def outcome(self, key, payload):
+        outcome = decode(payload)
+        self.outcomes.append(outcome)
+        if not self.trainer_stopped:
+            committed = Committed(session=outcome.state.session, labels=0)
+            threading.Timer(0.01, self.bus.publish, (committed.key("unit"), encode(committed))).start()
+
+
+def test_the_guess_page_keeps_the_answer_while_the_trainer_is_away_and_delivers_it_later(served):
+    app, bus = served
+    services = FakeServices(bus)
+    page = app.get("/")
+    confirm = app.post("/answer", data={"csrf": csrf_of(page), "text": "bring dave a coffee"})
+    assert "Did I get it right?" in confirm.text
+    kept = app.post("/answer", data={"csrf": csrf_of(page), "answer": "yes"})  # no trainer answers
+    assert kept.status_code == 200 and "Your answer is kept" in kept.text and "fill in the survey" in kept.text
+    assert services.outcomes and all(o.success for o in services.outcomes)  # sent, not stored yet
+    (session,) = app.store.all()
+    assert session.unreported is not None and session.outcome is True
+    services.trainer_stopped = False
+    dialogs = app.dialogs
+    assert dialogs.deliver(session, timeout=5.0) and session.unreported is None
+    assert "Your answer is kept" not in app.get("/").text
+    assert dialogs.deliver(session, timeout=5.0)  # nothing left to send
+
+
+def test_sessions_survive_in_sqlite_and_each_gateway_resumes_only_its_own(tmp_path, caplog):
+    path = tmp_path / "run" / "web-sessions.sqlite"
+    store = SessionStore(path, "commands/web")
+    state = command_state("web-abc", "web", "web-abc", False, explore=False, beam_size=10, speaker="")
+    session = store.new("commands", state)
+    session.answered, session.pending, session.outcome = True, "bring dave a coffee", True
+    session.transcript.append(("you", "bring dave a coffee"))
+    session.act = SystemAct(state=state, act="confirm", text="Bring the coffee to Dave?",
+                            command=CommandAct(kind="confirm", action="bring"))
+    session.unreported = Outcome(state=state, target=-1, guess=-1, success=True)
+    store.save(session)
+    store.finished(session)
+    other = SessionStore(path, "objects/inquisitive-web")
+    other.new("objects", state)
+    store.close()
+    other.close()
+    again = SessionStore(path, "commands/web")
+    (resumed,) = again.all()
+    assert (resumed.id, resumed.csrf, resumed.state, resumed.act, resumed.pending, resumed.transcript) == (
+        session.id, session.csrf, session.state, session.act, session.pending, session.transcript)
+    assert resumed.unreported == session.unreported and resumed.outcome is True and resumed.answered
+    assert again.outcomes == [True]
+    assert again.get(session.id) is resumed and time.monotonic() - resumed.seen < 5
+    with sqlite3.connect(path) as db:
+        assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        db.execute("UPDATE sessions SET data = ? WHERE scope = 'objects/inquisitive-web'", (b"{not json",))
+    resumed.seen -= 100
+    assert again.expire(60) == [resumed] and again.abandoned == 1
+    again.close()
+    with caplog.at_level(logging.WARNING, logger="gateway"):
+        broken = SessionStore(path, "objects/inquisitive-web")
+    assert broken.all() == [] and any("cannot be resumed" in r.getMessage() for r in caplog.records)
+    assert SessionStore(path, "commands/web").all() == [] and SessionStore(path, "commands/web").abandoned == 1
+
+
+@pytest.fixture()
+def http(app):
+    """The app behind the gateway's real HTTP server (a 2 s head timeout, 4 connections)."""
+    from services.gateway.server import http_server
+    from services.runtime.launch import free_port
+    port = free_port()
+    server = http_server(app.app, "127.0.0.1", port, max_connections=4, header_timeout=2.0)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.02)
+    yield port
+    server.should_exit = True
+    thread.join(timeout=10)
+
+
+def closed_by_server(sock, within: float) -> bytes | None:
+    """What the server sent before closing `sock` within `within` seconds (None: still open)."""
+    sock.settimeout(within)
+    received = b""
+    try:
+        while chunk := sock.recv(4096):
+            received += chunk
+    except TimeoutError:
+        return None
+    except ConnectionResetError:
+        pass
+    return received
+
+
+def test_idle_and_slow_header_connections_are_closed_and_connections_are_capped(http):
+    import socket
+    idle = socket.create_connection(("127.0.0.1", http))
+    slow = socket.create_connection(("127.0.0.1", http))
+    slow.sendall(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n")  # and never the end of the headers
+    assert closed_by_server(idle, 5) == b"" and closed_by_server(slow, 5) == b""
+    held = [socket.create_connection(("127.0.0.1", http)) for _ in range(4)]
+    try:
+        extra = socket.create_connection(("127.0.0.1", http))
+        refused = closed_by_server(extra, 5)
+        assert refused is not None and refused.startswith(b"HTTP/1.1 503") and b"busy" in refused
+        held[0].sendall(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")  # those within the cap are served
+        held[0].settimeout(5)
+        assert held[0].recv(4096).startswith(b"HTTP/1.1 200")
+    finally:
+        for sock in held:
+            sock.close()
+    import httpx
+    with httpx.Client(base_url=f"http://localhost:{http}") as client:  # keep-alive requests go on working
+        assert [client.get("/healthz").status_code for _ in range(3)] == [200, 200, 200]
+
+
+def test_a_large_chunked_body_gets_a_413_over_http(http):
+    import socket
+    sock = socket.create_connection(("127.0.0.1", http))
+    sock.sendall(b"POST /answer HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/x-www-form-urlencoded\r\n"
+                 b"Transfer-Encoding: chunked\r\n\r\n")
+    sent = 0
+    try:
+        while sent < 1_000_000:
+            sock.sendall(b"4000\r\n" + b"x" * 0x4000 + b"\r\n")
+            sent += 0x4000
+    except OSError:  # the server answered and closed: the rest is never read
+        pass
+    answer = closed_by_server(sock, 10)
+    assert answer is not None and answer.startswith(b"HTTP/1.1 413") and b"too large" in answer

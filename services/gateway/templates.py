@@ -75,9 +75,9 @@ PAGE = """{% extends "base" %}{% block body %}
 <div class="layout"><div class="main">
 <div class="instructions" id="question">{{ page.text }}</div>
 {% if page.note %}<p>{{ page.note }}</p>{% endif %}
-{% if unreported and page.kind in ("survey", "done") %}<p class="kept" id="kept" role="status">Your answer is
- kept. The system is slow to store it right now and sends it again by itself: nothing is lost.{% if page.kind ==
- "survey" %} You can fill in the survey meanwhile.{% endif %}</p>{% endif %}
+{% if unreported and page.kind in ("survey", "done") %}<p class="kept" id="kept" role="status">
+ Your answer is kept. The system is slow to store it right now, and sends it again by itself: nothing is lost.
+ {% if page.kind == "survey" %}You can fill in the survey meanwhile.{% endif %}</p>{% endif %}
 {% if page.kind == "pick" %}
  <form method="post" action="/answer" class="pick"><input type="hidden" name="csrf" value="{{ csrf }}">
  <p><button type="submit" name="answer" value="none" class="none">None of these</button></p>
