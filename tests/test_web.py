@@ -385,3 +385,95 @@ def test_a_port_in_use_is_a_clear_error(web):
     done = subprocess.run([*web["cli"], "web", "--port", port, "--setup", "commands", *web["settings"].edge_argv()],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and f"cannot serve HTTP on 127.0.0.1:{port}" in done.stderr
+
+
+@pytest.fixture(scope="module")
+def spare(web):
+    """A commands gateway of the tests' own, beside the fixture's: they kill and restart it."""
+    port, gateways = free_port(), []
+    url = f"http://127.0.0.1:{port}"
+    output = web["settings"].run_dir.parent / "spare.out"
+
+    def start(*extra: str) -> subprocess.Popen:
+        for old in gateways:
+            if old.poll() is None:
+                old.kill()  # as a crash would: no clean shutdown
+                old.wait(timeout=30)
+        with open(output, "a") as out:
+            gateways.append(subprocess.Popen([*web["cli"], "web", "--port", str(port), "--setup", "commands",
+                                              "--agent", "web-spare", "--reply-timeout", "4", *extra,
+                                              *web["settings"].edge_argv()], stdout=out, stderr=subprocess.STDOUT))
+
+        def ready():
+            try:
+                return httpx.get(f"{url}/healthz", timeout=2).json()["ready"]
+            except httpx.HTTPError:
+                return False
+        wait_until(ready, timeout=120, interval=0.3, message=f"the spare gateway at {url}")
+        return gateways[-1]
+    yield {"url": url, "start": start, "output": output}
+    for gateway in gateways:
+        if gateway.poll() is None:
+            gateway.terminate()
+            gateway.wait(timeout=30)
+
+
+def chat_lines(page) -> list[str]:
+    return page.locator(".chat p").all_inner_texts()
+
+
+def test_a_participant_continues_after_the_gateway_restarts_and_a_full_gateway_says_busy(web, spare, browser):
+    spare["start"]()
+    context = browser.new_context()
+    page = context.new_page()
+    page.goto(spare["url"])
+    page.fill("input[name=text]", "bring robert a coffee")
+    page.click("button[type=submit]")
+    question, said = page.inner_text("#question"), chat_lines(page)
+    assert "Did I get it right?" in question and said[0] == "you: bring robert a coffee" and len(said) == 2, said
+    spare["start"]("--max-sessions", "1")  # killed (SIGKILL) and started again, now for one session at most
+    page.reload()
+    assert page.inner_text("#question") == question and chat_lines(page) == said  # where the person was
+    busy = browser.new_context().new_page()
+    answer = busy.goto(spare["url"])
+    assert answer.status == 503 and "busy" in busy.inner_text("body")
+    busy.screenshot(path=ARTIFACTS / "web-busy.png")
+    assert httpx.get(f"{spare['url']}/healthz").json()["sessions"] == 1  # the refused visitor left nothing
+    page.click("button[value=yes]")  # the dialog goes on from there
+    assert "A few questions" in page.inner_text("#question") and chat_lines(page) == [*said, "you: yes"]
+    context.close()
+
+
+def test_the_guess_answer_is_kept_while_the_trainer_is_stopped_and_stored_when_it_is_back(web, spare, browser):
+    spare["start"]()
+    status = subprocess.run([*web["cli"], "status", "--ns", web["settings"].ns, "--endpoint",
+                             web["settings"].endpoint, "--json"], capture_output=True, text=True, timeout=60)
+    trainer = next(s["pid"] for s in json.loads(status.stdout)["services"] if s["service"] == "trainer")
+    page = browser.new_page()
+    page.goto(spare["url"])
+    page.fill("input[name=text]", "bring robert a coffee")
+    page.click("button[type=submit]")
+    for _ in range(10):
+        if "Did I get it right" in page.inner_text("#question"):
+            break
+        page.click("button[value=yes]")
+    assert "Did I get it right" in page.inner_text("#question")
+    os.kill(trainer, signal.SIGSTOP)
+    try:
+        page.click("button[value=yes]", timeout=60_000)
+        assert "Your answer is kept" in page.inner_text("#kept") and "A few questions" in page.inner_text("#question")
+        page.screenshot(path=ARTIFACTS / "web-answer-kept.png", full_page=True)
+    finally:
+        os.kill(trainer, signal.SIGCONT)
+
+    def stored():
+        page.reload()
+        return page.locator("#kept").count() == 0
+    wait_until(stored, timeout=60, interval=1.0, message="the kept outcome stored by the trainer")
+    run = web["settings"].run_dir
+
+    def committed():
+        records = [decode(r.data) for r in iter_records([run]) if r.topic in ("Outcome", "Committed")]
+        ours = {o.state.session for o in records if type(o).__name__ == "Outcome" and o.state.agent == "web-spare"}
+        return ours & {c.session for c in records if type(c).__name__ == "Committed"}
+    wait_until(committed, timeout=30, message="the outcome and the trainer's Committed in the log")
