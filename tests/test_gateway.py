@@ -431,3 +431,22 @@ def test_a_large_chunked_body_gets_a_413_over_http(http):
         pass
     answer = closed_by_server(sock, 10)
     assert answer is not None and answer.startswith(b"HTTP/1.1 413") and b"too large" in answer
+
+
+def test_an_answer_is_in_the_file_before_the_gateway_waits_for_the_services(tmp_path):
+    bus = InMemoryBus()
+    path = tmp_path / "web-sessions.sqlite"
+    dialogs = WebDialogs(DialogClient(bus, "unit"), Settings(ns="unit", run_dir=tmp_path), "commands", "web",
+                         world=None, reply_timeout=0.2)
+    app = TestClient(create_app(dialogs, SessionStore(path, "commands/web"), "chat"), base_url="http://localhost")
+    on_file = []
+
+    def read_file(key, payload):  # as a gateway restarted while this turn is waiting would read it
+        other = SessionStore(path, "commands/web")
+        on_file.extend((s.pending, s.transcript, s.answered) for s in other.all())
+        other.close()
+    bus.subscribe("opal/unit/dialog/*/user", read_file)
+    page = app.get("/")
+    app.post("/answer", data={"csrf": csrf_of(page), "text": "bring dave a coffee"})
+    assert on_file == [("bring dave a coffee", [("you", "bring dave a coffee")], True)]
+    bus.close()

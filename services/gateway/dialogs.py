@@ -101,11 +101,12 @@ class WebDialogs:
         state, target = self.first_state(f"web-{secrets.token_hex(6)}")
         return store.new(self.setup, state, target, consented=self.setup != "human-study")
 
-    def answer(self, session: WebSession, page: dict, answer: str, text: str) -> None:
+    def answer(self, session: WebSession, page: dict, answer: str, text: str, keep=lambda session: None) -> None:
         """The person's answer to `page` (as shown: "yes", "can't tell", an image id, the text
-        typed), logged with what the page showed, and sent as the utterance `text`."""
+        typed), logged with what the page showed, and sent as the utterance `text`. `keep(session)`
+        is called once the answer is in the session, before waiting for the services."""
         self.record(session, page, answer)
-        self.say(session, text)
+        self.say(session, text, keep)
 
     def record(self, session: WebSession, page: dict, answer: str) -> None:
         images = ([page["target"]] if page.get("target", -1) >= 0 else []) + list(page["images"])
@@ -114,11 +115,12 @@ class WebDialogs:
                              images=list(dict.fromkeys(images)), answer=answer)
         self.client.bus.publish(record.key(self.client.ns), encode(record))
 
-    def say(self, session: WebSession, text: str) -> None:
+    def say(self, session: WebSession, text: str, keep=lambda session: None) -> None:
         """Send the person's turn and wait for the system's act; if the services do not answer in
         time, keep the turn to re-send (`retry`)."""
         session.pending = text
         session.transcript.append(("you", text))
+        keep(session)
         self._send(session)
 
     def retry(self, session: WebSession) -> None:
@@ -254,11 +256,12 @@ class WebDialogs:
             return "none of these" if value is None else f"this one: {value}"
         return "I can't tell" if value == CANNOT_TELL else str(value)
 
-    def finish(self, session: WebSession, said_right: bool) -> None:
+    def finish(self, session: WebSession, said_right: bool, keep=lambda session: None) -> None:
         """The person said whether the guess (or the action) was right: report the outcome; the
         trainer stores its labels, and a human-study dialog is learned from at once. A guess is
         right when it is the target the gateway showed (a slip of the person's finger is in the
-        StudyAnswer, not in the reward); an action, when the person says so."""
+        StudyAnswer, not in the reward); an action, when the person says so. `keep(session)` is
+        called once the outcome is in the session, before waiting for the trainer."""
         act, state = session.act, session.act.state
         guess = act.guess if act.guess is not None else -1
         right = said_right if self.setup == "commands" else guess == session.target
@@ -266,6 +269,7 @@ class WebDialogs:
                                      guess=guess, success=right)
         session.outcome = right
         session.transcript.append(("you", "yes" if said_right else "no"))
+        keep(session)
         self.deliver(session, self.reply_timeout)
 
     def deliver(self, session: WebSession, timeout: float) -> bool:

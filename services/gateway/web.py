@@ -163,7 +163,16 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
 
     def respond(session: WebSession, form) -> None:
         """One answer, checked against the page it answers; a session's answers go one at a time
-        (a double click cannot send a turn twice)."""
+        (a double click cannot send a turn twice). The answer is written to the store before the
+        gateway waits for the services, so a gateway killed meanwhile resumes with it."""
+        def keep(changed: WebSession) -> None:
+            changed.answered = True
+            store.save(changed)
+
+        def ended(changed: WebSession) -> None:  # counted for the admin page as soon as it is kept
+            store.finished(changed)
+            keep(changed)
+
         with session.lock:
             page = dialogs.page(session)
             kind = page["kind"]
@@ -172,23 +181,21 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
                 session.consented = True
             elif kind in ("describe", "reply"):
                 text = clean_text(form.get("text"))
-                dialogs.answer(session, page, text, text)
+                dialogs.answer(session, page, text, text, keep)
             elif kind == "yes-no":
                 value = choice(form.get("answer"), ["yes", "no"] + ([CANNOT_TELL] if page.get("can_tell") else []))
-                dialogs.answer(session, page, value, dialogs.answer_text(page, value))
+                dialogs.answer(session, page, value, dialogs.answer_text(page, value), keep)
             elif kind == "pick":
                 picked = image_choice(form.get("answer"), page["images"])
                 dialogs.answer(session, page, "none of these" if picked is None else str(picked),
-                               dialogs.answer_text(page, picked))
+                               dialogs.answer_text(page, picked), keep)
             elif kind in ("guess", "confirm-action"):
                 value = choice(form.get("answer"), ["yes", "no"])
                 dialogs.record(session, page, value)
-                dialogs.finish(session, value == "yes")
-                store.finished(session)
+                dialogs.finish(session, value == "yes", ended)
             else:
                 raise BadInput("this page takes no answer")
-            session.answered = True
-            store.save(session)
+            keep(session)
 
     async def answer(request: Request) -> Response:
         session, form = await posted(request)
