@@ -429,12 +429,11 @@ def cmd_web(args) -> int:
     service = GatewayService(bus, settings, web)
     try:
         service.start()
-        scheme = "https" if args.behind_https else "http"
-        print(f"opal web: {scheme}://{args.host}:{args.port}/ ({args.setup}, {args.view}, agent {web.agent})", flush=True)
+        print(f"opal web: http://{args.host}:{args.port}/ ({args.setup}, {args.view}, agent {web.agent})", flush=True)
         for warning in web.warnings():
             print(f"opal web: warning: {warning}", file=sys.stderr, flush=True)
         if web.admin_token:
-            print(f"opal web: admin page: {scheme}://{args.host}:{args.port}/admin?token={web.admin_token}", flush=True)
+            print(f"opal web: admin page: http://{args.host}:{args.port}/admin?token={web.admin_token}", flush=True)
         while not stop.wait(0.5):
             pass
     except GatewayError as exc:

@@ -477,3 +477,20 @@ def test_the_guess_answer_is_kept_while_the_trainer_is_stopped_and_stored_when_i
         ours = {o.state.session for o in records if type(o).__name__ == "Outcome" and o.state.agent == "web-spare"}
         return ours & {c.session for c in records if type(c).__name__ == "Committed"}
     wait_until(committed, timeout=30, message="the outcome and the trainer's Committed in the log")
+
+
+def test_serving_beyond_loopback_warns_turns_the_admin_pages_off_and_answers_only_allowed_hosts(web, spare):
+    before = spare["output"].read_text() if spare["output"].exists() else ""
+    spare["start"]("--host", "0.0.0.0", "--allow-host", "study.example.org")
+    def warned():
+        printed = spare["output"].read_text()[len(before):]
+        return printed if "admin pages are off" in printed else None
+    printed = wait_until(warned, timeout=10, message="the start-up warnings")
+    assert "warning: serving on 0.0.0.0" in printed and "study.example.org" in printed
+    assert "admin?token=" not in printed  # no token is made up for a public address
+    url = spare["url"]
+    admin = httpx.get(f"{url}/admin?token=anything")
+    assert admin.status_code == 403 and "admin page is off" in admin.text
+    assert httpx.get(f"{url}/healthz", headers={"host": "study.example.org:80"}).status_code == 200
+    rebound = httpx.get(f"{url}/", headers={"host": "attacker.example"})
+    assert rebound.status_code == 400 and "does not answer to that address" in rebound.text
