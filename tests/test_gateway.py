@@ -352,6 +352,7 @@ def test_sessions_survive_in_sqlite_and_each_gateway_resumes_only_its_own(tmp_pa
     assert resumed.unreported == session.unreported and resumed.outcome is True and resumed.answered
     assert again.outcomes == [True]
     assert again.get(session.id) is resumed and time.monotonic() - resumed.seen < 5
+    assert path.stat().st_mode & 0o077 == 0  # the cookies' values: the owner's only
     with sqlite3.connect(path) as db:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         db.execute("UPDATE sessions SET data = ? WHERE scope = 'objects/inquisitive-web'", (b"{not json",))

@@ -178,6 +178,7 @@ class SessionStore:
 
     def _open(self, path: Path) -> sqlite3.Connection:
         path.parent.mkdir(parents=True, exist_ok=True)
+        path.touch(mode=0o600)  # it holds the cookies' values (SQLite gives its -wal file the same mode)
         db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)  # used under self.lock
         db.execute("PRAGMA journal_mode=WAL")
         db.execute("PRAGMA synchronous=NORMAL")  # WAL: a killed gateway loses no committed row
