@@ -237,8 +237,12 @@ def _utc(ns: int) -> str:
 
 def cmd_router(args) -> int:
     from services.runtime.router import main as router_main
+    from services.runtime import credentials
+    if args.run_dir and not (args.run_dir / credentials.CREDENTIALS).is_file():
+        print(f"bus credentials: {credentials.generate(args.run_dir)} (copy it to every host's run dir)", file=sys.stderr)
     router_main([*(["--config", args.config] if args.config else []),
-                 *(["--endpoint", args.endpoint] if args.endpoint else [])])
+                 *(["--endpoint", args.endpoint] if args.endpoint else []), "--ns", args.ns,
+                 *(["--run-dir", str(args.run_dir)] if args.run_dir else [])])
     return 0
 
 
@@ -246,7 +250,7 @@ def cmd_swap(args) -> int:
     from services.runtime.swap import SwapError, swap
     settings = _deployment_settings(args)
     try:
-        with _reach(settings) as bus:
+        with _reach(settings, identity="swap") as bus:  # the only identity allowed to publish Handoffs
             _wait_services(bus, settings, args.timeout, (args.service,))
             result = swap(bus, settings.ns, args.service, timeout=args.timeout, margin_s=args.margin_s,
                           args=tuple(shlex.split(args.new_args)))
@@ -462,7 +466,7 @@ def cmd_replay_play(args) -> int:
     interrupted = False
     # into a deployment of this host: its own endpoint, from its registry
     running = running_supervisor(args.ns) if args.config is None and args.endpoint is None else None
-    with ZenohBus(args.config, "client", running["endpoint"] if running else args.endpoint) as bus:
+    with ZenohBus(args.config, "client", running["endpoint"] if running else args.endpoint, identity="replay") as bus:
         try:
             run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped), bus.publish)
         except KeyboardInterrupt:
@@ -601,6 +605,10 @@ def build_parser() -> argparse.ArgumentParser:
                                         "In production, zenohd (the Rust router) can take its place.")
     router.add_argument("--config", default=None, help="zenoh json5 config, or a folder with router.json5")
     router.add_argument("--endpoint", default=None, help="listen endpoint replacing the config's")
+    Settings.add_ns_argument(router, help="the namespace the router's access-control list admits (default: default)")
+    router.add_argument("--run-dir", type=Path, default=None,
+                        help="turn user/password authentication on with this run dir's credentials.json "
+                             "(generated if missing; copy it into the run dir of every host's services)")
     router.set_defaults(func=cmd_router)
 
     swap = sub.add_parser("swap", help="replace one service's instance live (make-before-break)")

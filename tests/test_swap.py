@@ -1,6 +1,9 @@
 """Make-before-break handoff between two instances of a service (in-memory bus, no zenoh)."""
 from __future__ import annotations
 
+import math
+import time
+
 from schemas.codec import decode, decode_envelope, encode
 from schemas.messages import DialogState, Handoff, Outcome
 from services.runtime.bus import InMemoryBus
@@ -51,6 +54,40 @@ def test_each_message_is_handled_once_by_the_instance_owning_its_publish_time(tm
     finally:
         old.stop()
         new.stop()
+
+
+def test_a_forged_handoff_is_dropped_with_one_error_and_nothing_is_lost(tmp_path):
+    """A Handoff naming an instance that never goes live (a forgery) silences the service only until
+    the timeout: then one BusError, the old window back, and the messages it held are handled."""
+    bus = InMemoryBus()
+    handled, errors = [], []
+    bus.subscribe("opal/t/echoed", lambda key, payload: handled.append(decode(payload).state.session))
+    bus.subscribe("opal/t/errors", lambda key, payload: errors.append(decode(payload)))
+    service = Echo(bus, Settings(ns="t", run_dir=tmp_path), instance="live")
+    service.handoff_timeout_s = 0.5
+    service.start()
+    try:
+        for forged in (Handoff(service="echo", old_instance="live", new_instance="ghost", at_ns=0),  # stop now
+                       Handoff(service="echo", old_instance="ghost", new_instance="live", at_ns=2**62)):  # start later
+            errors.clear()
+            handled.clear()
+            bus.publish(forged.key("t"), encode(forged))
+            for i in range(3):
+                message = outcome(f"s{i}")
+                bus.publish(message.key("t"), encode(message))
+            time.sleep(0.2)
+            assert handled == [], "held while the Handoff is unconfirmed"
+            wait_until(lambda: len(handled) == 3, 5, message="the held messages after the drop")
+            assert sorted(handled) == ["s0", "s1", "s2"] and service.skipped == 0
+            assert len(errors) == 1 and "ghost not live" in errors[0].error
+            assert errors[0].source_key == "opal/t/control/echo"
+            assert service.active_from_ns == -math.inf and service.active_until_ns == math.inf
+            message = outcome("after")
+            bus.publish(message.key("t"), encode(message))
+            wait_until(lambda: "after" in handled, 5, message="a later message")
+        assert len(errors) == 1, "one error per forged Handoff"
+    finally:
+        service.stop()
 
 
 def test_stop_drains_what_was_received(tmp_path):

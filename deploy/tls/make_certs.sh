@@ -12,8 +12,8 @@
 #   DIR/rogue-ca.pem, DIR/rogue.{pem,key}   an untrusted CA and a certificate it signed (CN=nlu:
 #   DIR/rogue.json5                         an impersonation attempt), for negative tests
 #
-# NAMES default to: router recorder nlu grounding selection policy trainer simulator ("router" is
-# always included). Environment:
+# NAMES default to: router recorder nlu grounding selection policy trainer simulator gateway swap
+# replay ("router" is always included). Environment:
 #   OPAL_TLS_PORT   port of the router's TLS endpoint (default 7448)
 #   OPAL_TLS_HOST   address the services connect to (default 127.0.0.1)
 #   OPAL_TLS_LISTEN_HOST  address the router listens on (default $OPAL_TLS_HOST)
@@ -27,7 +27,7 @@
 set -euo pipefail
 
 if [[ $# -lt 1 || $1 == -h || $1 == --help ]]; then
-  sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,27p' "$0" | sed 's/^# \{0,1\}//'
   exit $(( $# < 1 ? 2 : 0 ))
 fi
 
@@ -36,7 +36,7 @@ dir=$1
 shift
 names=("$@")
 if [[ ${#names[@]} -eq 0 ]]; then
-  names=(router recorder nlu grounding selection policy trainer simulator)
+  names=(router recorder nlu grounding selection policy trainer simulator gateway swap replay)
 fi
 openssl=${OPENSSL:-/usr/bin/openssl}
 [[ -x $openssl ]] || openssl=$(command -v openssl)

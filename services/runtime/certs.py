@@ -12,8 +12,10 @@ import subprocess
 from collections.abc import Iterable
 from pathlib import Path
 
+from services.runtime.acl import IDENTITIES as ACL_IDENTITIES
+
 SCRIPT = Path(__file__).resolve().parents[2] / "deploy" / "tls" / "make_certs.sh"
-IDENTITIES = ("router", "recorder", "nlu", "grounding", "selection", "policy", "trainer", "simulator")
+IDENTITIES = ("router", *ACL_IDENTITIES)  # one certificate per identity of the access-control list
 DEFAULT_PORT = 7448
 
 

@@ -3,6 +3,10 @@
 A folder holds one file per identity — `router.json5`, `<service>.json5`, `simulator.json5`
 (the edge and the `opal` commands) — for deployments where each process has its own
 certificate (deploy/tls/).
+
+A client joining a deployment with user/password authentication (the default of `opal up`)
+presents its identity's password from that deployment's credentials (services/runtime/credentials.py),
+found by the endpoint it connects to: callers only name their identity.
 """
 from __future__ import annotations
 
@@ -11,7 +15,9 @@ from pathlib import Path
 
 import zenoh
 
-from services.runtime.supervisor import is_loopback
+from services.runtime import credentials
+from services.runtime.acl import zenoh_acl
+from services.runtime.supervisor import is_loopback, opal_home
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "local.json5"
 
@@ -29,7 +35,8 @@ def zenoh_config(path: str | None, role: str, endpoint: str | None = None, ident
     """role "router" listens (the hub `opal up` starts); "client" connects; "peer" keeps both.
 
     endpoint, e.g. "tcp/127.0.0.1:7500", replaces the file's endpoints (tests pick free ports).
-    identity picks the file when path is a folder (default: the role).
+    identity picks the file when path is a folder (default: the role), and the credentials a
+    client presents (default: simulator, the identity of the `opal` commands).
     """
     config_file_path = config_file(path, identity or role)
     config = zenoh.Config.from_file(str(config_file_path))
@@ -41,6 +48,48 @@ def zenoh_config(path: str | None, role: str, endpoint: str | None = None, ident
         config.insert_json5("connect/endpoints", "[]")
     elif role == "client":
         config.insert_json5("listen/endpoints", "[]")
+        _add_credentials(config, identity or "simulator")
+    return config
+
+
+def _get(config: zenoh.Config, key: str):
+    try:
+        return json.loads(config.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def uses_mtls(config: zenoh.Config) -> bool:
+    return _get(config, "transport/link/tls/enable_mtls") is True
+
+
+def _add_credentials(config: zenoh.Config, identity: str) -> None:
+    """The deployment's password for identity, unless the config authenticates otherwise (mTLS,
+    its own usrpwd) or the deployment has no credentials (a router without authentication)."""
+    if uses_mtls(config) or (_get(config, "transport/auth/usrpwd") or {}).get("user"):
+        return
+    found = credentials.find(_get(config, "connect/endpoints") or [], opal_home())
+    if found is not None:
+        user, password = credentials.user_password(found, identity)
+        config.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+
+
+def router_config(path: str | None, endpoint: str | None, ns: str, run_dir: str | None) -> zenoh.Config:
+    """The hub of namespace ns: with mTLS (deploy/tls) identities are certificate CNs; otherwise,
+    when run_dir holds the deployment's credentials, user names. Either way the router enforces
+    the access-control list generated for ns (services/runtime/acl.py)."""
+    config = zenoh_config(path, "router", endpoint)
+    dictionary = Path(run_dir) / credentials.DICTIONARY if run_dir else None
+    if uses_mtls(config):
+        subject = "cert_common_names"
+    elif dictionary is not None and dictionary.is_file():
+        users = credentials.load(Path(run_dir) / credentials.CREDENTIALS)
+        config.insert_json5("transport/auth/usrpwd", json.dumps(
+            {"user": "router", "password": users["router"], "dictionary_file": str(dictionary.resolve())}))
+        subject = "usernames"
+    else:
+        return config  # no way to tell identities apart: the file's own settings
+    config.insert_json5("access_control", json.dumps(zenoh_acl(ns, subject)))
     return config
 
 

@@ -15,10 +15,11 @@ import sys
 import time
 from pathlib import Path
 
+from services.runtime import credentials
 from services.runtime.bus import Bus
 from services.runtime.service import Settings
-from services.runtime.supervisor import (GRACE_S, SERVICES, locked, opal_home, registries_lock, registry_path,
-                                         write_registry)
+from services.runtime.supervisor import (GRACE_S, SERVICES, endpoint_in_use, is_loopback, locked, opal_home,
+                                         registries_lock, registry_path, write_registry)
 
 FIRST_PORT = 7447  # Zenoh's usual port: the first deployment of a machine gets it
 
@@ -91,7 +92,11 @@ def _free_loopback_endpoint(taken: set[str]) -> str:
 def start_supervisor(settings: Settings, services: tuple[str, ...] = SERVICES) -> int:
     """Start the supervisor of settings.ns and write its first registry entry (pid, endpoint, run dir)
     at once, so that the next command finds it. Settings naming neither config nor endpoint get a
-    free loopback endpoint of their own (settings.endpoint is set)."""
+    free loopback endpoint of their own (settings.endpoint is set).
+
+    A deployment that runs its own loopback hub gets new bus credentials in its run dir, and its
+    router admits only them, each identity to what services/runtime/acl.py grants it in settings.ns:
+    so another namespace cannot ride on that router."""
     with registries_lock():  # one chooser of endpoints and run dirs at a time; the supervisor waits to write
         others = running_deployments()
         for state in others:
@@ -100,11 +105,16 @@ def start_supervisor(settings: Settings, services: tuple[str, ...] = SERVICES) -
             if Path(state["run_dir"]).resolve() == settings.run_dir.resolve():
                 raise RuntimeError(f"run dir {settings.run_dir} is in use by ns {state['ns']} (supervisor pid "
                                    f"{state['pid']}); choose another --run-dir")
+            if settings.endpoint and is_loopback(settings.endpoint) and state.get("endpoint") == settings.endpoint:
+                raise RuntimeError(f"{settings.endpoint} is the router of ns {state['ns']}, which admits only that "
+                                   f"namespace; choose another --endpoint (or none: a free one is picked)")
         if settings.config is None and settings.endpoint is None:
             settings.endpoint = _free_loopback_endpoint({state.get("endpoint") for state in others})
         # absolute, so that commands run from another directory find the same run dir and features
         settings.run_dir, settings.cache_dir = settings.run_dir.resolve(), Path(settings.cache_dir).resolve()
         settings.run_dir.mkdir(parents=True, exist_ok=True)
+        if settings.endpoint and is_loopback(settings.endpoint) and not endpoint_in_use(settings.endpoint):
+            credentials.generate(settings.run_dir)  # the supervisor starts this deployment's own router
         log = open(settings.run_dir / "supervisor.log", "ab")
         process = subprocess.Popen([sys.executable, "-m", "services.runtime.supervisor", *settings.to_argv(),
                                     "--services", ",".join(services)],

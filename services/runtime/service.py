@@ -155,6 +155,7 @@ class Service:
     """Subclasses set `name`, register handlers with `on(...)` in `setup()`, and publish with `emit`."""
 
     name = "service"
+    handoff_timeout_s = 3.0  # a Handoff whose other instance is not live by then is dropped (a forgery)
 
     def __init__(self, bus: Bus, settings: Settings, instance: str | None = None, standby: bool = False):
         self.bus = bus
@@ -169,6 +170,11 @@ class Service:
         # live swap: this instance handles owned messages published in [active_from, active_until)
         self.active_from_ns = math.inf if standby else -math.inf
         self.active_until_ns = math.inf
+        # a Handoff not yet confirmed (its other instance seen live): (handoff, previous window, deadline);
+        # messages it would make this instance skip wait in _deferred meanwhile
+        self._pending_handoff: tuple[Handoff, tuple[float, float], float] | None = None
+        self._deferred: list[tuple] = []
+        self._handoff_lock = threading.Lock()
         self._routes: list[tuple[str, Any, Handler, bool]] = []
         self._queryables: list[tuple[str, Callable[[str, bytes], bytes]]] = []
         self._inbox: queue.Queue = queue.Queue()
@@ -233,14 +239,46 @@ class Service:
             handoff = decode_envelope(payload).message
         except DecodeError:
             return  # counted and reported by no one: control keys carry only Handoffs
-        if not isinstance(handoff, Handoff) or handoff.service != self.name:
+        if not isinstance(handoff, Handoff) or handoff.service != self.name or \
+                self.instance not in (handoff.new_instance, handoff.old_instance):
             return
-        if handoff.new_instance == self.instance:
-            self.active_from_ns = handoff.at_ns
-        elif handoff.old_instance == self.instance:
-            self.active_until_ns = handoff.at_ns
+        with self._handoff_lock:
+            previous = (self.active_from_ns, self.active_until_ns)
+            if self._pending_handoff is not None:  # superseded: the earlier one's window is the one to restore
+                previous = self._pending_handoff[1]
+            self._pending_handoff = (handoff, previous, time.monotonic() + self.handoff_timeout_s)
+            if handoff.new_instance == self.instance:
+                self.active_from_ns = handoff.at_ns
+            else:
+                self.active_until_ns = handoff.at_ns
         log.info("%s %s: handoff at %d (%s -> %s)", self.name, self.instance, handoff.at_ns,
                  handoff.old_instance, handoff.new_instance)
+
+    def _check_handoff(self) -> None:
+        """On the worker: confirm a pending Handoff once the other instance it names is live, or drop
+        it (one BusError, the previous window back, deferred messages handled) after the timeout."""
+        with self._handoff_lock:
+            pending = self._pending_handoff
+        if pending is None:
+            return
+        handoff, previous, deadline = pending
+        other = handoff.old_instance if handoff.new_instance == self.instance else handoff.new_instance
+        live = bool(self.bus.alive(f"opal/{self.ns}/alive/{self.name}/{other}", timeout=1.0)) if other else False
+        with self._handoff_lock:
+            if self._pending_handoff is not pending:
+                return  # a newer Handoff arrived meanwhile
+            if not live and time.monotonic() < deadline:
+                return
+            self._pending_handoff = None
+            deferred, self._deferred = self._deferred, []
+            if live:
+                self.skipped += len(deferred)
+                return
+            self.active_from_ns, self.active_until_ns = previous
+        self.report_error(handoff.key(self.ns), f"dropped: Handoff {handoff.old_instance} -> {handoff.new_instance}: "
+                                                f"{other} not live within {self.handoff_timeout_s:.0f}s")
+        for item in deferred:
+            self._handle(*item)
 
     def stop(self) -> None:
         for undeclare in reversed(self._undeclare):
@@ -265,32 +303,41 @@ class Service:
 
     def _work(self) -> None:
         while not self._stop.is_set():
+            if self._pending_handoff is not None:
+                self._guarded("handoff", self._check_handoff)
             try:
-                key, payload, message_type, handler, shared, received_ns = self._inbox.get(timeout=0.2)
+                item = self._inbox.get(timeout=0.2)
             except queue.Empty:
                 self._guarded("idle", self.idle)
                 continue
-            try:
-                envelope = decode_envelope(payload)
-            except DecodeError as exc:
-                envelope = exc
-            published_ns = envelope.sent_ns if not isinstance(envelope, DecodeError) else received_ns
-            if not shared and not self.owns(published_ns):
-                self.skipped += 1
-                continue
-            if message_type is RAW:
-                self.handled += 1
-                self._guarded(key, lambda: handler(payload, key))
-                continue
-            if isinstance(envelope, DecodeError):
-                self.report_error(key, f"rejected: {envelope}")
-                continue
-            message = envelope.message
-            if message_type is not None and not isinstance(message, message_type):
-                self.report_error(key, f"rejected: type: expected {message_type.KIND} on {key}, got {type(message).KIND}")
-                continue
+            self._handle(*item)
+
+    def _handle(self, key: str, payload: bytes, message_type, handler: Handler, shared: bool, received_ns: int) -> None:
+        try:
+            envelope = decode_envelope(payload)
+        except DecodeError as exc:
+            envelope = exc
+        published_ns = envelope.sent_ns if not isinstance(envelope, DecodeError) else received_ns
+        if not shared and not self.owns(published_ns):
+            with self._handoff_lock:
+                if self._pending_handoff is not None:  # handled after all if the Handoff is dropped
+                    self._deferred.append((key, payload, message_type, handler, shared, received_ns))
+                    return
+            self.skipped += 1
+            return
+        if message_type is RAW:
             self.handled += 1
-            self._guarded(key, lambda: handler(message, key))
+            self._guarded(key, lambda: handler(payload, key))
+            return
+        if isinstance(envelope, DecodeError):
+            self.report_error(key, f"rejected: {envelope}")
+            return
+        message = envelope.message
+        if message_type is not None and not isinstance(message, message_type):
+            self.report_error(key, f"rejected: type: expected {message_type.KIND} on {key}, got {type(message).KIND}")
+            return
+        self.handled += 1
+        self._guarded(key, lambda: handler(message, key))
 
     def _guarded(self, key: str, work: Callable[[], None]) -> None:
         try:
