@@ -10,10 +10,18 @@ import zenoh
 
 from services.runtime.bus import Bus, LivelinessHandler, QueryHandler, SampleHandler
 from services.runtime.config import zenoh_config
+from services.runtime.supervisor import endpoint_in_use
 
 
 class BusUnreachable(ConnectionError):
     pass
+
+
+def _listening(endpoint: str) -> bool:
+    try:
+        return endpoint_in_use(endpoint)
+    except (ValueError, OSError):
+        return False
 
 
 def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
@@ -27,7 +35,10 @@ def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
                 # zenoh's own message names its Rust source file: say where we looked instead
                 endpoints = json.loads(config.get_json("connect/endpoints"))
                 where = ", ".join(endpoints) if isinstance(endpoints, list) else json.dumps(endpoints)
-                raise BusUnreachable(f"no zenoh router answers at {where}") from None
+                refused = [e for e in endpoints if isinstance(e, str) and _listening(e)] if isinstance(endpoints, list) else []
+                hint = (" (something listens there but refused this client: a deployment's router admits only "
+                        "its own identities, with the credentials in its run dir or certificates)") if refused else ""
+                raise BusUnreachable(f"no zenoh router answers at {where}{hint}") from None
             time.sleep(0.2)
 
 
