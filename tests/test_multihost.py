@@ -76,7 +76,7 @@ def test_an_experiment_runs_across_three_hosts(hosts, tmp_path, transport):
             "mode": "router", "listen": {"endpoints": [f"tcp/10.77.1.1:{port}", f"tcp/10.77.2.1:{port}"]},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
     router = subprocess.Popen(["ip", "netns", "exec", h0, sys.executable, "-m", "services.cli", "router",
-                               "--config", str(router_config)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                               "--config", str(router_config), "--ns", "mh"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     common = ["--config", str(config), "--ns", "mh", "--cache-dir", str(tmp_path / "cache"),
               "--n-objects", "240", "--extractor", "handcrafted"]
     try:

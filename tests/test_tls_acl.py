@@ -18,11 +18,13 @@ from types import SimpleNamespace
 import pytest
 
 from services.runtime.certs import IDENTITIES, make_certs, write_client_config
+from services.runtime.supervisor import SERVICES
 from tests.conftest import free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 OPENSSL = "/usr/bin/openssl" if Path("/usr/bin/openssl").exists() else "openssl"
 N_OBJECTS = 240
+NS = "acl"  # the bare router's namespace: its ACL admits no other
 
 
 def openssl(*args: str) -> str:
@@ -57,7 +59,8 @@ def tls(tmp_path_factory):
         certs = make_certs(root / "certs", port=port)
         log = stack.enter_context(open(root / "router.log", "w"))
         router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--config",
-                                   str(certs / "router.json5")], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+                                   str(certs / "router.json5"), "--ns", NS], cwd=REPO, stdout=log,
+                                  stderr=subprocess.STDOUT)
         stack.callback(stop, router)
         wait_until(lambda: listening(port) or router.poll() is not None, 20, message="the TLS router")
         assert router.poll() is None, (root / "router.log").read_text()
@@ -141,19 +144,20 @@ def test_make_certs_issues_one_identity_per_name_and_is_idempotent(tmp_path):
 
 
 def test_config_keeps_the_tls_settings_and_the_acl(tls):
-    from services.runtime.config import zenoh_config
+    from services.runtime.config import router_config, zenoh_config
     client = zenoh_config(str(tls.dir / "nlu.json5"), "client")
     assert json.loads(client.get_json("connect/endpoints")) == [tls.endpoint]
     assert json.loads(client.get_json("transport/link/tls/connect_certificate")) == str(tls.dir / "nlu.pem")
     assert json.loads(client.get_json("transport/link/tls/connect_private_key")) == str(tls.dir / "nlu.key")
     assert json.loads(client.get_json("transport/link/tls/root_ca_certificate")) == str(tls.dir / "ca.pem")
     assert json.loads(client.get_json("transport/link/tls/enable_mtls")) is True
-    router = zenoh_config(str(tls.dir / "router.json5"), "router")
+    router = router_config(str(tls.dir / "router.json5"), None, NS, None)
     assert json.loads(router.get_json("listen/endpoints")) == [tls.endpoint]
     assert json.loads(router.get_json("transport/link/tls/listen_certificate")) == str(tls.dir / "router.pem")
-    acl = json.loads(router.get_json("access_control"))
+    acl = json.loads(router.get_json("access_control"))  # generated for the namespace: services/runtime/acl.py
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert {s["cert_common_names"][0] for s in acl["subjects"]} == set(IDENTITIES) - {"router"}
+    assert all(key.startswith(f"opal/{NS}/") for rule in acl["rules"] for key in rule["key_exprs"])
     # a folder of configs: each process picks the file of its identity
     folder = zenoh_config(str(tls.dir), "client", identity="trainer")
     assert json.loads(folder.get_json("transport/link/tls/connect_certificate")) == str(tls.dir / "trainer.pem")
@@ -162,9 +166,9 @@ def test_config_keeps_the_tls_settings_and_the_acl(tls):
 # -- (a)-(c): the transport ----------------------------------------------------------------
 
 def test_certified_clients_exchange_messages_over_tls(tls):
-    key = "opal/a/dialog/s1/nlu"
+    key = f"opal/{NS}/dialog/s1/nlu"
     with bus(tls.dir / "nlu.json5") as nlu, bus(tls.dir / "grounding.json5") as grounding:
-        received = collect(grounding, "opal/a/dialog/*/nlu")
+        received = collect(grounding, f"opal/{NS}/dialog/*/nlu")
         until_received(received, lambda: nlu.publish(key, b"probe"), (key, b"probe"))
         drain(received)
         for i in range(20):  # the same (cached) publisher, again and again
@@ -204,7 +208,7 @@ def test_a_client_without_a_certificate_is_refused(tls, tmp_path):
 # -- (d): the access-control list --------------------------------------------------------------
 
 def test_acl_lets_each_identity_publish_only_its_own_keys(tls):
-    ns = "d"
+    ns = NS
     with bus(tls.dir / "recorder.json5") as recorder, bus(tls.dir / "nlu.json5") as nlu, \
             bus(tls.dir / "trainer.json5") as trainer:
         everything = collect(recorder, f"opal/{ns}/**")
@@ -231,21 +235,21 @@ def test_acl_lets_each_identity_publish_only_its_own_keys(tls):
 
 
 def test_acl_health_liveliness_and_artifacts(tls):
-    ns = "h"
+    ns = NS
     with bus(tls.dir / "simulator.json5") as simulator, bus(tls.dir / "grounding.json5") as grounding, \
             bus(tls.dir / "trainer.json5") as trainer, bus(tls.dir / "nlu.json5") as nlu:
         nlu.declare_queryable(f"opal/{ns}/health/nlu/i1", lambda key, payload: b"healthy")
         nlu.declare_liveliness(f"opal/{ns}/alive/nlu/i1")
         trainer.declare_queryable(f"opal/{ns}/artifacts/m/**", lambda key, payload: b"model bytes")
         # the simulator (the identity of the `opal` commands) sees health and liveliness ...
-        assert wait_until(lambda: simulator.query(f"opal/{ns}/health/**", timeout=1.0), 10, message="health") == \
+        assert wait_until(lambda: simulator.query(f"opal/{ns}/health/nlu/*", timeout=1.0), 10, message="health") == \
             [(f"opal/{ns}/health/nlu/i1", b"healthy")]
         assert wait_until(lambda: simulator.alive(f"opal/{ns}/alive/**", timeout=1.0), 10, message="alive") == \
             [f"opal/{ns}/alive/nlu/i1"]
         # ... every service fetches artifacts, which only the trainer serves
         assert wait_until(lambda: grounding.query(f"opal/{ns}/artifacts/m/1", timeout=1.0), 10) == \
             [(f"opal/{ns}/artifacts/m/1", b"model bytes")]
-        assert grounding.query(f"opal/{ns}/health/**", timeout=1.0) == [], "grounding may not query health"
+        assert grounding.query(f"opal/{ns}/health/nlu/*", timeout=1.0) == [], "grounding may not query health"
         assert grounding.alive(f"opal/{ns}/alive/**", timeout=1.0) == [], "nor watch liveliness"
         nlu.declare_queryable(f"opal/{ns}/artifacts/forged/**", lambda key, payload: b"forged")
         time.sleep(0.5)
@@ -265,7 +269,7 @@ def test_opal_up_with_a_tls_folder_runs_dialogs(tls):
                             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert status.returncode == 0, status.stderr
     services = json.loads(status.stdout)["services"]
-    assert sorted(row["service"] for row in services) == sorted(set(IDENTITIES) - {"router", "simulator"})
+    assert sorted(row["service"] for row in services) == sorted(SERVICES)
     settings = Settings.from_argv(tls.settings)
     world, _ = world_and_features(settings)
     with bus(tls.deployment, identity="simulator") as edge:
@@ -276,3 +280,13 @@ def test_opal_up_with_a_tls_folder_runs_dialogs(tls):
                                turn_timeout=3.0, retries=5) for plan in plans]
         client.shutdown()
     assert len(outcomes) == 3 and all(o.state.asked for o in outcomes)
+
+
+def test_the_gateway_and_swap_identities_have_certificates_and_their_grants(tls):
+    """`opal web --config DIR` and `opal swap` join a TLS deployment as themselves."""
+    for identity in ("gateway", "swap"):
+        assert (tls.deployment / f"{identity}.json5").exists()
+        with bus(tls.deployment, identity=identity) as edge:
+            assert wait_until(lambda: edge.query(f"opal/{tls.ns}/health/grounding/*", timeout=1.0), 10,
+                              message=f"{identity}'s health query")
+            assert "grounding" in {key.split("/")[3] for key in edge.alive(f"opal/{tls.ns}/alive/**")}
