@@ -16,7 +16,7 @@ import uuid
 
 import pytest
 
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_until
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                 reason="needs root and iproute2 for network namespaces")
@@ -75,8 +75,11 @@ def test_an_experiment_runs_across_three_hosts(hosts, tmp_path, transport):
         router_config.write_text(json.dumps({
             "mode": "router", "listen": {"endpoints": [f"tcp/10.77.1.1:{port}", f"tcp/10.77.2.1:{port}"]},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
+    # over TCP, user/password authentication: the hub generates the credentials, each host gets a copy
+    hub_run = ["--run-dir", str(tmp_path / "hub-run")] if transport == "tcp" else []
     router = subprocess.Popen(["ip", "netns", "exec", h0, sys.executable, "-m", "services.cli", "router",
-                               "--config", str(router_config), "--ns", "mh"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                               "--config", str(router_config), "--ns", "mh", *hub_run],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     common = ["--config", str(config), "--ns", "mh", "--cache-dir", str(tmp_path / "cache"),
               "--n-objects", "240", "--extractor", "handcrafted"]
     try:
@@ -84,6 +87,15 @@ def test_an_experiment_runs_across_three_hosts(hosts, tmp_path, transport):
             rogue = in_host(h1, tmp_path / "rogue", "status", "--config", str(config / "rogue.json5"), "--ns", "mh",
                             "--endpoint", f"tls/10.77.1.1:{port}", "--json")
             assert rogue.returncode == 1 and "no zenoh router answers" in rogue.stderr
+        else:  # a process without the credentials is refused; the hosts' run dirs get a copy
+            hub_credentials = tmp_path / "hub-run" / "credentials.json"
+            wait_until(hub_credentials.exists, 30, message="the hub's credentials")
+            rogue = in_host(h1, tmp_path / "rogue", "status", "--config", config, "--ns", "mh",
+                            "--endpoint", f"tcp/10.77.1.1:{port}", "--json")
+            assert rogue.returncode == 1 and "refused this client" in rogue.stderr, rogue.stderr
+            for host in (h1, h2):
+                (tmp_path / f"{host}-run").mkdir()
+                shutil.copy(hub_credentials, tmp_path / f"{host}-run" / "credentials.json")
         for host, subnet, only in ((h1, 1, "nlu,grounding,selection"), (h2, 2, "policy,trainer,recorder")):
             up = in_host(host, tmp_path / host, "up", *common, "--endpoint", f"{transport}/10.77.{subnet}.1:{port}",
                          "--only", only, "--run-dir", str(tmp_path / f"{host}-run"))

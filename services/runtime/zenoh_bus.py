@@ -24,10 +24,12 @@ def _listening(endpoint: str) -> bool:
         return False
 
 
-def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
-    """Clients retry until the router is up (it may still be starting, or restarting)."""
+def open_session(make_config: Callable[[], zenoh.Config], connect_timeout: float) -> zenoh.Session:
+    """Clients retry until the router is up (it may still be starting, or restarting); the config is
+    made again for each try, so credentials written meanwhile (a deployment starting) are found."""
     deadline = time.monotonic() + connect_timeout
     while True:
+        config = make_config()
         try:
             return zenoh.open(config)
         except zenoh.ZError:
@@ -45,7 +47,7 @@ def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
 class ZenohBus(Bus):
     def __init__(self, config_path: str | None = None, role: str = "client", endpoint: str | None = None,
                  connect_timeout: float = 30.0, identity: str | None = None):
-        self.session = open_session(zenoh_config(config_path, role, endpoint, identity), connect_timeout)
+        self.session = open_session(lambda: zenoh_config(config_path, role, endpoint, identity), connect_timeout)
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._lock = threading.Lock()
         self._undeclare: list[Callable[[], None]] = []
