@@ -64,6 +64,10 @@ def test_the_credentials_are_private_and_the_router_refuses_whoever_lacks_them(d
     users = json.loads((deployment.run_dir / "credentials.json").read_text())["users"]
     assert {"nlu", "trainer", "simulator", "gateway", "swap", "router"} <= set(users)
     assert len(set(users.values())) == len(users), "one password per identity"
+    monkeypatch.setenv("OPAL_CREDENTIALS", "none")
+    with pytest.raises(BusUnreachable, match="refused this client"):
+        bus(deployment, "simulator", connect_timeout=1.5)
+    monkeypatch.delenv("OPAL_CREDENTIALS")
     monkeypatch.setenv("OPAL_HOME", str(tmp_path / "elsewhere"))  # no registry: no credentials
     with pytest.raises(BusUnreachable, match="refused this client"):
         bus(deployment, "simulator", connect_timeout=1.5)

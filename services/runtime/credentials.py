@@ -64,6 +64,8 @@ def _alive(pid) -> bool:
 def find(endpoints: list[str], home: Path) -> Path | None:
     """The credentials of the deployment reached at one of endpoints: $OPAL_CREDENTIALS, else the
     run dir of a live deployment of this host ($OPAL_HOME/supervisors/*.json) on that endpoint."""
+    if os.environ.get(ENV) == "none":  # a client that presents nothing (probes of the router's refusal)
+        return None
     if os.environ.get(ENV):
         return Path(os.environ[ENV])
     folder = home / "supervisors"
