@@ -28,6 +28,7 @@ only the JSON).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -51,6 +52,7 @@ from schemas.messages import (BusError, Candidates, DialogState, Grounding, Hand
                               ModelVersion, Outcome, Query, SystemAct, TrainBarrier, Understanding, UserTurn)
 from services.runtime.launch import (free_port, live_services, running_supervisor, start_supervisor,  # noqa: E402
                                      stop_supervisor, wait_live)
+from services.runtime.acl import IDENTITIES, allowed  # noqa: E402
 from services.runtime.service import Settings  # noqa: E402
 from services.runtime.supervisor import SERVICES  # noqa: E402
 from services.trainer.labels import labels_from_dialog  # noqa: E402
@@ -235,7 +237,8 @@ def kill_phase(bus, ns: str, service: str, client, user, plans, args) -> dict:
 
 # -- 2. the recorder -----------------------------------------------------------------
 
-def recorder_phase(bus, ns: str, rate: float, kill_after_s: float, tail_s: float) -> dict:
+def recorder_phase(bus, ns: str, rate: float, kill_after_s: float, tail_s: float, probe_bus) -> dict:
+    """probe_bus publishes the probes (the `bench` identity: bench/** only)."""
     before = instances(bus, ns)["recorder"]
     key = f"opal/{ns}/bench/recorder"
     published: list[tuple[str, float]] = []
@@ -267,7 +270,7 @@ def recorder_phase(bus, ns: str, rate: float, kill_after_s: float, tail_s: float
         label_id = f"{RECORDER_TOPIC_ID}{i:06d}"
         message = Label(label_id=label_id, agent="bench-recorder", predicate="probe", object_id=i % 1000,
                         value=bool(i % 2), session="bench-recorder", turn=i)
-        bus.publish(key, encode(message))
+        probe_bus.publish(key, encode(message))
         published.append((label_id, time.monotonic()))
         i += 1
         target = start + i * period
@@ -405,8 +408,11 @@ def error_counters(bus, ns: str) -> dict[str, dict]:
                 "instance": i["instance"]} for s, i in instances(bus, ns).items()}
 
 
-def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args) -> dict:
+def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args, bus_as) -> dict:
+    """bus_as(identity): a bus of that identity. Each key's junk comes from the identity the
+    deployment's access-control list lets publish there (anyone else is refused by the router)."""
     keys = malformed_keys(ns)
+    publishers = {key: bus_as(next(i for i in IDENTITIES if allowed(i, "publish", ns, key, ns))) for key in keys}
     samples = sample_messages()
     rng = np.random.default_rng(1234)
     progress(f"  generating {per_key} malformed payloads for each of {len(keys)} keys")
@@ -424,7 +430,7 @@ def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args) -> di
     t0 = time.monotonic()
     for index in range(per_key):  # interleaved over the keys, as a noisy bus would
         for key in keys:
-            bus.publish(key, payloads[key][index], reliable=True)
+            publishers[key].publish(key, payloads[key][index], reliable=True)
     publish_s = time.monotonic() - t0
     progress(f"  published in {publish_s:.1f}s; waiting until the error counters stop increasing")
     expected = per_key * sum(len(services) for _, services in keys.values())
@@ -577,7 +583,15 @@ def main() -> None:
         from services.simulator.client import DialogClient
         from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs
         from services.simulator.users import SimulatedUser
-        with ZenohBus(endpoint=settings.endpoint) as bus:
+        buses: dict[str, ZenohBus] = {}
+
+        def bus_as(identity: str) -> ZenohBus:  # the deployment's credentials of that identity
+            if identity not in buses:
+                buses[identity] = ZenohBus(endpoint=settings.endpoint, identity=identity)
+            return buses[identity]
+        with contextlib.ExitStack() as opened:
+            opened.callback(lambda: [b.close() for b in buses.values()])
+            bus = bus_as("simulator")
             progress("waiting for every service to be live")
             wait_live(bus, settings.ns, SERVICES, timeout=180, supervisor_pid=supervisor)
             client = DialogClient(bus, settings.ns)
@@ -619,13 +633,14 @@ def main() -> None:
             progress("2. recorder killed while publishing")
             wait_live(bus, settings.ns, SERVICES, timeout=120, supervisor_pid=supervisor)
             time.sleep(1.0)
-            recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0)
+            recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0,
+                                                   probe_bus=bus_as("bench"))
 
             # 3. malformed messages
             progress("3. malformed messages")
             wait_live(bus, settings.ns, SERVICES, timeout=120, supervisor_pid=supervisor)
             time.sleep(1.0)
-            summary["malformed"] = malformed_phase(bus, settings.ns, args.malformed, client, user, plans, args)
+            summary["malformed"] = malformed_phase(bus, settings.ns, args.malformed, client, user, plans, args, bus_as)
             summary["restarts"] = {s: c.get("restarts", 0) for s, c in registry_children(settings.ns).items()}
             client.shutdown()
     finally:

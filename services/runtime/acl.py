@@ -85,6 +85,7 @@ TABLE: dict[str, Grants] = {
     "swap": Grants(publish=("control/**",), query=("health/**",), watch=("alive/**",),
                    doc="`opal swap`: the only publisher of Handoffs"),
 }
+TABLE["bench"] = Grants(publish=("bench/**",), doc="benchmarks' probe messages: recorded, read by no service")
 # `opal replay play`: republishes a log's messages, never a model announcement or a Handoff
 TABLE["replay"] = Grants(publish=tuple(dict.fromkeys(
     key for name, grants in TABLE.items() for key in grants.publish
