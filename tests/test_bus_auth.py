@@ -188,3 +188,34 @@ def test_each_identity_is_refused_what_it_must_not_do(deployment):
         assert b"forged" not in [payload for _, payload in replies], "nlu may not serve artifacts"
         assert nlu.query(f"opal/{ns}/health/grounding/*", timeout=1.0) == [], "nlu may not query health"
         assert simulator.query(f"opal/{ns}/health/grounding/*", timeout=2.0), "the opal commands may"
+
+
+def test_a_forged_handoff_costs_nlu_one_error_and_no_dialog(deployment):
+    """Even from the one identity allowed to publish Handoffs: nlu holds its turns until the named
+    successor proves live, drops the Handoff with one BusError, and answers every turn."""
+    from schemas.codec import decode
+    from services.runtime.launch import live_services
+    from services.simulator.client import DialogClient
+    from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
+    from services.simulator.users import SimulatedUser
+    from services.worlds.context import world_and_features
+
+    world, _ = world_and_features(deployment)
+    ns = deployment.ns
+    with bus(deployment, "simulator") as edge, bus(deployment, "swap") as swap:
+        errors: queue.Queue = queue.Queue()
+        edge.subscribe(f"opal/{ns}/errors", lambda key, payload: errors.put(decode(payload)))
+        [instance] = live_services(edge, ns)["nlu"]
+        time.sleep(0.5)  # the subscription reaches the router
+        forged = Handoff(service="nlu", old_instance=instance, new_instance="ghost", at_ns=time.time_ns())
+        swap.publish(forged.key(ns), encode(forged))
+        client = DialogClient(edge, ns)
+        try:
+            [plan] = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=1, seed=3))
+            outcome = run_dialog(client, SimulatedUser(world), "inquisitive-auth", plan, "after-forgery",
+                                 training=False, turn_timeout=10.0, retries=2)
+        finally:
+            client.shutdown()
+        assert outcome.state.turn >= 1
+        dropped = [e for e in drain(errors) if e.service == "nlu" and "Handoff" in e.error]
+        assert len(dropped) == 1 and "ghost not live" in dropped[0].error
