@@ -175,6 +175,7 @@ class Service:
         self._pending_handoff: tuple[Handoff, tuple[float, float], float] | None = None
         self._deferred: list[tuple] = []
         self._handoff_lock = threading.Lock()
+        self._next_handoff_check = 0.0
         self._routes: list[tuple[str, Any, Handler, bool]] = []
         self._queryables: list[tuple[str, Callable[[str, bytes], bytes]]] = []
         self._inbox: queue.Queue = queue.Queue()
@@ -303,7 +304,8 @@ class Service:
 
     def _work(self) -> None:
         while not self._stop.is_set():
-            if self._pending_handoff is not None:
+            if self._pending_handoff is not None and time.monotonic() >= self._next_handoff_check:
+                self._next_handoff_check = time.monotonic() + 0.1  # a liveliness query per 0.1 s at most
                 self._guarded("handoff", self._check_handoff)
             try:
                 item = self._inbox.get(timeout=0.2)
