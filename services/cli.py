@@ -262,8 +262,12 @@ def _utc(ns: int) -> str:
 
 def cmd_router(args) -> int:
     from services.runtime.router import main as router_main
+    from services.runtime import credentials
+    if args.run_dir and not (args.run_dir / credentials.CREDENTIALS).is_file():
+        print(f"bus credentials: {credentials.generate(args.run_dir)} (copy it to every host's run dir)", file=sys.stderr)
     router_main([*(["--config", args.config] if args.config else []),
-                 *(["--endpoint", args.endpoint] if args.endpoint else [])])
+                 *(["--endpoint", args.endpoint] if args.endpoint else []), "--ns", args.ns,
+                 *(["--run-dir", str(args.run_dir)] if args.run_dir else [])])
     return 0
 
 
@@ -271,7 +275,7 @@ def cmd_swap(args) -> int:
     from services.runtime.swap import SwapError, swap
     settings = _deployment_settings(args)
     try:
-        with _reach(settings) as bus:
+        with _reach(settings, identity="swap") as bus:  # the only identity allowed to publish Handoffs
             _wait_services(bus, settings, args.timeout, (args.service,))
             result = swap(bus, settings.ns, args.service, timeout=args.timeout, margin_s=args.margin_s,
                           args=tuple(shlex.split(args.new_args)))
@@ -494,7 +498,7 @@ def cmd_replay_play(args) -> int:
     running = running_supervisor(args.ns)
     # into a deployment of this host: its own endpoint, from its registry
     endpoint = running["endpoint"] if running and args.config is None and args.endpoint is None else args.endpoint
-    with ZenohBus(args.config, "client", endpoint) as bus:
+    with ZenohBus(args.config, "client", endpoint, identity="replay") as bus:
         live = sorted(live_services(bus, args.ns))
         if (live or running) and not args.into_live:
             print(f"opal replay play: ns {args.ns} is live ({', '.join(live) or 'its supervisor runs'}): its services "
@@ -649,6 +653,10 @@ def build_parser() -> argparse.ArgumentParser:
                                         "In production, zenohd (the Rust router) can take its place.")
     router.add_argument("--config", default=None, help="zenoh json5 config, or a folder with router.json5")
     router.add_argument("--endpoint", default=None, help="listen endpoint replacing the config's")
+    Settings.add_ns_argument(router, help="the namespace the router's access-control list admits (default: default)")
+    router.add_argument("--run-dir", type=Path, default=None,
+                        help="turn user/password authentication on with this run dir's credentials.json "
+                             "(generated if missing; copy it into the run dir of every host's services)")
     router.set_defaults(func=cmd_router)
 
     swap = sub.add_parser("swap", help="replace one service's instance live (make-before-break)")

@@ -10,16 +10,26 @@ import zenoh
 
 from services.runtime.bus import Bus, LivelinessHandler, QueryHandler, SampleHandler
 from services.runtime.config import zenoh_config
+from services.runtime.supervisor import endpoint_in_use
 
 
 class BusUnreachable(ConnectionError):
     pass
 
 
-def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
-    """Clients retry until the router is up (it may still be starting, or restarting)."""
+def _listening(endpoint: str) -> bool:
+    try:
+        return endpoint_in_use(endpoint)
+    except (ValueError, OSError):
+        return False
+
+
+def open_session(make_config: Callable[[], zenoh.Config], connect_timeout: float) -> zenoh.Session:
+    """Clients retry until the router is up (it may still be starting, or restarting); the config is
+    made again for each try, so credentials written meanwhile (a deployment starting) are found."""
     deadline = time.monotonic() + connect_timeout
     while True:
+        config = make_config()
         try:
             return zenoh.open(config)
         except zenoh.ZError:
@@ -27,14 +37,17 @@ def open_session(config: zenoh.Config, connect_timeout: float) -> zenoh.Session:
                 # zenoh's own message names its Rust source file: say where we looked instead
                 endpoints = json.loads(config.get_json("connect/endpoints"))
                 where = ", ".join(endpoints) if isinstance(endpoints, list) else json.dumps(endpoints)
-                raise BusUnreachable(f"no zenoh router answers at {where}") from None
+                refused = [e for e in endpoints if isinstance(e, str) and _listening(e)] if isinstance(endpoints, list) else []
+                hint = (" (something listens there but refused this client: a deployment's router admits only "
+                        "its own identities, with the credentials in its run dir or certificates)") if refused else ""
+                raise BusUnreachable(f"no zenoh router answers at {where}{hint}") from None
             time.sleep(0.2)
 
 
 class ZenohBus(Bus):
     def __init__(self, config_path: str | None = None, role: str = "client", endpoint: str | None = None,
                  connect_timeout: float = 30.0, identity: str | None = None):
-        self.session = open_session(zenoh_config(config_path, role, endpoint, identity), connect_timeout)
+        self.session = open_session(lambda: zenoh_config(config_path, role, endpoint, identity), connect_timeout)
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._lock = threading.Lock()
         self._undeclare: list[Callable[[], None]] = []
