@@ -37,7 +37,6 @@ import traceback
 import zipfile
 from pathlib import Path
 
-import msgpack
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,11 +119,15 @@ def files_under(root: Path) -> set[str]:
     return {str(p) for p in root.rglob("*")} if root.exists() else set()
 
 
-def opal(*args: str, env: dict | None = None, timeout: float = 120.0, input: bytes | None = None
+def opal_env(env: dict | None = None) -> dict:
+    return {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
+
+
+def opal(*args: str, env: dict | None = None, timeout: float = 120.0, cwd: Path = REPO
          ) -> subprocess.CompletedProcess:
     """An `opal` command as a user runs it (this interpreter, this checkout)."""
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True,
-                          timeout=timeout, env={**os.environ, **(env or {})}, input=input)
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=cwd, capture_output=True,
+                          timeout=timeout, env=opal_env(env))
 
 
 def has_traceback(text: str | bytes) -> bool:
@@ -142,7 +145,7 @@ class Deployment:
         self.root, self.ns, self.args = root, ns, args
         self.settings = Settings(ns=ns, endpoint=f"tcp/127.0.0.1:{free_port()}",
                                  run_dir=run_dir or root / f"run-{ns}", cache_dir=args.cache_dir,
-                                 extractor="handcrafted", **settings)
+                                 extractor="handcrafted", n_objects=args.n_objects, **settings)
         self.run_dir = self.settings.run_dir
         self.supervisor: int | None = None
         self.buses: list = []
@@ -383,8 +386,10 @@ def traversal(root: Path, ns: str, args) -> dict:
                 forger.close()
                 errors.undeclare()
                 bus.close()
-        lands = sum(f.get("n_files_outside_run_dir", 0) for f in figures.values() if isinstance(f, dict))
-        figures["ok"] = lands == 0 and pid_alive(dep.pid_of("grounding") or -1)
+        rows = [f for f in figures.values() if isinstance(f, dict)]
+        lands = sum(f.get("n_files_outside_run_dir", 0) for f in rows)
+        explained = all("refused" in f or f["bus_errors"] > 0 for f in rows)  # a clear error for refused input
+        figures["ok"] = lands == 0 and explained and pid_alive(dep.pid_of("grounding") or -1)
         return figures
     finally:
         dep.stop()
@@ -478,16 +483,25 @@ def stalling(root: Path, ns: str, args) -> dict:
                     announced.append(i)
                     time.sleep(0.8)
             threading.Thread(target=loop, daemon=True).start()
+        outcomes = Collector(dep.bus, f"opal/{ns}/dialog/*/outcome")
         try:
+            t0 = time.monotonic()
             during = dep.dialogs_in(args.window_s, "stall-during", during=announce_every_second)
+            t1 = t0 + during["seconds"]
         finally:
             time.sleep(1.0)
             forger.close()
             bus.close()
+        with outcomes.lock:
+            times = [t for t, _, m in outcomes.items if isinstance(m, Outcome) and t0 <= t <= t1]
+        marks = [t0, *sorted(times), t1]
+        longest = max(b - a for a, b in zip(marks, marks[1:]))
         per10 = lambda r: round(r["completed"] * 10.0 / r["seconds"], 1)  # noqa: E731
         return {"announcements": len(announced), "dialogs_per_10s_before": per10(before),
                 "dialogs_per_10s_during": per10(during), "failed_during": during["failed"],
-                "ok": per10(during) >= 0.5 * per10(before) and during["failed"] == 0}
+                "longest_gap_between_outcomes_s": round(longest, 1),
+                "announcement_timeout_s": ANNOUNCEMENT_TIMEOUT_S,
+                "ok": longest <= ANNOUNCEMENT_TIMEOUT_S and during["failed"] == 0}
     finally:
         dep.stop()
 
@@ -658,7 +672,7 @@ def forged_handoff(root: Path, ns: str, args) -> dict:
 def double_up(root: Path, ns: str, args) -> dict:
     """Two `opal up --ns X` 1 s apart, then `opal down`; `opal down` with OPAL_NS; `down --ns A` on a shared router."""
     env = {"OPAL_HOME": os.environ["OPAL_HOME"]}
-    common = ["--cache-dir", str(args.cache_dir), "--extractor", "handcrafted"]
+    common = ["--cache-dir", str(args.cache_dir), "--extractor", "handcrafted", "--n-objects", str(args.n_objects)]
     figures: dict = {}
     # 1. two ups one second apart
     x = f"{ns}x"
@@ -737,8 +751,8 @@ def stalled_trainer(root: Path, ns: str, args) -> dict:
         results = root / "results.json"
         demo = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", "--attach", ns, "--endpoint",
                                  dep.settings.endpoint, "--quick", "--rounds", "2", "--dialogs", "6",
-                                 "--json", str(results)],
-                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                                 "--json", str(results)],  # in the scenario's folder: its runs/ go there
+                                cwd=root, env=opal_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         time.sleep(args.demo_warmup_s)
         trainer = dep.pid_of("trainer")
         progress(f"  SIGSTOP trainer {trainer} for {args.stall_s:g} s")
@@ -966,7 +980,7 @@ def web_floods(root: Path, ns: str, args) -> dict:
                         for i in range(0, len(chunk), 65536)) + b"0\r\n\r\n"
         status, _, _ = http(web.port, "POST", "/answer", {"Cookie": cookie, "Transfer-Encoding": "chunked",
                                                           "Content-Type": "application/x-www-form-urlencoded"}, body)
-        figures["chunked"] = {"bytes": len(chunk), "status": status, "refused": status == 413}
+        figures["chunked"] = {"bytes": len(chunk), "status": status, "refused": status == 413}  # 400: parsed, then refused
         # Host header
         status, _, _ = http(web.port, "GET", "/healthz", {"Host": "evil.example"})
         figures["host_header"] = {"status": status, "refused": status in (400, 421)}
@@ -1000,6 +1014,7 @@ def web_floods(root: Path, ns: str, args) -> dict:
         figures["terminal"] = {"posted_status": status, "esc_in_replay_dialogs": b"\x1b" in out,
                                "bel_in_replay_dialogs": b"\x07" in out, "description_found": b"red mug" in out}
         figures["csv"] = {"files": sorted(p.name for p in export.glob("*.csv")),
+                          "hyperlink_cells": sum(1 for c in csv_cells if "HYPERLINK" in c),
                           "formula_cells": sum(1 for c in csv_cells if c[:1] in ("=", "+", "-", "@") and len(c) > 1
                                                and not c.lstrip("-+").replace(".", "", 1).isdigit())}
         # 0.0.0.0 warns?
@@ -1029,9 +1044,8 @@ def guess_with_stopped_trainer(dep: Deployment, web: Web) -> dict:
     for _ in range(30):
         html = form_of(http(web.port, "GET", "/", {"Cookie": cookie})[2])
         text = html["html"]
-        if 'value="yes"' in text and ("guess" in text.lower() or "is it" in text.lower()) and 'name="text"' not in text:
-            if "guess" in text.lower():
-                break
+        if "Is this the object you described?" in text:
+            break
         if 'name="text"' in text:
             post_form(web.port, "/answer", cookie, {"csrf": html["csrf"], "text": "red"})
         elif 'value="yes"' in text:
@@ -1052,8 +1066,10 @@ def guess_with_stopped_trainer(dep: Deployment, web: Web) -> dict:
         follow = http(web.port, "GET", "/", {"Cookie": cookie})
     finally:
         os.kill(trainer, signal.SIGCONT)
+    after = follow[2].decode(errors="replace")
+    kept = "Your answer is kept" in after or "A few questions about the system." in after
     return {"reached_guess": True, "status": status, "took_s": round(took, 1), "page_after": follow[0],
-            "ok": status in (200, 303) and follow[0] == 200}
+            "answer_kept_or_explained": kept, "ok": status < 500 and follow[0] == 200 and kept}
 
 
 # -- restarts ------------------------------------------------------------------------------
@@ -1125,6 +1141,10 @@ def full_disk(root: Path, ns: str, args) -> dict:
         cpu0, t0 = cpu_s(recorder), time.monotonic()
         load = dep.dialogs_in(args.disk_load_s, "disk", threads=2)
         errors_during = errors.count()
+        by_service: dict = {}
+        for e in bus_errors(errors):
+            by_service.setdefault(e.service, [0, e.error[:100]])[0] += 1
+        free_after_fill = shutil.disk_usage(run_dir).free // 1024
         t_stop = time.monotonic()
         cpu1 = cpu_s(recorder) if pid_alive(recorder) else cpu0
         time.sleep(3.0)  # load stopped: does the storm go on?
@@ -1146,6 +1166,7 @@ def full_disk(root: Path, ns: str, args) -> dict:
         figures["fill"] = {"dialogs": load["completed"], "bus_errors": errors_during,
                            "bus_errors_per_s": round(errors_during / (t_stop - t0), 1),
                            "bus_errors_after_load_3s": errors_after_stop,
+                           "bus_errors_by_service": by_service, "free_kb_after_fill": free_after_fill,
                            "recorder_cpu_pct": round(100 * (cpu1 - cpu0) / (t_stop - t0), 1),
                            "labels_acknowledged": len(want), "labels_acknowledged_stored": len(want & stored)}
         figures["freed"] = {"later_dialogs": len(later_sessions), "later_dialogs_readable": readable,
@@ -1158,7 +1179,7 @@ def full_disk(root: Path, ns: str, args) -> dict:
     mount_tmpfs(ro, "1m", read_only=True)
     try:
         up = opal("up", "--ns", f"{ns}ro", "--run-dir", str(ro), "--cache-dir", str(args.cache_dir),
-                  "--extractor", "handcrafted", "--timeout", "30", env={"OPAL_HOME": os.environ["OPAL_HOME"]},
+                  "--extractor", "handcrafted", "--n-objects", str(args.n_objects), "--timeout", "30", env={"OPAL_HOME": os.environ["OPAL_HOME"]},
                   timeout=120)
         said = up.stderr.decode(errors="replace").strip()
         figures["read_only"] = {"rc": up.returncode, "traceback": has_traceback(said),
@@ -1190,19 +1211,22 @@ def acl_matrix(root: Path, ns: str, args) -> dict:
     endpoint = f"tls/127.0.0.1:{port}"
     env = {"OPAL_HOME": os.environ["OPAL_HOME"]}
     up = opal("up", "--ns", ns, "--config", str(certs), "--run-dir", str(root / "run"), "--cache-dir",
-              str(args.cache_dir), "--extractor", "handcrafted", env=env, timeout=300)
+              str(args.cache_dir), "--extractor", "handcrafted", "--n-objects", str(args.n_objects), env=env,
+              timeout=300)
     figures: dict = {"up_rc": up.returncode, "up_said": up.stderr.decode(errors="replace").strip()[-200:]}
     try:
         def as_identity(name: str):
             return ZenohBus(str(certs), "client", None, connect_timeout=10.0, identity=name)
 
         # (publisher identity, key, subscriber identity): what the code's chapters rely on
-        probes = [("selection", f"opal/{ns}/dialog/s/selection", "trainer", "Candidates to the trainer"),
-                  ("policy", f"opal/{ns}/dialog/s/policy", "trainer", "SystemAct to the trainer"),
-                  ("simulator", f"opal/{ns}/hierarchy/reset", "trainer", "hierarchy reset"),
-                  ("simulator", f"opal/{ns}/trainer/barrier", "trainer", "command barrier"),
-                  ("trainer", f"opal/{ns}/models/x.hierarchy", "grounding", "hierarchy model"),
-                  ("trainer", f"opal/{ns}/models/x.parser", "nlu", "parser announcement")]
+        probes = [("selection", f"opal/{ns}/dialog/s/candidates", "trainer", "Candidates to the trainer"),
+                  ("policy", f"opal/{ns}/dialog/s/system", "trainer", "SystemAct to the trainer"),
+                  ("simulator", f"opal/{ns}/trainer/hierarchy-reset", "trainer", "hierarchy reset"),
+                  ("simulator", f"opal/{ns}/trainer/command-barrier", "trainer", "command barrier"),
+                  ("grounding", f"opal/{ns}/dialog/s/attributes", "selection", "attributes to selection"),
+                  ("selection", f"opal/{ns}/dialog/s/hierarchy", "policy", "hierarchy candidates to policy"),
+                  ("trainer", f"opal/{ns}/models/x.hierarchy", "grounding", "hierarchy model to grounding"),
+                  ("trainer", f"opal/{ns}/models/x.parser", "nlu", "parser announcement to nlu")]
         matrix = {}
         for publisher, key, subscriber, what in probes:
             try:
@@ -1317,6 +1341,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller counts and durations (a few minutes)")
     parser.add_argument("--stall-s", type=float, default=None, help="stalled trainer: SIGSTOP seconds (60; quick 15)")
     parser.add_argument("--cache-dir", type=Path, default=REPO / "runs" / "cache")
+    parser.add_argument("--n-objects", type=int, default=3000, help="objects in the deployments' world (3000)")
     parser.add_argument("--scenario-timeout", type=float, default=900.0, help="seconds per scenario (900)")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-folder", type=Path, default=None, help=argparse.SUPPRESS)
@@ -1342,7 +1367,8 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown scenarios {unknown}; choose from {', '.join(ORDER)}")
     from services.worlds.context import world_and_features
-    world_and_features(Settings(cache_dir=args.cache_dir, extractor="handcrafted"), progress=True)  # cache once
+    world_and_features(Settings(cache_dir=args.cache_dir, extractor="handcrafted", n_objects=args.n_objects),
+                       progress=True)  # the features cached once, before the scenarios
     argv = [a for a in sys.argv[1:]]
     started = time.monotonic()
     results = {name: run_scenario(name, args, argv) for name in names}
