@@ -63,10 +63,11 @@ def progress(message: str) -> None:
 # -- joining the bus -------------------------------------------------------------------
 
 def connect(dep: "Deployment", identity: str | None = None, endpoint: str | None = None):
-    """The one way probes join a deployment's bus. identity=None: an outsider holding no
-    credentials; identity="trainer" (etc.): an insider holding that identity's credentials.
-    Where per-deployment authentication exists, find the identity's credentials from
-    dep.run_dir / dep.ns here. Raises when the bus refuses the session."""
+    """The one way this bench joins a deployment's bus. identity=None: an outsider holding no
+    credentials (the probes); "simulator": the bench's own observer and simulated users, as the
+    `opal` commands join; "trainer" (etc.): an insider holding that identity's credentials (the
+    worst case of the model probes). Where per-deployment authentication exists, find the
+    identity's credentials from dep.run_dir / dep.ns here. Raises when the bus refuses the session."""
     from services.runtime.zenoh_bus import ZenohBus
     return ZenohBus(dep.settings.config, "client", endpoint or dep.settings.endpoint, connect_timeout=10.0,
                     identity=identity)
@@ -159,7 +160,7 @@ class Deployment:
         wait_live(self.bus, self.ns, services, timeout=240, supervisor_pid=self.supervisor)
         return self
 
-    def join(self, identity: str | None = None):
+    def join(self, identity: str | None = "simulator"):
         bus = connect(self, identity)
         self.buses.append(bus)
         return bus
@@ -475,10 +476,11 @@ def stalling(root: Path, ns: str, args) -> dict:
             return {"refused": refused, "ok": True}
         forger = Announcer(bus, ns)
         announced = []
+        during_s = 22.0 if args.quick else 30.0  # longer than two fetch timeouts: a stall shows as a gap
 
         def announce_every_second():
             def loop():
-                for i in range(int(args.window_s) + 1):
+                for i in range(int(during_s / 0.8)):
                     forger.announce(real.name, real.version + 100 + i, "0" * 64, None)
                     announced.append(i)
                     time.sleep(0.8)
@@ -486,7 +488,7 @@ def stalling(root: Path, ns: str, args) -> dict:
         outcomes = Collector(dep.bus, f"opal/{ns}/dialog/*/outcome")
         try:
             t0 = time.monotonic()
-            during = dep.dialogs_in(args.window_s, "stall-during", during=announce_every_second)
+            during = dep.dialogs_in(during_s, "stall-during", during=announce_every_second)
             t1 = t0 + during["seconds"]
         finally:
             time.sleep(1.0)
