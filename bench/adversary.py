@@ -578,11 +578,26 @@ def pickle_npz() -> bytes:
     return buffer.getvalue()
 
 
-def watch_restarts(dep: Deployment, services: tuple[str, ...], seconds: float) -> dict[str, int]:
+def kill_and_watch(dep: Deployment, services: tuple[str, ...], seconds: float) -> dict:
+    """SIGKILL services, then for `seconds`: how many times the supervisor restarted each, and
+    whether each was live again at the end (a crash loop restarts often and ends not live)."""
     before = dep.restarts()
-    time.sleep(seconds)
-    after = dep.restarts()
-    return {s: after.get(s, 0) - before.get(s, 0) for s in services}
+    for service in services:
+        with contextlib.suppress(Exception):
+            os.kill(dep.pid_of(service), signal.SIGKILL)
+    deadline = time.monotonic() + seconds
+    back_after: dict[str, float] = {}
+    t0 = time.monotonic()
+    while time.monotonic() < deadline:
+        time.sleep(1.0)
+        live = dep.live()
+        for service in services:
+            restarted = dep.restarts().get(service, 0) > before.get(service, 0)
+            if service in live and service not in back_after and restarted:
+                back_after[service] = round(time.monotonic() - t0, 1)
+    after, live = dep.restarts(), dep.live()
+    return {"restarts": {s: after.get(s, 0) - before.get(s, 0) for s in services},
+            "live_at_end": {s: s in live for s in services}, "back_after_s": back_after}
 
 
 @scenario("corrupt")
@@ -604,11 +619,8 @@ def corrupt(root: Path, ns: str, args) -> dict:
                 forger.announce(real.name, version, "0" * 64, pickle_npz())
                 time.sleep(3.0)
                 junk_stored = (store / str(version) / "model.npz").exists()
-                for service in ("grounding", "trainer"):
-                    with contextlib.suppress(Exception):
-                        os.kill(dep.pid_of(service), signal.SIGKILL)
-                restarts = watch_restarts(dep, ("grounding", "trainer"), args.restart_watch_s)
-                figures["pickle"] = {"junk_in_store": junk_stored, "restarts_after_kill": restarts,
+                restarts = kill_and_watch(dep, ("grounding", "trainer"), args.restart_watch_s)
+                figures["pickle"] = {"junk_in_store": junk_stored, "after_kill": restarts,
                                      "status_lists_grounding": "grounding" in dep.status_services(),
                                      "bus_errors": len(bus_errors(errors))}
             finally:
@@ -620,16 +632,14 @@ def corrupt(root: Path, ns: str, args) -> dict:
         latest = store / str(versions[-1] + 1) / "model.npz"
         latest.parent.mkdir(parents=True, exist_ok=True)
         latest.write_bytes(data[: len(data) // 2])
-        for service in ("grounding", "trainer"):
-            with contextlib.suppress(Exception):
-                os.kill(dep.pid_of(service), signal.SIGKILL)
-        restarts = watch_restarts(dep, ("grounding", "trainer"), args.restart_watch_s)
+        restarts = kill_and_watch(dep, ("grounding", "trainer"), args.restart_watch_s)
         status = dep.status_services()
         after = dep.dialogs_in(args.window_s / 2, "corrupt-after")
-        figures["truncated"] = {"restarts_after_kill": restarts, "status_lists_grounding": "grounding" in status,
+        figures["truncated"] = {"after_kill": restarts, "status_lists_grounding": "grounding" in status,
                                 "status_lists_trainer": "trainer" in status, "dialogs_after": after["completed"]}
-        crash_loop = any(n > 1 for f in figures.values() if "restarts_after_kill" in f
-                         for n in f["restarts_after_kill"].values())
+        watched = [f["after_kill"] for f in figures.values() if "after_kill" in f]
+        crash_loop = any(n > 1 for w in watched for n in w["restarts"].values()) \
+            or not all(up for w in watched for up in w["live_at_end"].values())
         figures["ok"] = not crash_loop and not figures.get("pickle", {}).get("junk_in_store", False) \
             and figures["truncated"]["status_lists_grounding"] and after["completed"] > 0
         return figures
@@ -982,7 +992,8 @@ def web_floods(root: Path, ns: str, args) -> dict:
                         for i in range(0, len(chunk), 65536)) + b"0\r\n\r\n"
         status, _, _ = http(web.port, "POST", "/answer", {"Cookie": cookie, "Transfer-Encoding": "chunked",
                                                           "Content-Type": "application/x-www-form-urlencoded"}, body)
-        figures["chunked"] = {"bytes": len(chunk), "status": status, "refused": status == 413}  # 400: parsed, then refused
+        # 400: the form was read whole, then its text refused as too long; 413: refused unread
+        figures["chunked"] = {"bytes": len(chunk), "status": status, "refused": status == 413}
         # Host header
         status, _, _ = http(web.port, "GET", "/healthz", {"Host": "evil.example"})
         figures["host_header"] = {"status": status, "refused": status in (400, 421)}
@@ -1181,7 +1192,8 @@ def full_disk(root: Path, ns: str, args) -> dict:
     mount_tmpfs(ro, "1m", read_only=True)
     try:
         up = opal("up", "--ns", f"{ns}ro", "--run-dir", str(ro), "--cache-dir", str(args.cache_dir),
-                  "--extractor", "handcrafted", "--n-objects", str(args.n_objects), "--timeout", "30", env={"OPAL_HOME": os.environ["OPAL_HOME"]},
+                  "--extractor", "handcrafted", "--n-objects", str(args.n_objects), "--timeout", "30",
+                  env={"OPAL_HOME": os.environ["OPAL_HOME"]},
                   timeout=120)
         said = up.stderr.decode(errors="replace").strip()
         figures["read_only"] = {"rc": up.returncode, "traceback": has_traceback(said),
@@ -1353,7 +1365,7 @@ def main() -> None:
     quick = args.quick
     args.stall_s = args.stall_s if args.stall_s is not None else (15.0 if quick else 60.0)
     args.window_s = 6.0 if quick else 10.0
-    args.restart_watch_s = 10.0 if quick else 30.0
+    args.restart_watch_s = 30.0 if quick else 60.0  # restarts take ~10 s on a loaded 2-core machine
     args.gets = 1000 if quick else 10_000
     args.idle_connections = 100 if quick else 300
     args.idle_wait_s = 10.0 if quick else 30.0
