@@ -560,7 +560,7 @@ def bomb(root: Path, ns: str, args) -> dict:
             return {"compressed_bytes": len(data), "uncompressed_mb": uncompressed_mb,
                     "rss_before_mb": round(rss_before or 0, 1), "rss_peak_mb": round(peak or 0, 1),
                     "refused_with_bus_error": bool(grounding_errors),
-                    "error": grounding_errors[0].error[:200] if grounding_errors else None,
+                    "bus_error": grounding_errors[0].error[:200] if grounding_errors else None,
                     "grounding_alive": pid_alive(pid), "bomb_in_store": stored,
                     "ok": bool(grounding_errors) and not stored and pid_alive(pid)
                     and (peak or 0) - (rss_before or 0) < uncompressed_mb / 4}
@@ -1329,7 +1329,7 @@ def run_scenario(name: str, args, argv: list[str]) -> dict:
         shutil.rmtree(folder, ignore_errors=True)
     if left:
         figures["processes_left_by_scenario"] = len(left)
-    progress(f"{name}: ok={figures.get('ok')} {('error: ' + figures['error']) if 'error' in figures else ''}")
+    progress(f"{name}: ok={figures.get('ok')} {figures.get('error') or ''}")
     return figures
 
 
@@ -1385,7 +1385,12 @@ def main() -> None:
                        progress=True)  # the features cached once, before the scenarios
     argv = [a for a in sys.argv[1:]]
     started = time.monotonic()
-    results = {name: run_scenario(name, args, argv) for name in names}
+    results = {}
+    for name in names:
+        try:
+            results[name] = run_scenario(name, args, argv)
+        except Exception as exc:  # the bench's own failure on one scenario: reported, the others still run
+            results[name] = {"error": f"bench: {type(exc).__name__}: {exc}", "ok": False}
     summary = {"scenarios": results, "all_ok": all(r.get("ok") for r in results.values()),
                "quick": quick, "elapsed_s": round(time.monotonic() - started, 1)}
     if not args.json:
