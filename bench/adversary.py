@@ -731,10 +731,14 @@ def double_up(root: Path, ns: str, args) -> dict:
     except (ValueError, KeyError):
         b_live = 0
     opal("down", "--ns", b, env=env)
+    b_refused_clearly = up_b.returncode != 0 and not has_traceback(up_b.stderr)  # "each namespace its own router"
     figures["shared_router"] = {"up_rc": [up_a.returncode, up_b.returncode], "b_services_after_down_a": b_live,
+                                "b_refused_clearly": b_refused_clearly,
+                                "up_b_said": up_b.stderr.decode(errors="replace").strip()[-200:],
                                 "down_a_said": down_a.stdout.decode().strip()[:200]}
     figures["ok"] = (figures["double_up"]["supervisors"] <= 1 and figures["double_up"]["left_after_down"] == 0
-                     and figures["down_opal_ns"]["left_after_down"] == 0 and b_live >= len(SERVICES))
+                     and figures["down_opal_ns"]["left_after_down"] == 0
+                     and (b_live >= len(SERVICES) or b_refused_clearly))
     return figures
 
 
