@@ -1116,11 +1116,53 @@ def restarts(root: Path, ns: str, args) -> dict:
         finally:
             web.stop()
         figures["gateway"] = {"resumed": resumed, "status_after_restart": status}
-        figures["trainer_chapter6_state"] = {"measured": False,
-                                             "why": "needs a chapter 6 experiment over the bus (minutes)"}
         figures["ok"] = figures["recorder"]["lost_while_down_or_unflushed"] == 0 and resumed
         return figures
     finally:
+        dep.stop()
+
+
+@scenario("trainer_restart")
+def trainer_restart(root: Path, ns: str, args) -> dict:
+    """Chapter 6 over the bus (`opal experiment hierarchical --bus --quick`), the trainer SIGKILLed
+    once its first batch was learned: does the experiment finish with its results?"""
+    results = root / "hierarchical.json"
+    experiment = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "experiment", "hierarchical", "--bus", "--quick", "--ns", ns,
+         "--run-dir", str(root / "run"), "--cache-dir", str(args.cache_dir), "--extractor", "handcrafted",
+         "--n-objects", str(args.n_objects), "--batches", "1", "2", "1", "--json", str(results)],
+        cwd=root, env=opal_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    dep = Deployment(root, ns, args, run_dir=root / "run")
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and not dep.registry().get("endpoint"):
+            time.sleep(1.0)
+        dep.settings.endpoint = dep.registry()["endpoint"]
+        bus = dep.join()
+        models = Collector(bus, f"opal/{ns}/models/**")
+        hierarchy = lambda: [m for m in models.of(ModelVersion) if m.name.endswith(".hierarchy")]  # noqa: E731
+        while time.monotonic() < deadline and len(hierarchy()) < 2 and experiment.poll() is None:
+            time.sleep(1.0)  # the reset's announcement, then the first batch's
+        announced_before = len(hierarchy())
+        killed = None
+        if experiment.poll() is None and announced_before >= 2:
+            killed = dep.pid_of("trainer")
+            os.kill(killed, signal.SIGKILL)
+        try:
+            _, err = experiment.communicate(timeout=args.scenario_timeout / 2)
+        except subprocess.TimeoutExpired:
+            experiment.kill()
+            _, err = experiment.communicate()
+        said = err.decode(errors="replace").strip()
+        return {"trainer_killed": killed is not None, "hierarchy_versions_before_kill": announced_before,
+                "hierarchy_versions_after_kill": len(hierarchy()) - announced_before,
+                "rc": experiment.returncode, "results_json": results.exists(), "traceback": has_traceback(said),
+                "said": said.splitlines()[-1][:200] if said else "",
+                "ok": killed is not None and experiment.returncode == 0 and results.exists()}
+    finally:
+        if experiment.poll() is None:
+            experiment.kill()
+        dep.supervisor = dep.registry().get("pid")
         dep.stop()
 
 
@@ -1280,7 +1322,7 @@ def acl_matrix(root: Path, ns: str, args) -> dict:
 # -- running the scenarios -----------------------------------------------------------------
 
 ORDER = ("traversal", "forged", "stalling", "bomb", "corrupt", "handoff", "acl", "full_disk", "double_up",
-         "stalled_trainer", "replay", "web", "restarts")
+         "stalled_trainer", "replay", "web", "restarts", "trainer_restart")
 assert set(ORDER) == set(SCENARIOS)
 
 
