@@ -16,6 +16,7 @@ import pytest
 from schemas.codec import decode, decode_envelope, encode
 from schemas.messages import DIALOG_STAGES, BusError, Label, ModelVersion
 from replay.reader import iter_records
+from services.runtime.acl import IDENTITIES, allowed
 from services.runtime.launch import live_services, running_supervisor, stop_supervisor
 from services.runtime.service import Settings
 from services.runtime.supervisor import SERVICES
@@ -44,11 +45,19 @@ def deployment(tmp_path_factory):
                             capture_output=True, text=True, timeout=60)
     assert status.returncode == 0, status.stderr
     from services.runtime.zenoh_bus import ZenohBus
-    bus = ZenohBus(endpoint=settings.endpoint)
+    buses: dict[str, ZenohBus] = {}
+
+    def bus_as(identity: str) -> ZenohBus:
+        """A bus of that identity (the deployment's access-control list grants each only its own keys)."""
+        if identity not in buses:
+            buses[identity] = ZenohBus(endpoint=settings.endpoint, identity=identity)
+        return buses[identity]
+    bus = bus_as("simulator")
     world, _ = world_and_features(settings)
-    yield {"settings": settings, "bus": bus, "world": world, "status": json.loads(status.stdout),
+    yield {"settings": settings, "bus": bus, "bus_as": bus_as, "world": world, "status": json.loads(status.stdout),
            "client": DialogClient(bus, settings.ns)}
-    bus.close()
+    for opened in buses.values():
+        opened.close()
     stop_supervisor(settings.ns)
     patch.undo()
 
@@ -150,9 +159,10 @@ def test_malformed_bytes_on_every_key_leave_services_up(deployment):
     keys = [f"opal/{ns}/dialog/bad/{stage}" for stage in DIALOG_STAGES] + [f"opal/{ns}/labels",
                                                                             f"opal/{ns}/models/x.classifiers"]
     wrong_type = encode(Label(label_id="x", agent="a", predicate="p", object_id=1, value=True, session="s", turn=0))
-    for key in keys:
+    for key in keys:  # each from the identity allowed to publish there (the router refuses anyone else)
+        publisher = deployment["bus_as"](next(i for i in IDENTITIES if allowed(i, "publish", ns, key, ns)))
         for payload in (b"\x00\xffnot msgpack", b"\x93\x01\x02\x03", wrong_type if "labels" not in key else b"{}"):
-            bus.publish(key, payload)
+            publisher.publish(key, payload)
     expected = {"nlu", "grounding", "selection", "policy", "trainer"}
     wait_until(lambda: expected <= {e.service for e in errors}, 15, message="BusErrors from every service")
     assert all(isinstance(e, BusError) and e.error for e in errors)
@@ -194,7 +204,8 @@ def test_trainer_publishes_models_that_grounding_uses(deployment):
 
 def test_live_swap_loses_and_duplicates_no_turn(deployment):
     from services.runtime.swap import swap
-    bus, ns = deployment["bus"], deployment["settings"].ns
+    ns = deployment["settings"].ns
+    observer, swapper = deployment["bus_as"]("recorder"), deployment["bus_as"]("swap")  # who may see / hand off
     seen: dict[tuple, int] = {}
     publishers = set()
 
@@ -203,7 +214,7 @@ def test_live_swap_loses_and_duplicates_no_turn(deployment):
         turn = (envelope.message.state.session, envelope.message.state.turn, key.rsplit("/", 1)[1])
         seen[turn] = seen.get(turn, 0) + 1
         publishers.add(envelope.source)
-    undeclare = [bus.subscribe(f"opal/{ns}/dialog/*/{stage}", count) for stage in ("grounding", "system")]
+    undeclare = [observer.subscribe(f"opal/{ns}/dialog/*/{stage}", count) for stage in ("grounding", "system")]
     results, failures, done = [], [], threading.Event()
 
     def keep_talking(worker: int):  # dialogs before, during and after the swap
@@ -216,11 +227,11 @@ def test_live_swap_loses_and_duplicates_no_turn(deployment):
                 return
             index += 1
     workers = [threading.Thread(target=keep_talking, args=(i,)) for i in range(4)]
-    old = service_pids(bus, ns)["grounding"]
+    old = service_pids(swapper, ns)["grounding"]
     for worker in workers:
         worker.start()
     time.sleep(0.3)
-    result = swap(bus, ns, "grounding", margin_s=0.5)
+    result = swap(swapper, ns, "grounding", margin_s=0.5)
     time.sleep(0.5)
     done.set()
     for worker in workers:
@@ -229,7 +240,7 @@ def test_live_swap_loses_and_duplicates_no_turn(deployment):
         stop()
     assert not failures
     assert len(results) >= 8 and all(o.state.asked for o in results)
-    assert result["old"]["pid"] == old and result["new"]["pid"] == service_pids(bus, ns)["grounding"] != old
+    assert result["old"]["pid"] == old and result["new"]["pid"] == service_pids(swapper, ns)["grounding"] != old
     assert process_gone(old)
     assert all(count == 1 for count in seen.values()), {k: v for k, v in seen.items() if v > 1}
     assert len({p for p in publishers if p.startswith("grounding/")}) == 2, "both instances took turns"
