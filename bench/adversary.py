@@ -769,7 +769,7 @@ def stalled_trainer(root: Path, ns: str, args) -> dict:
                                  dep.settings.endpoint, "--quick", "--rounds", "2", "--dialogs", "6",
                                  "--json", str(results)],  # in the scenario's folder: its runs/ go there
                                 cwd=root, env=opal_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        time.sleep(args.demo_warmup_s)
+        time.sleep(args.demo_warmup_s)  # the demo attaches; its dialogs then need the trainer at once
         trainer = dep.pid_of("trainer")
         progress(f"  SIGSTOP trainer {trainer} for {args.stall_s:g} s")
         os.kill(trainer, signal.SIGSTOP)
@@ -1418,7 +1418,7 @@ def main() -> None:
     args.replay_runs = 3 if quick else 13
     args.disk_load_s = 10.0 if quick else 20.0
     args.recorder_rate = 200.0 if quick else 800.0
-    args.demo_warmup_s = 8.0
+    args.demo_warmup_s = 2.0
     if args.child:
         run_child(args.child, args.child_folder, args.child_ns, args)
         return
