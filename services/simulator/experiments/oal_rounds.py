@@ -121,7 +121,8 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
     """agents: kind (baseline / inquisitive) -> agent name (models are scoped by that name).
     Agents run side by side, each on its own thread. An agent's dialogs run in batches of
     `batch_size` concurrent dialogs; with `barrier`, the next batch starts only once the models
-    retrained on the previous one are in use (deterministic learning, as in the thesis' batches)."""
+    retrained on the previous one are in use (deterministic learning, as in the thesis' batches).
+    When the services stop answering in time (DialogTimeout), Incomplete carries the dialogs that ended."""
     user = SimulatedUser(world)
     plans = plan_dialogs(world, config)
     results: dict[str, list[Outcome]] = {kind: [] for kind in agents}
@@ -130,23 +131,32 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
     lock = threading.Lock()
 
     def run_agent(kind: str, name: str) -> None:
-        def one(plan: DialogPlan) -> Outcome:
+        ended: dict[int, Outcome] = {}  # the current batch's dialogs that ended, by plan position
+
+        def one(position: int) -> Outcome:
+            plan = plans[position]
             session = f"{run_id}-{kind}-r{plan.round}-d{plan.index:03d}"
             try:
                 outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds)
             except NotCommitted as exc:  # the dialog ended; its result stands, its labels are not stored
+                ended[position] = exc.outcome
                 with lock:
-                    results[kind].append(exc.outcome)
                     unstored.append(session)
                 raise
-            with lock:  # kept as each dialog ends: an experiment that gives up keeps what finished
-                results[kind].append(outcome)
+            ended[position] = outcome
             on_dialog(kind, plan.round)
             return outcome
         try:
             with ThreadPoolExecutor(config.batch_size) as pool:
                 for start in range(0, len(plans), config.batch_size):
-                    batch = list(pool.map(one, plans[start:start + config.batch_size]))
+                    ended.clear()
+                    try:
+                        batch = list(pool.map(one, range(start, min(start + config.batch_size, len(plans)))))
+                    except BaseException:  # an experiment that gives up keeps what ended, once the rest has
+                        pool.shutdown(wait=True)
+                        results[kind].extend(ended[p] for p in sorted(ended))
+                        raise
+                    results[kind].extend(batch)  # in plan order: the experiment is deterministic
                     if config.barrier:
                         client.barrier(name, f"{run_id}-{kind}-b{start // config.batch_size:04d}",
                                        [o.state.session for o in batch])
