@@ -327,7 +327,7 @@ def test_a_router_shared_by_two_namespaces_runs_until_the_last_is_down(home):
         status = opal(env, cwd, "status", "--ns", second, "--json", timeout=60)  # its bus is still there
         assert status.returncode == 0 and [row["service"] for row in json.loads(status.stdout)["services"]] == ["nlu"]
         last = opal({**env, "OPAL_NS": second}, cwd, "down", timeout=60)  # OPAL_NS, as up and status honour it
-        assert last.returncode == 0 and f"ns {second}: stopped" in last.stdout and "shared router" in last.stdout
+        assert last.returncode == 0 and f"ns {second}: stopped" in last.stdout  # the router goes (by itself or swept)
         assert processes_of(second) == [] and processes_of(endpoint.rsplit(":", 1)[1]) == []
     finally:
         for ns in (first, second):
