@@ -108,7 +108,8 @@ def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SER
     _cache_features(settings)
     pid = start_supervisor(settings, services)
     try:
-        with _supervised_bus(settings, pid, timeout) as bus, progress_bar(total=len(services), desc="services live", unit="services") as bar:
+        with _supervised_bus(settings, pid, timeout) as bus, \
+                progress_bar(total=len(services), desc="services live", unit="services") as bar:
             live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid,
                              on_live=lambda count: bar.update(count - bar.n),
                              supervisor_log=settings.run_dir / "supervisor.log")

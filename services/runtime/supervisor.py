@@ -231,8 +231,9 @@ def handle_commands(ns: str, children: list[Child], standby: dict[str, subproces
 
 def service_argv(name: str, settings: Settings) -> list[str]:
     if name == "router":  # no namespace in its options: it may outlive this one, for another one on its endpoint
-        return [sys.executable, "-m", "services.runtime.router", *(["--config", settings.config] if settings.config else []),
-                "--endpoint", settings.endpoint, "--exit-with-parent"]
+        config = ["--config", settings.config] if settings.config else []
+        return [sys.executable, "-m", "services.runtime.router", *config, "--endpoint", settings.endpoint,
+                "--exit-with-parent"]
     return [sys.executable, "-m", "services.cli", "run", name, *settings.to_argv(), "--exit-with-parent"]
 
 
