@@ -62,15 +62,30 @@ def progress(message: str) -> None:
 
 # -- joining the bus -------------------------------------------------------------------
 
+OUTSIDER_LOCK = threading.Lock()  # the credentials lookup reads the environment: one join at a time
+
+
 def connect(dep: "Deployment", identity: str | None = None, endpoint: str | None = None):
     """The one way this bench joins a deployment's bus. identity=None: an outsider holding no
     credentials (the probes); "simulator": the bench's own observer and simulated users, as the
     `opal` commands join; "trainer" (etc.): an insider holding that identity's credentials (the
-    worst case of the model probes). Where per-deployment authentication exists, find the
-    identity's credentials from dep.run_dir / dep.ns here. Raises when the bus refuses the session."""
+    worst case of the model probes), its password found as every opal command finds it (the registry
+    of the deployment on the endpoint names its run dir's credentials.json). Raises when the bus
+    refuses the session."""
+    from services.runtime.credentials import ENV
     from services.runtime.zenoh_bus import ZenohBus
-    return ZenohBus(dep.settings.config, "client", endpoint or dep.settings.endpoint, connect_timeout=10.0,
-                    identity=identity)
+    with OUTSIDER_LOCK:
+        saved = os.environ.get(ENV)
+        if identity is None:
+            os.environ[ENV] = "none"  # present no credentials, as any other local process would
+        try:
+            return ZenohBus(dep.settings.config, "client", endpoint or dep.settings.endpoint, connect_timeout=10.0,
+                            identity=identity or "simulator")
+        finally:
+            if saved is None:
+                os.environ.pop(ENV, None)
+            else:
+                os.environ[ENV] = saved
 
 
 def try_connect(dep: "Deployment", identity: str | None = None):

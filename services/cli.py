@@ -159,17 +159,13 @@ def _service_list(text: str) -> tuple[str, ...]:
 
 
 def cmd_up(args) -> int:
-    from services.runtime.launch import running_deployments, running_supervisor, starting_lock
+    from services.runtime.launch import running_supervisor, starting_lock
     settings = _settings(args)
     with starting_lock(settings.ns):
         running = running_supervisor(settings.ns)
         if running:
             print(f"ns {settings.ns} is already up (supervisor pid {running['pid']}, {running.get('endpoint')})")
             return 0
-        shared = [s["ns"] for s in running_deployments() if settings.endpoint and s.get("endpoint") == settings.endpoint]
-        if shared:  # asked for by --endpoint/--config: allowed, but not silently
-            print(f"note: ns {settings.ns} shares the router at {settings.endpoint} with ns {', '.join(shared)}; "
-                  f"it runs until the last of them is down", file=sys.stderr)
         pid, live = bring_up(settings, args.timeout, args.services)
     print(f"ns {settings.ns} up: supervisor pid {pid}; endpoint {settings.endpoint}; run dir {settings.run_dir}")
     for name, instances in sorted(live.items()):

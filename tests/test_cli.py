@@ -311,24 +311,25 @@ def test_a_second_supervisor_of_a_namespace_or_run_dir_exits_with_one_line(two):
     assert [row["services"] for row in rows if row["ns"] == names[1]] == [["nlu", "policy"]]  # untouched
 
 
-def test_a_router_shared_by_two_namespaces_runs_until_the_last_is_down(home):
+def test_a_namespace_is_refused_another_namespaces_router_and_down_honours_opal_ns(home):
+    """Each namespace has its own router (its ACL and credentials admit that namespace only)."""
     env, cwd = home
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     first, second = f"first{os.getpid()}", f"second{os.getpid()}"
     try:
-        for ns in (first, second):
-            up = opal(env, cwd, "up", "--ns", ns, "--only", "nlu", "--endpoint", endpoint, "--cache-dir", cwd / "cache",
-                      *SMALL)
-            assert up.returncode == 0, up.stdout + up.stderr
-        assert f"shares the router at {endpoint} with ns {first}" in up.stderr
-        down = opal(env, cwd, "down", "--ns", first, timeout=60)
-        assert down.returncode == 0 and f"router (left running for ns {second})" in down.stdout
-        assert processes_of(first) == []
-        status = opal(env, cwd, "status", "--ns", second, "--json", timeout=60)  # its bus is still there
+        up = opal(env, cwd, "up", "--ns", first, "--only", "nlu", "--endpoint", endpoint, "--cache-dir", cwd / "cache",
+                  *SMALL)
+        assert up.returncode == 0, up.stdout + up.stderr
+        refused = opal(env, cwd, "up", "--ns", second, "--only", "nlu", "--endpoint", endpoint,
+                       "--cache-dir", cwd / "cache", *SMALL)
+        assert refused.returncode == 2 and "Traceback" not in refused.stderr
+        assert f"{endpoint} is the router of ns {first}" in refused.stderr
+        assert processes_of(second) == []
+        status = opal(env, cwd, "status", "--ns", first, "--json", timeout=60)  # the first is untouched
         assert status.returncode == 0 and [row["service"] for row in json.loads(status.stdout)["services"]] == ["nlu"]
-        last = opal({**env, "OPAL_NS": second}, cwd, "down", timeout=60)  # OPAL_NS, as up and status honour it
-        assert last.returncode == 0 and f"ns {second}: stopped" in last.stdout  # the router goes (by itself or swept)
-        assert processes_of(second) == [] and processes_of(endpoint.rsplit(":", 1)[1]) == []
+        last = opal({**env, "OPAL_NS": first}, cwd, "down", timeout=60)  # OPAL_NS, as up and status honour it
+        assert last.returncode == 0 and f"ns {first}: stopped" in last.stdout
+        assert processes_of(first) == [] and processes_of(endpoint.rsplit(":", 1)[1]) == []
     finally:
         for ns in (first, second):
             opal(env, cwd, "down", "--ns", ns, timeout=60)

@@ -18,9 +18,9 @@ from pathlib import Path
 from services.runtime import credentials
 from services.runtime.bus import Bus
 from services.runtime.service import Settings
-from services.runtime.supervisor import (GRACE_S, REQUIRED_SERVICES, SERVICES, deployments_on,  # noqa: F401
-                                         endpoint_in_use, is_loopback, locked, opal_home, pid_alive,
-                                         registries_lock, registry_path, write_registry)
+from services.runtime.supervisor import (GRACE_S, REQUIRED_SERVICES, SERVICES, endpoint_in_use,  # noqa: F401
+                                         is_loopback, locked, opal_home, pid_alive, registries_lock, registry_path,
+                                         write_registry)
 
 FIRST_PORT = 7447  # Zenoh's usual port: the first deployment of a machine gets it
 
@@ -217,45 +217,25 @@ def _same_home(pid: int) -> bool:
     return Path(home or Path.home() / ".opal") == opal_home()
 
 
-def _left_routers(endpoint: str | None) -> list[int]:
-    """Once no namespace of $OPAL_HOME uses endpoint any more: the router a supervisor left running
-    there for another namespace (it would end by itself; `opal down` waits for it)."""
-    return [] if not endpoint or deployments_on(endpoint) else _routers_on(endpoint)
-
-
-def _routers_on(endpoint: str | None) -> list[int]:
-    """The routers supervisors of this $OPAL_HOME started on endpoint."""
-    return [pid for pid, argv in _cmdlines().items()
-            if "services.runtime.router" in argv and "--exit-with-parent" in argv and _has(argv, "--endpoint", endpoint)
-            and _same_home(pid) and pid_alive(pid)] if endpoint else []
-
-
 def stop_supervisor(ns: str, timeout: float = 30.0) -> list[str]:
     """Stop ns's supervisor (it stops its services cleanly), then whatever of ns it left running (it
     was killed, or stuck, or a process was not yet in the registry), and wait until all of them are
-    gone; only then is the registry removed. A router shared with another namespace stays (it ends
-    with the last one). Returns the names of the processes that were running (empty: nothing to stop)."""
+    gone; only then is the registry removed. Returns the names of the processes that were running
+    (empty: nothing to stop)."""
     try:
         recorded = json.loads(registry_path(ns).read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return []
     pids = {"supervisor": recorded["pid"], **{name: child.get("pid") for name, child in recorded["children"].items()},
             **{f"{name} (standby)": child.get("pid") for name, child in recorded.get("standby", {}).items()}}
-    endpoint = recorded.get("endpoint")
-    running = {name: pid for name, pid in pids.items()
-               if _ours(pid, ns) or (name == "router" and pid in _routers_on(endpoint))}
+    running = {name: pid for name, pid in pids.items() if _ours(pid, ns)}
     if "supervisor" in running:
         _terminate([running["supervisor"]], timeout)
-    shared = endpoint and deployments_on(endpoint, other_than=ns)  # their bus: the router stays
-    _terminate([pid for name, pid in running.items() if name != "supervisor" and pid_alive(pid)
-                and not (name == "router" and shared)], GRACE_S)
+    _terminate([pid for name, pid in running.items() if name != "supervisor" and pid_alive(pid)], GRACE_S)
     strays = _strays(ns, recorded["run_dir"])
     _terminate(strays, GRACE_S)
     registry_path(ns).unlink(missing_ok=True)
-    left = _left_routers(recorded.get("endpoint"))  # this was the last namespace on a router left for it
-    _terminate(left, GRACE_S)
-    return [f"{name} (left running for ns {', '.join(shared)})" if name == "router" and shared else name
-            for name in running] + [f"unregistered pid {pid}" for pid in strays] + ["shared router"] * bool(left)
+    return list(running) + [f"unregistered pid {pid}" for pid in strays]
 
 
 def start_in_process(bus: Bus, settings: Settings, services: tuple[str, ...] = SERVICES) -> list:

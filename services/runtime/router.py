@@ -12,7 +12,6 @@ import threading
 import zenoh
 
 from services.runtime.config import router_config
-from services.runtime.supervisor import deployments_on
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -35,7 +34,7 @@ def main(argv: list[str] | None = None) -> None:
         print("router listening", flush=True)
         while not stop.wait(0.5):
             # a killed supervisor leaves no router behind, unless another namespace still rides on it
-            if args.exit_with_parent and os.getppid() != parent and not deployments_on(args.endpoint):
+            if args.exit_with_parent and os.getppid() != parent:
                 break
 
 

@@ -105,19 +105,6 @@ def pid_alive(pid: int) -> bool:
         return False
 
 
-def deployments_on(endpoint: str, other_than: str = "") -> list[str]:
-    """The namespaces of $OPAL_HOME whose live supervisor uses endpoint (except other_than)."""
-    found = []
-    for path in sorted((opal_home() / "supervisors").glob("*.json")):
-        try:
-            state = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-        if state.get("endpoint") == endpoint and state.get("ns") != other_than and pid_alive(state.get("pid", 0)):
-            found.append(state["ns"])
-    return found
-
-
 class AlreadySupervised(RuntimeError):
     pass
 
@@ -262,10 +249,8 @@ def handle_commands(ns: str, children: list[Child], standby: dict[str, subproces
 
 
 def service_argv(name: str, settings: Settings) -> list[str]:
-    if name == "router":  # no namespace in its options: it may outlive this one, for another one on its endpoint
-        config = ["--config", settings.config] if settings.config else []
-        return [sys.executable, "-m", "services.runtime.router", *config, "--endpoint", settings.endpoint,
-                "--exit-with-parent"]
+    if name == "router":  # it admits this namespace only (its ACL, the run dir's credentials)
+        return [sys.executable, "-m", "services.runtime.router", *settings.to_argv(), "--exit-with-parent"]
     return [sys.executable, "-m", "services.cli", "run", name, *settings.to_argv(), "--exit-with-parent"]
 
 
@@ -327,12 +312,7 @@ def supervise(settings: Settings, names: list[str]) -> None:
     # stop services before the router so their sessions close cleanly
     services = [c.process for c in children if c.name != "router"] + list(standby.values()) + \
         [p for p, _ in retiring.processes]
-    sharing = deployments_on(settings.endpoint, other_than=settings.ns) if settings.endpoint else []
-    routers = [c.process for c in children if c.name == "router"]
-    if sharing and routers:  # another namespace rides on this router: it stays, and ends with the last of them
-        print(f"leaving the router of {settings.endpoint} running for ns {', '.join(sharing)}", flush=True)
-        routers = []
-    for group in (services, routers):
+    for group in (services, [c.process for c in children if c.name == "router"]):
         running = [p for p in group if p and p.poll() is None]
         for process in running:
             process.terminate()
