@@ -169,7 +169,7 @@ def cmd_up(args) -> int:
         pid, live = bring_up(settings, args.timeout, args.services)
     print(f"ns {settings.ns} up: supervisor pid {pid}; endpoint {settings.endpoint}; run dir {settings.run_dir}")
     for name, instances in sorted(live.items()):
-        print(f"  {name:10s} {', '.join(instances)}")
+        print(f"  {name:15s} {', '.join(instances)}")
     return 0
 
 
@@ -199,10 +199,10 @@ def cmd_status(args) -> int:
     if args.json:
         print(json.dumps({"services": rows}))
     elif rows:
-        print(f"{'service':10s} {'instance':24s} {'pid':>7s} {'uptime_s':>9s} {'handled':>8s} {'errors':>6s}  models")
+        print(f"{'service':15s} {'instance':24s} {'pid':>7s} {'uptime_s':>9s} {'handled':>8s} {'errors':>6s}  models")
         for row in rows:
             models = ", ".join(f"{k}@{v}" for k, v in row["models"].items()) or "-"
-            print(f"{row['service']:10s} {row['instance']:24s} {row['pid'] or '?':>7} {row['uptime_s'] or 0:>9.1f} "
+            print(f"{row['service']:15s} {row['instance']:24s} {row['pid'] or '?':>7} {row['uptime_s'] or 0:>9.1f} "
                   f"{row.get('handled', 0):>8} {row.get('errors', 0):>6}  {models}")
     return 0 if rows else 1
 

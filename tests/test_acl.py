@@ -52,6 +52,9 @@ class RecordingBus(Bus):
         self.seen.append(("watch", key_expr))
         return self.shared.subscribe_liveliness(key_expr, handler)
 
+    def has_subscribers(self, key):
+        return self.shared.has_subscribers(key)
+
     def close(self):
         pass
 
@@ -65,8 +68,9 @@ def declared(tmp_path_factory):
     shared = InMemoryBus()
     seen: dict[str, list] = {}
     services = []
-    for name in SERVICES:
-        service = service_class(name)(RecordingBus(shared, seen.setdefault(name, [])), settings, instance=f"{name}-1")
+    for name in SERVICES:  # recorder-backup declares as the recorder identity it joins with
+        cls = service_class(name)
+        service = cls(RecordingBus(shared, seen.setdefault(cls.bus_identity or name, [])), settings, instance=f"{name}-1")
         service.start()
         services.append(service)
     yield seen

@@ -159,6 +159,7 @@ def test_a_signal_stops_a_demo_and_everything_it_started(home, signum):
     env, cwd = home
     demo = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", "--quick", "--cache-dir", str(cwd / "cache"),
                              *SMALL], env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ns = None
     try:
         first = demo.stderr.readline()  # "ns demo-<time>; log, models, labels and results in runs/<time>"
         ns = first.split(";")[0].removeprefix("ns ")
@@ -172,9 +173,11 @@ def test_a_signal_stops_a_demo_and_everything_it_started(home, signum):
         time.sleep(1.0)
         demo.send_signal(signum)
         _, rest = demo.communicate(timeout=120)
-    finally:
-        if demo.poll() is None:
-            demo.kill()
+    except BaseException:
+        demo.kill()
+        if ns:  # a failed or killed demo may not have stopped its deployment: leave none to the next tests
+            opal(env, cwd, "down", "--ns", ns, timeout=60)
+        raise
     stderr = "".join(lines) + rest
     assert demo.returncode == 130 and "interrupted" in stderr
     assert_clean(stderr)
@@ -281,6 +284,8 @@ def test_a_demo_whose_trainer_stalls_gives_up_writing_what_finished_marked_incom
     finally:
         if demo.poll() is None:
             demo.kill()
+            if ns:  # a killed demo cannot stop its deployment: leave none behind for the next tests
+                opal(env, cwd, "down", "--ns", ns, timeout=60)
     stderr = "".join(lines) + rest
     assert demo.returncode == 1, stderr
     assert_clean(stderr)

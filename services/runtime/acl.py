@@ -51,7 +51,9 @@ _EDGE_PUBLISH = ("dialog/*/user", "dialog/*/outcome", "trainer/barrier", "traine
 _EDGE_SUBSCRIBE = ("dialog/*/system", "models/**", "trainer/committed/*", "errors")  # DialogClient
 
 TABLE: dict[str, Grants] = {
-    "recorder": _service("recorder", subscribe=("**",), doc="records every key of its namespace"),
+    # recorder-backup joins as the recorder: the same rights, its own token, and it watches the recorder's
+    "recorder": _service("recorder", subscribe=("**",), doc="records every key of its namespace (and its backup)")
+    .merged(_service("recorder-backup", watch=("alive/recorder/*",))),
     "nlu": _service(
         "nlu", publish=("dialog/*/nlu",), subscribe=("dialog/*/user", "models/**"), query=("artifacts/**",),
         doc="user turns -> understandings (chapter 3 parsers from models/**)"),
