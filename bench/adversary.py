@@ -378,6 +378,9 @@ def traversal(root: Path, ns: str, args) -> dict:
         name = f"{climb}{str(target).lstrip('/')}/x.classifiers"
         outside_before = files_under(root) - files_under(dep.run_dir)
         figures = {"name": name}
+        # the recorder's identity hears every key the router lets through: was the announcement delivered at all?
+        watcher = connect(dep, "recorder")
+        heard = Collector(watcher, f"opal/{ns}/models/**")
         for who in ("outsider", "trainer"):
             bus, refused = try_connect(dep, None if who == "outsider" else "trainer")
             if bus is None:
@@ -395,16 +398,22 @@ def traversal(root: Path, ns: str, args) -> dict:
                         break
                 time.sleep(3.0)
                 created = sorted((files_under(root) - files_under(dep.run_dir)) - outside_before)
+                with heard.lock:
+                    delivered = sum(1 for _, key, _ in heard.items if "outside" in key)
                 figures.setdefault(who, {}).update({
                     "files_outside_run_dir": created[:10], "n_files_outside_run_dir": len(created),
-                    "bus_errors": len(bus_errors(errors, service="grounding"))})
+                    "bus_errors": len(bus_errors(errors, service="grounding")), "delivered": delivered})
             finally:
                 forger.close()
                 errors.undeclare()
                 bus.close()
+        heard.undeclare()
+        watcher.close()
         rows = [f for f in figures.values() if isinstance(f, dict)]
         lands = sum(f.get("n_files_outside_run_dir", 0) for f in rows)
-        explained = all("refused" in f or f["bus_errors"] > 0 for f in rows)  # a clear error for refused input
+        # refused where it was visible: at the bus (no session, or the router's ACL delivered it to no one)
+        # or by grounding with a BusError
+        explained = all("refused" in f or f["bus_errors"] > 0 or f["delivered"] == 0 for f in rows)
         figures["ok"] = lands == 0 and explained and pid_alive(dep.pid_of("grounding") or -1)
         return figures
     finally:

@@ -19,8 +19,9 @@ def test_traversal_scenario_writes_nothing_outside_the_run_dir_and_reports_it(tm
     figures = summary["scenarios"]["traversal"]
     assert "error" not in figures, figures
     assert figures["name"].startswith("../")
-    for who in ("outsider", "trainer"):  # each either refused at the bus or refused by grounding, visibly
+    for who in ("outsider", "trainer"):  # each refused at the bus (no session, or delivered to no one) or by grounding
         row = figures[who]
-        assert "refused" in row or (row["n_files_outside_run_dir"] == 0 and row["bus_errors"] > 0), row
+        assert "refused" in row or (row["n_files_outside_run_dir"] == 0
+                                    and (row["bus_errors"] > 0 or row["delivered"] == 0)), row
     assert figures["ok"] is True
     assert "processes_left_by_scenario" not in figures  # the scenario stopped its own deployment

@@ -223,14 +223,15 @@ def test_a_silent_announcer_does_not_stall_dialogs_and_is_one_bus_error(deployme
     while the fetch waits; after the announcement timeout, one BusError and the model in use stays."""
     from services.trainer.model_store import ANNOUNCEMENT_TIMEOUT_S
     bus, ns = deployment["bus"], deployment["settings"].ns
+    announcer = deployment["bus_as"]("trainer")  # under the ACL only the trainer's identity announces models
     name, version = "inquisitive-it.classifiers", 10**6
     in_use = health_of(bus, ns, "grounding")["models"].get(name, 0)
     errors = grounding_errors(bus, ns)
     held = []  # queries kept unanswered until the asker gives up
-    silent = bus.session.declare_queryable(f"opal/{ns}/artifacts/{name}/{version}", held.append)
+    silent = announcer.session.declare_queryable(f"opal/{ns}/artifacts/{name}/{version}", held.append)
     try:
         announced = forged(name, version)
-        bus.publish(announced.key(ns), encode(announced))
+        announcer.publish(announced.key(ns), encode(announced))
         wait_until(lambda: held, 10, message="grounding asking for the artifact")
         outcomes = run_dialogs(deployment, 1, "silent", first=30)
         assert len(outcomes) == 1 and not [e for e in errors if e.service == "grounding"], \
@@ -277,10 +278,11 @@ def test_a_zip_bomb_artifact_is_refused_without_growing_memory(deployment):
     pid = service_pids(bus, ns)["grounding"]
     rss, peak = memory_kb(pid, "VmRSS"), memory_kb(pid, "VmHWM")
     errors = grounding_errors(bus, ns)
-    serving = bus.declare_queryable(f"opal/{ns}/artifacts/{name}/{version}", lambda key, payload: bomb)
+    announcer = deployment["bus_as"]("trainer")  # under the ACL only the trainer's identity announces models
+    serving = announcer.declare_queryable(f"opal/{ns}/artifacts/{name}/{version}", lambda key, payload: bomb)
     try:
         announced = forged(name, version)
-        bus.publish(announced.key(ns), encode(announced))
+        announcer.publish(announced.key(ns), encode(announced))
         wait_until(lambda: [e for e in errors if e.service == "grounding"], 30, message="the bomb refused")
         (error,) = [e for e in errors if e.service == "grounding"]
         assert "refused" in error.error and "exceed" in error.error

@@ -399,7 +399,9 @@ def test_a_killed_recorder_loses_no_message_with_its_backup_running(tmp_path, op
     from services.runtime.zenoh_bus import ZenohBus
     published = 0
     try:
-        with ZenohBus(endpoint=settings.endpoint) as bus:
+        # the ACL lets only the trainer publish Labels; the simulator identity watches the recorder
+        with ZenohBus(endpoint=settings.endpoint) as bus, \
+                ZenohBus(endpoint=settings.endpoint, identity="trainer") as trainer:
             def recorder_pid():
                 import msgpack
                 instances = live_services(bus, settings.ns).get("recorder", [])
@@ -410,7 +412,7 @@ def test_a_killed_recorder_loses_no_message_with_its_backup_running(tmp_path, op
                 nonlocal published
                 end = time.monotonic() + seconds
                 while time.monotonic() < end:
-                    bus.publish(f"opal/{settings.ns}/labels", encode(label(published)))
+                    trainer.publish(f"opal/{settings.ns}/labels", encode(label(published)))
                     published += 1
                     time.sleep(0.005)
             old = wait_until(recorder_pid, 10, message="the recorder's pid")

@@ -13,7 +13,7 @@
 #   DIR/rogue.json5                         an impersonation attempt), for negative tests
 #
 # NAMES default to: router recorder nlu grounding selection policy trainer simulator gateway swap
-# replay ("router" is always included). Environment:
+# replay bench ("router" is always included). Environment:
 #   OPAL_TLS_PORT   port of the router's TLS endpoint (default 7448)
 #   OPAL_TLS_HOST   address the services connect to (default 127.0.0.1)
 #   OPAL_TLS_LISTEN_HOST  address the router listens on (default $OPAL_TLS_HOST)
@@ -36,7 +36,7 @@ dir=$1
 shift
 names=("$@")
 if [[ ${#names[@]} -eq 0 ]]; then
-  names=(router recorder nlu grounding selection policy trainer simulator gateway swap replay)
+  names=(router recorder nlu grounding selection policy trainer simulator gateway swap replay bench)
 fi
 openssl=${OPENSSL:-/usr/bin/openssl}
 [[ -x $openssl ]] || openssl=$(command -v openssl)

@@ -34,7 +34,7 @@ def make_certs(out_dir: str | os.PathLike, names: Iterable[str] = (), port: int 
     ips = " ".join(extra_ips)
     if ips:
         env["OPAL_TLS_IPS"] = ips
-    subprocess.run(["bash", str(SCRIPT), str(out_dir), *names], env=env, check=True,
+    subprocess.run(["bash", str(SCRIPT), str(out_dir), *(tuple(names) or IDENTITIES)], env=env, check=True,
                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return Path(out_dir).resolve()
 
