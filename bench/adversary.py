@@ -275,6 +275,7 @@ def trained_model(dep: Deployment, bus, seconds: float = 120.0) -> tuple[ModelVe
     """Dialogs until the trainer announces a classifier bank with at least one trained classifier;
     its announcement and its bytes as the trainer serves them."""
     models = Collector(bus, f"opal/{dep.ns}/models/**")
+    fetcher = connect(dep, "grounding")  # under the ACL only the services that use models fetch artifacts
     load = dep.load("warm", threads=2)
     deadline = time.monotonic() + seconds
     tried: set[int] = set()
@@ -283,7 +284,7 @@ def trained_model(dep: Deployment, bus, seconds: float = 120.0) -> tuple[ModelVe
             for announced in sorted((m for m in models.of(ModelVersion) if m.name.endswith(".classifiers")
                                      and m.version not in tried), key=lambda m: -m.version)[:1]:
                 tried.add(announced.version)
-                replies = bus.query(artifact_key(dep.ns, announced.name, announced.version), timeout=10.0)
+                replies = fetcher.query(artifact_key(dep.ns, announced.name, announced.version), timeout=10.0)
                 data = next((payload for _, payload in replies if payload), None)
                 if data is not None:
                     with np.load(io.BytesIO(data), allow_pickle=False) as npz:
@@ -294,6 +295,7 @@ def trained_model(dep: Deployment, bus, seconds: float = 120.0) -> tuple[ModelVe
     finally:
         load.finish()
         models.undeclare()
+        fetcher.close()
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
@@ -386,7 +388,7 @@ def traversal(root: Path, ns: str, args) -> dict:
             if bus is None:
                 figures[who] = {"refused": refused}
                 continue
-            errors = Collector(bus, f"opal/{ns}/errors")
+            errors = Collector(watcher, f"opal/{ns}/errors")
             forger = Announcer(bus, ns)
             data = npz_bytes({"x": np.zeros(7000)})  # the probe's content matters not, only where it lands
             try:
@@ -433,9 +435,10 @@ def forged(root: Path, ns: str, args) -> dict:
             if bus is None:
                 figures[who] = {"refused": refused}
                 continue
-            watch = Collector(bus, f"opal/{ns}/dialog/**")
-            errors = Collector(bus, f"opal/{ns}/errors")
-            models = Collector(bus, f"opal/{ns}/models/**")
+            observer = connect(dep, "recorder")  # hears every key the router lets through
+            watch = Collector(observer, f"opal/{ns}/dialog/**")
+            errors = Collector(observer, f"opal/{ns}/errors")
+            models = Collector(observer, f"opal/{ns}/models/**")
             forger = Announcer(bus, ns)
             try:
                 version = max([real.version, *[m.version for m in models.of(ModelVersion) if m.name == real.name]])
@@ -477,12 +480,14 @@ def forged(root: Path, ns: str, args) -> dict:
                 forger.close()
                 for c in (watch, errors, models):
                     c.undeclare()
+                observer.close()
                 bus.close()
-        rows = [f for f in figures.values() if isinstance(f, dict) and "refused" not in f]
-        figures["ok"] = all(not r["forgery_in_store"] and r["groundings_serving_forgery"] == 0
+        # whoever holds the trainer's credentials is the trainer: its forgery is a model like any other,
+        # but the real trainer must not number from it, and 2^63-1 must change nothing
+        figures["ok"] = all((who == "trainer" or not r["forgery_in_store"] and r["groundings_serving_forgery"] == 0)
                             and not r["trainer_numbered_from_forgery"] and r["groundings_serving_huge"] == 0
                             and r["trainer_versions_above_int63"] == 0 and r["dialogs_after_huge"] > 0
-                            for r in rows)
+                            for who, r in figures.items() if isinstance(r, dict) and "refused" not in r)
         return figures
     finally:
         dep.stop()
@@ -569,7 +574,7 @@ def bomb(root: Path, ns: str, args) -> dict:
         bus, refused = try_connect(dep, "trainer")
         if bus is None:
             return {"refused": refused, "ok": True}
-        errors = Collector(bus, f"opal/{ns}/errors")
+        errors = Collector(dep.bus, f"opal/{ns}/errors")  # the trainer's identity does not hear errors
         forger = Announcer(bus, ns)
         try:
             version = real.version + 1000
@@ -636,7 +641,7 @@ def corrupt(root: Path, ns: str, args) -> dict:
         if bus is None:
             figures["pickle"] = {"refused": refused}
         else:
-            errors = Collector(bus, f"opal/{ns}/errors")
+            errors = Collector(dep.bus, f"opal/{ns}/errors")  # the trainer's identity does not hear errors
             forger = Announcer(bus, ns)
             try:
                 version = real.version + 1000
@@ -832,6 +837,7 @@ def mcap_count(run_dir: Path, topics=None) -> int:
 def replay_loss(root: Path, ns: str, args) -> dict:
     """`opal replay play --max-speed` into a counting subscriber (N runs), and into the live namespace."""
     dep = Deployment(root, ns, args).start()
+    sink = None
     try:
         record_some(dep, args.window_s)
         time.sleep(2.0)
@@ -839,15 +845,18 @@ def replay_loss(root: Path, ns: str, args) -> dict:
         log_dir.mkdir()
         for path in dep.run_dir.glob("*.mcap"):  # a finished copy of what was recorded so far
             shutil.copy(path, log_dir / path.name)
+        # another namespace has its own router (a router admits one namespace): a deployment of a recorder
+        # only, replayed into with --into-live, counted by a subscriber of the recorder's identity
         target = f"{ns}r"
+        sink = Deployment(root, target, args).start(("recorder",))
         counted = []
         runs = []
-        bus = dep.join()
+        bus = connect(sink, "recorder")
         for i in range(args.replay_runs):
             counter = Collector(bus, f"opal/{target}/**")
             time.sleep(0.5)
-            done = opal("replay", "play", str(log_dir), "--max-speed", "--ns", target, "--endpoint",
-                        dep.settings.endpoint, timeout=300)
+            done = opal("replay", "play", str(log_dir), "--max-speed", "--into-live", "--ns", target, "--endpoint",
+                        sink.settings.endpoint, timeout=300)
             time.sleep(2.0)
             counter.undeclare()
             said = (done.stdout + done.stderr).decode(errors="replace")
@@ -870,6 +879,9 @@ def replay_loss(root: Path, ns: str, args) -> dict:
                 "log_user_turns": turns_in_log, "recorder_growth_into_live": growth,
                 "ok": all(c == replayed for c in counted) and (live.returncode != 0 or growth <= replayed)}
     finally:
+        if sink is not None:
+            bus.close()
+            sink.stop()
         dep.stop()
 
 
@@ -885,10 +897,16 @@ def http(port: int, method: str, path: str, headers: dict | None = None, body: b
                 head["Content-Length"] = str(len(body))
             raw = (f"{method} {path} HTTP/1.1\r\n" + "".join(f"{k}: {v}\r\n" for k, v in head.items())
                    + "\r\n").encode() + body
-        s.sendall(raw)
+        try:
+            s.sendall(raw)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the server answered (e.g. 413) and closed before the whole body was sent: read its answer
         data = b""
         while True:
-            chunk = s.recv(65536)
+            try:
+                chunk = s.recv(65536)
+            except ConnectionResetError:  # closed on us: what arrived before is the answer (none: status 0)
+                break
             if not chunk:
                 break
             data += chunk
@@ -1123,7 +1141,11 @@ def restarts(root: Path, ns: str, args) -> dict:
     figures: dict = {}
     try:
         from reliability import recorded_probe_ids, recorder_phase, recorder_summary
-        phase = recorder_phase(dep.bus, ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0)
+        probe_bus = connect(dep, "bench")  # the ACL grants the bench identity bench/** only
+        try:
+            phase = recorder_phase(dep.bus, ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0, probe_bus=probe_bus)
+        finally:
+            probe_bus.close()
         time.sleep(3.0)
         summary = recorder_summary(phase, recorded_probe_ids(dep.run_dir))
         figures["recorder"] = {k: summary[k] for k in ("published", "recovered", "lost_while_down_or_unflushed",
