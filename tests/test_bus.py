@@ -150,6 +150,20 @@ def test_bad_input_is_reported_and_the_service_keeps_working(running):
     assert service.handled == 4  # three echoes and the one that raised
 
 
+def test_a_handler_failing_alike_on_one_key_is_reported_once_per_quiet_period(running, monkeypatch):
+    """A full disk fails every Label the same way: one BusError per REPEAT_QUIET_S, not a storm."""
+    import services.runtime.service as service_module
+    bus, service, out, errors, _ = running
+    for i in range(20):
+        bus.publish("opal/t/in", encode(make_label(i, "boom")))
+    bus.publish("opal/t/in", encode(make_label(99)))
+    assert wait_for(lambda: len(out) == 1)
+    assert len(errors) == 1 and service.errors == 20 and service.quieted == 19
+    monkeypatch.setattr(service_module, "REPEAT_QUIET_S", 0.0)  # after the quiet period: reported again
+    bus.publish("opal/t/in", encode(make_label(100, "boom")))
+    assert wait_for(lambda: len(errors) == 2) and errors[1][1].count == 21
+
+
 def test_health_query(running):
     bus, service, out, _, _ = running
     bus.publish("opal/t/in", encode(make_label(1)))

@@ -33,6 +33,7 @@ log = logging.getLogger("opal")
 Handler = Callable[[Any, str], None]
 RAW = object()  # route marker: the handler gets the undecoded bytes (the recorder keeps even bad input)
 CALL = object()  # inbox marker: work handed to the worker (`call_soon`)
+REPEAT_QUIET_S = 5.0  # a handler failing alike on one key (a full disk fails every Label) is reported once per this
 
 
 @dataclass
@@ -171,6 +172,8 @@ class Service:
         self.instance = instance or f"{socket.gethostname()}-{os.getpid()}"
         self.started = time.time()
         self.errors = 0
+        self.quieted = 0  # repeats of a failure left unpublished (REPEAT_QUIET_S)
+        self._failed_at: dict[tuple[str, str], float] = {}
         self.handled = 0
         self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
         self.skipped = 0  # messages left to the other instance during a live swap
@@ -226,7 +229,7 @@ class Service:
             return None if math.isinf(value) else int(value)
         return {"service": self.name, "instance": self.instance, "pid": os.getpid(),
                 "host": socket.gethostname(), "uptime_s": round(time.time() - self.started, 3),
-                "models": dict(self.models), "handled": self.handled, "errors": self.errors,
+                "models": dict(self.models), "handled": self.handled, "errors": self.errors, "quieted": self.quieted,
                 "skipped": self.skipped, "replayed": self.replayed, "inbox": self._inbox.qsize(), "standby": self.active_from_ns == math.inf,
                 "active_from_ns": stamp(self.active_from_ns), "active_until_ns": stamp(self.active_until_ns)}
 
@@ -369,6 +372,14 @@ class Service:
 
     def report_error(self, key: str, error: str) -> None:
         self.errors += 1
+        if error.startswith("failed:"):  # rejected input is always reported: each message is the sender's to fix
+            now = time.monotonic()
+            if now - self._failed_at.get((key, error), -math.inf) < REPEAT_QUIET_S:
+                self.quieted += 1
+                return
+            if len(self._failed_at) > 1024:  # per-session keys: don't grow without bound
+                self._failed_at.clear()
+            self._failed_at[(key, error)] = now
         log.warning("%s: %s: %s", self.name, key, error)
         try:
             self.emit(BusError(service=self.name, instance=self.instance, source_key=key,
