@@ -35,6 +35,7 @@ import threading
 import time
 import traceback
 import zipfile
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -1003,17 +1004,6 @@ def web_floods(root: Path, ns: str, args) -> dict:
     figures: dict = {}
     try:
         web = Web(dep)
-        pid = web.process.pid
-        rss0, sessions0 = rss_mb(pid), web.sessions()
-        t0 = time.monotonic()
-        cookies = set()
-        for _ in range(args.gets):
-            _, headers, _ = http(web.port, "GET", "/")
-            cookies.add(cookie_of(headers))
-        rate = args.gets / (time.monotonic() - t0)
-        figures["flood"] = {"gets": args.gets, "new_sessions_per_s": round(rate, 1), "cookies": len(cookies),
-                            "sessions_before": sessions0, "sessions_after": web.sessions(),
-                            "rss_growth_mb": round((rss_mb(pid) or 0) - (rss0 or 0), 1)}
         # idle connections: opened, nothing sent
         idle = []
         for _ in range(args.idle_connections):
@@ -1076,6 +1066,22 @@ def web_floods(root: Path, ns: str, args) -> dict:
                           "hyperlink_cells": sum(1 for c in csv_cells if "HYPERLINK" in c),
                           "formula_cells": sum(1 for c in csv_cells if c[:1] in ("=", "+", "-", "@") and len(c) > 1
                                                and not c.lstrip("-+").replace(".", "", 1).isdigit())}
+        # the session flood last (a full gateway answers every new visitor "busy"), on a gateway of its own
+        # whose cap (half the flood) the flood must meet
+        web = Web(dep, "--max-sessions", str(args.gets // 2))
+        pid = web.process.pid
+        rss0, sessions0 = rss_mb(pid), web.sessions()
+        t0 = time.monotonic()
+        cookies, statuses = set(), Counter()
+        for _ in range(args.gets):
+            status, headers, _ = http(web.port, "GET", "/")
+            statuses[status] += 1
+            cookies.add(cookie_of(headers))
+        rate = args.gets / (time.monotonic() - t0)
+        figures["flood"] = {"gets": args.gets, "new_sessions_per_s": round(rate, 1), "cookies": len(cookies),
+                            "statuses": dict(statuses), "sessions_before": sessions0, "sessions_after": web.sessions(),
+                            "rss_growth_mb": round((rss_mb(pid) or 0) - (rss0 or 0), 1)}
+        web.stop()
         # 0.0.0.0 warns?
         wide = Web(dep, host="0.0.0.0")
         time.sleep(1.0)
@@ -1460,7 +1466,7 @@ def main() -> None:
     args.restart_watch_s = 30.0 if quick else 60.0  # restarts take ~10 s on a loaded 2-core machine
     args.gets = 1000 if quick else 10_000
     args.idle_connections = 100 if quick else 300
-    args.idle_wait_s = 10.0 if quick else 30.0
+    args.idle_wait_s = 15.0 if quick else 30.0  # past the gateway's 10 s header timeout
     args.replay_runs = 3 if quick else 13
     args.disk_load_s = 10.0 if quick else 20.0
     args.recorder_rate = 200.0 if quick else 800.0
