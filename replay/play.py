@@ -27,12 +27,15 @@ from replay.reader import Record, deduplicated, iter_records, log_files
 from schemas.codec import DecodeError, Envelope, decode_envelope, mark_replayed
 from schemas.messages import MESSAGE_TYPES
 from services.recorder.mcap_log import INVALID_TOPIC
+from services.runtime.acl import allowed
 
 OPAL, INVALID, UNDECODABLE, FOREIGN = "opal", "invalid", "undecodable", "foreign"
 SKIP_LABELS = {INVALID: "opal.invalid records", UNDECODABLE: "undecodable records on opal channels",
                FOREIGN: "foreign records", "unroutable": "opal.invalid records without an opal/<ns>/... key",
                "window": "records outside --start/--end", "topics": "records of other topics",
-               "unmarkable": "opal.invalid records (not into a live namespace: bad bytes cannot carry the replay mark)"}
+               "unmarkable": "opal.invalid records (not into a live namespace: bad bytes cannot carry the replay mark)",
+               "not-replayable": "model announcements and Handoffs (only the trainer announces models, only "
+                                 "`opal swap` hands off: the bus refuses them from a replay)"}
 
 
 class ReplayError(RuntimeError):
@@ -144,6 +147,9 @@ def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Ite
                 continue
         else:
             skipped[item.kind] += 1
+            continue
+        if not allowed("replay", "publish", ns, key, ns):  # what the router's ACL would drop unannounced
+            skipped["not-replayable"] += 1
             continue
         if previous is None or math.isinf(speed):
             delay = 0.0

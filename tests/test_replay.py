@@ -336,10 +336,12 @@ def test_play_over_zenoh_delivers_every_message(logs, tmp_path):
                                      str(logs["foreign"]), "--max-speed", "--ns", ns, "--endpoint", endpoint],
                                     capture_output=True, text=True, timeout=60)
             assert played.returncode == 0, played.stderr
-            expected = []
+            expected, refused = [], 0
             for r in iter_records([logs["full"]]):
                 if r.topic == INVALID_TOPIC:
                     expected.append((f"opal/{ns}/dialog/s1/user", BAD_PAYLOAD))
+                elif isinstance(decode(r.data), ModelVersion):  # the trainer's to announce: never replayed
+                    refused += 1
                 else:
                     expected.append((decode(r.data).key(ns), r.data))
             wait_until(lambda: len(received) >= len(expected), timeout=15, message="every replayed message")
@@ -349,6 +351,7 @@ def test_play_over_zenoh_delivers_every_message(logs, tmp_path):
         assert f"published {len(expected)} messages into ns {ns}" in played.stdout
         assert "  Label            " in played.stdout and "skipped 4 foreign records" in played.stdout
         assert "skipped 2 undecodable records on opal channels" in played.stdout
+        assert refused > 0 and f"skipped {refused} model announcements and Handoffs" in played.stdout
     finally:
         router.terminate()
         router.wait(timeout=10)
