@@ -872,9 +872,9 @@ def replay_loss(root: Path, ns: str, args) -> dict:
                     timeout=300)
         time.sleep(8.0)
         growth = mcap_count(dep.run_dir) - before
-        replayed = mcap_count(log_dir)
+        replayed = mcap_count(log_dir) - mcap_count(log_dir, topics=["ModelVersion"])  # models are never replayed
         return {"runs": args.replay_runs, "received_per_run": counted, "max_received": published_n,
-                "runs_short": sum(1 for c in counted if c < published_n), "log_messages": replayed,
+                "runs_short": sum(1 for c in counted if c < replayed), "replayable_messages": replayed,
                 "said": runs[0]["said"] if runs else "", "into_live_rc": live.returncode,
                 "into_live_said": (live.stdout + live.stderr).decode(errors="replace").strip()[-200:],
                 "log_user_turns": turns_in_log, "recorder_growth_into_live": growth,
