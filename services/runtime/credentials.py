@@ -14,6 +14,7 @@ import secrets
 from pathlib import Path
 
 from services.runtime.acl import IDENTITIES
+from services.runtime.supervisor import pid_alive
 
 CREDENTIALS = "credentials.json"
 DICTIONARY = "credentials.dict"
@@ -51,16 +52,6 @@ def load(path: Path) -> dict[str, str]:
     return users
 
 
-def _alive(pid) -> bool:
-    try:
-        os.kill(int(pid), 0)
-    except (ProcessLookupError, TypeError, ValueError):
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def find(endpoints: list[str], home: Path) -> Path | None:
     """The credentials of the deployment reached at one of endpoints: $OPAL_CREDENTIALS, else the
     run dir of a live deployment of this host ($OPAL_HOME/supervisors/*.json) on that endpoint."""
@@ -74,7 +65,8 @@ def find(endpoints: list[str], home: Path) -> Path | None:
             state = json.loads(registry.read_text())
         except (OSError, ValueError):
             continue
-        if isinstance(state, dict) and state.get("endpoint") in endpoints and _alive(state.get("pid")):
+        if isinstance(state, dict) and state.get("endpoint") in endpoints and isinstance(state.get("pid"), int) \
+                and pid_alive(state["pid"]):
             candidate = Path(state.get("run_dir", "")) / CREDENTIALS
             if candidate.is_file():
                 return candidate
