@@ -1181,7 +1181,7 @@ def trainer_restart(root: Path, ns: str, args) -> dict:
     results = root / "hierarchical.json"
     experiment = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "experiment", "hierarchical", "--bus", "--quick", "--ns", ns,
-         "--run-dir", str(root / "run"), "--cache-dir", str(args.cache_dir), "--extractor", "handcrafted",
+         "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(root / "run"), "--cache-dir", str(args.cache_dir), "--extractor", "handcrafted",
          "--n-objects", str(args.n_objects), "--batches", "1", "2", "1", "--json", str(results)],
         cwd=root, env=opal_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     dep = Deployment(root, ns, args, run_dir=root / "run")

@@ -427,3 +427,21 @@ def test_a_killed_recorder_loses_no_message_with_its_backup_running(tmp_path, op
     ids = Counter(decode(r.data).object_id for r in iter_records([settings.run_dir]) if r.topic == "Label")
     assert published > 300 and ids == Counter(range(published))  # each once: none lost, none twice
     assert any(p.name.startswith("opal-backup-") for p in settings.run_dir.glob("*.mcap"))
+
+
+def test_recent_sessions_answer_with_a_dialogs_messages_in_order_within_their_bounds():
+    from services.recorder.sessions import RecentSessions, messages_of_reply
+    kept = RecentSessions(max_sessions=2, max_bytes=10_000)
+    turns = [encode(turn(i)) for i in range(3)]
+    for i in range(3):
+        kept.add(f"opal/t/dialog/s{i}/user", turns[i])
+        kept.add(f"opal/t/dialog/s{i}/system", b"act")
+    kept.add("opal/t/labels", encode(label(0)))  # not a dialog's: not kept
+    assert messages_of_reply(kept.reply("s0")) == []  # the oldest session went first
+    assert messages_of_reply(kept.reply("s2")) == [("opal/t/dialog/s2/user", turns[2]),
+                                                   ("opal/t/dialog/s2/system", b"act")]
+    small = RecentSessions(max_bytes=len(turns[0]) + 10)
+    small.add("opal/t/dialog/a/user", turns[0])
+    small.add("opal/t/dialog/b/user", turns[1])  # over the byte bound: a goes
+    assert messages_of_reply(small.reply("a")) == [] and len(messages_of_reply(small.reply("b"))) == 1
+    assert messages_of_reply(b"\xc1 not msgpack") == [] and messages_of_reply(msgpack.packb({"a": 1})) == []

@@ -245,6 +245,31 @@ def test_a_policy_barrier_updates_the_policy_once_from_complete_episodes(tmp_pat
         restarted.stop()
 
 
+def test_a_trainer_started_mid_dialog_gets_the_decisions_it_missed_from_the_recorder(tmp_path, bus):
+    """A restarted trainer never heard a dialog's first decisions; at the barrier it asks the
+    recorder for them (services/recorder/sessions.py) and learns from the whole episode."""
+    from services.recorder.service import RecorderService
+    recorder = started(RecorderService(bus, settings(tmp_path, "run")))
+    versions = collect(bus, "opal/t/models/learner.policy")
+    first, asking, *rest = policy_dialog("s1", "learner.policy")
+    try:
+        for message in (first, asking):  # no trainer runs yet
+            publish(bus, message)
+        wait_until(lambda: recorder.health()["recorded"] >= 2, message="the recorder heard them")
+        trainer = started(TrainerService(bus, settings(tmp_path, "run", train_schedule="barrier")))
+        try:
+            for message in rest:
+                publish(bus, message)
+            publish(bus, TrainBarrier(agent="learner", batch="b1", sessions=["s1"], policy="learner.policy"))
+            wait_until(lambda: versions, timeout=15)
+            assert versions[0].metrics["episodes"] == 1.0
+            assert trainer.health()["recovered"] == 2
+        finally:
+            trainer.stop()
+    finally:
+        recorder.stop()
+
+
 def test_a_policy_barrier_waits_for_a_guess_that_comes_after_its_outcome(tmp_path, bus):
     """The SystemAct (from the policy service) and the Outcome (from the edge) race."""
     import time

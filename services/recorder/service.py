@@ -1,4 +1,5 @@
-"""recorder on the bus: everything under opal/<ns>/** into MCAP files in <run_dir>."""
+"""recorder on the bus: everything under opal/<ns>/** into MCAP files in <run_dir>; recent dialogs'
+messages kept in memory too, for a restarted service asking what it missed (services/recorder/sessions.py)."""
 from __future__ import annotations
 
 import json
@@ -7,6 +8,7 @@ import queue
 
 from services.recorder.backup import BACKUP_PREFIX, RecorderBackup
 from services.recorder.mcap_log import RETRY_S, McapLog
+from services.recorder.sessions import QUERY, RecentSessions, session_of_query
 from services.runtime.service import RAW, Service
 
 
@@ -21,11 +23,17 @@ class RecorderService(Service):
                            max_duration_s=self.settings.log_max_s,
                            min_free_bytes=int(self.settings.min_free_mb * 1024 * 1024),
                            metadata={"ns": self.ns, "settings": json.dumps(self.settings.to_argv())})
+        self._keep_sessions()
         self.on("**", RAW, self._record)
+
+    def _keep_sessions(self) -> None:
+        self.sessions = RecentSessions()
+        self.serve(f"{QUERY}/*", lambda key, payload: self.sessions.reply(session_of_query(key)))
 
     failing = False  # a write failed and recording is paused
 
     def _record(self, payload: bytes, key: str) -> None:
+        self.sessions.add(key, payload)
         try:
             topic = self.log.write(key, payload)
             self.log.tick()
@@ -75,6 +83,7 @@ class RecorderBackupService(RecorderService):
         self._liveliness: queue.SimpleQueue = queue.SimpleQueue()  # filled on the transport's thread
         self._undeclare.append(self.bus.subscribe_liveliness(
             f"opal/{self.ns}/alive/recorder/*", lambda key, alive: self._liveliness.put((key, alive))))
+        self._keep_sessions()  # answers too: a recorder restarting has forgotten them
         self.on("**", RAW, self._record)
 
     def _recorders_changed(self) -> None:
@@ -85,6 +94,7 @@ class RecorderBackupService(RecorderService):
 
     def _record(self, payload: bytes, key: str) -> None:
         self._recorders_changed()
+        self.sessions.add(key, payload)
         self._guard_writes(key, lambda: self.backup.receive(key, payload))
 
     def idle(self) -> None:

@@ -52,7 +52,8 @@ _EDGE_SUBSCRIBE = ("dialog/*/system", "models/**", "trainer/committed/*", "error
 
 TABLE: dict[str, Grants] = {
     # recorder-backup joins as the recorder: the same rights, its own token, and it watches the recorder's
-    "recorder": _service("recorder", subscribe=("**",), doc="records every key of its namespace (and its backup)")
+    "recorder": _service("recorder", subscribe=("**",), serve=("recorder/sessions/*",),
+                         doc="records every key of its namespace (and its backup); tells what a session said")
     .merged(_service("recorder-backup", watch=("alive/recorder/*",))),
     "nlu": _service(
         "nlu", publish=("dialog/*/nlu",), subscribe=("dialog/*/user", "models/**"), query=("artifacts/**",),
@@ -74,7 +75,7 @@ TABLE: dict[str, Grants] = {
         subscribe=("dialog/*/nlu", "dialog/*/outcome", "dialog/*/candidates", "dialog/*/system", "dialog/*/hierarchy",
                    "labels", "trainer/barrier", "trainer/hierarchy-reset", "trainer/command-reset",
                    "trainer/command-barrier"),
-        serve=("artifacts/**",),
+        query=("recorder/sessions/*",), serve=("artifacts/**",),
         doc="answers, outcomes, episodes, barriers -> labels, models, commits; the only model source"),
     "simulator": Grants(
         publish=("errors", *_EDGE_PUBLISH, "trainer/command-reset", "trainer/command-barrier"),

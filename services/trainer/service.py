@@ -12,6 +12,9 @@ continuous (deployment: once `train_min_labels` new labels arrived, at most ever
 over; the simulator waits for the version that answers it). Model files are also served
 on opal/<ns>/artifacts/<name>/<version>, for services on other hosts. Runs in its own
 process, so it never blocks a dialog.
+
+A trainer restarted mid-batch missed the turns published while it was down; a barrier whose
+dialogs are not all in asks the recorder for them (services/recorder/sessions.py).
 """
 from __future__ import annotations
 
@@ -19,14 +22,16 @@ import copy
 import dataclasses
 import json
 import logging
+import math
 import os
 import re
+import threading
 import time
 from collections import OrderedDict
 
 import numpy as np
 
-from schemas.codec import decode, encode, to_plain
+from schemas.codec import DecodeError, decode, decode_envelope, encode, to_plain
 from schemas.messages import (Candidates, CommandBarrier, CommandReset, Committed, HierarchyCandidates, HierarchyReset,
                               Label, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding, valid_model_name)
 from services.grounding.attribute_net import AttributeNetSettings
@@ -41,6 +46,7 @@ from services.policy.episodes import episodes_from_messages
 from services.policy.hierarchical_learned import Condition
 from services.policy.oal import LEARNING_RATE
 from services.policy.reinforce import ReinforcePolicy
+from services.recorder.sessions import QUERY, messages_of_reply
 from services.runtime.service import Service
 from services.trainer.attribute_updates import pretrain
 from services.trainer.command_learning import CommandAgentModels, CommandDialogLog, learn_continuously
@@ -78,6 +84,8 @@ def dialog_number(session: str, sessions: list[str]) -> int:
 class TrainerService(Service):
     name = "trainer"
     BARRIER_WAIT_S = 10.0  # a barrier whose outcomes have not all arrived by then is served anyway
+    RECOVER_AFTER_S = 2.0  # a barrier's dialogs incomplete this long: ask the recorder what this trainer missed
+    RECOVER_EVERY_S = 10.0  # again this often while they stay incomplete (the recorder may be restarting too)
     OPEN_DIALOGS = 10_000  # policy-learning dialogs whose decisions are held until their outcome
 
     def setup(self) -> None:
@@ -91,6 +99,9 @@ class TrainerService(Service):
         self.new_labels: dict[str, int] = {}  # agent -> labels since its last retrain
         self.last_trained: dict[str, float] = {}
         self.barriers: list[tuple[float, TrainBarrier]] = []  # waiting for their dialogs' outcomes
+        self.asked_recorder: dict[str, float] = {}  # session -> when the recorder was last asked for it
+        self.recovered_batches: set[str] = set()  # policy barriers whose missed decisions were asked for
+        self.recovered = 0  # missed dialog messages the recorder gave back
         self.policies: dict[str, ReinforcePolicy] = {}  # learned dialog policies, by model name
         self.decisions: OrderedDict[str, dict] = OrderedDict()  # open policy-learning dialogs' messages
         self.last_turns: OrderedDict[str, int] = OrderedDict()  # finished ones: the turn of their guess
@@ -452,14 +463,92 @@ class TrainerService(Service):
             if f"{barrier.agent}|{barrier.batch}" in self.hierarchy_served or self._hierarchy_logged(barrier.sessions):
                 self.update_hierarchy(barrier)
                 return False
+            if time.monotonic() - since >= self.RECOVER_AFTER_S:
+                self._ask_recorder([s for s in barrier.sessions if not self._hierarchy_logged([s])])
             return True
         complete = self.labels.finished(barrier.sessions) and (not barrier.policy or self._decided(barrier.sessions))
         if complete or time.monotonic() - since > self.BARRIER_WAIT_S:
+            if barrier.policy and barrier.batch not in self.recovered_batches and \
+                    self.labels.policy_update(barrier.batch) is None:
+                gaps = self._without_episode(barrier.sessions)
+                if gaps:  # decisions made while this trainer was down: ask once, then learn
+                    self._ask_recorder(gaps, then=lambda: self.recovered_batches.add(barrier.batch), force=True)
+                    return True
             if barrier.policy:
                 self.update_policy(barrier)
             self.retrain(barrier.agent, barrier=barrier.batch)
             return False
         return True
+
+    # -- what a restart missed -------------------------------------------------------
+    def _without_episode(self, sessions: list[str]) -> list[str]:
+        """Policy-learning dialogs whose kept decisions make no whole episode (some were missed)."""
+        by_session: dict[str, list] = {}
+        for payload in self.labels.decisions(sessions):
+            message = decode(payload)
+            by_session.setdefault(message.state.session, []).append(message)
+        return sorted(s for s in set(sessions) if not episodes_from_messages(by_session.get(s, [])))
+
+    def _ask_recorder(self, sessions: list[str], then=None, force: bool = False) -> None:
+        """Ask the recorder (and its backup) for these dialogs' messages off the worker, at most once
+        per RECOVER_EVERY_S each (unless `force`); what comes back is handled on the worker as if
+        heard (`_heard_again`), then `then()` runs."""
+        now = time.monotonic()
+        due = sorted(s for s in set(sessions)
+                     if force or now - self.asked_recorder.get(s, -math.inf) >= self.RECOVER_EVERY_S)
+        if not due:
+            return
+        self.asked_recorder.update(dict.fromkeys(due, now))
+        log.info("asking the recorder for %d dialogs' messages this trainer missed", len(due))
+
+        def ask() -> None:
+            found: dict[bytes, str] = {}  # payload -> key: the recorder and its backup both answer
+            try:
+                for session in due:
+                    for _, reply in self.bus.query(f"opal/{self.ns}/{QUERY}/{session}", timeout=2.0):
+                        found.update((payload, key) for key, payload in messages_of_reply(reply) if payload not in found)
+            except Exception as exc:  # the bus closing: `then` still runs, a barrier never waits on this forever
+                log.warning("could not ask the recorder: %s", exc)
+            self.call_soon("trainer/recover", lambda: self._heard_again(found, then))
+        threading.Thread(target=ask, name="trainer-recover", daemon=True).start()
+
+    def _heard_again(self, found: dict[bytes, str], then=None) -> None:
+        """The recorder's copies of missed messages: chapter 6 turns and outcomes of dialogs a barrier
+        waits for, chapter 5 decisions of finished dialogs (kept like those heard after the outcome)."""
+        waiting = {s for _, barrier in self.barriers for s in barrier.sessions}
+        kept = 0
+        for payload in found:
+            try:
+                envelope = decode_envelope(payload)
+            except DecodeError:
+                continue
+            message, state = envelope.message, getattr(envelope.message, "state", None)
+            if envelope.replayed or state is None:
+                continue
+            if state.hierarchy is not None and state.session in waiting:
+                slot = "candidates" if isinstance(message, HierarchyCandidates) else "act"
+                if isinstance(message, Outcome) and state.session not in self.hierarchy_outcomes:
+                    self.hierarchy_outcomes[state.session] = message
+                elif isinstance(message, (HierarchyCandidates, SystemAct)) and \
+                        slot not in self.hierarchy_turns.get(state.session, {}).get(state.turn, {}):
+                    self._on_hierarchy_turn(message)
+                else:
+                    continue
+                kept += 1
+            elif isinstance(message, (Candidates, SystemAct)) and self._learns_policy(state) \
+                    and self.labels.finished([state.session]) \
+                    and not self.labels.has_decision(state.session, state.turn, message.KIND):
+                self.labels.keep_decisions(state.session, [(state.turn, message.KIND, payload)])
+                kept += 1
+        self.recovered += kept
+        log.info("the recorder had %d messages of %d dialogs; %d of them this trainer had missed",
+                 len(found), len({k.split("/")[3] for k in found.values()}), kept)
+        if then is not None:
+            then()
+        self._serve_barriers()
+
+    def health(self) -> dict:
+        return {**super().health(), "recovered": self.recovered}
 
     def idle(self) -> None:
         self._serve_barriers()
