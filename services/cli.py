@@ -189,6 +189,18 @@ def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
     return rows
 
 
+def service_state(row: dict) -> str:
+    """What an instance is doing, from its health: a Handoff it waits to confirm (`opal swap`, or a
+    forged one it drops after its timeout), a standby, a recorder paused on a full disk, or live."""
+    if row.get("handoff_pending"):
+        return "handoff pending"
+    if row.get("standby"):
+        return "standby"
+    if row.get("paused"):
+        return "paused (disk)"
+    return "no answer" if row.get("pid") is None else "live"
+
+
 def cmd_status(args) -> int:
     try:
         rows, missing = status(_deployment_settings(args)), NoServices(args.ns)
@@ -199,11 +211,12 @@ def cmd_status(args) -> int:
     if args.json:
         print(json.dumps({"services": rows}))
     elif rows:
-        print(f"{'service':15s} {'instance':24s} {'pid':>7s} {'uptime_s':>9s} {'handled':>8s} {'errors':>6s}  models")
+        print(f"{'service':15s} {'instance':24s} {'pid':>7s} {'state':15s} {'uptime_s':>9s} {'handled':>8s} "
+              f"{'errors':>6s}  models")
         for row in rows:
             models = ", ".join(f"{k}@{v}" for k, v in row["models"].items()) or "-"
-            print(f"{row['service']:15s} {row['instance']:24s} {row['pid'] or '?':>7} {row['uptime_s'] or 0:>9.1f} "
-                  f"{row.get('handled', 0):>8} {row.get('errors', 0):>6}  {models}")
+            print(f"{row['service']:15s} {row['instance']:24s} {row['pid'] or '?':>7} {service_state(row):15s} "
+                  f"{row['uptime_s'] or 0:>9.1f} {row.get('handled', 0):>8} {row.get('errors', 0):>6}  {models}")
     return 0 if rows else 1
 
 

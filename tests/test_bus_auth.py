@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import msgpack
 import pytest
 
 from schemas.codec import encode
@@ -194,6 +195,7 @@ def test_a_forged_handoff_costs_nlu_one_error_and_no_dialog(deployment):
     """Even from the one identity allowed to publish Handoffs: nlu holds its turns until the named
     successor proves live, drops the Handoff with one BusError, and answers every turn."""
     from schemas.codec import decode
+    from services.cli import service_state
     from services.runtime.launch import live_services
     from services.simulator.client import DialogClient
     from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
@@ -209,6 +211,11 @@ def test_a_forged_handoff_costs_nlu_one_error_and_no_dialog(deployment):
         time.sleep(0.5)  # the subscription reaches the router
         forged = Handoff(service="nlu", old_instance=instance, new_instance="ghost", at_ns=time.time_ns())
         swap.publish(forged.key(ns), encode(forged))
+
+        def nlu_state() -> str:
+            replies = edge.query(f"opal/{ns}/health/nlu/{instance}", timeout=2.0)
+            return service_state(msgpack.unpackb(replies[0][1])) if replies else "no answer"
+        wait_until(lambda: nlu_state() == "handoff pending", 3, message="`opal status` showing the pending Handoff")
         client = DialogClient(edge, ns)
         try:
             [plan] = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=1, seed=3))
@@ -219,3 +226,4 @@ def test_a_forged_handoff_costs_nlu_one_error_and_no_dialog(deployment):
         assert outcome.state.turn >= 1
         dropped = [e for e in drain(errors) if e.service == "nlu" and "Handoff" in e.error]
         assert len(dropped) == 1 and "ghost not live" in dropped[0].error
+        assert nlu_state() == "live"

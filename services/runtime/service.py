@@ -231,6 +231,7 @@ class Service:
                 "host": socket.gethostname(), "uptime_s": round(time.time() - self.started, 3),
                 "models": dict(self.models), "handled": self.handled, "errors": self.errors, "quieted": self.quieted,
                 "skipped": self.skipped, "replayed": self.replayed, "inbox": self._inbox.qsize(), "standby": self.active_from_ns == math.inf,
+                "handoff_pending": self._pending_handoff is not None,
                 "active_from_ns": stamp(self.active_from_ns), "active_until_ns": stamp(self.active_until_ns)}
 
     # -- lifecycle ------------------------------------------------------------
