@@ -148,6 +148,10 @@ def _add_bus_arguments(parser: argparse.ArgumentParser, bus_help: str) -> None:
     parser.add_argument("--bus", action="store_true", help=bus_help)
     parser.add_argument("--concurrency", type=int, default=8, help="--bus: dialogs of a batch run at once (default: 8)")
     parser.add_argument("--timeout", type=float, default=180.0, help="--bus: seconds to wait for the services")
+    parser.add_argument("--trainer-timeout", type=float, default=600.0,
+                        help="--bus: seconds a stalled trainer is waited for (saying so every 10 s) before the "
+                             "experiment gives up and writes results.json with the batches that finished, marked "
+                             "incomplete (default: 600)")
 
 
 def _service_list(text: str) -> tuple[str, ...]:

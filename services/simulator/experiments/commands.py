@@ -294,8 +294,26 @@ def dialog_rows(dialogs: list[CommandDialog]) -> list[dict]:
              "gave_up": d.gave_up, "dialog": [[act.kind, text] for act, text in d.turns]} for d in dialogs]
 
 
-def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> dict:
-    """Bring up the services in a fresh namespace, run every agent through them, stop them."""
+def results_document(config: CommandExperiment, results: dict, bus: bool, progress: list[dict] | None = None,
+                     gave_up=None) -> dict:
+    """results.json: the rows and test dialogs of the agents that finished (every agent, unless the
+    experiment gave up: then also why, and `progress`, every batch started and which dialogs ended)."""
+    from services.simulator.experiments.partial import partial_fields
+    document = {"experiment": "commands", "complete": gave_up is None, "bus": bus, "config": config.__dict__,
+                "setup": results.get("setup"), "rows": summary_rows(results) if "initial_recall" in results else [],
+                "test_dialogs": {name: dialog_rows(measured["test"][10])
+                                 for name, measured in results.get("agents", {}).items()}}
+    if progress is not None:
+        document["progress"] = progress
+    if gave_up is not None:
+        document.update(partial_fields(gave_up))
+    return document
+
+
+def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> tuple[dict, list[dict]]:
+    """Bring up the services in a fresh namespace, run every agent through them, stop them. Returns
+    the results and the progress of every batch; GaveUp when a service stopped answering (its
+    `results`: the parts that were over)."""
     import sys
     import time
     from pathlib import Path
@@ -304,6 +322,7 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> dic
     from services.runtime.launch import stop_supervisor, wait_live
     from services.simulator.client import DialogClient
     from services.simulator.experiments.commands_bus import run_on_services
+    from services.simulator.experiments.partial import GaveUp, Ledger
     from services.trainer.model_store import ModelStore
 
     if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
@@ -313,17 +332,23 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> dic
     settings = _settings(args)
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
     bring_up(settings, args.timeout)
+    ledger, results = Ledger(), {}
     try:
         with _bus(settings) as bus:
             wait_live(bus, settings.ns, timeout=args.timeout)
-            client = DialogClient(bus, settings.ns)
+            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
             try:
-                return run_on_services(client, ModelStore(settings.run_dir / "models"), CommandDomain(world), config,
-                                       f"c{time.strftime('%H%M%S')}", args.concurrency, tick, args.timeout)
+                run_on_services(client, ModelStore(settings.run_dir / "models"), CommandDomain(world), config,
+                                f"c{time.strftime('%H%M%S')}", args.concurrency, tick, args.timeout, ledger, results)
+            except GaveUp as exc:
+                exc.results = results
+                raise
             finally:
                 client.shutdown()
     finally:
+        print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
         stop_supervisor(settings.ns)
+    return results, ledger.progress()
 
 
 def run_cli(args) -> int:
@@ -335,6 +360,7 @@ def run_cli(args) -> int:
     from rich.table import Table
 
     from services.progress import progress_bar
+    from services.simulator.experiments.partial import GaveUp
     from services.worlds.office import OfficeError
 
     try:
@@ -349,17 +375,25 @@ def run_cli(args) -> int:
                                heldout_commands=sizes["heldout"], imitation_dialogs=sizes["imitation"],
                                seed=args.seed, agents=tuple(args.agents), test_users=args.test_users)
     total = len(config.agents) * (config.batches * config.batch_size + 2 * config.test_dialogs)
+    gave_up, progress = None, None
     with progress_bar(total=total + (config.imitation_dialogs if args.bus else 0), desc="dialogs", unit="dialog",
               file=sys.stderr) as bar:
-        results = (run_on_bus(args, world, config, lambda: bar.update(1)) if args.bus else
-                   run_experiment(world, config, lambda: bar.update(1)))
-    rows = summary_rows(results)
-    setup = results["setup"]
+        if args.bus:
+            try:
+                results, progress = run_on_bus(args, world, config, lambda: bar.update(1))
+            except GaveUp as exc:  # a service stopped answering: keep and report the agents that finished
+                gave_up, results, progress = exc, exc.results, exc.ledger.progress()
+        else:
+            results = run_experiment(world, config, lambda: bar.update(1))
+    rows = summary_rows(results) if "initial_recall" in results else []  # none before the setup was over
+    setup = results.get("setup")
     console = Console(width=130)
-    console.print(f"office: {len(world.people)} people, {len(world.places)} places, {len(world.items)} items; "
-                  f"{setup['train_goals']} training goals, {setup['test_goals']} unseen test goals; "
-                  f"{setup['seed_pairs']} seed pairs; KTD-Q agrees with the static policy on "
-                  f"{setup['imitation_agreement']:.0%} of its turns (static success {setup['static_success']:.2f})")
+    if setup is not None:
+        console.print(f"office: {len(world.people)} people, {len(world.places)} places, {len(world.items)} items; "
+                      f"{setup['train_goals']} training goals, {setup['test_goals']} unseen test goals; "
+                      f"{setup['seed_pairs']} seed pairs; KTD-Q agrees with the static policy on "
+                      f"{setup['imitation_agreement']:.0%} of its turns (static success "
+                      f"{setup['static_success']:.2f})")
 
     def p(value) -> str:
         return "-" if value is None else f"{value:.2g}"
@@ -383,10 +417,17 @@ def run_cli(args) -> int:
         for row in rows:
             table.add_row(row["agent"], *cells(row))
         console.print(table)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        dialogs = {name: dialog_rows(measured["test"][10]) for name, measured in results["agents"].items()}
-        Path(args.json).write_text(json.dumps({"experiment": "commands", "bus": bool(args.bus),
-                                               "config": config.__dict__, "setup": setup,
-                                               "rows": rows, "test_dialogs": dialogs}, indent=2, default=list))
+    if gave_up is not None:
+        console.print(f"INCOMPLETE: gave up ({gave_up}); the tables have the agents that finished. Finished:")
+        for line in gave_up.ledger.summary(lambda part: f"  {part['agent']}"):
+            console.print(line)
+    document = results_document(config, results, bool(args.bus), progress, gave_up)
+    targets = ([Path(args.run_dir) / "results.json"] if args.bus else []) + ([args.json] if args.json else [])
+    for target in targets:
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        Path(target).write_text(json.dumps(document, indent=2, default=list))
+    if gave_up is not None:
+        print(f"opal experiment commands: gave up ({gave_up}); {targets[-1]} has the batches that finished, "
+              f"marked incomplete", file=sys.stderr)
+        return 1
     return 0

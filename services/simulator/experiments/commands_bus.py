@@ -10,28 +10,29 @@ same.
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 from schemas.messages import CommandBarrier, CommandReset, DialogState, ModelVersion, Outcome, SystemAct, UserTurn
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import parser_model
 from services.simulator.experiments.commands import (AGENTS, CommandDialog, CommandDomain, CommandExperiment,
                                                       dialog_state, draw_goals, heldout_commands, play_dialog,
                                                       recall, split_goals)
+from services.simulator.experiments.partial import Ledger
 from services.trainer.model_store import command_policy_model
 
 MODEL_SERVICES = {"parser": ["nlu"], "policy": ["policy"]}
 
 
 class BusAgent:
+    """`timeout`: how long a turn is waited for; the trainer (resets, barriers, stored labels) is
+    waited for as long as the client's trainer_timeout."""
+
     def __init__(self, client, domain: CommandDomain, agent: str, timeout: float):
         self.client, self.domain, self.agent, self.timeout = client, domain, agent, timeout
         self.announced: dict[str, ModelVersion] = {}  # "parser" / "policy" -> the version in use
 
     def _await(self, request, batch: str) -> None:
         names = {"parser": parser_model(self.agent), "policy": command_policy_model(self.agent)}
-        announced = self.client.await_versions(request, batch, {names[m]: MODEL_SERVICES[m] for m in names},
-                                               self.timeout)
+        announced = self.client.await_versions(request, batch, {names[m]: MODEL_SERVICES[m] for m in names})
         self.announced = {m: announced[name] for m, name in names.items()}
 
     def reset(self, goals: list[int], policy_from: str = "") -> None:
@@ -63,40 +64,58 @@ class BusAgent:
             client.close(session)
         if report:
             client.report(Outcome(state=dialog.state, target=-1, guess=-1, success=dialog.success,
-                                  gave_up=dialog.gave_up), timeout=self.timeout)
+                                  gave_up=dialog.gave_up))
         return dialog
 
 
 def run_on_services(client, store, domain: CommandDomain, config: CommandExperiment, run_id: str,
-                    concurrency: int = 8, tick=lambda: None, timeout: float = 180.0) -> dict:
-    """`run_experiment` with every dialog through the services and every model from the trainer."""
+                    concurrency: int = 8, tick=lambda: None, timeout: float = 180.0, ledger: Ledger | None = None,
+                    results: dict | None = None) -> dict:
+    """`run_experiment` with every dialog through the services and every model from the trainer.
+    `timeout`: how long a turn is waited for. Each batch is recorded in `ledger`, and `results`
+    filled in as each part (the setup, an agent) is over; GaveUp when a service stops answering."""
+    ledger = ledger or Ledger()
+    results = {} if results is None else results
+    try:
+        return _run_agents(client, store, domain, config, run_id, concurrency, tick, timeout, ledger, results)
+    except BaseException as exc:
+        ledger.fail(exc)
+        ledger.raise_failure([exc])
+        raise
+
+
+def _run_agents(client, store, domain, config, run_id, concurrency, tick, timeout, ledger, results) -> dict:
     world = domain.world
     train_goals, test_goals = split_goals(world, config.seed)
     goal_ids = [domain.space.index[g] for g in train_goals]
 
-    def batch(agent: BusAgent, goals, seeds, sessions, static: bool, explore: bool, beam_size: int = 10,
-              report: bool = True, users=None) -> list[CommandDialog]:
+    def batch(agent: BusAgent, part: dict, phase: str, number: int, goals, seeds, sessions, static: bool,
+              explore: bool, beam_size: int = 10, report: bool = True, users=None):
+        started = ledger.batch(part, phase, number, len(goals))
+
         def one(i: int) -> CommandDialog:
             dialog = agent.dialog(goals[i], seeds[i], sessions[i], static, explore, beam_size, report, users)
             tick()
             return dialog
-        with ThreadPoolExecutor(concurrency) as pool:
-            return list(pool.map(one, range(len(goals))))
+        return started, ledger.run(started, one, concurrency,
+                                   lambda i, outcome: CommandDialog(goals[i], outcome.state, outcome.gave_up))
 
     # the initial agent: the seed parser, and KTD-Q imitating the static policy's dialogs
     imitation = BusAgent(client, domain, f"{run_id}-imitation", timeout)
-    imitation.reset(goal_ids)
+    ledger.wait(lambda: imitation.reset(goal_ids))
     seed_pairs = imitation.announced["parser"].metrics["seed_pairs"]
     goals = draw_goals(train_goals, config.imitation_dialogs, f"{config.seed}/imitate")
     sessions = [f"{imitation.agent}-d{n:04d}" for n in range(len(goals))]
-    static_dialogs = batch(imitation, goals, [f"{config.seed}/imitate/{n}" for n in range(len(goals))], sessions,
-                           static=True, explore=False)
-    imitation.barrier(f"{imitation.agent}/imitate", sessions, parser=False, policy="imitate")
+    imitated, static_dialogs = batch(imitation, {"agent": "imitation"}, "imitation", 0, goals,
+                                     [f"{config.seed}/imitate/{n}" for n in range(len(goals))], sessions,
+                                     static=True, explore=False)
+    ledger.barrier(imitated, lambda: imitation.barrier(f"{imitation.agent}/imitate", sessions, parser=False,
+                                                       policy="imitate"))
     heldout = heldout_commands(domain, test_goals, config)
-    results = {"setup": {"seed_pairs": int(seed_pairs),
-                         "static_success": sum(d.success for d in static_dialogs) / max(1, len(static_dialogs)),
-                         "imitation_agreement": imitation.announced["policy"].metrics["policy_agreement"],
-                         "train_goals": len(train_goals), "test_goals": len(test_goals)}, "agents": {}}
+    results.update({"setup": {"seed_pairs": int(seed_pairs),
+                              "static_success": sum(d.success for d in static_dialogs) / max(1, len(static_dialogs)),
+                              "imitation_agreement": imitation.announced["policy"].metrics["policy_agreement"],
+                              "train_goals": len(train_goals), "test_goals": len(test_goals)}, "agents": {}})
     initial_parser = imitation.parser(store)
     results["initial_recall"] = {k: recall(initial_parser, domain.kb, heldout, k) for k in (1, 10)}
     train_draws = [draw_goals(train_goals, config.batch_size, f"{config.seed}/train/{b}") for b in range(config.batches)]
@@ -104,24 +123,27 @@ def run_on_services(client, store, domain: CommandDomain, config: CommandExperim
     for name in config.agents:
         schedule = AGENTS[name]
         agent = BusAgent(client, domain, f"{run_id}-{name}", timeout)
-        agent.reset(goal_ids, policy_from=imitation.agent)
+        ledger.wait(lambda: agent.reset(goal_ids, policy_from=imitation.agent))
         every, per_batch = [], []
         for b, goals in enumerate(train_draws):
             sessions = [f"{agent.agent}-b{b:03d}-d{n:04d}" for n in range(len(goals))]
-            new = batch(agent, goals, [f"{config.seed}/train/{b}/{n}" for n in range(len(goals))], sessions,
-                        static=False, explore=schedule["policy"])
+            trained, new = batch(agent, {"agent": name}, "training", b, goals,
+                                 [f"{config.seed}/train/{b}/{n}" for n in range(len(goals))], sessions,
+                                 static=False, explore=schedule["policy"])
             every += sessions
             per_batch.append(sum(d.success for d in new) / len(new))
             if schedule["when"] == "batch" or b == config.batches - 1:
                 learning = sessions if schedule["when"] == "batch" else every
-                agent.barrier(f"{agent.agent}/b{b}", learning, parser=schedule["parser"],
-                              policy="learn" if schedule["policy"] else "")
+                ledger.barrier(trained, lambda: agent.barrier(f"{agent.agent}/b{b}", learning,
+                                                              parser=schedule["parser"],
+                                                              policy="learn" if schedule["policy"] else ""))
         tested = {}
         for beam_size in (10, 1):
             sessions = [f"{agent.agent}-test{beam_size}-d{n:04d}" for n in range(len(test_draws))]
-            tested[beam_size] = batch(agent, test_draws, [f"{config.seed}/test/{n}" for n in range(len(test_draws))],
-                                      sessions, static=False, explore=False, beam_size=beam_size, report=False,
-                                      users=domain.test_users(config))
+            _, tested[beam_size] = batch(agent, {"agent": name, "beam_size": beam_size}, "testing", 0, test_draws,
+                                         [f"{config.seed}/test/{n}" for n in range(len(test_draws))], sessions,
+                                         static=False, explore=False, beam_size=beam_size, report=False,
+                                         users=domain.test_users(config))
         parser = agent.parser(store)
         results["agents"][name] = {"train_success": per_batch, "test": tested,
                                    "recall": {k: recall(parser, domain.kb, heldout, k) for k in (1, 10)}}

@@ -11,7 +11,6 @@ learned levels learn), training and testing, in batches of dialogs (`run_phase`,
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -328,16 +327,19 @@ def requested_condition(args) -> Condition:
     return condition
 
 
-def run_on_services(args, settings, world, labels, pools, configs, runs, sensitive, on_dialog) -> dict:
+def run_on_services(args, settings, world, labels, pools, configs, runs, sensitive, on_dialog
+                    ) -> tuple[dict, list[dict]]:
     """Bring up the services in a fresh namespace, run every condition through them side by
-    side (each its own agent), stop them."""
+    side (each its own agent), stop them. Returns each run's test batches and the progress of
+    every batch; GaveUp (its ledger: what finished) when a service stops answering in time."""
     import sys
     import time
 
     from services.cli import _bus, bring_up
     from services.runtime.launch import stop_supervisor, wait_live
     from services.simulator.client import DialogClient
-    from services.simulator.experiments.hierarchical_bus import run_condition_on_bus
+    from services.simulator.experiments.hierarchical_bus import condition_labels, run_condition_on_bus
+    from services.simulator.experiments.partial import Ledger
 
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
     stamp = time.strftime("%H%M%S")
@@ -345,16 +347,43 @@ def run_on_services(args, settings, world, labels, pools, configs, runs, sensiti
     try:
         with _bus(settings) as bus:
             wait_live(bus, settings.ns, timeout=args.timeout)
-            client = DialogClient(bus, settings.ns)
-            with ThreadPoolExecutor(len(runs)) as pool:
-                futures = {(c, noise): pool.submit(run_condition_on_bus, client, world, labels, pools, configs[noise],
-                                                   c, f"h{stamp}{'n' if noise else ''}", sensitive, args.concurrency,
-                                                   on_dialog) for c, noise in runs}
-                results = {run: future.result()["testing"] for run, future in futures.items()}
-            client.shutdown()
+            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
+            ledger = Ledger()
+            try:
+                done = ledger.join([lambda c=c, noise=noise: run_condition_on_bus(
+                    client, world, labels, pools, configs[noise], c, f"h{stamp}{'n' if noise else ''}", sensitive,
+                    args.concurrency, on_dialog, ledger=ledger, recorded_as=condition_labels(c, noise))
+                    for c, noise in runs])
+            finally:
+                client.shutdown()
     finally:
+        print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
         stop_supervisor(settings.ns)
-    return results
+    return {run: result["testing"] for run, result in zip(runs, done)}, ledger.progress()
+
+
+def finished_testing(ledger, runs) -> dict:
+    """Each run's testing batches whose every dialog ended, from the ledger of an experiment that gave up."""
+    from services.simulator.experiments.hierarchical_bus import condition_labels
+    return {(c, noise): [b.results() for b in ledger.finished("testing", **condition_labels(c, noise))]
+            for c, noise in runs}
+
+
+def result_rows(results: dict[tuple[Condition, bool], list[list[HierarchicalDialog]]], test_batches: int
+                ) -> tuple[list[dict], list[dict]]:
+    """results.json's rows (each condition's final test batch, Welch's test against the best) and
+    batches (every test batch). A condition with fewer than `test_batches` (an experiment that gave
+    up) has its batches listed but no row: it has no final batch."""
+    rows, per_batch = [], []
+    for noise in (False, True):
+        finals = {c: b[-1] for (c, n), b in results.items() if n == noise and len(b) == test_batches}
+        p_values = not_worse_than_best(finals) if finals else {}
+        for condition, final in finals.items():
+            rows.append({**batch_row(condition, final), "noise": noise, "p_worse_than_best": p_values[condition],
+                         "not_worse_than_best": p_values[condition] >= 0.05})
+        per_batch += [{**batch_row(c, batch, number), "noise": noise} for (c, n), b in results.items() if n == noise
+                      for number, batch in enumerate(b, start=1)]
+    return rows, per_batch
 
 
 def run_cli(args) -> int:
@@ -369,6 +398,7 @@ def run_cli(args) -> int:
 
     from services.progress import progress_bar
     from services.runtime.service import Settings
+    from services.simulator.experiments.partial import GaveUp, partial_fields
     from services.worlds.context import world_and_features
 
     if args.bus:
@@ -413,10 +443,14 @@ def run_cli(args) -> int:
     results: dict[tuple[Condition, bool], list[list[HierarchicalDialog]]] = {}
     total = sum(configs[noise].dialogs(c) for c, noise in runs)
     started = time.monotonic()
+    gave_up, progress = None, None
     with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
         if args.bus:
-            results = run_on_services(args, settings, world, labels, pools, configs, runs, sensitive,
-                                      lambda: bar.update(1))
+            try:
+                results, progress = run_on_services(args, settings, world, labels, pools, configs, runs, sensitive,
+                                                    lambda: bar.update(1))
+            except GaveUp as exc:  # a service stopped answering: keep and report what finished
+                gave_up, results, progress = exc, finished_testing(exc.ledger, runs), exc.ledger.progress()
         else:
             for noise in (False, True):
                 conditions = [c for c, n in runs if n == noise]
@@ -425,19 +459,10 @@ def run_cli(args) -> int:
                                              args.jobs, lambda: bar.update(1))
                     results.update({(c, noise): b for c, b in batches.items()})
     wall_s = time.monotonic() - started
-    print(f"{'over the services' if args.bus else 'in-process'}: {total} dialogs in {wall_s:.0f} s", file=sys.stderr)
+    ran = total if gave_up is None else sum(len(b.ended) for b in gave_up.ledger.batches)
+    print(f"{'over the services' if args.bus else 'in-process'}: {ran} dialogs in {wall_s:.0f} s", file=sys.stderr)
 
-    rows, per_batch = [], []
-    for noise in (False, True):
-        finals = {c: b[-1] for (c, n), b in results.items() if n == noise}
-        if not finals:
-            continue
-        p_values = not_worse_than_best(finals)
-        for condition, final in finals.items():
-            rows.append({**batch_row(condition, final), "noise": noise, "p_worse_than_best": p_values[condition],
-                         "not_worse_than_best": p_values[condition] >= 0.05})
-            per_batch += [{**batch_row(condition, batch, number), "noise": noise}
-                          for number, batch in enumerate(results[condition, noise], start=1)]
+    rows, per_batch = result_rows(results, config.test_batches)
     title = ("Table 7.1 analogue: static vs learned, without and with answer noise" if human else
              "Table 6.1 analogue" if args.grid else "Hierarchical policy, final test batch")
     table = Table(title=f"{title} ({settings.world}; * = not significantly worse than the best, Welch p >= 0.05)")
@@ -450,20 +475,35 @@ def run_cli(args) -> int:
                       f"{row['avg_dialog_length']:.2f}", f"{row['avg_return']:.1f}", f"{row['clarifications']:.2f}",
                       f"{row['label_queries']:.2f}", f"{row['example_queries']:.2f}", f"{row['p_worse_than_best']:.3f}")
     Console(width=130).print(table)
+    if gave_up is not None:
+        print(f"INCOMPLETE: gave up ({gave_up}); the table has the conditions whose test batches all finished. "
+              f"Finished:")
+        for line in gave_up.ledger.summary(lambda c: f"  D {c['decision']} / C {c['clarification']} / AL {c['al']}"
+                                                     f"{' (noise)' if c['noise'] else ''}"):
+            print(line)
     if args.plots:
-        shown = {c: b for (c, n), b in results.items() if not n}
+        shown = {c: b for (c, n), b in results.items() if not n and b}
         if args.grid:  # the figures of the best condition and the static ones
             best = max(shown, key=lambda c: np.mean([d.success for d in shown[c][-1]]))
             shown = {c: shown[c] for c in dict.fromkeys([best, Condition(), Condition().without_clarification()])
                      if c in shown}
         for path in plot_testing(shown, args.plots):
             print(f"wrote {path}", file=sys.stderr)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({
-            "experiment": "hierarchical", "setup": args.setup, "world": settings.world, "seed": config.seed,
-            "bus": args.bus, "wall_time_s": wall_s,
-            "rows": rows, "batches": per_batch, "sensitive": [world.attributes[w] for w in sensitive],
-            "attribute_net": {"val_mean_f1": pretrained.validation["mean_f1"],
-                              "test_mean_f1": pretrained.test["mean_f1"]}}, indent=2))
+    document = {"experiment": "hierarchical", "complete": gave_up is None, "setup": args.setup,
+                "world": settings.world, "seed": config.seed, "bus": args.bus, "wall_time_s": wall_s,
+                "rows": rows, "batches": per_batch, "sensitive": [world.attributes[w] for w in sensitive],
+                "attribute_net": {"val_mean_f1": pretrained.validation["mean_f1"],
+                                  "test_mean_f1": pretrained.test["mean_f1"]}}
+    if args.bus:
+        document["progress"] = progress
+    if gave_up is not None:
+        document.update(partial_fields(gave_up))
+    targets = ([settings.run_dir / "results.json"] if args.bus else []) + ([args.json] if args.json else [])
+    for target in targets:
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        Path(target).write_text(json.dumps(document, indent=2))
+    if gave_up is not None:
+        print(f"opal experiment hierarchical: gave up ({gave_up}); {targets[-1]} has the batches that finished, "
+              f"marked incomplete", file=sys.stderr)
+        return 1
     return 0

@@ -15,7 +15,6 @@ happens in the same order, so a condition gives the in-process experiment's dial
 from __future__ import annotations
 
 import dataclasses
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -23,7 +22,8 @@ from schemas.messages import DialogState, HierarchyReset, HierarchyState, Outcom
 from services.grounding.attribute_belief import description_attributes
 from services.policy.hierarchical_learned import Condition
 from services.runtime.seeding import turn_rng
-from services.simulator.experiments.hierarchical import HierarchicalDialog, HierarchicalExperiment
+from services.simulator.experiments.hierarchical import DialogSettings, HierarchicalDialog, HierarchicalExperiment
+from services.simulator.experiments.partial import Ledger
 from services.trainer.hierarchy_model import hierarchy_model
 
 HIERARCHY_SERVICES = ["grounding", "selection", "policy"]  # every one acts with "<agent>.hierarchy"
@@ -71,15 +71,9 @@ def run_dialog_on_bus(client, world, labels: np.ndarray, pools: dict, config: Hi
             act = client.wait_act(session, timeout)
             h = act.state.hierarchy
             if act.act == "guess":
-                success = act.guess == target
-                client.report(Outcome(state=act.state, target=target, guess=act.guess, success=success))
-                kinds = [q.kind for q in h.asked]
-                turns = act.state.turn + 1
-                reward = (settings.correct if success else settings.wrong) + settings.query * (turns - 1)
-                return HierarchicalDialog(success, turns, reward, target in h.test_images, kinds.count("clarify"),
-                                          kinds.count("label"), kinds.count("example"),
-                                          [(lab.image, lab.attribute, lab.value) for lab in h.labels],
-                                          list(h.described), target)
+                outcome = Outcome(state=act.state, target=target, guess=act.guess, success=act.guess == target)
+                client.report(outcome)
+                return finished_dialog(outcome, settings)
             train_images = pools[split]["classifier-train"][h.train_positions]
             answer = answer_text(h.pending, labels, target, train_images, config.noise,
                                  turn_rng(seed, act.state.turn, "answer"))
@@ -88,11 +82,28 @@ def run_dialog_on_bus(client, world, labels: np.ndarray, pools: dict, config: Hi
         client.close(session)
 
 
+def finished_dialog(outcome: Outcome, settings: DialogSettings) -> HierarchicalDialog:
+    """The dialog as the in-process experiment records it, from its outcome."""
+    h = outcome.state.hierarchy
+    kinds = [q.kind for q in h.asked]
+    turns = outcome.state.turn + 1
+    reward = (settings.correct if outcome.success else settings.wrong) + settings.query * (turns - 1)
+    return HierarchicalDialog(outcome.success, turns, reward, outcome.target in h.test_images, kinds.count("clarify"),
+                              kinds.count("label"), kinds.count("example"),
+                              [(lab.image, lab.attribute, lab.value) for lab in h.labels], list(h.described),
+                              outcome.target)
+
+
 def run_condition_on_bus(client, world, labels: np.ndarray, pools: dict, config: HierarchicalExperiment,
                          condition: Condition, run_id: str, sensitive: list[int], concurrency: int = 8,
-                         on_dialog=lambda: None, timeout: float = 300.0) -> dict[str, list[list[HierarchicalDialog]]]:
+                         on_dialog=lambda: None, timeout: float | None = None, ledger: Ledger | None = None,
+                         recorded_as: dict | None = None) -> dict[str, list[list[HierarchicalDialog]]]:
     """The phases of `run_condition` through the services: the trainer resets the agent at the
-    start of initialisation (learned conditions) and of testing, and learns after every batch."""
+    start of initialisation (learned conditions) and of testing, and learns after every batch.
+    `timeout`: how long the trainer is waited for (default: the client's trainer_timeout). Every
+    batch is recorded in `ledger` (labelled with `recorded_as`, default: the condition) as it goes."""
+    ledger = ledger or Ledger()
+    recorded_as = recorded_as or condition_labels(condition)
     agent = f"{run_id}-{condition.decision}-{condition.clarification}-{condition.al}"
     model = hierarchy_model(agent)
     settings = config.dialog
@@ -109,21 +120,27 @@ def run_condition_on_bus(client, world, labels: np.ndarray, pools: dict, config:
                                    split_fractions=list(config.split_fractions), sensitive=list(sensitive),
                                    pretrain_epochs=config.classifier.epochs,
                                    rewards=[settings.correct, settings.wrong, settings.query])
-            client.await_versions(reset, reset.request, {model: HIERARCHY_SERVICES}, timeout)
+            ledger.wait(lambda: client.await_versions(reset, reset.request, {model: HIERARCHY_SERVICES}, timeout))
         done = []
         for number in range(batches):
+            batch = ledger.batch(recorded_as, phase, number, config.batch_size)
+            sessions = [f"{agent}-{phase[:4]}{number}-d{i:03d}" for i in range(config.batch_size)]
+
             def one(i: int) -> HierarchicalDialog:
                 dialog = run_dialog_on_bus(client, world, labels, pools, config, agent, phase, split,
-                                           f"{config.seed}/{phase}/{number}/{i}",
-                                           f"{agent}-{phase[:4]}{number}-d{i:03d}", sensitive)
+                                           f"{config.seed}/{phase}/{number}/{i}", sessions[i], sensitive)
                 on_dialog()
                 return dialog
-            with ThreadPoolExecutor(concurrency) as pool:
-                batch = list(pool.map(one, range(config.batch_size)))
-            sessions = [f"{agent}-{phase[:4]}{number}-d{i:03d}" for i in range(config.batch_size)]
+            done.append(ledger.run(batch, one, concurrency, lambda i, outcome: finished_dialog(outcome, settings)))
             batch_id = f"{config.seed}/{phase}/{number}"
-            client.await_versions(TrainBarrier(agent=agent, batch=batch_id, sessions=sessions, policy=model),
-                                  batch_id, {model: HIERARCHY_SERVICES}, timeout)
-            done.append(batch)
+            ledger.barrier(batch, lambda: client.await_versions(
+                TrainBarrier(agent=agent, batch=batch_id, sessions=sessions, policy=model), batch_id,
+                {model: HIERARCHY_SERVICES}, timeout))
         results[phase] = done
     return results
+
+
+def condition_labels(condition: Condition, noise: bool = False) -> dict:
+    """How results.json names a condition's batches."""
+    return {"decision": condition.decision, "clarification": condition.clarification, "al": condition.al,
+            "noise": noise}

@@ -40,6 +40,7 @@ from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
 from services.selection.neighbours import ObjectIndex
 from services.simulator.experiments.oal_rounds import DialogPlan
 from services.simulator.experiments.oal_rounds import run_dialog as run_bus_dialog
+from services.simulator.experiments.partial import GaveUp, Ledger, partial_fields
 from services.simulator.users import SimulatedUser
 from services.trainer.model_store import policy_model
 
@@ -370,11 +371,13 @@ def plan_batch(world, pools: dict, config: PolicyExperiment, seed: int, phase: s
 
 
 def run_condition_on_bus(client, world, split, config: PolicyExperiment, condition: str, seed: int, run_id: str,
-                         concurrency: int = 8, on_dialog=lambda: None) -> dict[str, list[tuple[bool, int]]]:
+                         concurrency: int = 8, on_dialog=lambda: None, ledger: Ledger | None = None
+                         ) -> dict[str, list[tuple[bool, int]]]:
     """The phases of `run_condition` through the services: the policy service acts (the learned
     policy with the weights the trainer last announced), the trainer updates the policy from the
     batch's logged episodes at each barrier. The static policy learns nothing, so it runs the
-    testing phase only."""
+    testing phase only. Every batch is recorded in `ledger` as it goes."""
+    ledger = ledger or Ledger()
     agent = f"{run_id}-{condition}-s{seed}"
     policy = "static" if condition == "static" else policy_model(agent)
     user = SimulatedUser(world)
@@ -387,35 +390,48 @@ def run_condition_on_bus(client, world, split, config: PolicyExperiment, conditi
         name = f"{agent}-test" if phase == "testing" else agent  # testing: classifiers reset to none
         learns = policy != "static" and phase != "testing"
         outcomes = []
-        for batch in range(batches):
-            plans = plan_batch(world, split[side], config, seed, phase, batch)
+        for number in range(batches):
+            plans = plan_batch(world, split[side], config, seed, phase, number)
+            batch = ledger.batch({"policy": condition, "seed": seed}, phase, number, len(plans))
+            sessions = [f"{name}-{phase[:4]}{number}-d{plan.index:03d}" for plan in plans]
 
-            def one(plan: DialogPlan) -> Outcome:
-                outcome = run_bus_dialog(client, user, name, plan, f"{name}-{phase[:4]}{batch}-d{plan.index:03d}",
-                                         training=phase != "testing", policy=policy, phase=phase)
+            def one(i: int) -> tuple[bool, int]:
+                outcome = run_bus_dialog(client, user, name, plans[i], sessions[i], training=phase != "testing",
+                                         policy=policy, phase=phase)
                 on_dialog()
-                return outcome
-            with ThreadPoolExecutor(concurrency) as pool:
-                done = list(pool.map(one, plans))
-            outcomes += [(o.success, len(o.state.asked) + 1) for o in done]
-            client.barrier(name, f"{name}-{phase}-b{batch:03d}", [o.state.session for o in done],
-                           policy=policy if learns else "")
+                return dialog_outcome(outcome)
+            outcomes += ledger.run(batch, one, concurrency, lambda i, outcome: dialog_outcome(outcome))
+            ledger.barrier(batch, lambda: client.barrier(name, f"{name}-{phase}-b{number:03d}", sessions,
+                                                         policy=policy if learns else ""))
         results[phase] = outcomes
     return results
 
 
+def dialog_outcome(outcome: Outcome) -> tuple[bool, int]:
+    """(success, dialog length): the questions asked and the guess."""
+    return outcome.success, len(outcome.state.asked) + 1
+
+
 def run_experiment_on_bus(client, world, config: PolicyExperiment, seeds: list[int], run_id: str,
-                          concurrency: int = 8, on_dialog=lambda: None) -> list[dict]:
-    """Table 5.1's learned and static rows over the services; conditions and seeds run side by side."""
+                          concurrency: int = 8, on_dialog=lambda: None, ledger: Ledger | None = None) -> list[dict]:
+    """Table 5.1's learned and static rows over the services; conditions and seeds run side by side.
+    GaveUp (with the ledger of what finished) when a service stops answering in time."""
+    ledger = ledger or Ledger()
     split = split_by_predicates(world, config)
     jobs = [(condition, seed) for condition in BUS_CONDITIONS for seed in seeds]
-    with ThreadPoolExecutor(len(jobs)) as pool:
-        results = list(pool.map(lambda job: run_condition_on_bus(client, world, split, config, *job, run_id,
-                                                                 concurrency, on_dialog), jobs))
-    by_seed: dict[str, list] = {}
-    for (condition, _), result in zip(jobs, results):
-        by_seed.setdefault(condition, []).append(result["testing"])
-    return table_rows(by_seed)
+    ledger.join([lambda job=job: run_condition_on_bus(client, world, split, config, *job, run_id, concurrency,
+                                                      on_dialog, ledger) for job in jobs])
+    return finished_rows(ledger)
+
+
+def finished_rows(ledger: Ledger) -> list[dict]:
+    """results.json's rows from the testing batches whose every dialog ended (all of them, when the
+    experiment completed), per condition and seed."""
+    by_seed: dict[str, dict[int, list]] = {}
+    for batch in ledger.finished("testing"):
+        by_seed.setdefault(batch.labels["policy"], {}).setdefault(batch.labels["seed"], []).extend(batch.results())
+    ordered = {c: [by_seed[c][s] for s in sorted(by_seed[c])] for c in BUS_CONDITIONS if c in by_seed}
+    return table_rows(ordered)
 
 
 def conditions_for(ablate: str | None) -> list[str]:
@@ -469,8 +485,12 @@ def run_cli(args) -> int:
     conditions = ["static"] if args.learner == "static" else conditions_for(args.ablate)
     seeds = list(range(args.seed, args.seed + args.seeds))
     started = time.monotonic()
+    gave_up: GaveUp | None = None
     if args.bus:
-        rows = run_on_services(args, settings, world, config, seeds, stamp)
+        try:
+            rows, progress = run_on_services(args, settings, world, config, seeds, stamp)
+        except GaveUp as exc:  # a service stopped answering: keep and report what finished
+            gave_up, rows, progress = exc, finished_rows(exc.ledger), exc.ledger.progress()
     else:
         print(f"{len(conditions)} conditions x {len(seeds)} seed(s), batches {args.batches} of {config.batch_size} "
               f"dialogs, {settings.world} world", file=sys.stderr)
@@ -494,17 +514,32 @@ def run_cli(args) -> int:
                       "" if row["p_vs_static"] is None else f"{row['p_vs_static']:.4f}")
     Console(width=120).print(table)
     print(f"thesis: learned 0.44 success / 12.95 turns, static 0.29 / 16; wall time {wall_s:.0f} s")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"experiment": "oal-policy", "rows": rows, "seeds": seeds,
-                                               "world": settings.world, "learner": args.learner, "bus": args.bus,
-                                               "wall_time_s": wall_s, "config": dataclasses.asdict(config)},
-                                              indent=2))
+    if gave_up is not None:
+        print(f"INCOMPLETE: gave up ({gave_up}); the table has the test batches that finished. Finished:")
+        for line in gave_up.ledger.summary(lambda labels: f"  {labels['policy']} seed {labels['seed']}"):
+            print(line)
+    document = {"experiment": "oal-policy", "complete": gave_up is None, "rows": rows, "seeds": seeds,
+                "world": settings.world, "learner": args.learner, "bus": args.bus, "wall_time_s": wall_s,
+                "config": dataclasses.asdict(config)}
+    if args.bus:
+        document["progress"] = progress
+    if gave_up is not None:
+        document.update(partial_fields(gave_up))
+    targets = ([settings.run_dir / "results.json"] if args.bus else []) + ([args.json] if args.json else [])
+    for target in targets:
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        Path(target).write_text(json.dumps(document, indent=2))
+    if gave_up is not None:
+        print(f"opal experiment oal-policy: gave up ({gave_up}); {targets[-1]} has the batches that finished, "
+              f"marked incomplete", file=sys.stderr)
+        return 1
     return 0
 
 
-def run_on_services(args, settings: Settings, world, config: PolicyExperiment, seeds: list[int], stamp: str) -> list[dict]:
-    """Bring up the services in a fresh namespace, run the experiment through them, stop them."""
+def run_on_services(args, settings: Settings, world, config: PolicyExperiment, seeds: list[int], stamp: str
+                    ) -> tuple[list[dict], list[dict]]:
+    """Bring up the services in a fresh namespace, run the experiment through them, stop them.
+    Returns the rows and the progress of every batch; GaveUp when a service stopped answering."""
     import sys
 
     from services.cli import _bus, bring_up
@@ -519,11 +554,15 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
     try:
         with _bus(settings) as bus:
             wait_live(bus, settings.ns, timeout=args.timeout)
-            client = DialogClient(bus, settings.ns)
-            with progress_bar(total=phases_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
-                rows = run_experiment_on_bus(client, world, config, seeds, stamp, args.concurrency,
-                                             on_dialog=lambda: bar.update(1))
-            client.shutdown()
+            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
+            ledger = Ledger()
+            try:
+                with progress_bar(total=phases_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
+                    rows = run_experiment_on_bus(client, world, config, seeds, stamp, args.concurrency,
+                                                 on_dialog=lambda: bar.update(1), ledger=ledger)
+            finally:
+                client.shutdown()
     finally:
+        print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
         stop_supervisor(settings.ns)
-    return rows
+    return rows, ledger.progress()
