@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -89,3 +90,49 @@ def test_the_policy_service_acts_with_the_announced_weights(run):
         assert choice_of(candidates, act) == expected
         checked[act.state.phase] += 1
     assert checked["testing"] >= BATCH and checked["initialisation"] >= BATCH
+
+
+def test_a_stalled_trainer_ends_the_experiment_with_what_finished_marked_incomplete(tmp_path):
+    """The trainer SIGSTOPped once the services are live: no dialog's labels are committed, so after
+    --trainer-timeout the experiment gives up, writes results.json with the batches whose dialogs
+    ended, says so in one line, exits 1 and stops its deployment (the stopped trainer too)."""
+    from tests.test_cli import assert_clean, processes_of
+    ns = f"oalstall{os.getpid()}"
+    env = {**os.environ, "OPAL_HOME": str(tmp_path / "home")}
+    command = [sys.executable, "-m", "services.cli", "experiment", "oal-policy", "--bus", "--ns", ns,
+               "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(tmp_path / "run"),
+               "--cache-dir", str(tmp_path / "cache"), "--n-objects", "240", "--extractor", "handcrafted",
+               "--batches", "1", "1", "1", "--batch-size", "4", "--trainer-timeout", "3",
+               "--json", str(tmp_path / "results.json")]
+    experiment = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [experiment.stderr.readline()]
+        while not lines[-1].startswith("services live:"):
+            lines.append(experiment.stderr.readline())
+            assert lines[-1], "".join(lines)
+        registry = json.loads((tmp_path / "home" / "supervisors" / f"{ns}.json").read_text())
+        os.kill(registry["children"]["trainer"]["pid"], signal.SIGSTOP)  # stalled, not dead
+        out, rest = experiment.communicate(timeout=120)
+    finally:
+        if experiment.poll() is None:
+            experiment.kill()
+            subprocess.run([sys.executable, "-m", "services.cli", "down", "--ns", ns], env=env, timeout=60)
+    stderr = "".join(lines) + rest
+    assert experiment.returncode == 1, stderr
+    assert_clean(stderr)
+    said = stderr.strip().splitlines()[-1]
+    assert said.startswith("opal experiment oal-policy: gave up (no trainer committed the labels of ") and \
+        said.endswith(f"{tmp_path / 'results.json'} has the batches that finished, marked incomplete"), said
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results == json.loads((tmp_path / "run" / "results.json").read_text())
+    assert results["complete"] is False and results["gave_up"] in said
+    progress = results["progress"]
+    assert progress and all(r["dialogs"] == len(r["ended"]) <= r["batch_size"] == 4 for r in progress)
+    assert {(r["policy"], r["phase"]) for r in progress} <= {("learned", "initialisation"), ("static", "testing")}
+    assert all(r.get("trained") is not True for r in progress)  # the trainer answered no barrier
+    unstored = results["unstored_label_sessions"]
+    assert unstored and sum(r["dialogs"] for r in progress) >= len(unstored)
+    finished_static = sum(r["dialogs"] for r in progress if r["policy"] == "static" and r["dialogs"] == 4)
+    assert [row["dialogs"] for row in results["rows"]] == ([finished_static] if finished_static else [])
+    assert "INCOMPLETE: gave up" in out and results["config"]["batch_size"] == 4
+    assert processes_of(ns) == []

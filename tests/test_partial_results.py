@@ -34,6 +34,8 @@ def test_a_batch_keeps_the_dialogs_that_ended_and_raises_the_first_failure():
     assert not batch.finished and batch.results() == ["dialog 0", "unstored 1 False"]
     assert ledger.progress() == [{"policy": "learned", "seed": 0, "phase": "training", "batch": 3, "batch_size": 5,
                                   "dialogs": 2, "ended": [0, 1]}]
+    assert ledger.summary(lambda labels: labels["policy"]) == [
+        "learned: training 0 batches + 2 of 5 dialogs of the next (labels of 1 dialog not stored)"]
     with pytest.raises(Abandoned):  # the experiment gave up: nothing new starts
         ledger.batch({"policy": "learned", "seed": 0}, "training", 4, 5)
 
@@ -310,3 +312,11 @@ def test_commands_that_give_up_before_the_setup_say_nothing_finished():
     assert {k: document[k] for k in ("complete", "setup", "rows", "test_dialogs", "progress")} == {
         "complete": False, "setup": None, "rows": [], "test_dialogs": {}, "progress": []}
     assert document["config"]["imitation_dialogs"] == 2
+
+
+@pytest.mark.parametrize("experiment", ["oal-policy", "hierarchical", "commands"])
+def test_each_experiment_over_the_bus_takes_a_trainer_timeout(experiment):
+    from services.cli import build_parser
+    parser = build_parser()
+    assert parser.parse_args(["experiment", experiment, "--bus"]).trainer_timeout == 600.0  # the demo's default
+    assert parser.parse_args(["experiment", experiment, "--bus", "--trainer-timeout", "3"]).trainer_timeout == 3.0

@@ -409,7 +409,7 @@ def run_cli(args) -> int:
          ("success, beam of 10", "success, top parse", "p"),
          lambda r: (f"{r['success_rate']:.3f}", f"{r['top1_success_rate']:.3f}", p(r["top1_success_p"]))),
     ]
-    for title, columns, cells in tables:
+    for title, columns, cells in tables if rows else []:  # no agent finished: no tables
         table = Table(title=title)
         table.add_column("agent")
         for column in columns:

@@ -185,6 +185,9 @@ class Ledger:
                             f"dialogs of the next"
                 if any(b.trained is False for b in batches):
                     text += " (the last not trained)"
+                unstored = sum(len(b.unstored) for b in batches)
+                if unstored:
+                    text += f" (labels of {unstored} dialog{'s' if unstored != 1 else ''} not stored)"
                 said.append(text)
             lines.append(f"{name}: {', '.join(said)}")
         return lines
