@@ -91,3 +91,45 @@ def test_replay_train_rebuilds_the_parsers_from_the_log(runs, tmp_path):
     full = next(n for n in announced if n.endswith("-full.parser"))
     assert offline[full] == announced[full]
     assert any(n.endswith("-batchwise.command-policy") for n in offline)
+
+
+def test_a_stalled_trainer_ends_the_experiment_in_one_line_with_results_marked_incomplete(tmp_path):
+    """The trainer SIGSTOPped once the services are live: the imitation agent's reset or its dialogs'
+    labels are never answered, so after --trainer-timeout the experiment gives up, writes
+    results.json (no agent finished), exits 1 and leaves no process of its namespace."""
+    import signal
+
+    from tests.test_cli import assert_clean, processes_of
+    ns = f"cstall{os.getpid()}"
+    env = {**os.environ, "OPAL_HOME": str(tmp_path / "home")}
+    command = [sys.executable, "-m", "services.cli", "experiment", "commands", "--bus", "--ns", ns,
+               "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(tmp_path / "run"), "--cache-dir",
+               str(tmp_path / "cache"), "--n-objects", "240", "--extractor", "handcrafted", *COMMON,
+               "--trainer-timeout", "3", "--json", str(tmp_path / "results.json")]
+    experiment = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [experiment.stderr.readline()]
+        while not lines[-1].startswith("services live:"):
+            lines.append(experiment.stderr.readline())
+            assert lines[-1], "".join(lines)
+        registry = json.loads((tmp_path / "home" / "supervisors" / f"{ns}.json").read_text())
+        os.kill(registry["children"]["trainer"]["pid"], signal.SIGSTOP)
+        out, rest = experiment.communicate(timeout=120)
+    finally:
+        if experiment.poll() is None:
+            experiment.kill()
+            subprocess.run([sys.executable, "-m", "services.cli", "down", "--ns", ns], env=env, timeout=60)
+    stderr = "".join(lines) + rest
+    assert experiment.returncode == 1, stderr
+    assert_clean(stderr)
+    said = stderr.strip().splitlines()[-1]
+    assert said.startswith("opal experiment commands: gave up (") and said.endswith("marked incomplete"), said
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results == json.loads((tmp_path / "run" / "results.json").read_text())
+    assert results["complete"] is False and results["gave_up"] in said
+    assert "within 3s" in results["gave_up"]  # the trainer timeout, not the turn timeout
+    assert results["rows"] == [] and results["test_dialogs"] == {} and "INCOMPLETE: gave up" in out
+    # at most the imitation batch started: its dialogs that ended, and those whose labels were not stored
+    assert all(r["agent"] == "imitation" and r["dialogs"] == len(r["ended"]) for r in results["progress"])
+    assert len(results["unstored_label_sessions"]) <= sum(r["dialogs"] for r in results["progress"])
+    assert processes_of(ns) == []

@@ -40,6 +40,27 @@ def test_a_batch_keeps_the_dialogs_that_ended_and_raises_the_first_failure():
         ledger.batch({"policy": "learned", "seed": 0}, "training", 4, 5)
 
 
+def test_an_interrupted_batch_starts_no_new_dialog():
+    """Ctrl-C reaches the thread waiting for the batch: the dialog under way ends, no other starts."""
+    import os
+    import signal
+    import time
+    ledger, started = Ledger(), []
+
+    def one(i: int) -> None:
+        started.append(i)
+        if i == 0:
+            os.kill(os.getpid(), signal.SIGINT)
+            deadline = time.monotonic() + 10
+            while not ledger.interrupted and time.monotonic() < deadline:
+                time.sleep(0.01)
+    with pytest.raises(KeyboardInterrupt):
+        ledger._each(3, one, 1)
+    assert started == [0] and ledger.interrupted
+    with pytest.raises(Abandoned):
+        ledger.batch({}, "testing", 0, 1)
+
+
 def test_a_failure_that_is_not_a_timeout_is_raised_as_it_is():
     ledger = Ledger()
     with pytest.raises(ValueError):

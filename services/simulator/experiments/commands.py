@@ -341,8 +341,7 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> tup
                 run_on_services(client, ModelStore(settings.run_dir / "models"), CommandDomain(world), config,
                                 f"c{time.strftime('%H%M%S')}", args.concurrency, tick, args.timeout, ledger, results)
             except GaveUp as exc:
-                exc.results = results
-                raise
+                raise GaveUp(exc.cause, exc.ledger, results) from exc.cause
             finally:
                 client.shutdown()
     finally:

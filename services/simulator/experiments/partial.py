@@ -23,11 +23,12 @@ class Abandoned(Exception):
 
 
 class GaveUp(RuntimeError):
-    """The experiment gave up on `cause` (a service stopped answering in time); `ledger`: what finished."""
+    """The experiment gave up on `cause` (a service stopped answering in time); `ledger`: what
+    finished; `results`: the experiment's results of the parts that were over, where it keeps them."""
 
-    def __init__(self, cause: BaseException, ledger: Ledger):
+    def __init__(self, cause: BaseException, ledger: Ledger, results: dict | None = None):
         super().__init__(str(cause).splitlines()[0] if str(cause) else type(cause).__name__)
-        self.cause, self.ledger = cause, ledger
+        self.cause, self.ledger, self.results = cause, ledger, results
 
 
 def gives_up(exc: BaseException) -> bool:
@@ -70,6 +71,7 @@ class Ledger:
         self._lock = threading.Lock()
         self.batches: list[Batch] = []
         self.failure: BaseException | None = None  # the first failure the experiment gives up on
+        self.interrupted = False  # Ctrl-C: nothing new starts, and the interruption goes on once the rest is over
 
     def batch(self, labels: dict[str, Any], phase: str, number: int, size: int) -> Batch:
         self.check()
@@ -79,8 +81,20 @@ class Ledger:
         return batch
 
     def check(self) -> None:
-        if self.failure is not None:
+        if self.failure is not None or self.interrupted:
             raise Abandoned()
+
+    def _each(self, count: int, work: Callable[[int], None], workers: int) -> None:
+        """work(i) for i in range(count), `workers` at once (work catches its own failures)."""
+        pool = ThreadPoolExecutor(max(1, workers))
+        try:
+            for future in [pool.submit(work, i) for i in range(count)]:
+                future.result()
+        except BaseException:  # interrupted while waiting
+            self.interrupted = True
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def fail(self, exc: BaseException) -> None:
         """Note a failure; the first one the experiment gives up on stops every part at its next step."""
@@ -125,8 +139,7 @@ class Ledger:
             except BaseException as exc:
                 self.fail(exc)
                 failures.append(exc)
-        with ThreadPoolExecutor(concurrency) as pool:
-            list(pool.map(dialog, range(batch.size)))
+        self._each(batch.size, dialog, concurrency)
         if failures:
             raise next((f for f in failures if not isinstance(f, Abandoned)), failures[0])
         return batch.results()
@@ -143,8 +156,7 @@ class Ledger:
             except BaseException as exc:
                 self.fail(exc)
                 failures.append(exc)
-        with ThreadPoolExecutor(max(1, len(jobs))) as pool:
-            list(pool.map(job, range(len(jobs))))
+        self._each(len(jobs), job, len(jobs))
         self.raise_failure(failures)
         return results
 
