@@ -194,14 +194,14 @@ def test_a_full_disk_pauses_recording_with_one_error_and_recording_resumes_in_a_
 
 
 class FreeSpace:
-    """os.statvfs of a disk with `free` bytes available."""
+    """os.statvfs of a disk of `size` bytes with `free` bytes available."""
 
-    def __init__(self, free: int):
-        self.free = free
+    def __init__(self, free: int, size: int = 2**40):
+        self.free, self.size = free, size
 
     def __call__(self, path):
         import types
-        return types.SimpleNamespace(f_bavail=self.free // 4096, f_frsize=4096)
+        return types.SimpleNamespace(f_bavail=self.free // 4096, f_frsize=4096, f_blocks=self.size // 4096)
 
 
 def test_below_the_free_space_minimum_the_file_is_finished_and_recording_resumes_in_a_new_one(tmp_path, monkeypatch):
@@ -235,6 +235,22 @@ def test_below_the_free_space_minimum_the_file_is_finished_and_recording_resumes
     log.close()
     assert len(log.files) == 2
     assert [decode(r.data).object_id for r in iter_records([tmp_path])] == [0, 1, 4]
+
+
+def test_a_free_space_minimum_larger_than_an_eighth_of_the_disk_is_capped(tmp_path, monkeypatch):
+    """The default 64 MB on a 5 MB disk: the recorder used to refuse every write on it, so nothing
+    after a fill (and nothing before it) was ever recorded."""
+    from schemas.codec import decode
+    from services.recorder import mcap_log
+    disk = FreeSpace(3 * 2**20, size=5 * 2**20)
+    monkeypatch.setattr(mcap_log.os, "statvfs", disk)
+    log = McapLog(tmp_path, min_free_bytes=64 * 2**20, flush_interval_s=0.0)
+    assert log.write("opal/t/labels", encode(label(0))) == "Label"  # 3 MB free: above 5 MB / 8
+    disk.free = 600 * 1024  # below 640 KB, an eighth of the disk
+    with pytest.raises(OSError) as raised:
+        log.tick()
+    assert "below the 0.625 MB minimum (--min-free-mb, capped at 1/8 of the disk)" in str(raised.value)
+    assert [decode(r.data).object_id for r in iter_records([tmp_path])] == [0]
 
 
 def test_the_recorder_service_reports_low_space_once_and_resumes(tmp_path, monkeypatch):

@@ -22,6 +22,7 @@ from schemas.messages import MESSAGE_TYPES
 INVALID_TOPIC = "opal.invalid"
 RETRY_S = 1.0  # after a failed write, how long recording pauses before a new file is tried
 PROFILE = "opal"
+MAX_MIN_FREE_SHARE = 8  # the free-space minimum is at most this fraction of the disk's size
 
 
 class McapLog:
@@ -38,6 +39,7 @@ class McapLog:
         self.metadata = metadata or {}
         self.min_free_bytes = min_free_bytes
         self._unchecked = 0  # bytes given to the writer since free space was last checked
+        self._check_every = min_free_bytes // 4
         self.files: list[Path] = []
         self.messages = 0
         self.dropped = 0  # while a failed write (a full disk) pauses recording
@@ -50,15 +52,20 @@ class McapLog:
 
     def _check_free_space(self) -> None:
         """Raise ENOSPC while the disk has less than `min_free_bytes` free: recording stops while the
-        file can still be finished (its summary written), instead of tearing it on a full disk."""
+        file can still be finished (its summary written), instead of tearing it on a full disk. The
+        minimum is at most an eighth of the disk: one larger than a small disk (the default 64 MB on
+        a 5 MB tmpfs) would never let the recorder write at all."""
         self._unchecked = 0
         if self.min_free_bytes <= 0:
             return
         stats = os.statvfs(self.directory)
         free = stats.f_bavail * stats.f_frsize
-        if free < self.min_free_bytes:
-            raise OSError(errno.ENOSPC, f"{free / 2**20:.1f} MB free in {self.directory}, "
-                                        f"below the {self.min_free_bytes / 2**20:g} MB minimum (--min-free-mb)")
+        minimum = min(self.min_free_bytes, stats.f_blocks * stats.f_frsize // MAX_MIN_FREE_SHARE)
+        self._check_every = minimum // 4  # bytes written before the next check: long before the margin is used
+        if free < minimum:
+            capped = "" if minimum == self.min_free_bytes else f", capped at 1/{MAX_MIN_FREE_SHARE} of the disk"
+            raise OSError(errno.ENOSPC, f"{free / 2**20:.1f} MB free in {self.directory}, below the "
+                                        f"{minimum / 2**20:.3g} MB minimum (--min-free-mb{capped})")
 
     def _open(self) -> None:
         self._check_free_space()
@@ -109,7 +116,7 @@ class McapLog:
         self._unchecked += len(data)
         if self._stream.tell() >= self.max_bytes or time.monotonic() - self._opened >= self.max_duration_s:
             self._guard(self._finish)
-        elif self.min_free_bytes and self._unchecked >= self.min_free_bytes // 4:  # long before the margin is used up
+        elif self.min_free_bytes and self._unchecked >= self._check_every:
             self._stop_if_low_on_space()
         return topic
 
