@@ -9,7 +9,7 @@ import pytest
 
 from schemas.messages import DialogState, Label, ModelVersion, Query
 from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage
-from services.trainer.label_store import LabelStore
+from services.trainer.label_store import WAL_LIMIT_BYTES, LabelStore, WriteRefused
 from services.trainer.labels import labels_from_answer
 from services.trainer.model_store import ModelStore, agent_of, classifiers_model
 from services.trainer.service import train_bank
@@ -65,6 +65,50 @@ def test_label_store_dedupes_by_label_id(tmp_path):
     assert store.add([first, label(), label(object_id=11)]) == [first, label(object_id=11)]
     assert store.add([first]) == []
     assert store.count() == 2 and store.count("a") == 2 and store.count("b") == 0
+
+
+def full_disk(store: LabelStore) -> None:
+    """SQLite's own page limit: every write that needs a new page fails as on a full disk."""
+    pages = store.db.execute("PRAGMA page_count").fetchone()[0]
+    store.db.execute(f"PRAGMA max_page_count = {pages}")
+
+
+def test_a_refused_write_stores_nothing_and_says_once_that_storing_paused_and_once_that_it_resumed(tmp_path, caplog):
+    store = LabelStore(tmp_path / "labels.sqlite")
+    store.add([label()])
+    full_disk(store)
+    many = [label(predicate=f"p{i}", object_id=i, session="s2") for i in range(2000)]
+    with pytest.raises(WriteRefused) as first:
+        store.add(many)
+    with pytest.raises(WriteRefused) as second:
+        store.add(many)
+    assert first.value.first and not second.value.first and "full" in str(first.value)
+    assert store.count() == 1 and store.heard("a") == ["red"] and store.paused and store.refused == 2
+    store.db.execute("PRAGMA max_page_count = 1073741823")  # space freed
+    with caplog.at_level("WARNING", logger="services.trainer.label_store"):
+        assert store.add(many) == many
+        store.add([label(object_id=12)])
+    assert store.count() == 2002 and store.paused is None and store.refused == 0
+    assert "p1999" in store.heard("a")  # each new label's predicate heard in the same commit
+    resumed = [r.getMessage() for r in caplog.records if "writes again" in r.getMessage()]
+    assert resumed == ["label store writes again (2 writes refused: database or disk is full)"]
+    store.close()
+
+
+def test_the_write_ahead_log_stays_small(tmp_path):
+    """SQLite's default let the WAL grow to 4 MB (1000 pages) and stay that big after each
+    checkpoint: most of a 5 MB disk. One commit per dialog, as the trainer makes them."""
+    store = LabelStore(tmp_path / "labels.sqlite")
+    store.db.execute("PRAGMA synchronous = OFF")  # what is measured is the WAL's size, not fsync's time
+    wal = tmp_path / "labels.sqlite-wal"
+    largest = 0
+    for dialog in range(400):
+        store.add([label(predicate=f"p{dialog % 40}", object_id=o, session=f"s{dialog}") for o in range(6)])
+        store.finish(f"s{dialog}", "a", [f"p{dialog % 40}"], True)
+        largest = max(largest, wal.stat().st_size)
+    assert store.count() == 2400
+    assert largest < 2 * WAL_LIMIT_BYTES, largest
+    store.close()
 
 
 def test_later_label_overrides_and_replay_does_not_undo_it(tmp_path):

@@ -301,6 +301,43 @@ def test_a_failed_save_keeps_the_refits_pending_for_the_next_version(tmp_path, b
         trainer.stop()
 
 
+def test_on_a_full_disk_the_label_store_pauses_with_one_error_and_dialogs_stay_unacknowledged(tmp_path, bus):
+    """Every outcome's labels refused (each dialog on its own key) used to be a BusError each, ~6/s;
+    now one for the pause. No Committed while a dialog's labels are not stored: its edge re-sends
+    it, and once space is back every one is stored and acknowledged."""
+    import shutil
+    import threading
+
+    from tests.test_recorder import tmpfs
+    with tmpfs(tmp_path / "run", "size=2m") as run:
+        trainer = started(TrainerService(bus, settings(tmp_path, "run", train_schedule="barrier")))
+        errors = collect(bus, "opal/t/errors")
+        committed = collect(bus, "opal/t/trainer/committed/**")
+        client = DialogClient(bus, "t")
+        filler = run / "filler"
+        filler.write_bytes(b"\0" * shutil.disk_usage(run).free)  # the disk is full
+        sessions = [f"full{i}" for i in range(4)]
+        senders = [threading.Thread(target=client.report, args=(answered_dialog(s),),
+                                    kwargs={"resend_s": 0.1, "timeout": 30}, daemon=True) for s in sessions]
+        try:
+            for sender in senders:
+                sender.start()
+            wait_until(lambda: trainer.labels.refused >= 12, message="outcomes refused and re-sent")
+            assert committed == [] and trainer.labels.count() == 0
+            assert [e.error.split(":")[0] for e in errors] == ["label store paused"]
+            assert "database or disk is full" in errors[0].error
+            filler.unlink()  # space freed
+            for sender in senders:
+                sender.join(timeout=10)
+            assert not any(sender.is_alive() for sender in senders)
+            assert trainer.labels.finished(sessions) and trainer.labels.count("baseline") == 6 * len(sessions)
+            assert sorted(c.session for c in committed) == sorted(sessions)
+            assert len(errors) == 1 and trainer.labels.paused is None and trainer.health()["quieted"] >= 11
+        finally:
+            client.shutdown()
+            trainer.stop()
+
+
 def test_a_restarted_trainer_resumes_its_chapter_6_agents_from_their_checkpoints(tmp_path, bus):
     """The agent is checkpointed at its reset; a trainer restarted afterwards answers the re-sent
     reset with the same version, and the testing phase keeps the levels it had (not fresh ones)."""

@@ -1,20 +1,47 @@
 """Durable label store: SQLite in WAL mode, each label committed before it is acknowledged,
-deduplicated by label id, so no answer a user gave is lost even if the trainer is killed."""
+deduplicated by label id, so no answer a user gave is lost even if the trainer is killed.
+
+A write the disk refuses (full, read-only) stores nothing of it (its transaction is rolled back)
+and raises `WriteRefused`, whose `first` says whether it starts a pause: the caller reports that
+one, leaves the dialog unacknowledged (its edge re-sends it), and the store logs one line when a
+write succeeds again."""
 from __future__ import annotations
 
+import contextlib
+import logging
 import sqlite3
 from pathlib import Path
 
 from schemas.messages import Label
 from services.grounding.classifiers import Usage
 
+log = logging.getLogger(__name__)
+
+# the write-ahead log is checkpointed every this many pages and cut back to this size: SQLite's
+# defaults (1000 pages, never cut) left a 4 MB WAL taking most of a 5 MB disk's freed space
+WAL_CHECKPOINT_PAGES = 100
+WAL_LIMIT_BYTES = 512 * 1024
+
+
+class WriteRefused(Exception):
+    """A label store write the disk refused; `first`: the first of a pause (refused since the last
+    write that succeeded)."""
+
+    def __init__(self, error: str, first: bool):
+        super().__init__(error)
+        self.first = first
+
 
 class LabelStore:
     def __init__(self, path: Path):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         self.db = sqlite3.connect(str(path), check_same_thread=False)
+        self.paused: str | None = None  # why writes are refused, until one succeeds again
+        self.refused = 0  # writes refused in this pause
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
+        self.db.execute(f"PRAGMA wal_autocheckpoint={WAL_CHECKPOINT_PAGES}")
+        self.db.execute(f"PRAGMA journal_size_limit={WAL_LIMIT_BYTES}")
         self.db.execute("""CREATE TABLE IF NOT EXISTS labels (
             label_id TEXT PRIMARY KEY, agent TEXT NOT NULL, predicate TEXT NOT NULL,
             object_id INTEGER NOT NULL, value INTEGER NOT NULL, session TEXT NOT NULL, turn INTEGER NOT NULL)""")
@@ -31,10 +58,25 @@ class LabelStore:
         self.db.execute("CREATE TABLE IF NOT EXISTS policy_updates (batch TEXT PRIMARY KEY, version INTEGER)")
         self.db.commit()
 
+    @contextlib.contextmanager
+    def _writing(self):
+        """One transaction: committed, or rolled back and refused as a whole (WriteRefused)."""
+        try:
+            with self.db:
+                yield
+        except sqlite3.OperationalError as exc:  # full, read-only, I/O error, locked: stored nothing
+            first = self.paused is None
+            self.paused, self.refused = str(exc), self.refused + 1
+            raise WriteRefused(str(exc), first) from None
+        if self.paused is not None:
+            log.warning("label store writes again (%d writes refused: %s)", self.refused, self.paused)
+            self.paused, self.refused = None, 0
+
     def add(self, labels: list[Label]) -> list[Label]:
-        """Store labels; returns the ones that were new (already-stored ids are ignored)."""
+        """Store labels, their predicates heard in the same commit; returns the ones that were new
+        (already-stored ids are ignored)."""
         new = []
-        with self.db:
+        with self._writing():
             for label in labels:
                 cursor = self.db.execute(
                     "INSERT OR IGNORE INTO labels VALUES (?, ?, ?, ?, ?, ?, ?)",
@@ -42,12 +84,13 @@ class LabelStore:
                      label.session, label.turn))
                 if cursor.rowcount:
                     new.append(label)
+                    self.db.execute("INSERT OR IGNORE INTO heard VALUES (?, ?)", (label.agent, label.predicate))
         return new
 
     def hear(self, agent: str, predicates: list[str]) -> list[str]:
         """Remember predicates an agent heard; returns the ones heard for the first time."""
         new = []
-        with self.db:
+        with self._writing():
             for predicate in predicates:
                 if self.db.execute("INSERT OR IGNORE INTO heard VALUES (?, ?)", (agent, predicate)).rowcount:
                     new.append(predicate)
@@ -65,7 +108,7 @@ class LabelStore:
 
     def finish(self, session: str, agent: str = "", description: list[str] = (), success: bool = False) -> None:
         """Mark a dialog's outcome committed, with what its description used (the usage features)."""
-        with self.db:
+        with self._writing():
             self.db.execute("INSERT OR IGNORE INTO dialogs VALUES (?)", (session,))
             self.db.executemany("INSERT OR IGNORE INTO described VALUES (?, ?, ?, ?)",
                                 [(agent, session, p, int(success)) for p in set(description)])
@@ -89,7 +132,7 @@ class LabelStore:
     def keep_decisions(self, session: str, messages: list[tuple[int, str, bytes]]) -> None:
         """Keep a policy-learning dialog's (turn, kind, encoded message)s in one commit (a
         re-sent one replaces its copy)."""
-        with self.db:
+        with self._writing():
             self.db.executemany("INSERT OR REPLACE INTO decisions VALUES (?, ?, ?, ?)",
                                 [(session, turn, kind, payload) for turn, kind, payload in messages])
 
@@ -110,7 +153,7 @@ class LabelStore:
         return None if row is None else int(row[0])
 
     def record_policy_update(self, batch: str, version: int) -> None:
-        with self.db:
+        with self._writing():
             self.db.execute("INSERT OR REPLACE INTO policy_updates VALUES (?, ?)", (batch, version))
 
     def count(self, agent: str | None = None) -> int:

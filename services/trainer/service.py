@@ -47,7 +47,7 @@ from services.trainer.command_learning import CommandAgentModels, CommandDialogL
 from services.trainer.hierarchy_checkpoint import load_agents, save_agent
 from services.trainer.hierarchy_learning import HierarchyAgent, LoggedDialog
 from services.trainer.hierarchy_model import hierarchy_model
-from services.trainer.label_store import LabelStore
+from services.trainer.label_store import LabelStore, WriteRefused
 from services.trainer.labels import labels_from_answer, labels_from_dialog, labels_from_hierarchy
 from services.trainer.model_store import ModelStore, classifiers_model, command_policy_model
 from services.worlds.context import feature_contexts, office_world, policy_pool_cache, world_and_features
@@ -146,12 +146,26 @@ class TrainerService(Service):
     # -- labels ---------------------------------------------------------------
     def _learn(self, labels: list[Label], publish: bool) -> None:
         """Store labels (committed before anything else happens); remember what to refit."""
-        for label in self.labels.add(labels):
-            self.labels.hear(label.agent, [label.predicate])
+        for label in self.labels.add(labels):  # heard in the same commit
             self.changed.setdefault(label.agent, set()).add(label.predicate)
             self.new_labels[label.agent] = self.new_labels.get(label.agent, 0) + 1
             if publish:
                 self.emit(label)
+
+    def _guarded(self, key: str, work) -> None:
+        """A label store write the disk refuses (a full disk) pauses storing with one BusError, not
+        one per dialog (each fails on its own key); its dialog stays unacknowledged (no Committed),
+        so the edge re-sends it, and the store logs one line once a write succeeds again."""
+        def storing() -> None:
+            try:
+                work()
+            except WriteRefused as refused:
+                if refused.first:
+                    self.report_error(key, f"label store paused: {refused}; dialogs stay unacknowledged "
+                                           "(their edges re-send them) until a write succeeds")
+                else:  # counted as the base's quieted repeats are
+                    self.errors, self.quieted = self.errors + 1, self.quieted + 1
+        super()._guarded(key, storing)
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:
         agent = understanding.state.agent
@@ -406,9 +420,10 @@ class TrainerService(Service):
         if state.hierarchy is not None:
             self.hierarchy_outcomes[state.session] = outcome
         if self._learns_policy(state):
-            kept = self.decisions.pop(state.session, {})
+            kept = dict(self.decisions.get(state.session, {}))
             kept[(1 << 30, outcome.KIND)] = encode(outcome)  # after every turn
             self.labels.keep_decisions(state.session, [(turn, kind, payload) for (turn, kind), payload in kept.items()])
+            self.decisions.pop(state.session, None)  # only once kept: a refused write keeps them for the re-sent outcome
             self.last_turns[state.session] = state.turn
             while len(self.last_turns) > self.OPEN_DIALOGS:
                 self.last_turns.popitem(last=False)
