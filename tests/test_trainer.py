@@ -11,7 +11,7 @@ from schemas.messages import DialogState, Label, ModelVersion, Query
 from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage
 from services.trainer.label_store import WAL_LIMIT_BYTES, LabelStore, WriteRefused
 from services.trainer.labels import labels_from_answer
-from services.trainer.model_store import ModelStore, agent_of, classifiers_model
+from services.trainer.model_store import KEEP_VERSIONS, ModelStore, agent_of, classifiers_model
 from services.trainer.service import train_bank
 
 STATE = DialogState(session="s9", agent="baseline-a", round=1, training=True, test_objects=[1, 2],
@@ -177,6 +177,35 @@ def test_model_store_versions(tmp_path):
     assert store.versions(name) == [1, 2] and store.latest(name) == 2 and store.names() == [name]
     assert store.load(name, 1).content_hash() == first.content_hash()
     assert store.load(name, 2).content_hash() == second.content_hash() != first.content_hash()
+
+
+def test_the_model_store_keeps_the_newest_versions_and_every_pinned_one(tmp_path):
+    """A retrain every 2 s left a version on disk each time, for good; a pinned version (a
+    barrier's announcement names it and is re-sent after a restart) must stay loadable."""
+    store = ModelStore(tmp_path / "models")
+    name, bank = classifiers_model("a"), small_bank(0.0)
+    assert store.save(name, bank, pinned=True)[0] == 1
+    for _ in range(KEEP_VERSIONS + 4):
+        store.save(name, bank)
+    newest = list(range(6, 6 + KEEP_VERSIONS))
+    assert store.versions(name) == [1, *newest] and store.latest(name) == newest[-1]
+    assert store.load(name, 1).content_hash() == bank.content_hash()
+    assert not (tmp_path / "models" / name / "2").exists()  # the whole folder, not just model.npz
+    store.path(name, newest[-1]).write_bytes(b"torn")  # a corrupt latest: the one before is still there
+    found = store.load_latest(name, ClassifierBank.load, lambda error: None)
+    assert found is not None and found[0] == newest[-2]
+
+
+def test_fetched_versions_are_pruned_apart_and_never_push_out_the_trainers(tmp_path):
+    trainer, here = ModelStore(tmp_path / "trainer"), ModelStore(tmp_path / "models")
+    name, bank = classifiers_model("a"), small_bank(0.0)
+    _, path = trainer.save(name, bank)
+    for version in range(1, 3):
+        here.save(name, bank)  # the trainer's own versions 1 and 2 on this host
+    for version in range(100, 100 + KEEP_VERSIONS + 2):  # a forger's, above them
+        here.fetch_verified(announcement(name, version, bank), ServingBus(path.read_bytes()), "t", ClassifierBank.load)
+    assert here.own_versions(name) == [1, 2]
+    assert [v for v in here.versions(name) if here.fetched(name, v)] == list(range(102, 102 + KEEP_VERSIONS))
 
 
 class ServingBus:

@@ -6,10 +6,16 @@ next version only from versions it wrote itself. Fetched bytes arrive in models/
 and enter the store only once they load, pass their model class's checks and match the
 announced hash. A version found corrupt (on disk at start, or when announced) is moved to
 models/.quarantine/<name>.<version>.<time> and the previous valid one is used.
+
+Only the newest KEEP_VERSIONS versions of a model the trainer wrote (and, apart, of those fetched)
+stay on disk: a retrain every 2 s used to leave ~50 KB per version forever. A version saved
+`pinned` (one a barrier's announcement names, which a restarted trainer announces again from
+its durable records) is never removed.
 """
 from __future__ import annotations
 
 import os
+import shutil
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -20,6 +26,7 @@ from schemas.messages import MAX_MODEL_VERSION, ModelVersion, artifact_key, vali
 from services.artifacts import MAX_ARTIFACT_BYTES, ArtifactError
 from services.grounding.classifiers import ClassifierBank
 
+KEEP_VERSIONS = 5  # of each model: a corrupt latest falls back to an older one; one being fetched stays
 ANNOUNCEMENT_TIMEOUT_S = 5.0  # an artifact query without a reply by then is given up (off the worker thread)
 
 
@@ -34,6 +41,7 @@ A = TypeVar("A", bound=Artifact)
 
 class ModelStore:
     FETCHED = "fetched"  # marker beside the model.npz of a version fetched over the bus
+    PINNED = "pinned"  # marker beside the model.npz of a version never pruned
     INCOMING = ".incoming"
     QUARANTINE = ".quarantine"
 
@@ -64,9 +72,10 @@ class ModelStore:
             raise ValueError(f"model name {name[:80]!r} is not a name")
         return self.root / name / str(int(version)) / "model.npz"
 
-    def save(self, name: str, model: Artifact) -> tuple[int, Path]:
+    def save(self, name: str, model: Artifact, pinned: bool = False) -> tuple[int, Path]:
         """The trainer's next version: after the last it wrote itself, never after a fetched one
-        (a forged announcement must not move the trainer's numbering)."""
+        (a forged announcement must not move the trainer's numbering). Older versions beyond
+        KEEP_VERSIONS are removed, unless `pinned` (this one is never removed)."""
         own = self.own_versions(name)
         version = (own[-1] if own else 0) + 1
         if version > MAX_MODEL_VERSION:
@@ -75,7 +84,24 @@ class ModelStore:
         path.parent.mkdir(parents=True, exist_ok=True)
         model.save(path)
         (path.parent / self.FETCHED).unlink(missing_ok=True)  # a fetched (forged) one of that number is replaced
+        if pinned:
+            (path.parent / self.PINNED).touch()
+        self.prune(name)
         return version, path
+
+    def pinned(self, name: str, version: int) -> bool:
+        return (self.path(name, version).parent / self.PINNED).exists()
+
+    def prune(self, name: str, keep: int = KEEP_VERSIONS) -> list[int]:
+        """Remove all but the newest `keep` versions of `name` the trainer wrote, and apart all but
+        the newest `keep` fetched ones (forged versions never push out the trainer's); pinned
+        versions stay. Returns the versions removed."""
+        written = self.own_versions(name)
+        fetched = [v for v in self.versions(name) if self.fetched(name, v)]
+        removed = [v for v in written[:-keep] + fetched[:-keep] if not self.pinned(name, v)]
+        for version in removed:
+            shutil.rmtree(self.path(name, version).parent, ignore_errors=True)
+        return removed
 
     def quarantine(self, name: str, version: int, why: str) -> Path:
         """Move a version out of the store (kept for a look, never loaded again)."""
@@ -140,6 +166,7 @@ class ModelStore:
                 local.parent.mkdir(parents=True, exist_ok=True)
                 (local.parent / self.FETCHED).touch()
                 os.replace(incoming, local)
+                self.prune(name)
                 return model
             except Exception as exc:
                 problems.append(refusal(exc))

@@ -211,7 +211,7 @@ class TrainerService(Service):
         resumes the agent as announced, and answers the request or batch `served` again."""
         name = hierarchy_model(agent)
         model = self.hierarchy_agents[agent].model()
-        version, path = self.store.save(name, model)
+        version, path = self.store.save(name, model, pinned=True)  # served.json names it: announced again
         self.models[name] = version
         announced = ModelVersion(name=name, version=version, content_hash=model.content_hash(),
                                  path=str(path.resolve()), barrier=barrier, metrics=metrics)
@@ -313,7 +313,7 @@ class TrainerService(Service):
         episodes = episodes_from_messages(messages)
         policy = self.policies[name]
         mean_return = policy.update(episodes)
-        version, path = self.store.save(name, policy)
+        version, path = self.store.save(name, policy, pinned=True)  # a re-sent barrier loads it again
         self.labels.record_policy_update(barrier.batch, version)
         self.models[name] = version
         announced = ModelVersion(name=name, version=version, content_hash=policy.content_hash(),
