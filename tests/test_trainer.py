@@ -196,6 +196,30 @@ def test_the_model_store_keeps_the_newest_versions_and_every_pinned_one(tmp_path
     assert found is not None and found[0] == newest[-2]
 
 
+class TornOnAFullDisk:
+    """A model whose save writes part of its file, then finds the disk full."""
+
+    def save(self, path):
+        path.write_bytes(b"PK\x03\x04 half a zip")
+        raise OSError(28, "No space left on device")
+
+
+def test_a_save_on_a_full_disk_leaves_no_torn_version_and_pauses_once(tmp_path, caplog):
+    store = ModelStore(tmp_path / "models")
+    name, bank = classifiers_model("a"), small_bank(0.0)
+    store.save(name, bank)
+    with pytest.raises(WriteRefused) as first:
+        store.save(name, TornOnAFullDisk())
+    with pytest.raises(WriteRefused) as second:
+        store.save(name, TornOnAFullDisk())
+    assert first.value.first and not second.value.first and "No space left" in str(first.value)
+    assert store.versions(name) == [1] and not (tmp_path / "models" / name / "2").exists()
+    with caplog.at_level("WARNING", logger="services.trainer.model_store"):
+        assert store.save(name, bank)[0] == 2  # space back: numbered after the last saved one
+    assert store.paused is None and [r.getMessage() for r in caplog.records] == [
+        "model saves work again (2 refused: [Errno 28] No space left on device)"]
+
+
 def test_fetched_versions_are_pruned_apart_and_never_push_out_the_trainers(tmp_path):
     trainer, here = ModelStore(tmp_path / "trainer"), ModelStore(tmp_path / "models")
     name, bank = classifiers_model("a"), small_bank(0.0)

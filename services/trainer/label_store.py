@@ -24,8 +24,8 @@ WAL_LIMIT_BYTES = 512 * 1024
 
 
 class WriteRefused(Exception):
-    """A label store write the disk refused; `first`: the first of a pause (refused since the last
-    write that succeeded)."""
+    """A write the disk refused (the label store's, a model save); `first`: the first of a pause
+    (refused since the last write that succeeded). Its text is what to report."""
 
     def __init__(self, error: str, first: bool):
         super().__init__(error)
@@ -67,7 +67,8 @@ class LabelStore:
         except sqlite3.OperationalError as exc:  # full, read-only, I/O error, locked: stored nothing
             first = self.paused is None
             self.paused, self.refused = str(exc), self.refused + 1
-            raise WriteRefused(str(exc), first) from None
+            raise WriteRefused(f"label store paused: {exc}; dialogs stay unacknowledged (their edges re-send "
+                               "them) until a write succeeds", first) from None
         if self.paused is not None:
             log.warning("label store writes again (%d writes refused: %s)", self.refused, self.paused)
             self.paused, self.refused = None, 0

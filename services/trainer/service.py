@@ -153,16 +153,16 @@ class TrainerService(Service):
                 self.emit(label)
 
     def _guarded(self, key: str, work) -> None:
-        """A label store write the disk refuses (a full disk) pauses storing with one BusError, not
-        one per dialog (each fails on its own key); its dialog stays unacknowledged (no Committed),
-        so the edge re-sends it, and the store logs one line once a write succeeds again."""
+        """A write the disk refuses (a full disk: the label store's, a model save) pauses it with one
+        BusError, not one per dialog (each fails on its own key); a dialog whose labels are not
+        stored stays unacknowledged (no Committed), so the edge re-sends it, and the store logs one
+        line once a write succeeds again."""
         def storing() -> None:
             try:
                 work()
             except WriteRefused as refused:
                 if refused.first:
-                    self.report_error(key, f"label store paused: {refused}; dialogs stay unacknowledged "
-                                           "(their edges re-send them) until a write succeeds")
+                    self.report_error(key, str(refused))
                 else:  # counted as the base's quieted repeats are
                     self.errors, self.quieted = self.errors + 1, self.quieted + 1
         super()._guarded(key, storing)
