@@ -9,7 +9,7 @@ import pytest
 
 from schemas.messages import DialogState, Label, ModelVersion, Query
 from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage
-from services.trainer.label_store import WAL_LIMIT_BYTES, LabelStore, WriteRefused
+from services.trainer.label_store import WAL_LIMIT_BYTES, LabelStore, WritePause, WriteRefused
 from services.trainer.labels import labels_from_answer
 from services.trainer.model_store import KEEP_VERSIONS, ModelStore, agent_of, classifiers_model
 from services.trainer.service import train_bank
@@ -83,16 +83,30 @@ def test_a_refused_write_stores_nothing_and_says_once_that_storing_paused_and_on
     with pytest.raises(WriteRefused) as second:
         store.add(many)
     assert first.value.first and not second.value.first and "full" in str(first.value)
-    assert store.count() == 1 and store.heard("a") == ["red"] and store.paused and store.refused == 2
+    assert store.count() == 1 and store.heard("a") == ["red"] and store.pause.paused and store.pause.refused == 2
     store.db.execute("PRAGMA max_page_count = 1073741823")  # space freed
     with caplog.at_level("WARNING", logger="services.trainer.label_store"):
         assert store.add(many) == many
         store.add([label(object_id=12)])
-    assert store.count() == 2002 and store.paused is None and store.refused == 0
+    assert store.count() == 2002 and store.pause.paused is None and store.pause.refused == 0
     assert "p1999" in store.heard("a")  # each new label's predicate heard in the same commit
-    resumed = [r.getMessage() for r in caplog.records if "writes again" in r.getMessage()]
-    assert resumed == ["label store writes again (2 writes refused: database or disk is full)"]
+    resumed = [r.getMessage() for r in caplog.records if "succeed again" in r.getMessage()]
+    assert resumed == ["label store: writes succeed again (2 refused: database or disk is full)"]
     store.close()
+
+
+def test_a_nearly_full_disk_letting_small_writes_through_is_not_a_new_pause_per_write():
+    now = [100.0]
+    pause = WritePause("label store", "re-sent", clock=lambda: now[0])
+    full = OSError(28, "No space left on device")
+    assert pause.refuse(full).first and not pause.refuse(full).first
+    pause.succeeded()  # a small write fitted
+    now[0] += 1.0
+    assert not pause.refuse(full).first  # within QUIET_S of the pause reported: counted, not reported
+    pause.succeeded()
+    now[0] += WritePause.QUIET_S
+    refused = pause.refuse(full)
+    assert refused.first and str(refused) == "label store paused: [Errno 28] No space left on device; re-sent"
 
 
 def test_the_write_ahead_log_stays_small(tmp_path):
@@ -214,10 +228,10 @@ def test_a_save_on_a_full_disk_leaves_no_torn_version_and_pauses_once(tmp_path, 
         store.save(name, TornOnAFullDisk())
     assert first.value.first and not second.value.first and "No space left" in str(first.value)
     assert store.versions(name) == [1] and not (tmp_path / "models" / name / "2").exists()
-    with caplog.at_level("WARNING", logger="services.trainer.model_store"):
+    with caplog.at_level("WARNING", logger="services.trainer.label_store"):
         assert store.save(name, bank)[0] == 2  # space back: numbered after the last saved one
-    assert store.paused is None and [r.getMessage() for r in caplog.records] == [
-        "model saves work again (2 refused: [Errno 28] No space left on device)"]
+    assert store.pause.paused is None and [r.getMessage() for r in caplog.records] == [
+        "model saves: writes succeed again (2 refused: [Errno 28] No space left on device)"]
 
 
 def test_fetched_versions_are_pruned_apart_and_never_push_out_the_trainers(tmp_path):

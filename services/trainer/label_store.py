@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import sqlite3
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from schemas.messages import Label
@@ -24,20 +27,48 @@ WAL_LIMIT_BYTES = 512 * 1024
 
 
 class WriteRefused(Exception):
-    """A write the disk refused (the label store's, a model save); `first`: the first of a pause
-    (refused since the last write that succeeded). Its text is what to report."""
+    """A write the disk refused (the label store's, a model save); `first`: a pause to report
+    (WritePause). Its text is what to report."""
 
     def __init__(self, error: str, first: bool):
         super().__init__(error)
         self.first = first
 
 
+class WritePause:
+    """A store's writes the disk refuses, seen as pauses: `refuse` makes the WriteRefused to raise,
+    `first` for the first refusal since a write succeeded, unless a pause was reported less than
+    QUIET_S ago (a nearly full disk lets small writes through between refused ones, which would
+    otherwise start a pause per dialog again); `succeeded` logs one line when a pause ends."""
+
+    QUIET_S = 5.0
+
+    def __init__(self, what: str, consequence: str, clock: Callable[[], float] = time.monotonic):
+        self.what, self.consequence, self.clock = what, consequence, clock
+        self.paused: str | None = None  # why writes are refused, until one succeeds again
+        self.refused = 0  # writes refused in this pause
+        self._reported = -math.inf
+
+    def refuse(self, exc: Exception) -> WriteRefused:
+        now = self.clock()
+        first = self.paused is None and now - self._reported >= self.QUIET_S
+        if first:
+            self._reported = now
+        self.paused, self.refused = str(exc), self.refused + 1
+        return WriteRefused(f"{self.what} paused: {exc}; {self.consequence}", first)
+
+    def succeeded(self) -> None:
+        if self.paused is not None:
+            log.warning("%s: writes succeed again (%d refused: %s)", self.what, self.refused, self.paused)
+            self.paused, self.refused = None, 0
+
+
 class LabelStore:
     def __init__(self, path: Path):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         self.db = sqlite3.connect(str(path), check_same_thread=False)
-        self.paused: str | None = None  # why writes are refused, until one succeeds again
-        self.refused = 0  # writes refused in this pause
+        self.pause = WritePause("label store", "dialogs stay unacknowledged (their edges re-send them) "
+                                               "until a write succeeds")
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
         self.db.execute(f"PRAGMA wal_autocheckpoint={WAL_CHECKPOINT_PAGES}")
@@ -65,13 +96,8 @@ class LabelStore:
             with self.db:
                 yield
         except sqlite3.OperationalError as exc:  # full, read-only, I/O error, locked: stored nothing
-            first = self.paused is None
-            self.paused, self.refused = str(exc), self.refused + 1
-            raise WriteRefused(f"label store paused: {exc}; dialogs stay unacknowledged (their edges re-send "
-                               "them) until a write succeeds", first) from None
-        if self.paused is not None:
-            log.warning("label store writes again (%d writes refused: %s)", self.refused, self.paused)
-            self.paused, self.refused = None, 0
+            raise self.pause.refuse(exc) from None
+        self.pause.succeeded()
 
     def add(self, labels: list[Label]) -> list[Label]:
         """Store labels, their predicates heard in the same commit; returns the ones that were new

@@ -14,7 +14,6 @@ its durable records) is never removed.
 """
 from __future__ import annotations
 
-import logging
 import os
 import shutil
 import time
@@ -26,9 +25,7 @@ from typing import Protocol, TypeVar
 from schemas.messages import MAX_MODEL_VERSION, ModelVersion, artifact_key, valid_model_name
 from services.artifacts import MAX_ARTIFACT_BYTES, ArtifactError
 from services.grounding.classifiers import ClassifierBank
-from services.trainer.label_store import WriteRefused
-
-log = logging.getLogger(__name__)
+from services.trainer.label_store import WritePause
 
 KEEP_VERSIONS = 5  # of each model: a corrupt latest falls back to an older one; one being fetched stays
 ANNOUNCEMENT_TIMEOUT_S = 5.0  # an artifact query without a reply by then is given up (off the worker thread)
@@ -51,8 +48,7 @@ class ModelStore:
 
     def __init__(self, root: Path):
         self.root = Path(root)
-        self.paused: str | None = None  # why saves fail (a full disk), until one succeeds again
-        self.refused = 0  # saves refused in this pause
+        self.pause = WritePause("model saves", "what was to be refit stays pending for the next version")
 
     def versions(self, name: str) -> list[int]:
         """Every version of `name` in the store (only folders named by a version in bounds count)."""
@@ -92,13 +88,8 @@ class ModelStore:
             model.save(path)
         except OSError as exc:  # a full disk: no torn version left behind to be found at start
             shutil.rmtree(path.parent, ignore_errors=True)
-            first = self.paused is None
-            self.paused, self.refused = str(exc), self.refused + 1
-            raise WriteRefused(f"model saves paused: {exc}; what was to be refit stays pending for the next "
-                               "version", first) from None
-        if self.paused is not None:
-            log.warning("model saves work again (%d refused: %s)", self.refused, self.paused)
-            self.paused, self.refused = None, 0
+            raise self.pause.refuse(exc) from None
+        self.pause.succeeded()
         (path.parent / self.FETCHED).unlink(missing_ok=True)  # a fetched (forged) one of that number is replaced
         if pinned:
             (path.parent / self.PINNED).touch()
