@@ -9,9 +9,9 @@ import pytest
 
 from schemas.messages import DialogState, Label, ModelVersion, Query
 from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage
-from services.trainer.label_store import LabelStore
+from services.trainer.label_store import WAL_LIMIT_BYTES, LabelStore, WritePause, WriteRefused
 from services.trainer.labels import labels_from_answer
-from services.trainer.model_store import ModelStore, agent_of, classifiers_model
+from services.trainer.model_store import KEEP_VERSIONS, ModelStore, agent_of, classifiers_model
 from services.trainer.service import train_bank
 
 STATE = DialogState(session="s9", agent="baseline-a", round=1, training=True, test_objects=[1, 2],
@@ -65,6 +65,64 @@ def test_label_store_dedupes_by_label_id(tmp_path):
     assert store.add([first, label(), label(object_id=11)]) == [first, label(object_id=11)]
     assert store.add([first]) == []
     assert store.count() == 2 and store.count("a") == 2 and store.count("b") == 0
+
+
+def full_disk(store: LabelStore) -> None:
+    """SQLite's own page limit: every write that needs a new page fails as on a full disk."""
+    pages = store.db.execute("PRAGMA page_count").fetchone()[0]
+    store.db.execute(f"PRAGMA max_page_count = {pages}")
+
+
+def test_a_refused_write_stores_nothing_and_says_once_that_storing_paused_and_once_that_it_resumed(tmp_path, caplog):
+    store = LabelStore(tmp_path / "labels.sqlite")
+    store.add([label()])
+    full_disk(store)
+    many = [label(predicate=f"p{i}", object_id=i, session="s2") for i in range(2000)]
+    with pytest.raises(WriteRefused) as first:
+        store.add(many)
+    with pytest.raises(WriteRefused) as second:
+        store.add(many)
+    assert first.value.first and not second.value.first and "full" in str(first.value)
+    assert store.count() == 1 and store.heard("a") == ["red"] and store.pause.paused and store.pause.refused == 2
+    store.db.execute("PRAGMA max_page_count = 1073741823")  # space freed
+    with caplog.at_level("WARNING", logger="services.trainer.label_store"):
+        assert store.add(many) == many
+        store.add([label(object_id=12)])
+    assert store.count() == 2002 and store.pause.paused is None and store.pause.refused == 0
+    assert "p1999" in store.heard("a")  # each new label's predicate heard in the same commit
+    resumed = [r.getMessage() for r in caplog.records if "succeed again" in r.getMessage()]
+    assert resumed == ["label store: writes succeed again (2 refused: database or disk is full)"]
+    store.close()
+
+
+def test_a_nearly_full_disk_letting_small_writes_through_is_not_a_new_pause_per_write():
+    now = [100.0]
+    pause = WritePause("label store", "re-sent", clock=lambda: now[0])
+    full = OSError(28, "No space left on device")
+    assert pause.refuse(full).first and not pause.refuse(full).first
+    pause.succeeded()  # a small write fitted
+    now[0] += 1.0
+    assert not pause.refuse(full).first  # within QUIET_S of the pause reported: counted, not reported
+    pause.succeeded()
+    now[0] += WritePause.QUIET_S
+    refused = pause.refuse(full)
+    assert refused.first and str(refused) == "label store paused: [Errno 28] No space left on device; re-sent"
+
+
+def test_the_write_ahead_log_stays_small(tmp_path):
+    """SQLite's default let the WAL grow to 4 MB (1000 pages) and stay that big after each
+    checkpoint: most of a 5 MB disk. One commit per dialog, as the trainer makes them."""
+    store = LabelStore(tmp_path / "labels.sqlite")
+    store.db.execute("PRAGMA synchronous = OFF")  # what is measured is the WAL's size, not fsync's time
+    wal = tmp_path / "labels.sqlite-wal"
+    largest = 0
+    for dialog in range(400):
+        store.add([label(predicate=f"p{dialog % 40}", object_id=o, session=f"s{dialog}") for o in range(6)])
+        store.finish(f"s{dialog}", "a", [f"p{dialog % 40}"], True)
+        largest = max(largest, wal.stat().st_size)
+    assert store.count() == 2400
+    assert largest < 2 * WAL_LIMIT_BYTES, largest
+    store.close()
 
 
 def test_later_label_overrides_and_replay_does_not_undo_it(tmp_path):
@@ -133,6 +191,59 @@ def test_model_store_versions(tmp_path):
     assert store.versions(name) == [1, 2] and store.latest(name) == 2 and store.names() == [name]
     assert store.load(name, 1).content_hash() == first.content_hash()
     assert store.load(name, 2).content_hash() == second.content_hash() != first.content_hash()
+
+
+def test_the_model_store_keeps_the_newest_versions_and_every_pinned_one(tmp_path):
+    """A retrain every 2 s left a version on disk each time, for good; a pinned version (a
+    barrier's announcement names it and is re-sent after a restart) must stay loadable."""
+    store = ModelStore(tmp_path / "models")
+    name, bank = classifiers_model("a"), small_bank(0.0)
+    assert store.save(name, bank, pinned=True)[0] == 1
+    for _ in range(KEEP_VERSIONS + 4):
+        store.save(name, bank)
+    newest = list(range(6, 6 + KEEP_VERSIONS))
+    assert store.versions(name) == [1, *newest] and store.latest(name) == newest[-1]
+    assert store.load(name, 1).content_hash() == bank.content_hash()
+    assert not (tmp_path / "models" / name / "2").exists()  # the whole folder, not just model.npz
+    store.path(name, newest[-1]).write_bytes(b"torn")  # a corrupt latest: the one before is still there
+    found = store.load_latest(name, ClassifierBank.load, lambda error: None)
+    assert found is not None and found[0] == newest[-2]
+
+
+class TornOnAFullDisk:
+    """A model whose save writes part of its file, then finds the disk full."""
+
+    def save(self, path):
+        path.write_bytes(b"PK\x03\x04 half a zip")
+        raise OSError(28, "No space left on device")
+
+
+def test_a_save_on_a_full_disk_leaves_no_torn_version_and_pauses_once(tmp_path, caplog):
+    store = ModelStore(tmp_path / "models")
+    name, bank = classifiers_model("a"), small_bank(0.0)
+    store.save(name, bank)
+    with pytest.raises(WriteRefused) as first:
+        store.save(name, TornOnAFullDisk())
+    with pytest.raises(WriteRefused) as second:
+        store.save(name, TornOnAFullDisk())
+    assert first.value.first and not second.value.first and "No space left" in str(first.value)
+    assert store.versions(name) == [1] and not (tmp_path / "models" / name / "2").exists()
+    with caplog.at_level("WARNING", logger="services.trainer.label_store"):
+        assert store.save(name, bank)[0] == 2  # space back: numbered after the last saved one
+    assert store.pause.paused is None and [r.getMessage() for r in caplog.records] == [
+        "model saves: writes succeed again (2 refused: [Errno 28] No space left on device)"]
+
+
+def test_fetched_versions_are_pruned_apart_and_never_push_out_the_trainers(tmp_path):
+    trainer, here = ModelStore(tmp_path / "trainer"), ModelStore(tmp_path / "models")
+    name, bank = classifiers_model("a"), small_bank(0.0)
+    _, path = trainer.save(name, bank)
+    for version in range(1, 3):
+        here.save(name, bank)  # the trainer's own versions 1 and 2 on this host
+    for version in range(100, 100 + KEEP_VERSIONS + 2):  # a forger's, above them
+        here.fetch_verified(announcement(name, version, bank), ServingBus(path.read_bytes()), "t", ClassifierBank.load)
+    assert here.own_versions(name) == [1, 2]
+    assert [v for v in here.versions(name) if here.fetched(name, v)] == list(range(102, 102 + KEEP_VERSIONS))
 
 
 class ServingBus:
