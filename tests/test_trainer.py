@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import sqlite3
+import time
 
 import numpy as np
 import pytest
@@ -85,6 +86,7 @@ def test_a_refused_write_stores_nothing_and_says_once_that_storing_paused_and_on
     assert first.value.first and not second.value.first and "full" in str(first.value)
     assert store.count() == 1 and store.heard("a") == ["red"] and store.pause.paused and store.pause.refused == 2
     store.db.execute("PRAGMA max_page_count = 1073741823")  # space freed
+    store.pause.clock = lambda: time.monotonic() + WritePause.QUIET_S  # and no write refused since
     with caplog.at_level("WARNING", logger="services.trainer.label_store"):
         assert store.add(many) == many
         store.add([label(object_id=12)])
@@ -95,18 +97,19 @@ def test_a_refused_write_stores_nothing_and_says_once_that_storing_paused_and_on
     store.close()
 
 
-def test_a_nearly_full_disk_letting_small_writes_through_is_not_a_new_pause_per_write():
+def test_a_nearly_full_disk_letting_small_writes_through_is_one_pause():
     now = [100.0]
     pause = WritePause("label store", "re-sent", clock=lambda: now[0])
     full = OSError(28, "No space left on device")
-    assert pause.refuse(full).first and not pause.refuse(full).first
-    pause.succeeded()  # a small write fitted
-    now[0] += 1.0
-    assert not pause.refuse(full).first  # within QUIET_S of the pause reported: counted, not reported
-    pause.succeeded()
-    now[0] += WritePause.QUIET_S
     refused = pause.refuse(full)
     assert refused.first and str(refused) == "label store paused: [Errno 28] No space left on device; re-sent"
+    for _ in range(3):  # small writes fit between refused ones: still the same pause
+        now[0] += 1.0
+        pause.succeeded()
+        assert not pause.refuse(full).first
+    now[0] += WritePause.QUIET_S
+    pause.succeeded()  # writes succeed again for good
+    assert pause.paused is None and pause.refuse(full).first
 
 
 def test_the_write_ahead_log_stays_small(tmp_path):
@@ -228,8 +231,9 @@ def test_a_save_on_a_full_disk_leaves_no_torn_version_and_pauses_once(tmp_path, 
         store.save(name, TornOnAFullDisk())
     assert first.value.first and not second.value.first and "No space left" in str(first.value)
     assert store.versions(name) == [1] and not (tmp_path / "models" / name / "2").exists()
+    store.pause.clock = lambda: time.monotonic() + WritePause.QUIET_S  # space back, no save refused since
     with caplog.at_level("WARNING", logger="services.trainer.label_store"):
-        assert store.save(name, bank)[0] == 2  # space back: numbered after the last saved one
+        assert store.save(name, bank)[0] == 2  # numbered after the last saved one
     assert store.pause.paused is None and [r.getMessage() for r in caplog.records] == [
         "model saves: writes succeed again (2 refused: [Errno 28] No space left on device)"]
 

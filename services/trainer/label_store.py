@@ -37,28 +37,26 @@ class WriteRefused(Exception):
 
 class WritePause:
     """A store's writes the disk refuses, seen as pauses: `refuse` makes the WriteRefused to raise,
-    `first` for the first refusal since a write succeeded, unless a pause was reported less than
-    QUIET_S ago (a nearly full disk lets small writes through between refused ones, which would
-    otherwise start a pause per dialog again); `succeeded` logs one line when a pause ends."""
+    `first` only for the first refusal of a pause; the pause ends (one log line, `succeeded`) at
+    the first write that succeeds QUIET_S after the last refusal, not at any success: a nearly
+    full disk lets small writes through between refused ones, which would otherwise start a new
+    pause, and a BusError, per dialog again."""
 
     QUIET_S = 5.0
 
     def __init__(self, what: str, consequence: str, clock: Callable[[], float] = time.monotonic):
         self.what, self.consequence, self.clock = what, consequence, clock
-        self.paused: str | None = None  # why writes are refused, until one succeeds again
+        self.paused: str | None = None  # why writes were refused, until the pause ends
         self.refused = 0  # writes refused in this pause
-        self._reported = -math.inf
+        self._last_refused = -math.inf
 
     def refuse(self, exc: Exception) -> WriteRefused:
-        now = self.clock()
-        first = self.paused is None and now - self._reported >= self.QUIET_S
-        if first:
-            self._reported = now
-        self.paused, self.refused = str(exc), self.refused + 1
+        first = self.paused is None
+        self.paused, self.refused, self._last_refused = str(exc), self.refused + 1, self.clock()
         return WriteRefused(f"{self.what} paused: {exc}; {self.consequence}", first)
 
     def succeeded(self) -> None:
-        if self.paused is not None:
+        if self.paused is not None and self.clock() - self._last_refused >= self.QUIET_S:
             log.warning("%s: writes succeed again (%d refused: %s)", self.what, self.refused, self.paused)
             self.paused, self.refused = None, 0
 
