@@ -136,7 +136,7 @@ def test_object_questions_list_their_objects_use_the_persons_word_and_take_plain
     world, _ = world_and_features(settings)
     read, write, said, heard = scripted([
         (r"describe it to me", lambda c: "quit" if said.count("striped") else "striped"),
-        (r"Which object was it", "0"),
+        (r"Which object was it", lambda c: re.findall(r"Which object was it\? \[(\d+)", c)[-1]),
         (r"Would you use the word", "can't tell"),
         (r"Which one\?", "none of these"),
         (r"Which of these objects", "yes"),  # no number: asked which one, not "did not understand"
@@ -200,7 +200,7 @@ def test_a_yes_to_an_example_query_asks_which_one_before_anything_is_sent():
         (r"describe it to me", lambda c: "quit" if said.count("striped") else "striped"),
         (r"Which one\?", "number 4"),
         (r"Which of these objects", "yes"),
-        (r"Which object was it", "1"),
+        (r"Which object was it", lambda c: re.findall(r"Which object was it\? \[(\d+)", c)[-1]),
     ])
     assert chat_objects(client, World(), "baseline-x", read, write, test_size=2, train_size=2) == 1
     assert client.said == ["striped", "number 4"]  # the bare "yes" never went to the services
@@ -225,3 +225,58 @@ def test_a_service_error_ends_the_object_chat_with_the_error_as_it_is():
     read, write, said, heard = scripted([(r"describe it to me", "red")])
     assert chat_objects(ScriptedClient([fail]), World(), "web", read, write, test_size=2, train_size=2) == 0
     assert heard[-1] == "robot> Sorry, something went wrong: the policy service failed: ValueError: unknown agent 'web'."
+
+
+def test_an_answer_the_chat_cannot_read_is_asked_again_never_guessed():
+    """A new command typed at "did I get it right?", or no number at "which object was it?", is
+    asked again instead of being taken for "no" (before: the dialog counted as a failure)."""
+    from schemas.messages import CommandAct, SystemAct
+    execute = CommandAct("execute", "navigate", {"location": "kitchen"})
+    client = ScriptedClient([lambda s: SystemAct(state=s, act="command", text="Okay: I will go to the kitchen.",
+                                                 command=execute)])
+    read, write, said, heard = scripted([
+        (r"Please answer yes or no", "yes"),
+        (r"Did I get it right", "take me to the lab"),
+        (r"Thanks!", "quit"),
+        (r"What should I do\?", "go to the kitchen"),
+    ])
+    assert chat_commands(client, "x", "learned", read, write, world=OfficeWorld.load(), speaker="") == 1
+    assert said == ["go to the kitchen", "take me to the lab", "yes", "quit"] and client.outcome.success
+    assert client.said == ["go to the kitchen"]  # the command typed instead of an answer went nowhere
+
+    class World:
+        attributes, n_objects = ["red"], 4
+
+        def has(self, o, a):
+            return True
+    objects = ScriptedClient([lambda s: SystemAct(state=s, act="guess", guess=1, text="I think you mean object 1.")])
+    read, write, said, heard = scripted([
+        (r"describe it to me", lambda c: "quit" if said.count("red") else "red"),
+        (r"Please type the number", lambda c: "none of these" if said.count("none of these") == 0 else
+         "it was object " + re.findall(r"described: \[(\d+)", c)[-1]),
+        (r"Which object was it", "I don't know"),
+    ])
+    assert chat_objects(objects, World(), "baseline-x", read, write, test_size=2, train_size=2) == 1
+    assert said[1:3] == ["I don't know", "none of these"] and said[3].startswith("it was object ")
+    assert objects.outcome.target == int(said[3].split()[-1]) and objects.outcome.guess == 1
+
+
+def test_an_empty_line_sends_nothing_and_a_slow_reply_says_the_robot_is_thinking():
+    from schemas.messages import CommandAct, SystemAct
+    from services.gateway import terminal
+    from services.simulator.client import DialogTimeout
+
+    class SlowClient(ScriptedClient):
+        def wait_act(self, session, timeout):
+            if timeout <= terminal.THINKING_S:  # the reply comes after the first wait
+                raise DialogTimeout("not yet")
+            return super().wait_act(session, timeout)
+    client = SlowClient([lambda s: SystemAct(state=s, act="command", text="Okay: I will go to the lab.",
+                                             command=CommandAct("execute", "navigate", {"location": "lab"}))])
+    lines = iter(["", "   ", "go to the lab", "yes", "quit"])
+    heard = []
+    assert chat_commands(client, "x", "learned", lambda prompt: next(lines), heard.append, timeout=60,
+                         world=OfficeWorld.load(), speaker="") == 1
+    assert client.said == ["go to the lab"]
+    assert heard.index("robot> (thinking…)") == heard.index("robot> Okay: I will go to the lab.") - 1
+    assert heard[0].startswith("robot> I can go to someone's office or to the kitchen") and "stapler" in heard[0]

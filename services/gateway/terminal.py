@@ -21,10 +21,11 @@ from schemas.messages import Outcome
 from services.gateway.dialogs import object_dialog_state
 from services.nlu.answers import parse_example, parse_yes_no
 from services.nlu.ccg.lexicon import person_named
-from services.simulator.client import DialogFailed
+from services.simulator.client import DialogFailed, DialogTimeout
 from services.simulator.experiments.commands import dialog_state
 
 QUIT = {"quit", "exit", "bye"}
+THINKING_S = 2.0  # a reply slower than this is announced, so the person knows the robot is at work
 
 
 class Left(Exception):
@@ -32,15 +33,39 @@ class Left(Exception):
 
 
 def asker(read: Callable[[str], str]) -> Callable[[str], str]:
+    """Asks until the person types something (an empty line sends nothing: the prompt comes again)."""
     def ask(prompt: str) -> str:
-        try:
-            line = read(prompt).strip()
-        except EOFError:
-            raise Left from None
+        line = ""
+        while not line:
+            try:
+                line = read(prompt).strip()
+            except EOFError:
+                raise Left from None
         if line.lower() in QUIT:
             raise Left
         return line
     return ask
+
+
+def ask_until(ask: Callable[[str], str], prompt: str, again: str, understood: Callable[[str], bool]) -> str:
+    """The first answer `understood` accepts; any other gets `again` (an answer the chat could only
+    guess at, e.g. a new command typed instead of yes or no, is never taken for one)."""
+    answer = ask(prompt)
+    while not understood(answer):
+        answer = ask(again)
+    return answer
+
+
+def reply(client, session: str, timeout: float, write: Callable[[str], None]):
+    """The system's act; a line saying the robot is thinking once it takes longer than THINKING_S
+    (the first turn of a fresh deployment can take many seconds)."""
+    if timeout <= THINKING_S:
+        return client.wait_act(session, timeout)
+    try:
+        return client.wait_act(session, THINKING_S)
+    except DialogTimeout:
+        write("robot> (thinking…)")
+        return client.wait_act(session, timeout - THINKING_S)
 
 
 def ask_speaker(world, ask: Callable[[str], str], write: Callable[[str], None]) -> str:
@@ -65,6 +90,10 @@ def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], w
             speaker = ask_speaker(world, ask, write)
         except Left:
             return finished
+    if world is not None:
+        rooms = [place.names[0] for place in world.places.values() if place.owner is None]
+        write(f"robot> I can go to someone's office or to the {', the '.join(rooms)}, or bring someone one of "
+              f"these: {', '.join(item.names[0] for item in world.items.values())}.")
     write("robot> What should I do? (type quit to leave)")
     while True:
         try:
@@ -78,11 +107,13 @@ def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], w
         try:
             while True:
                 client.say(state, text)
-                act = client.wait_act(session, timeout)
+                act = reply(client, session, timeout, write)
                 state = act.state
                 write(f"robot> {act.text}")
                 if act.command.kind == "execute":
-                    right = parse_yes_no(ask("robot> Did I get it right? [yes/no] ")) is True
+                    right = parse_yes_no(ask_until(ask, "robot> Did I get it right? [yes/no] ",
+                                                   "robot> Please answer yes or no: did I get it right? [yes/no] ",
+                                                   lambda answer: parse_yes_no(answer) is not None))
                     client.report(Outcome(state=state, target=-1, guess=-1, success=right), timeout=timeout)
                     finished += 1
                     write("robot> Thanks! What else can I do?" if right else "robot> Sorry. What should I do?")
@@ -121,11 +152,13 @@ def chat_objects(client, world, agent: str, read: Callable[[str], str], write: C
             text, shown = ask("you> "), None
             while True:
                 client.say(state, text)
-                act = client.wait_act(session, timeout)
+                act = reply(client, session, timeout, write)
                 if act.act == "guess":
                     write(f"robot> {act.text}")
-                    answer = ask(f"robot> Which object was it? {test} ")
-                    target = next((o for o in test if str(o) in answer.split()), -1)
+                    answer = ask_until(ask, f"robot> Which object was it? {test} ",
+                                       f"robot> Please type the number of the object you described: {test} ",
+                                       lambda answer: parse_example(answer, test) not in (None, "none"))
+                    target = parse_example(answer, test)
                     client.report(Outcome(state=act.state, target=target, guess=act.guess,
                                           success=target == act.guess), timeout=timeout)
                     write("robot> I got it right!" if target == act.guess else "robot> Sorry, I guessed wrong.")
