@@ -37,7 +37,23 @@ class NoServices(RuntimeError):
     """Nothing serves the namespace: the one line a command prints instead of waiting."""
 
     def __init__(self, ns: str, detail: str = ""):
-        super().__init__(f"no opal services in namespace '{ns}'{detail} — start them with `opal up --ns {ns}`")
+        super().__init__(f"no opal services in namespace '{ns}'{detail} — {self._hint(ns)}")
+
+    @staticmethod
+    def _hint(ns: str) -> str:
+        """What to do: start ns, or, when this host runs it or others, say so (a person who ran `opal up
+        --ns mine` and then a command without --ns is told which namespaces there are)."""
+        from services.runtime.launch import running_deployments
+        try:
+            running = {state["ns"]: state for state in running_deployments()}
+        except (OSError, ValueError, KeyError):
+            running = {}
+        if ns in running:  # its router refused or did not answer this command
+            return f"yet its supervisor runs (pid {running[ns]['pid']}, {running[ns].get('endpoint')}): see `opal ls`"
+        hint = f"start them with `opal up --ns {ns}`"
+        if running:
+            hint += f"; running here: {', '.join(sorted(running))} (choose one with --ns)"
+        return hint
 
 
 def _settings(args) -> Settings:
@@ -191,11 +207,11 @@ def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
 
 def cmd_status(args) -> int:
     try:
-        rows, missing = status(_deployment_settings(args)), NoServices(args.ns)
+        rows, missing = status(_deployment_settings(args)), None
     except NoServices as exc:
         rows, missing = [], exc
     if not rows:
-        print(missing, file=sys.stderr)
+        print(missing or NoServices(args.ns), file=sys.stderr)
     if args.json:
         print(json.dumps({"services": rows}))
     elif rows:

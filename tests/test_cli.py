@@ -117,6 +117,17 @@ def test_one_deployment_going_down_leaves_the_other_running(two):
     assert sorted(row["service"] for row in json.loads(status.stdout)["services"]) == ["nlu", "policy"]
 
 
+def test_no_services_names_the_namespaces_running_here_and_a_refused_one_is_not_told_to_start(two):
+    env, root, names = two
+    other = opal(env, root, "status", "--ns", "nobody", timeout=60)
+    assert other.returncode == 1 and "opal up --ns nobody" in other.stderr
+    assert f"running here: {', '.join(sorted(names))} (choose one with --ns)" in other.stderr
+    refused = opal({**env, "OPAL_CREDENTIALS": "none"}, root, "status", "--ns", names[0], timeout=60)
+    assert refused.returncode == 1 and "refused this client" in refused.stderr, refused.stderr
+    assert "yet its supervisor runs" in refused.stderr and "opal up" not in refused.stderr
+    assert_clean(refused.stderr)
+
+
 def test_two_ups_a_second_apart_start_one_supervisor(home):
     env, cwd = home
     ns = f"twice{os.getpid()}"
