@@ -69,6 +69,15 @@ def test_cannot_tell(text, expected):
     assert cannot_tell(text) is expected
 
 
+def test_a_word_with_letters_beyond_a_z_stays_one_predicate():
+    """Before, "rötlich" gave the predicates "r" (dropped) and "tlich", and the system asked about 'tlich'."""
+    assert predicate_words("die rötlich Tasse, café") == {"die": "die", "rotlich": "rotlich", "tass": "tasse",
+                                                           "cafe": "cafe"}
+    assert extract_predicates("the piñata") == extract_predicates("the pinata") == ["pinata"]  # as the emoji world
+    assert extract_predicates("红色 杯子") == ["红色", "杯子"]  # other scripts are words too
+    assert extract_predicates("mug_2") == ["mug"]
+
+
 def test_predicate_words_keep_the_word_typed_first_for_each_stem():
     assert predicate_words("Striped mugs, the stripes") == {"stripe": "striped", "mug": "mugs"}
     assert list(predicate_words("Striped mugs")) == extract_predicates("Striped mugs")

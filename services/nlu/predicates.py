@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import threading
+import unicodedata
 
 import snowballstemmer
 from sklearn.feature_extraction.text import ENGLISH_STOP_WORDS
@@ -15,11 +16,14 @@ DIALOG_FILLERS = frozenset({
     "um", "uh", "hmm", "er", "okay", "ok", "guess", "think", "say", "please", "like", "really", "pretty",
     "quite", "kind", "sort", "thing", "things", "object", "objects", "item", "items", "table", "look", "looks"})
 STOP_WORDS = ENGLISH_STOP_WORDS | DIALOG_FILLERS
-_TOKEN = re.compile(r"[a-z]+")
+_TOKEN = re.compile(r"[^\W\d_]+")  # runs of letters, of any script
 
 
 def tokenize(text: str) -> list[str]:
-    return _TOKEN.findall(text.lower())
+    """Lower-case words; accents dropped ("rötlich" -> "rotlich", as the emoji world's names), so that
+    a letter outside a-z never splits a word into pieces the person did not type ("r", "tlich")."""
+    decomposed = unicodedata.normalize("NFKD", text.lower())
+    return _TOKEN.findall("".join(c for c in decomposed if not unicodedata.combining(c)))
 
 
 def stem(word: str) -> str:
