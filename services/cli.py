@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
-from services.runtime.service import Settings
+from services.runtime.service import Settings, namespace
 from services.runtime.supervisor import REQUIRED_SERVICES, SERVICES
 
 SERVICE_CLASSES = {
@@ -444,6 +444,7 @@ def cmd_web(args) -> int:
     import logging
     import signal
     import threading
+    import time
 
     settings = _deployment_settings(args)
     speaker = ""
@@ -476,14 +477,23 @@ def cmd_web(args) -> int:
             print(f"opal web: warning: {warning}", file=sys.stderr, flush=True)
         if web.admin_token:
             print(f"opal web: admin page: http://{args.host}:{args.port}/admin?token={web.admin_token}", flush=True)
+        getting_ready = not service.dialogs.ready
+        if getting_ready:  # the pages say "getting ready" meanwhile; whoever started it should know too
+            print(f"opal web: the trainer is pretraining agent {web.agent} for the study; the pages start once it "
+                  f"is done", flush=True)
+        started = time.monotonic()
         while not stop.wait(0.5):
-            pass
+            if getting_ready and service.dialogs.ready:
+                getting_ready = False
+                print(f"opal web: ready (agent {web.agent} pretrained in {time.monotonic() - started:.0f} s)",
+                      flush=True)
     except GatewayError as exc:
         print(f"opal web: {exc}", file=sys.stderr)
         return 2
     finally:
         service.stop()
         bus.close()
+    print("opal web: stopped", file=sys.stderr)  # Ctrl-C or SIGTERM: how a server is meant to end
     return 0
 
 
@@ -902,7 +912,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="only these channels (message kinds, or opal.invalid)")
     play.add_argument("--start", type=float, default=None, metavar="T", help="from T seconds after the log start")
     play.add_argument("--end", type=float, default=None, metavar="T", help="up to T seconds after the log start")
-    play.add_argument("--ns", default="replay", help="namespace to publish into (default: replay)")
+    play.add_argument("--ns", default="replay", type=namespace, help="namespace to publish into (default: replay)")
     play.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
     play.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
     play.add_argument("--into-live", action="store_true",

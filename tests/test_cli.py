@@ -128,6 +128,17 @@ def test_no_services_names_the_namespaces_running_here_and_a_refused_one_is_not_
     assert_clean(refused.stderr)
 
 
+@pytest.mark.parametrize("ns", ["a/b", "my ns", "x*", ""])
+def test_a_namespace_that_is_no_key_chunk_is_refused_before_anything_is_made(home, ns):
+    env, cwd = home
+    done = opal(env, cwd, "up", "--ns", ns, timeout=60)
+    assert done.returncode == 2 and f"argument --ns: {ns!r} is not a namespace" in done.stderr, done.stderr
+    assert_clean(done.stderr)
+    assert not (cwd / "runs").exists() and not list((Path(env["OPAL_HOME"]) / "supervisors").glob("*"))
+    from_env = opal({**env, "OPAL_NS": ns}, cwd, "status", timeout=60)
+    assert from_env.returncode == 2 and "is not a namespace" in from_env.stderr
+
+
 def test_two_ups_a_second_apart_start_one_supervisor(home):
     env, cwd = home
     ns = f"twice{os.getpid()}"

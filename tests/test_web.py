@@ -164,6 +164,10 @@ def test_people_complete_human_study_dialogs_in_a_browser(web, browser):
     """Dialogs until the person has answered a clarification, a label query and an example query
     (the static policy draws its active-learning queries, so one dialog may lack a kind)."""
     seen, shots, dialogs = Counter(), set(), []
+    # whoever started the gateway is told that the study's pages wait for the pretraining, and when it is done
+    printed = wait_until(lambda: "opal web: ready (agent web pretrained in" in web["outputs"]["human-study"].read_text()
+                         and web["outputs"]["human-study"].read_text(), timeout=10, message="the gateway's ready line")
+    assert printed.index("pretraining agent web for the study") < printed.index("opal web: ready")
     page = browser.new_page()
     page.goto(web["url"])
     while len(dialogs) < 4 and not (seen["clarification"] and seen["label"] and seen["example"]):
@@ -385,6 +389,21 @@ def test_a_port_in_use_is_a_clear_error(web):
     done = subprocess.run([*web["cli"], "web", "--port", port, "--setup", "commands", *web["settings"].edge_argv()],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and f"cannot serve HTTP on 127.0.0.1:{port}" in done.stderr
+
+
+def test_ctrl_c_stops_the_gateway_with_one_line(web):
+    port = free_port()
+    gateway = subprocess.Popen([*web["cli"], "web", "--port", str(port), "--setup", "commands", "--agent", "web-stop",
+                                *web["settings"].edge_argv()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "opal web: http://" in gateway.stdout.readline()
+        assert "pretraining" not in gateway.stdout.readline()  # the admin line; only human-study pretrains
+        gateway.send_signal(signal.SIGINT)
+        out, err = gateway.communicate(timeout=60)
+    finally:
+        if gateway.poll() is None:
+            gateway.kill()
+    assert gateway.returncode == 0 and err.strip().endswith("opal web: stopped") and "Traceback" not in err, err
 
 
 @pytest.fixture(scope="module")

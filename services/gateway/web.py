@@ -254,8 +254,9 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
             return HTMLResponse(render("not-ready", message="The admin page is off: this gateway serves beyond this "
                                        "machine, and was started without --admin-token."), status_code=403)
         if not authorised(request):
-            return HTMLResponse(render("not-ready", message="The admin page needs its token: open the address "
-                                       "`opal web` printed at start (/admin?token=...)."), status_code=403)
+            return HTMLResponse(render("not-ready", message="The admin page needs its token: open the admin "
+                                       "address that opal web printed when it started (/admin?token=…)."),
+                                status_code=403)
         if "token" in request.query_params:  # into a cookie, out of the address bar and the history
             response = RedirectResponse("/admin", status_code=303)
             response.set_cookie(ADMIN_COOKIE, admin_token, httponly=True, samesite="strict", path="/admin",

@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import queue
+import re
 import signal
 import socket
 import sys
@@ -34,6 +35,18 @@ Handler = Callable[[Any, str], None]
 RAW = object()  # route marker: the handler gets the undecoded bytes (the recorder keeps even bad input)
 CALL = object()  # inbox marker: work handed to the worker (`call_soon`)
 REPEAT_QUIET_S = 5.0  # a handler failing alike on one key (a full disk fails every Label) is reported once per this
+
+
+NAMESPACE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+def namespace(text: str) -> str:
+    """--ns (and $OPAL_NS): one Zenoh key chunk that is also a file name (the registry, runs/<ns>);
+    anything else is refused by argparse in one line, before a folder is made or a router refuses it."""
+    if not NAMESPACE.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a namespace: use letters, digits, '.', '_' and '-' "
+                                         f"(at most 64, starting with a letter or digit)")
+    return text
 
 
 @dataclass
@@ -63,7 +76,7 @@ class Settings:
     @staticmethod
     def add_ns_argument(parser: argparse.ArgumentParser, default: str | None = os.environ.get("OPAL_NS", "default"),
                         help: str = "key namespace (default: default)") -> None:
-        parser.add_argument("--ns", default=default, help=help)
+        parser.add_argument("--ns", default=default, type=namespace, help=help)
 
     @classmethod
     def add_deployment_arguments(cls, parser: argparse.ArgumentParser, **ns) -> None:
