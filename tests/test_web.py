@@ -370,6 +370,7 @@ def test_bad_requests_get_short_4xx_answers(web):
         for path in ("/image/../../etc/passwd", "/image/%2e%2e/secret", "/image/999999", "/image/1"):
             response = client.get(path)
             assert 400 <= response.status_code < 500 and "Traceback" not in response.text
+            assert '<a href="/">To the start page</a>' in response.text  # not "Reload": that would not help
         forged = client.post("/answer", data={"csrf": "forged", "text": "small"})
         assert forged.status_code == 400 and "expired" in forged.text
         csrf = re.search(r'name="csrf" value="([^"]+)"', first.text).group(1)

@@ -134,7 +134,7 @@ PAGE = """{% extends "base" %}{% block body %}
 {% endblock %}"""
 
 NOT_READY = """{% extends "base" %}{% block body %}
-<p class="instructions">{{ message }}</p><p><a href="/">Reload</a></p>{% endblock %}"""
+<p class="instructions">{{ message }}</p><p><a href="/">{{ link or "Reload" }}</a></p>{% endblock %}"""
 
 ADMIN = """{% extends "base" %}{% block body %}
 <h2>Dialogs</h2>

@@ -35,6 +35,7 @@ from services.gateway.templates import SCRIPT, render
 log = logging.getLogger("gateway")
 COOKIE = "opal_session"
 ADMIN_COOKIE = "opal_admin"
+START_PAGE = "To the start page"  # the link of a page that is no step of the dialog (reloading it would not help)
 
 
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
@@ -255,8 +256,8 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
                                        "machine, and was started without --admin-token."), status_code=403)
         if not authorised(request):
             return HTMLResponse(render("not-ready", message="The admin page needs its token: open the admin "
-                                       "address that opal web printed when it started (/admin?token=…)."),
-                                status_code=403)
+                                       "address that opal web printed when it started (/admin?token=…).",
+                                       link=START_PAGE), status_code=403)
         if "token" in request.query_params:  # into a cookie, out of the address bar and the history
             response = RedirectResponse("/admin", status_code=303)
             response.set_cookie(ADMIN_COOKIE, admin_token, httponly=True, samesite="strict", path="/admin",
@@ -285,8 +286,8 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
                                    "try again in a few minutes."), status_code=503, headers={"Retry-After": "120"})
 
     async def http_error(request: Request, exc: HTTPException) -> Response:
-        return HTMLResponse(render("not-ready", message="Not found." if exc.status_code == 404 else "Not allowed."),
-                            status_code=exc.status_code)
+        return HTMLResponse(render("not-ready", message="Not found." if exc.status_code == 404 else "Not allowed.",
+                                   link=START_PAGE), status_code=exc.status_code)
 
     async def server_error(request: Request, exc: Exception) -> Response:
         log.exception("gateway error on %s", request.url.path)
