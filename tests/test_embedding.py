@@ -67,10 +67,11 @@ def test_clarification_candidates_and_their_gains():
     assert gains[1] == pytest.approx(0.0)  # p = 0.5 everywhere: the answer tells nothing
 
 
-def test_the_text_encoder_embeds_phrases_and_caches_them(tmp_path):
+def test_the_text_encoder_embeds_phrases_and_caches_them(tmp_path, capfd):
     from services.grounding.text_encoder import TextEncoder
     encoder = TextEncoder(tmp_path)
     vectors = encoder.encode(["red mug", "scarlet cup", "blue car"])
+    assert "Loading weights" not in capfd.readouterr().err  # no progress bar in `opal parse`'s output
     assert vectors.shape == (3, 384) and np.linalg.norm(vectors, axis=1) == pytest.approx(1.0, abs=1e-5)
     assert vectors[0] @ vectors[1] > vectors[0] @ vectors[2]  # paraphrases are closer
     again = TextEncoder(tmp_path)  # from the cache: the model is not loaded
