@@ -119,10 +119,12 @@ def test_one_deployment_going_down_leaves_the_other_running(two):
 
 def test_no_services_names_the_namespaces_running_here_and_a_refused_one_is_not_told_to_start(two):
     env, root, names = two
+    running = sorted(row["ns"] for row in json.loads(opal(env, root, "ls", "--json").stdout)["deployments"])
+    assert names[1] in running  # the first may have gone down in an earlier test of the module
     other = opal(env, root, "status", "--ns", "nobody", timeout=60)
     assert other.returncode == 1 and "opal up --ns nobody" in other.stderr
-    assert f"running here: {', '.join(sorted(names))} (choose one with --ns)" in other.stderr
-    refused = opal({**env, "OPAL_CREDENTIALS": "none"}, root, "status", "--ns", names[0], timeout=60)
+    assert f"running here: {', '.join(running)} (choose one with --ns)" in other.stderr
+    refused = opal({**env, "OPAL_CREDENTIALS": "none"}, root, "status", "--ns", names[1], timeout=60)
     assert refused.returncode == 1 and "refused this client" in refused.stderr, refused.stderr
     assert "yet its supervisor runs" in refused.stderr and "opal up" not in refused.stderr
     assert_clean(refused.stderr)
