@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
-from services.runtime.service import Settings
+from services.runtime.service import Settings, namespace
 from services.runtime.supervisor import REQUIRED_SERVICES, SERVICES
 
 SERVICE_CLASSES = {
@@ -37,7 +37,23 @@ class NoServices(RuntimeError):
     """Nothing serves the namespace: the one line a command prints instead of waiting."""
 
     def __init__(self, ns: str, detail: str = ""):
-        super().__init__(f"no opal services in namespace '{ns}'{detail} — start them with `opal up --ns {ns}`")
+        super().__init__(f"no opal services in namespace '{ns}'{detail} — {self._hint(ns)}")
+
+    @staticmethod
+    def _hint(ns: str) -> str:
+        """What to do: start ns, or, when this host runs it or others, say so (a person who ran `opal up
+        --ns mine` and then a command without --ns is told which namespaces there are)."""
+        from services.runtime.launch import running_deployments
+        try:
+            running = {state["ns"]: state for state in running_deployments()}
+        except (OSError, ValueError, KeyError):
+            running = {}
+        if ns in running:  # its router refused or did not answer this command
+            return f"yet its supervisor runs (pid {running[ns]['pid']}, {running[ns].get('endpoint')}): see `opal ls`"
+        hint = f"start them with `opal up --ns {ns}`"
+        if running:
+            hint += f"; running here: {', '.join(sorted(running))} (choose one with --ns)"
+        return hint
 
 
 def _settings(args) -> Settings:
@@ -207,11 +223,11 @@ def service_state(row: dict) -> str:
 
 def cmd_status(args) -> int:
     try:
-        rows, missing = status(_deployment_settings(args)), NoServices(args.ns)
+        rows, missing = status(_deployment_settings(args)), None
     except NoServices as exc:
         rows, missing = [], exc
     if not rows:
-        print(missing, file=sys.stderr)
+        print(missing or NoServices(args.ns), file=sys.stderr)
     if args.json:
         print(json.dumps({"services": rows}))
     elif rows:
@@ -445,6 +461,7 @@ def cmd_web(args) -> int:
     import logging
     import signal
     import threading
+    import time
 
     settings = _deployment_settings(args)
     speaker = ""
@@ -477,14 +494,23 @@ def cmd_web(args) -> int:
             print(f"opal web: warning: {warning}", file=sys.stderr, flush=True)
         if web.admin_token:
             print(f"opal web: admin page: http://{args.host}:{args.port}/admin?token={web.admin_token}", flush=True)
+        getting_ready = not service.dialogs.ready
+        if getting_ready:  # the pages say "getting ready" meanwhile; whoever started it should know too
+            print(f"opal web: the trainer is pretraining agent {web.agent} for the study; the pages start once it "
+                  f"is done", flush=True)
+        started = time.monotonic()
         while not stop.wait(0.5):
-            pass
+            if getting_ready and service.dialogs.ready:
+                getting_ready = False
+                print(f"opal web: ready (agent {web.agent} pretrained in {time.monotonic() - started:.0f} s)",
+                      flush=True)
     except GatewayError as exc:
         print(f"opal web: {exc}", file=sys.stderr)
         return 2
     finally:
         service.stop()
         bus.close()
+    print("opal web: stopped", file=sys.stderr)  # Ctrl-C or SIGTERM: how a server is meant to end
     return 0
 
 
@@ -903,7 +929,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="only these channels (message kinds, or opal.invalid)")
     play.add_argument("--start", type=float, default=None, metavar="T", help="from T seconds after the log start")
     play.add_argument("--end", type=float, default=None, metavar="T", help="up to T seconds after the log start")
-    play.add_argument("--ns", default="replay", help="namespace to publish into (default: replay)")
+    play.add_argument("--ns", default="replay", type=namespace, help="namespace to publish into (default: replay)")
     play.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
     play.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
     play.add_argument("--into-live", action="store_true",

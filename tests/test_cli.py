@@ -117,6 +117,30 @@ def test_one_deployment_going_down_leaves_the_other_running(two):
     assert sorted(row["service"] for row in json.loads(status.stdout)["services"]) == ["nlu", "policy"]
 
 
+def test_no_services_names_the_namespaces_running_here_and_a_refused_one_is_not_told_to_start(two):
+    env, root, names = two
+    running = sorted(row["ns"] for row in json.loads(opal(env, root, "ls", "--json").stdout)["deployments"])
+    assert names[1] in running  # the first may have gone down in an earlier test of the module
+    other = opal(env, root, "status", "--ns", "nobody", timeout=60)
+    assert other.returncode == 1 and "opal up --ns nobody" in other.stderr
+    assert f"running here: {', '.join(running)} (choose one with --ns)" in other.stderr
+    refused = opal({**env, "OPAL_CREDENTIALS": "none"}, root, "status", "--ns", names[1], timeout=60)
+    assert refused.returncode == 1 and "refused this client" in refused.stderr, refused.stderr
+    assert "yet its supervisor runs" in refused.stderr and "opal up" not in refused.stderr
+    assert_clean(refused.stderr)
+
+
+@pytest.mark.parametrize("ns", ["a/b", "my ns", "x*", ""])
+def test_a_namespace_that_is_no_key_chunk_is_refused_before_anything_is_made(home, ns):
+    env, cwd = home
+    done = opal(env, cwd, "up", "--ns", ns, timeout=60)
+    assert done.returncode == 2 and f"argument --ns: {ns!r} is not a namespace" in done.stderr, done.stderr
+    assert_clean(done.stderr)
+    assert not (cwd / "runs").exists() and not list((Path(env["OPAL_HOME"]) / "supervisors").glob("*"))
+    from_env = opal({**env, "OPAL_NS": ns}, cwd, "status", timeout=60)
+    assert from_env.returncode == 2 and "is not a namespace" in from_env.stderr
+
+
 def test_two_ups_a_second_apart_start_one_supervisor(home):
     env, cwd = home
     ns = f"twice{os.getpid()}"
