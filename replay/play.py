@@ -7,13 +7,15 @@ on an opal channel name, or a foreign record (another tool's channel). Only the 
 are ever used; the others are counted and skipped.
 
 `schedule` is the pure timing logic: records in, `(delay_s, key, payload)` out; `run`
-waits and publishes, and counts what no subscriber took. Neither knows about zenoh.
+waits and publishes, counts what no subscriber took, and publishes delivery markers behind the
+messages that `Receipts` (fed by a second session) confirms. None of them knows about zenoh.
 """
 from __future__ import annotations
 
 import heapq
 import itertools
 import math
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
@@ -160,17 +162,66 @@ def schedule(records: Iterable[Record], ns: str, speed: float = 1.0, topics: Ite
         published[record.topic] += 1  # counted once the consumer is back for more: it was published
 
 
+MARK_EVERY = 200  # messages between delivery markers: what a failed confirmation leaves uncounted at most
+
+
+def marker_key(ns: str, nonce: str) -> str:
+    """The key of one replay's delivery markers: a verbatim `@replay` chunk, so that no subscriber of
+    `opal/<ns>/**` (the recorder, a counting bench) receives them; only the replay's second session."""
+    return f"opal/{ns}/@replay/{nonce}"
+
+
+class Receipts:
+    """How many replayed messages are confirmed to have left the publishing session.
+
+    A zenoh session that closes drops what its transmit queue still holds (seen: the last ~500 of
+    2,391 messages when subscribers were slower than the replay; the router's BLOCK back-pressure
+    keeps that queue full). A marker published after message n, on the same session, priority and
+    congestion control, reaches the second session only after the router has routed messages 1..n
+    into the subscribers' queues; once the last marker is back, closing loses nothing."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic):
+        self.confirmed = 0
+        self._clock = clock
+        self._changed = threading.Condition()
+
+    def on_marker(self, key: str, payload: bytes) -> None:
+        try:
+            n = int(payload)
+        except ValueError:
+            return  # not one of ours: never confirms anything
+        with self._changed:
+            if n > self.confirmed:
+                self.confirmed = n
+                self._changed.notify_all()
+
+    def wait(self, n: int, idle_s: float) -> int:
+        """Until `n` messages are confirmed, or none more was for `idle_s`; the count confirmed."""
+        with self._changed:
+            give_up = self._clock() + idle_s
+            while self.confirmed < n:
+                before = self.confirmed
+                left = give_up - self._clock()
+                if left <= 0:
+                    break
+                self._changed.wait(min(left, 0.5))
+                if self.confirmed > before:
+                    give_up = self._clock() + idle_s
+            return self.confirmed
+
+
 def run(plan: Iterable[tuple[float, str, bytes]], publish: Callable[[str, bytes], None],
         sleep: Callable[[float], None] = time.sleep, clock: Callable[[], float] = time.monotonic,
         subscribed: Callable[[str], bool] | None = None, wait_s: float = 0.0,
-        undelivered: Counter | None = None) -> int:
+        undelivered: Counter | None = None, mark: Callable[[int], None] | None = None) -> int:
     """Publish each planned message once its delay has passed. Deadlines accumulate, so the
     schedule does not drift by the time publishing takes; a late message goes at once.
 
     `subscribed(key)` says whether a subscriber takes key now: the first message waits up to
     `wait_s` for one (a fresh session hears of the subscribers a moment after it opens, and
     publishes into the void until then); every message that no subscriber took is counted in
-    `undelivered` by key. The schedule starts after that wait."""
+    `undelivered` by key. The schedule starts after that wait. `mark(n)` publishes a delivery
+    marker after the n-th message: every MARK_EVERY messages and after the last."""
     count = 0
     plan = iter(plan)
     first = next(plan, None)
@@ -190,6 +241,10 @@ def run(plan: Iterable[tuple[float, str, bytes]], publish: Callable[[str, bytes]
             undelivered[key] += 1
         publish(key, payload)
         count += 1
+        if mark is not None and count % MARK_EVERY == 0:
+            mark(count)
+    if mark is not None and count % MARK_EVERY:
+        mark(count)
     return count
 
 
@@ -235,7 +290,7 @@ def log_metadata_records(paths: list) -> list[tuple[str, dict[str, str]]]:
 
 
 def format_summary(published: Counter, skipped: Counter, ns: str, undelivered: Counter | None = None,
-                   marked: bool = False) -> str:
+                   marked: bool = False, unconfirmed: int = 0, confirm_s: float = 0.0) -> str:
     lines = [f"published {sum(published.values())} messages into ns {ns}"
              + (", marked as replayed (its services record them and do not answer)" if marked else "")]
     lines += [f"  {kind:16s} {count}" for kind, count in sorted(published.items())]
@@ -243,5 +298,9 @@ def format_summary(published: Counter, skipped: Counter, ns: str, undelivered: C
         examples = ", ".join(key for key, _ in undelivered.most_common(3))
         lines.append(f"not delivered: {sum(undelivered.values())} of them had no subscriber when published (e.g. "
                      f"{examples})")
+    if unconfirmed:
+        lines.append(f"not confirmed: the last {unconfirmed} of them had not reached the router after {confirm_s:g} s "
+                     f"without progress (they may be lost: the router is stalled, or refuses this replay's "
+                     f"delivery markers)")
     lines += [f"skipped {count} {SKIP_LABELS.get(reason, reason)}" for reason, count in sorted(skipped.items())]
     return "\n".join(lines)

@@ -480,7 +480,10 @@ def cmd_replay_play(args) -> int:
     import math
     from collections import Counter
 
-    from replay.play import format_summary, merged_records, record_count_hint, run, schedule
+    import time
+    import uuid
+
+    from replay.play import Receipts, format_summary, marker_key, merged_records, record_count_hint, run, schedule
     from replay.reader import log_files
     from services.progress import progress_bar
     from services.runtime.launch import live_services, running_supervisor
@@ -491,7 +494,7 @@ def cmd_replay_play(args) -> int:
         print(f"opal replay play: --speed must be positive, got {args.speed}", file=sys.stderr)
         return 2
     published, skipped, undelivered = Counter(), Counter(), Counter()
-    interrupted = False
+    interrupted, unconfirmed = False, 0
     running = running_supervisor(args.ns)
     # into a deployment of this host: its own endpoint, from its registry
     endpoint = running["endpoint"] if running and args.config is None and args.endpoint is None else args.endpoint
@@ -503,16 +506,25 @@ def cmd_replay_play(args) -> int:
                   f"the messages as replayed (its services then record them and do not answer)", file=sys.stderr)
             return 2
         records = progress_bar(merged_records(files), total=record_count_hint(files), desc="replay", unit="msg")
-        try:
-            run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped,
-                         mark=args.into_live), bus.publish, subscribed=bus.has_subscribers,
-                wait_s=args.wait_subscribers, undelivered=undelivered)
-        except KeyboardInterrupt:
-            interrupted = True
-        records.close()
-    print(format_summary(published, skipped, args.ns, undelivered, marked=args.into_live)
-          + ("\ninterrupted" if interrupted else ""))
-    return 130 if interrupted else 1 if undelivered else 0
+        # a second session receives the delivery markers: once the last is back, closing loses nothing
+        with ZenohBus(args.config, "client", endpoint, identity="replay") as echo:
+            receipts, markers = Receipts(), marker_key(args.ns, uuid.uuid4().hex[:16])
+            echo.subscribe(markers, receipts.on_marker)
+            give_up = time.monotonic() + args.wait_subscribers
+            while not bus.has_subscribers(markers) and time.monotonic() < give_up:
+                time.sleep(0.01)
+            try:
+                count = run(schedule(records, args.ns, speed, args.topics, args.start, args.end, published, skipped,
+                                     mark=args.into_live), bus.publish, subscribed=bus.has_subscribers,
+                            wait_s=args.wait_subscribers, undelivered=undelivered,
+                            mark=lambda n: bus.publish(markers, str(n).encode()))
+                unconfirmed = count - receipts.wait(count, args.confirm_timeout)
+            except KeyboardInterrupt:
+                interrupted = True
+            records.close()
+    print(format_summary(published, skipped, args.ns, undelivered, marked=args.into_live, unconfirmed=unconfirmed,
+                         confirm_s=args.confirm_timeout) + ("\ninterrupted" if interrupted else ""))
+    return 130 if interrupted else 1 if undelivered or unconfirmed else 0
 
 
 def cmd_replay_train(args) -> int:
@@ -895,6 +907,9 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("--wait-subscribers", type=float, default=5.0, metavar="S",
                       help="seconds to wait for a subscriber before the first message (default: 5); messages no "
                            "subscriber took are reported, and the exit status is then 1")
+    play.add_argument("--confirm-timeout", type=float, default=10.0, metavar="S",
+                      help="seconds without progress after which messages not yet confirmed to have reached the "
+                           "router are reported, with exit status 1 (default: 10)")
     play.set_defaults(func=cmd_replay_play)
 
     train_help = "rebuild every agent's classifiers offline from a log's labels and answers"

@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import random
 import subprocess
 import sys
@@ -17,7 +18,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from replay.dialogs import format_dialogs, transcripts
-from replay.play import classified, merged_records, renamespace, run, schedule
+from replay.play import (MARK_EVERY, Receipts, classified, format_summary, marker_key, merged_records, renamespace,
+                         run, schedule)
 from replay.reader import Record, iter_records
 from replay.study import export, study_sessions
 from replay.train import collect, combined_hash
@@ -27,6 +29,7 @@ from schemas.messages import (BusError, CandidateQuery, Candidates, DialogState,
                               Understanding, UserTurn)
 from services.cli import main
 from services.recorder.mcap_log import INVALID_TOPIC, McapLog
+from services.runtime.bus import key_matches
 from services.runtime.service import Settings
 from services.selection.features import QUERY_FEATURES
 from services.trainer.label_store import LabelStore
@@ -277,8 +280,10 @@ import signal, sys, time
 from services.runtime.zenoh_bus import ZenohBus
 count, stop = [0], []
 signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-with ZenohBus(None, "client", sys.argv[1], connect_timeout=10) as bus:
-    bus.subscribe(sys.argv[2], lambda key, payload: (time.sleep(0.002), count.__setitem__(0, count[0] + 1)))
+pause = float(sys.argv[3]) if len(sys.argv) > 3 else 0.002  # seconds per message
+identity = sys.argv[4] if len(sys.argv) > 4 else None
+with ZenohBus(None, "client", sys.argv[1], connect_timeout=10, identity=identity) as bus:
+    bus.subscribe(sys.argv[2], lambda key, payload: (time.sleep(pause), count.__setitem__(0, count[0] + 1)))
     print("ready", flush=True)
     seen = -1
     while not (stop and seen == count[0]):  # after SIGTERM, until nothing more arrives
@@ -316,6 +321,83 @@ def test_play_waits_for_a_subscriber_process_and_reports_what_none_took(tmp_path
     finally:
         router.terminate()
         router.wait(timeout=10)
+
+
+def test_play_delivers_everything_to_a_subscriber_slower_than_the_replay(tmp_path):
+    """The subscriber takes 5 ms a message, so most of the 600 are still queued when the replay has
+    published them all. Two losses, each reproduced in every run before the fix: messages of 3 KB
+    and more went by zenoh's shared memory, whose buffers the exiting replay invalidated (~280 lost,
+    no error anywhere); and closing the session dropped what its queue still held (the tail). Now
+    no shared memory, and the replay closes only once its last delivery marker came back."""
+    big = [UserTurn(DialogState(f"s{i}", "a", 1, True, [1], [i]), f"{i:04d}" + "x" * 30_000) for i in range(600)]
+    log = write_log(tmp_path / "big", big, extra=False)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert router.stdout.readline().strip() == "router listening"
+        ns = f"slow{free_port()}"
+        counter = subprocess.Popen([sys.executable, "-c", COUNTER, endpoint, f"opal/{ns}/**", "0.005"],
+                                   stdout=subprocess.PIPE, text=True)
+        assert counter.stdout.readline().strip() == "ready"
+        played = subprocess.run([sys.executable, "-m", "services.cli", "replay", "play", str(log), "--max-speed",
+                                 "--ns", ns, "--endpoint", endpoint], capture_output=True, text=True, timeout=60)
+        assert played.returncode == 0 and f"published 600 messages into ns {ns}" in played.stdout, played.stderr
+        assert "not confirmed" not in played.stdout
+        counter.terminate()  # it counts on until nothing more arrives
+        assert int(counter.stdout.readline()) == 600  # the markers are not among them: `**` misses `@replay`
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def test_play_confirms_its_markers_through_a_router_with_the_access_control_list(tmp_path):
+    """Under a deployment's credentials and ACL the replay identity may publish and receive its own
+    markers (and only the replay identity: the recorder's `**` never sees them)."""
+    from services.runtime import credentials
+    ns = f"acl{free_port()}"
+    run_dir = tmp_path / "run"
+    env = {**os.environ, credentials.ENV: str(credentials.generate(run_dir))}
+    log = write_log(tmp_path / "labels", [label(i) for i in range(450)], extra=False)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint, "--ns", ns,
+                               "--run-dir", str(run_dir)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert router.stdout.readline().strip() == "router listening"
+        counter = subprocess.Popen([sys.executable, "-c", COUNTER, endpoint, f"opal/{ns}/**", "0", "recorder"],
+                                   stdout=subprocess.PIPE, text=True, env=env)
+        assert counter.stdout.readline().strip() == "ready"
+        played = subprocess.run([sys.executable, "-m", "services.cli", "replay", "play", str(log), "--max-speed",
+                                 "--ns", ns, "--endpoint", endpoint, "--confirm-timeout", "5"],
+                                capture_output=True, text=True, timeout=60, env=env)
+        assert played.returncode == 0 and "not confirmed" not in played.stdout, played.stdout + played.stderr
+        counter.terminate()
+        assert int(counter.stdout.readline()) == 450
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def test_markers_confirm_what_left_the_session_and_report_the_rest():
+    """A marker follows every MARK_EVERY messages and the last; what came after the last marker
+    that came back is what `replay play` reports as not confirmed."""
+    plan = [(0.0, f"opal/x/labels/{i}", b"m") for i in range(2 * MARK_EVERY + 50)]
+    marks, receipts = [], Receipts()
+    echoed = lambda n: n <= MARK_EVERY  # noqa: E731  the link stalls after the first marker
+
+    def mark(n):
+        marks.append(n)
+        if echoed(n):
+            receipts.on_marker(marker_key("x", "n1"), str(n).encode())
+    count = run(plan, lambda key, payload: None, mark=mark)
+    assert count == len(plan) and marks == [MARK_EVERY, 2 * MARK_EVERY, len(plan)]
+    assert receipts.wait(count, idle_s=0.2) == MARK_EVERY  # gives up after 0.2 s without progress
+    receipts.on_marker("", b"not a count")
+    receipts.on_marker("", str(len(plan)).encode())
+    assert receipts.wait(count, idle_s=0.2) == len(plan)
+    assert "not confirmed: the last 250 of them" in format_summary(Counter(Label=count), Counter(), "x",
+                                                                   unconfirmed=count - MARK_EVERY, confirm_s=10)
+    assert key_matches("opal/x/**", "opal/x/labels") and not key_matches("opal/x/**", marker_key("x", "n1"))
 
 
 # -- play: over a real zenoh router on loopback --------------------------------

@@ -88,10 +88,14 @@ TABLE: dict[str, Grants] = {
                    doc="`opal swap`: the only publisher of Handoffs"),
 }
 TABLE["bench"] = Grants(publish=("bench/**",), doc="benchmarks' probe messages: recorded, read by no service")
-# `opal replay play`: republishes a log's messages, never a model announcement or a Handoff
-TABLE["replay"] = Grants(publish=tuple(dict.fromkeys(
+# `opal replay play`: republishes a log's messages, never a model announcement or a Handoff; and
+# its delivery markers, which its second session receives (replay/play.py `Receipts`): a verbatim
+# `@replay` chunk, which no `**` subscription (the recorder's) matches
+REPLAY_MARKERS = "@replay/*"
+TABLE["replay"] = Grants(publish=(*dict.fromkeys(
     key for name, grants in TABLE.items() for key in grants.publish
-    if not key.startswith(("models/", "control/")))), doc="`opal replay play`: logged messages, no models or Handoffs")
+    if not key.startswith(("models/", "control/"))), REPLAY_MARKERS), subscribe=(REPLAY_MARKERS,),
+    doc="`opal replay play`: logged messages (no models or Handoffs), and its own delivery markers")
 
 IDENTITIES = tuple(TABLE)
 
@@ -123,8 +127,9 @@ def zenoh_acl(ns: str, subject: str = "usernames") -> dict:
         raise ValueError(f"subject must be usernames or cert_common_names, not {subject!r}")
     everything = absolute(ns, "**")
     # a publisher sends only while it knows of a matching subscriber: every identity learns of the
-    # namespace's subscriptions (key expressions, never data)
-    rules = [_rule("all: learn of subscribers", ["egress"], ["declare_subscriber"], [everything])]
+    # namespace's subscriptions (key expressions, never data), also those on verbatim chunks `**` misses
+    verbatim = sorted({absolute(ns, k) for grants in TABLE.values() for k in grants.subscribe if k.startswith("@")})
+    rules = [_rule("all: learn of subscribers", ["egress"], ["declare_subscriber"], [everything, *verbatim])]
     policies = []
     for identity, grants in TABLE.items():
         keys = {action: [absolute(ns, k) for k in getattr(grants, action)] for action in ACTIONS}

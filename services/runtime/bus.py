@@ -16,7 +16,8 @@ LivelinessHandler = Callable[[str, bool], None]
 
 
 def key_matches(expr: str, key: str) -> bool:
-    """Zenoh key-expression matching for concrete keys: `*` is one chunk, `**` any number."""
+    """Zenoh key-expression matching for concrete keys: `*` is one chunk, `**` any number; neither
+    matches a verbatim chunk (one starting with `@`), which only the same chunk matches."""
     return _match(expr.split("/"), key.split("/"))
 
 
@@ -30,10 +31,11 @@ def _match(pattern: list[str], chunks: list[str]) -> bool:
         return not chunks
     head, rest = pattern[0], pattern[1:]
     if head == "**":
-        return any(_match(rest, chunks[i:]) for i in range(len(chunks) + 1))
+        verbatim = next((i for i, chunk in enumerate(chunks) if chunk.startswith("@")), len(chunks))
+        return any(_match(rest, chunks[i:]) for i in range(verbatim + 1))
     if not chunks:
         return False
-    return (head == "*" or head == chunks[0]) and _match(rest, chunks[1:])
+    return ((head == "*" and not chunks[0].startswith("@")) or head == chunks[0]) and _match(rest, chunks[1:])
 
 
 class Bus(ABC):

@@ -44,6 +44,11 @@ def zenoh_config(path: str | None, role: str, endpoint: str | None = None, ident
         for section in ("listen", "connect"):
             config.insert_json5(f"{section}/endpoints", json.dumps([endpoint]))
     config.insert_json5("mode", json.dumps(role))
+    # zenoh 1.x sends payloads of 3 KB and more (groundings, candidates) through the publisher's
+    # shared memory on one host; when the publisher exits (a command, a restarted service) before a
+    # slow subscriber has read them, their buffers are invalidated and the messages are lost without
+    # an error on either side. Every opal session sends its bytes over the link instead.
+    config.insert_json5("transport/shared_memory/enabled", "false")
     if role == "router":
         config.insert_json5("connect/endpoints", "[]")
     elif role == "client":
