@@ -834,6 +834,18 @@ def mcap_count(run_dir: Path, topics=None) -> int:
     return sum(1 for _ in iter_records([run_dir], topics=topics))
 
 
+def quiet(collector: Collector, idle_s: float = 1.0, limit_s: float = 60.0) -> int:
+    """The collector's count once nothing more arrived for idle_s: a subscriber slower than the replay
+    is still working through its queue when `replay play` exits, and a count read a fixed 2 s after
+    the exit took what was still queued for lost."""
+    deadline = time.monotonic() + limit_s
+    seen = -1
+    while collector.count() != seen and time.monotonic() < deadline:
+        seen = collector.count()
+        time.sleep(idle_s)
+    return seen
+
+
 @scenario("replay")
 def replay_loss(root: Path, ns: str, args) -> dict:
     """`opal replay play --max-speed` into a counting subscriber (N runs), and into the live namespace."""
@@ -858,7 +870,7 @@ def replay_loss(root: Path, ns: str, args) -> dict:
             time.sleep(0.5)
             done = opal("replay", "play", str(log_dir), "--max-speed", "--into-live", "--ns", target, "--endpoint",
                         sink.settings.endpoint, timeout=300)
-            time.sleep(2.0)
+            quiet(counter)
             counter.undeclare()
             said = (done.stdout + done.stderr).decode(errors="replace")
             published = [int(w) for w in said.replace(",", " ").split() if w.isdigit()]
@@ -873,7 +885,8 @@ def replay_loss(root: Path, ns: str, args) -> dict:
         time.sleep(8.0)
         growth = mcap_count(dep.run_dir) - before
         replayed = mcap_count(log_dir) - mcap_count(log_dir, topics=["ModelVersion"])  # models are never replayed
-        return {"runs": args.replay_runs, "received_per_run": counted, "max_received": published_n,
+        return {"runs": args.replay_runs, "received_per_run": counted, "rc_per_run": [r["rc"] for r in runs],
+                "max_received": published_n,
                 "runs_short": sum(1 for c in counted if c < replayed), "replayable_messages": replayed,
                 "said": runs[0]["said"] if runs else "", "into_live_rc": live.returncode,
                 "into_live_said": (live.stdout + live.stderr).decode(errors="replace").strip()[-200:],
