@@ -40,3 +40,29 @@ def opal_up(root, ns: str, n_objects: int, timeout: float = 200.0, **changes):
                         capture_output=True, text=True, timeout=timeout + 100)
     assert up.returncode == 0, up.stdout + up.stderr
     return settings
+
+
+def run_with_stalled_trainer(command: list[str], env: dict, ns: str) -> tuple[int, str, str]:
+    """Start an experiment over the bus, SIGSTOP its trainer once the services are live (stalled,
+    not dead), and wait for the experiment to give up; its exit code, stdout and stderr."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    experiment = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = [experiment.stderr.readline()]
+        while not lines[-1].startswith("services live:"):
+            lines.append(experiment.stderr.readline())
+            assert lines[-1], "".join(lines)
+        registry = json.loads((Path(env["OPAL_HOME"]) / "supervisors" / f"{ns}.json").read_text())
+        os.kill(registry["children"]["trainer"]["pid"], signal.SIGSTOP)
+        out, rest = experiment.communicate(timeout=120)
+    finally:
+        if experiment.poll() is None:
+            experiment.kill()
+            subprocess.run([sys.executable, "-m", "services.cli", "down", "--ns", ns], env=env, timeout=60)
+    return experiment.returncode, out, "".join(lines) + rest

@@ -15,7 +15,7 @@ from replay.reader import iter_records
 from schemas.codec import decode
 from schemas.messages import ModelVersion
 from services.trainer.command_learning import CommandDialogLog
-from tests.conftest import free_port
+from tests.conftest import free_port, run_with_stalled_trainer
 
 COMMON = ["--batches", "2", "--batch-size", "6", "--test-dialogs", "5", "--heldout", "12", "--imitation", "10",
           "--agents", "initial", "dialog", "full", "batchwise"]
@@ -97,8 +97,6 @@ def test_a_stalled_trainer_ends_the_experiment_in_one_line_with_results_marked_i
     """The trainer SIGSTOPped once the services are live: the imitation agent's reset or its dialogs'
     labels are never answered, so after --trainer-timeout the experiment gives up, writes
     results.json (no agent finished), exits 1 and leaves no process of its namespace."""
-    import signal
-
     from tests.test_cli import assert_clean, processes_of
     ns = f"cstall{os.getpid()}"
     env = {**os.environ, "OPAL_HOME": str(tmp_path / "home")}
@@ -106,21 +104,8 @@ def test_a_stalled_trainer_ends_the_experiment_in_one_line_with_results_marked_i
                "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(tmp_path / "run"), "--cache-dir",
                str(tmp_path / "cache"), "--n-objects", "240", "--extractor", "handcrafted", *COMMON,
                "--trainer-timeout", "3", "--json", str(tmp_path / "results.json")]
-    experiment = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        lines = [experiment.stderr.readline()]
-        while not lines[-1].startswith("services live:"):
-            lines.append(experiment.stderr.readline())
-            assert lines[-1], "".join(lines)
-        registry = json.loads((tmp_path / "home" / "supervisors" / f"{ns}.json").read_text())
-        os.kill(registry["children"]["trainer"]["pid"], signal.SIGSTOP)
-        out, rest = experiment.communicate(timeout=120)
-    finally:
-        if experiment.poll() is None:
-            experiment.kill()
-            subprocess.run([sys.executable, "-m", "services.cli", "down", "--ns", ns], env=env, timeout=60)
-    stderr = "".join(lines) + rest
-    assert experiment.returncode == 1, stderr
+    returncode, out, stderr = run_with_stalled_trainer(command, env, ns)
+    assert returncode == 1, stderr
     assert_clean(stderr)
     said = stderr.strip().splitlines()[-1]
     assert said.startswith("opal experiment commands: gave up (") and said.endswith("marked incomplete"), said

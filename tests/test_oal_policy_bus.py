@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +19,7 @@ from services.policy.episodes import episodes_from_messages
 from services.policy.oal import LEARNING_RATE, StaticPolicy, choice_of
 from services.policy.reinforce import ReinforcePolicy, action_features
 from services.runtime.seeding import turn_rng
-from tests.conftest import free_port
+from tests.conftest import free_port, run_with_stalled_trainer
 
 BATCH = 6
 
@@ -104,21 +103,8 @@ def test_a_stalled_trainer_ends_the_experiment_with_what_finished_marked_incompl
                "--cache-dir", str(tmp_path / "cache"), "--n-objects", "240", "--extractor", "handcrafted",
                "--batches", "1", "1", "1", "--batch-size", "4", "--trainer-timeout", "3",
                "--json", str(tmp_path / "results.json")]
-    experiment = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        lines = [experiment.stderr.readline()]
-        while not lines[-1].startswith("services live:"):
-            lines.append(experiment.stderr.readline())
-            assert lines[-1], "".join(lines)
-        registry = json.loads((tmp_path / "home" / "supervisors" / f"{ns}.json").read_text())
-        os.kill(registry["children"]["trainer"]["pid"], signal.SIGSTOP)  # stalled, not dead
-        out, rest = experiment.communicate(timeout=120)
-    finally:
-        if experiment.poll() is None:
-            experiment.kill()
-            subprocess.run([sys.executable, "-m", "services.cli", "down", "--ns", ns], env=env, timeout=60)
-    stderr = "".join(lines) + rest
-    assert experiment.returncode == 1, stderr
+    returncode, out, stderr = run_with_stalled_trainer(command, env, ns)
+    assert returncode == 1, stderr
     assert_clean(stderr)
     said = stderr.strip().splitlines()[-1]
     assert said.startswith("opal experiment oal-policy: gave up (no trainer committed the labels of ") and \

@@ -351,9 +351,7 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> tup
 
 
 def run_cli(args) -> int:
-    import json
     import sys
-    from pathlib import Path
 
     from rich.console import Console
     from rich.table import Table
@@ -421,12 +419,5 @@ def run_cli(args) -> int:
         for line in gave_up.ledger.summary(lambda part: f"  {part['agent']}"):
             console.print(line)
     document = results_document(config, results, bool(args.bus), progress, gave_up)
-    targets = ([Path(args.run_dir) / "results.json"] if args.bus else []) + ([args.json] if args.json else [])
-    for target in targets:
-        Path(target).parent.mkdir(parents=True, exist_ok=True)
-        Path(target).write_text(json.dumps(document, indent=2, default=list))
-    if gave_up is not None:
-        print(f"opal experiment commands: gave up ({gave_up}); {targets[-1]} has the batches that finished, "
-              f"marked incomplete", file=sys.stderr)
-        return 1
-    return 0
+    from services.simulator.experiments.partial import write_results
+    return write_results("commands", document, args.run_dir, bool(args.bus), args.json, gave_up)

@@ -387,7 +387,6 @@ def result_rows(results: dict[tuple[Condition, bool], list[list[HierarchicalDial
 
 
 def run_cli(args) -> int:
-    import json
     import sys
     import time
     from dataclasses import replace
@@ -498,12 +497,5 @@ def run_cli(args) -> int:
         document["progress"] = progress
     if gave_up is not None:
         document.update(partial_fields(gave_up))
-    targets = ([settings.run_dir / "results.json"] if args.bus else []) + ([args.json] if args.json else [])
-    for target in targets:
-        Path(target).parent.mkdir(parents=True, exist_ok=True)
-        Path(target).write_text(json.dumps(document, indent=2))
-    if gave_up is not None:
-        print(f"opal experiment hierarchical: gave up ({gave_up}); {targets[-1]} has the batches that finished, "
-              f"marked incomplete", file=sys.stderr)
-        return 1
-    return 0
+    from services.simulator.experiments.partial import write_results
+    return write_results("hierarchical", document, settings.run_dir, args.bus, args.json, gave_up)

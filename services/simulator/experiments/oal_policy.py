@@ -40,7 +40,7 @@ from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
 from services.selection.neighbours import ObjectIndex
 from services.simulator.experiments.oal_rounds import DialogPlan
 from services.simulator.experiments.oal_rounds import run_dialog as run_bus_dialog
-from services.simulator.experiments.partial import GaveUp, Ledger, partial_fields
+from services.simulator.experiments.partial import GaveUp, Ledger, partial_fields, write_results
 from services.simulator.users import SimulatedUser
 from services.trainer.model_store import policy_model
 
@@ -445,7 +445,6 @@ def conditions_for(ablate: str | None) -> list[str]:
 
 
 def run_cli(args) -> int:
-    import json
     import sys
     import time
     from pathlib import Path
@@ -525,15 +524,7 @@ def run_cli(args) -> int:
         document["progress"] = progress
     if gave_up is not None:
         document.update(partial_fields(gave_up))
-    targets = ([settings.run_dir / "results.json"] if args.bus else []) + ([args.json] if args.json else [])
-    for target in targets:
-        Path(target).parent.mkdir(parents=True, exist_ok=True)
-        Path(target).write_text(json.dumps(document, indent=2))
-    if gave_up is not None:
-        print(f"opal experiment oal-policy: gave up ({gave_up}); {targets[-1]} has the batches that finished, "
-              f"marked incomplete", file=sys.stderr)
-        return 1
-    return 0
+    return write_results("oal-policy", document, settings.run_dir, args.bus, args.json, gave_up)
 
 
 def run_on_services(args, settings: Settings, world, config: PolicyExperiment, seeds: list[int], stamp: str

@@ -9,10 +9,13 @@ finished.
 """
 from __future__ import annotations
 
+import json
+import sys
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from services.simulator.client import NotCommitted
@@ -209,3 +212,17 @@ def partial_fields(exc: GaveUp) -> dict:
     """The fields every incomplete results.json has besides the experiment's own."""
     return {"complete": False, "gave_up": str(exc), "progress": exc.ledger.progress(),
             "unstored_label_sessions": exc.ledger.unstored()}
+
+
+def write_results(experiment: str, document: dict, run_dir, bus: bool, json_path, gave_up: GaveUp | None) -> int:
+    """Write the results to `--json` and, over the bus, to <run dir>/results.json; for a run that
+    gave up, say so in one line. The exit code: 1 when it gave up."""
+    targets = ([Path(run_dir) / "results.json"] if bus else []) + ([json_path] if json_path else [])
+    for target in targets:
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        Path(target).write_text(json.dumps(document, indent=2, default=list))
+    if gave_up is None:
+        return 0
+    where = f"{targets[-1]} has the batches that finished, marked incomplete" if targets else "nothing written"
+    print(f"opal experiment {experiment}: gave up ({gave_up}); {where}", file=sys.stderr)
+    return 1
