@@ -792,8 +792,9 @@ def labels_stored(run_dir: Path) -> set[str]:
 def stalled_trainer(root: Path, ns: str, args) -> dict:
     """SIGSTOP the trainer for --stall-s while `opal demo --attach` runs: results kept, labels stored?"""
     dep = Deployment(root, ns, args).start()
+    observer = connect(dep, "recorder")  # the ACL lets only the recorder hear every dialog's outcome
     try:
-        outcomes = Collector(dep.bus, f"opal/{ns}/dialog/**")
+        outcomes = Collector(observer, f"opal/{ns}/dialog/*/outcome")
         results = root / "results.json"
         demo = subprocess.Popen([sys.executable, "-m", "services.cli", "demo", "--attach", ns, "--endpoint",
                                  dep.settings.endpoint, "--quick", "--rounds", "2", "--dialogs", "6",
@@ -819,8 +820,9 @@ def stalled_trainer(root: Path, ns: str, args) -> dict:
         return {"stall_s": args.stall_s, "demo_rc": demo.returncode, "results_json": results.exists(),
                 "outcomes_seen": len(finished), "labels_expected": len(want), "labels_missing": len(want - have),
                 "traceback": has_traceback(err), "demo_said": err.decode(errors="replace").strip()[-300:],
-                "ok": results.exists() and not (want - have) and not has_traceback(err)}
+                "ok": results.exists() and bool(want) and not (want - have) and not has_traceback(err)}
     finally:
+        observer.close()
         dep.stop()
 
 
