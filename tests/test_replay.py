@@ -1,6 +1,7 @@
 """replay/: `opal replay play|train|export|dialogs` on real opal logs, torn files and foreign files."""
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -293,19 +294,37 @@ print(count[0], flush=True)
 """
 
 
+@contextlib.contextmanager
+def running_router(endpoint: str, *options: str, env: dict | None = None):
+    """A zenoh router on `endpoint` (a fresh interpreter, started before this process opens any
+    zenoh session), stopped on leaving."""
+    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint, *options],
+                              stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert router.stdout.readline().strip() == "router listening"
+        yield
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def counting_subscriber(endpoint: str, key_expr: str, *options: str, env: dict | None = None) -> subprocess.Popen:
+    """COUNTER in a process of its own, once its subscription is declared; it prints its count
+    when terminated."""
+    counter = subprocess.Popen([sys.executable, "-c", COUNTER, endpoint, key_expr, *options], stdout=subprocess.PIPE,
+                               text=True, env=env)
+    assert counter.stdout.readline().strip() == "ready"
+    return counter
+
+
 def test_play_waits_for_a_subscriber_process_and_reports_what_none_took(tmp_path):
     """A subscriber in a process of its own, slower than the replay, counts what it got."""
     messages = [label(i) for i in range(400)]
     log = write_log(tmp_path / "many", messages, extra=False)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint],
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert router.stdout.readline().strip() == "router listening"
+    with running_router(endpoint):
         ns = f"count{free_port()}"
-        counter = subprocess.Popen([sys.executable, "-c", COUNTER, endpoint, f"opal/{ns}/**"], stdout=subprocess.PIPE,
-                                   text=True)
-        assert counter.stdout.readline().strip() == "ready"
+        counter = counting_subscriber(endpoint, f"opal/{ns}/**")
         played = subprocess.run([sys.executable, "-m", "services.cli", "replay", "play", str(log), "--max-speed",
                                  "--ns", ns, "--endpoint", endpoint], capture_output=True, text=True, timeout=60)
         counter.terminate()
@@ -318,9 +337,6 @@ def test_play_waits_for_a_subscriber_process_and_reports_what_none_took(tmp_path
         assert alone.returncode == 1, alone.stderr
         assert "not delivered: 400 of them had no subscriber when published (e.g. opal/nobody-listens/labels)" \
             in alone.stdout
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
 
 
 def test_play_delivers_everything_to_a_subscriber_slower_than_the_replay(tmp_path):
@@ -332,23 +348,15 @@ def test_play_delivers_everything_to_a_subscriber_slower_than_the_replay(tmp_pat
     big = [UserTurn(DialogState(f"s{i}", "a", 1, True, [1], [i]), f"{i:04d}" + "x" * 30_000) for i in range(600)]
     log = write_log(tmp_path / "big", big, extra=False)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint],
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert router.stdout.readline().strip() == "router listening"
+    with running_router(endpoint):
         ns = f"slow{free_port()}"
-        counter = subprocess.Popen([sys.executable, "-c", COUNTER, endpoint, f"opal/{ns}/**", "0.005"],
-                                   stdout=subprocess.PIPE, text=True)
-        assert counter.stdout.readline().strip() == "ready"
+        counter = counting_subscriber(endpoint, f"opal/{ns}/**", "0.005")
         played = subprocess.run([sys.executable, "-m", "services.cli", "replay", "play", str(log), "--max-speed",
                                  "--ns", ns, "--endpoint", endpoint], capture_output=True, text=True, timeout=60)
         assert played.returncode == 0 and f"published 600 messages into ns {ns}" in played.stdout, played.stderr
         assert "not confirmed" not in played.stdout
         counter.terminate()  # it counts on until nothing more arrives
         assert int(counter.stdout.readline()) == 600  # the markers are not among them: `**` misses `@replay`
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
 
 
 def test_play_confirms_its_markers_through_a_router_with_the_access_control_list(tmp_path):
@@ -360,22 +368,14 @@ def test_play_confirms_its_markers_through_a_router_with_the_access_control_list
     env = {**os.environ, credentials.ENV: str(credentials.generate(run_dir))}
     log = write_log(tmp_path / "labels", [label(i) for i in range(450)], extra=False)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint, "--ns", ns,
-                               "--run-dir", str(run_dir)], stdout=subprocess.PIPE, text=True, env=env)
-    try:
-        assert router.stdout.readline().strip() == "router listening"
-        counter = subprocess.Popen([sys.executable, "-c", COUNTER, endpoint, f"opal/{ns}/**", "0", "recorder"],
-                                   stdout=subprocess.PIPE, text=True, env=env)
-        assert counter.stdout.readline().strip() == "ready"
+    with running_router(endpoint, "--ns", ns, "--run-dir", str(run_dir), env=env):
+        counter = counting_subscriber(endpoint, f"opal/{ns}/**", "0", "recorder", env=env)
         played = subprocess.run([sys.executable, "-m", "services.cli", "replay", "play", str(log), "--max-speed",
                                  "--ns", ns, "--endpoint", endpoint, "--confirm-timeout", "5"],
                                 capture_output=True, text=True, timeout=60, env=env)
         assert played.returncode == 0 and "not confirmed" not in played.stdout, played.stdout + played.stderr
         counter.terminate()
         assert int(counter.stdout.readline()) == 450
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
 
 
 def test_markers_confirm_what_left_the_session_and_report_the_rest():
@@ -404,11 +404,7 @@ def test_markers_confirm_what_left_the_session_and_report_the_rest():
 
 def test_play_over_zenoh_delivers_every_message(logs, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # the router is a fresh interpreter, started before this process opens any zenoh session
-    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", endpoint],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert router.stdout.readline().strip() == "router listening"
+    with running_router(endpoint):
         from services.runtime.zenoh_bus import ZenohBus
         ns = f"play{free_port()}"
         received = []
@@ -434,9 +430,6 @@ def test_play_over_zenoh_delivers_every_message(logs, tmp_path):
         assert "  Label            " in played.stdout and "skipped 4 foreign records" in played.stdout
         assert "skipped 2 undecodable records on opal channels" in played.stdout
         assert refused > 0 and f"skipped {refused} model announcements and Handoffs" in played.stdout
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
 
 
 # -- train ------------------------------------------------------------------
