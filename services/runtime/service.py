@@ -384,8 +384,13 @@ class Service:
             log.exception("%s failed on %s", self.name, key)
             self.report_error(key, f"failed: {type(exc).__name__}: {exc}")
 
-    def report_error(self, key: str, error: str) -> None:
+    def report_error(self, key: str, error: str, quiet: bool = False) -> None:
+        """Publish a BusError about `key`; `quiet`: only count it (the caller knows it repeats one
+        already reported)."""
         self.errors += 1
+        if quiet:
+            self.quieted += 1
+            return
         if error.startswith("failed:"):  # rejected input is always reported: each message is the sender's to fix
             now = time.monotonic()
             if now - self._failed_at.get((key, error), -math.inf) < REPEAT_QUIET_S:

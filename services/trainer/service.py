@@ -172,10 +172,7 @@ class TrainerService(Service):
             try:
                 work()
             except WriteRefused as refused:
-                if refused.first:
-                    self.report_error(key, str(refused))
-                else:  # counted as the base's quieted repeats are
-                    self.errors, self.quieted = self.errors + 1, self.quieted + 1
+                self.report_error(key, str(refused), quiet=not refused.first)
         super()._guarded(key, storing)
 
     def _on_understanding(self, understanding: Understanding, key: str) -> None:
