@@ -246,10 +246,14 @@ class TrainerService(Service):
         tmp.write_text(json.dumps({key: to_plain(value) for key, value in self.hierarchy_served.items()}))
         os.replace(tmp, path)
 
-    def _on_hierarchy_turn(self, message: HierarchyCandidates | SystemAct, key: str = "") -> None:
+    def _on_hierarchy_turn(self, message: HierarchyCandidates | SystemAct, key: str = "") -> bool:
+        """Keep a turn's candidates or act; whether this trainer had not heard it yet."""
         state = message.state
         slot = "candidates" if isinstance(message, HierarchyCandidates) else "act"
-        self.hierarchy_turns.setdefault(state.session, {}).setdefault(state.turn, {})[slot] = message
+        turn = self.hierarchy_turns.setdefault(state.session, {}).setdefault(state.turn, {})
+        missed = slot not in turn
+        turn[slot] = message
+        return missed
 
     def _hierarchy_logged(self, sessions: list[str]) -> bool:
         """Every dialog's outcome, and each of its turns' candidates and act (the guess included)."""
@@ -538,15 +542,11 @@ class TrainerService(Service):
             if envelope.replayed or state is None:
                 continue
             if state.hierarchy is not None and state.session in waiting:
-                slot = "candidates" if isinstance(message, HierarchyCandidates) else "act"
                 if isinstance(message, Outcome) and state.session not in self.hierarchy_outcomes:
                     self.hierarchy_outcomes[state.session] = message
-                elif isinstance(message, (HierarchyCandidates, SystemAct)) and \
-                        slot not in self.hierarchy_turns.get(state.session, {}).get(state.turn, {}):
-                    self._on_hierarchy_turn(message)
-                else:
-                    continue
-                kept += 1
+                    kept += 1
+                elif isinstance(message, (HierarchyCandidates, SystemAct)):
+                    kept += self._on_hierarchy_turn(message)
             elif isinstance(message, (Candidates, SystemAct)) and self._learns_policy(state) \
                     and self.labels.finished([state.session]) \
                     and not self.labels.has_decision(state.session, state.turn, message.KIND):
