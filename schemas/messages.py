@@ -138,6 +138,8 @@ class DialogState:
     phase: str = ""  # chapter 5: "initialisation" (the static policy acts, the learned one learns), "training", "testing"
     hierarchy: Optional[HierarchyState] = None  # chapter 6 dialogs
     commands: Optional[CommandState] = None  # chapter 3 dialogs
+    # chapter 4, thesis protocol: label queries only about (predicate, object) pairs the agent has no label for yet
+    unlabeled_only: bool = False
 
 
 @dataclass
@@ -187,6 +189,7 @@ class PredicateInfo:
     train_confidence: list[float]  # kappa(p, o) for each of state.train_objects
     train_margin: list[float] = field(default_factory=list)  # m(p, o), the classifier's signed margin, per train object
     train_unlabeled: list[float] = field(default_factory=list)  # fraction of each train object's neighbours unlabeled for p
+    train_labeled: list[bool] = field(default_factory=list)  # whether the agent has a label for p on each train object
     dialog_fraction: float = 0.0  # fraction of the agent's earlier dialogs whose description had p
     dialog_success: float = 0.0  # success rate of those dialogs
     new: bool = False  # never heard in an earlier dialog and no labels
@@ -397,7 +400,9 @@ def valid_model_name(name: str) -> bool:
 class TrainBarrier:
     """Experiments (barrier schedule): the batch of dialogs `sessions` is over; retrain the
     agent's models on everything so far and announce the version with `barrier` = batch;
-    with `policy`, also update that learned dialog policy from the batch's episodes."""
+    with `policy`, also update that learned dialog policy from the batch's episodes. Without
+    `refit`, the announced version has the batch's labels and heard predicates but keeps the
+    classifiers as they were (chapter 4's thesis protocol refits them between rounds, l.663)."""
 
     KIND = "TrainBarrier"
     VERSION = 1
@@ -405,6 +410,7 @@ class TrainBarrier:
     batch: str
     sessions: list[str]
     policy: str = ""
+    refit: bool = True
 
     def key(self, ns: str) -> str:
         return f"opal/{ns}/trainer/barrier"

@@ -54,12 +54,14 @@ def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndar
         unlabeled = np.zeros(len(train)) if neighbours is None else \
             unlabeled_among(neighbours, model.labeled if model else np.zeros(0, dtype=int))
         margins = bank.decision_function(predicate, train)  # once: the margin and kappa(p, o) both need it
+        labeled = np.isin(state.train_objects, model.labeled) if model else np.zeros(len(train), dtype=bool)
         infos.append(PredicateInfo(
             predicate=predicate, positives=model.positives if model else 0,
             negatives=model.negatives if model else 0, kappa=bank.kappa(predicate),
             has_classifier=bool(model and model.has_classifier),
             train_confidence=_rounded(bank.confidence_of(predicate, margins)),
             train_margin=_rounded(margins), train_unlabeled=_rounded(unlabeled),
+            train_labeled=[bool(v) for v in labeled],
             dialog_fraction=usage.dialogs / bank.dialogs if bank.dialogs else 0.0,
             dialog_success=usage.successes / usage.dialogs if usage.dialogs else 0.0,
             new=usage.dialogs == 0 and labels == 0))

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from schemas.messages import (AttributeGrounding, CandidateQuery, Candidates, CommandGrounding, Grounding,
-                              HierarchyCandidates, HierarchyQuery)
+from schemas.messages import (AttributeGrounding, CandidateQuery, Candidates, CommandGrounding, DialogState,
+                              Grounding, HierarchyCandidates, HierarchyQuery, PredicateInfo)
 from services.grounding.his_belief import GoalSpace
 from services.policy.hierarchical_learned import LEARNERS
 from services.policy.hierarchical_static import Action, StaticHierarchySettings
@@ -19,8 +19,21 @@ from services.selection.command_candidates import command_candidates
 from services.selection.features import guess_features, query_features
 from services.selection.hierarchical_candidates import Neighbourhood, TurnInputs, turn_candidates
 from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
+from services.trainer.labels import labels_from_dialog
 from services.trainer.model_store import ModelStore
 from services.worlds.context import office_world, policy_pool_cache, world_and_features
+
+
+def unaskable_labels(state: DialogState, infos: dict[str, PredicateInfo]) -> set[tuple[str, int]]:
+    """(predicate, object) pairs no label query may be about: those asked in this dialog; with
+    `unlabeled_only` (chapter 4's thesis protocol) also every pair the agent already has a label
+    for, from earlier dialogs (grounding's train_labeled) or from this dialog's answers."""
+    pairs = {(q.predicate, q.object_id) for q in state.asked if q.kind == "label"}
+    if state.unlabeled_only:
+        pairs |= {(label.predicate, label.object_id) for label in labels_from_dialog(state)}
+        pairs |= {(p, obj) for p, info in infos.items()
+                  for obj, labeled in zip(state.train_objects, info.train_labeled) if labeled}
+    return pairs
 
 
 def select(grounding: Grounding) -> Candidates:
@@ -28,7 +41,7 @@ def select(grounding: Grounding) -> Candidates:
     rng = turn_rng(state.seed, state.turn, "selection")
     infos = {info.predicate: info for info in grounding.predicates}
     predicates = list(infos)
-    asked_labels = {(q.predicate, q.object_id) for q in state.asked if q.kind == "label"}
+    asked_labels = unaskable_labels(state, infos)
     asked_examples = {q.predicate for q in state.asked if q.kind == "example"}
     confidences = np.array([infos[p].train_confidence for p in predicates], dtype=float)
     found = label_queries(predicates, confidences, state.train_objects, asked_labels, state.description, rng)

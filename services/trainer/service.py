@@ -37,7 +37,7 @@ from schemas.messages import (Candidates, CommandBarrier, CommandReset, Committe
 from services.grounding.attribute_net import AttributeNetSettings
 from services.grounding.embedding_bank import EmbeddingBank, bank_loader
 from services.grounding.text_encoder import TextEncoder
-from services.grounding.classifiers import ClassifierBank, Contexts, fit_labels
+from services.grounding.classifiers import ClassifierBank, Contexts, PredicateModel, fit_labels
 from services.grounding.knowledge_base import KnowledgeBase
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import parser_model
@@ -73,6 +73,24 @@ def train_bank(store: LabelStore, agent: str, features: np.ndarray, contexts: Co
         models[predicate] = fit_labels(predicate, store.labels(agent, predicate), features, contexts, seed, confidence)
     usage, dialogs = store.usage(agent)
     return ClassifierBank(models, features.shape[1], contexts, usage, dialogs)
+
+
+def record_labels(store: LabelStore, agent: str, previous: ClassifierBank | None, dim: int,
+                  contexts: Contexts) -> ClassifierBank:
+    """Every label and heard predicate so far, with `previous`'s classifiers unchanged (none for a
+    predicate it has none for): chapter 4's thesis protocol refits the classifiers between rounds
+    (l.663), while what the agent heard and was told grows with each dialog."""
+    models = {}
+    for predicate in store.heard(agent):
+        labels = store.labels(agent, predicate)
+        objects = np.array(sorted(labels), dtype=np.int64)
+        positives = sum(labels.values())
+        kept = previous.models.get(predicate) if previous is not None else None
+        frozen = kept if kept is not None and kept.has_classifier else PredicateModel(predicate, 0, 0)
+        models[predicate] = dataclasses.replace(frozen, positives=positives, negatives=len(labels) - positives,
+                                                labeled=objects)
+    usage, dialogs = store.usage(agent)
+    return ClassifierBank(models, dim, contexts, usage, dialogs)
 
 
 def dialog_number(session: str, sessions: list[str]) -> int:
@@ -492,7 +510,7 @@ class TrainerService(Service):
                     return True
             if barrier.policy:
                 self.update_policy(barrier)
-            self.retrain(barrier.agent, barrier=barrier.batch)
+            self.retrain(barrier.agent, barrier=barrier.batch, refit=barrier.refit)
             return False
         return True
 
@@ -569,8 +587,10 @@ class TrainerService(Service):
             self._maybe_retrain(agent)
 
     # -- training and publishing ---------------------------------------------
-    def retrain(self, agent: str, barrier: str | None = None) -> ModelVersion | None:
-        """Refit what changed and announce it; at a barrier, announce even if nothing changed."""
+    def retrain(self, agent: str, barrier: str | None = None, refit: bool = True) -> ModelVersion | None:
+        """Refit what changed and announce it; at a barrier, announce even if nothing changed.
+        Without `refit` (classifier banks), announce the labels so far on the classifiers as they
+        are; what changed stays to be refit."""
         name = classifiers_model(agent)
         # what to refit stays pending until its version is saved: a failed save (a full disk) retries it
         changed = set(self.changed.get(agent, ()))
@@ -587,6 +607,9 @@ class TrainerService(Service):
             bank = EmbeddingBank.train({p: self.labels.labels(agent, p) for p in self.labels.heard(agent)},
                                        self.features, self.encoder, self.settings.seed, self.settings.confidence,
                                        usage, dialogs)
+        elif not refit:
+            bank = record_labels(self.labels, agent, self.banks.get(agent), self.features.shape[1], self.contexts)
+            changed = set()
         else:
             bank = train_bank(self.labels, agent, self.features, self.contexts, self.banks.get(agent), changed,
                               self.settings.seed, self.settings.confidence)

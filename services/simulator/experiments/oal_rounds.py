@@ -44,6 +44,18 @@ class RoundsConfig:
     seed: int = 0
     batch_size: int = 1  # dialogs run together on the same models
     barrier: bool = True  # after each batch, wait until the models trained on it are in use
+    # "dialog": the classifiers are refit after every batch; "round": after every batch the agent's
+    # labels and vocabulary are updated, the classifiers refit only at the end of each round (l.663)
+    retrain: str = "dialog"
+    unlabeled_only: bool = False  # label queries only about (predicate, object) pairs without a label yet
+
+
+# Section 4.5's protocol beside today's demo. The thesis names neither the dialogs per round
+# nor the questions per dialog; Table 4.1's rates are multiples of 1/40, hence 40 dialogs.
+PROTOCOLS = {
+    "thesis": {"retrain": "round", "unlabeled_only": True, "dialogs_per_round": 40},
+    "current": {"retrain": "dialog", "unlabeled_only": False, "dialogs_per_round": 80},
+}
 
 
 @dataclass(frozen=True)
@@ -74,14 +86,14 @@ def plan_dialogs(world, config: RoundsConfig) -> list[DialogPlan]:
 
 def run_dialog(client: DialogClient, user: SimulatedUser, agent: str, plan: DialogPlan, session: str,
                training: bool, turn_timeout: float = 5.0, retries: int = 8, policy: str = "",
-               phase: str = "") -> Outcome:
+               phase: str = "", unlabeled_only: bool = False) -> Outcome:
     """One dialog through the bus. A turn lost to a crashed service is re-sent (services are
-    stateless and labels deduplicate, so a re-sent turn is harmless). `policy` and `phase`:
-    chapter 5's (see DialogState)."""
+    stateless and labels deduplicate, so a re-sent turn is harmless). `policy`, `phase` and
+    `unlabeled_only`: see DialogState."""
     rng = np.random.default_rng(plan.index)
     state = DialogState(session=session, agent=agent, round=plan.round, training=training,
                         test_objects=plan.test_objects, train_objects=plan.train_objects, seed=plan.seed,
-                        policy=policy, phase=phase)
+                        policy=policy, phase=phase, unlabeled_only=unlabeled_only)
     text = plan.description
     client.open(session)
     try:
@@ -120,11 +132,17 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
                    on_dialog: Callable[[str, int], None] = lambda kind, r: None) -> dict[str, list[Outcome]]:
     """agents: kind (baseline / inquisitive) -> agent name (models are scoped by that name).
     Agents run side by side, each on its own thread. An agent's dialogs run in batches of
-    `batch_size` concurrent dialogs; with `barrier`, the next batch starts only once the models
-    retrained on the previous one are in use (deterministic learning, as in the thesis' batches).
-    When the services stop answering in time (DialogTimeout), Incomplete carries the dialogs that ended."""
+    `batch_size` concurrent dialogs within a round; with `barrier`, the next batch starts only
+    once the models updated on the previous one are in use (deterministic learning), refit as
+    `retrain` says. When the services stop answering in time (DialogTimeout), Incomplete
+    carries the dialogs that ended."""
+    if config.retrain not in ("dialog", "round"):
+        raise ValueError(f"retrain {config.retrain!r}: 'dialog' or 'round'")
     user = SimulatedUser(world)
     plans = plan_dialogs(world, config)
+    batches = [range(start, min(start + config.batch_size, end))
+               for end in range(config.dialogs_per_round, len(plans) + 1, config.dialogs_per_round)
+               for start in range(end - config.dialogs_per_round, end, config.batch_size)]
     results: dict[str, list[Outcome]] = {kind: [] for kind in agents}
     unstored: list[str] = []
     failures: list[BaseException] = []
@@ -137,7 +155,8 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
             plan = plans[position]
             session = f"{run_id}-{kind}-r{plan.round}-d{plan.index:03d}"
             try:
-                outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds)
+                outcome = run_dialog(client, user, name, plan, session, training=plan.round < config.rounds,
+                                     unlabeled_only=config.unlabeled_only)
             except NotCommitted as exc:  # the dialog ended; its result stands, its labels are not stored
                 ended[position] = exc.outcome
                 with lock:
@@ -148,18 +167,19 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
             return outcome
         try:
             with ThreadPoolExecutor(config.batch_size) as pool:
-                for start in range(0, len(plans), config.batch_size):
+                for number, positions in enumerate(batches):
                     ended.clear()
                     try:
-                        batch = list(pool.map(one, range(start, min(start + config.batch_size, len(plans)))))
+                        batch = list(pool.map(one, positions))
                     except BaseException:  # an experiment that gives up keeps what ended, once the rest has
                         pool.shutdown(wait=True)
                         results[kind].extend(ended[p] for p in sorted(ended))
                         raise
                     results[kind].extend(batch)  # in plan order: the experiment is deterministic
                     if config.barrier:
-                        client.barrier(name, f"{run_id}-{kind}-b{start // config.batch_size:04d}",
-                                       [o.state.session for o in batch])
+                        round_ends = positions[-1] % config.dialogs_per_round == config.dialogs_per_round - 1
+                        client.barrier(name, f"{run_id}-{kind}-b{number:04d}", [o.state.session for o in batch],
+                                       refit=config.retrain == "dialog" or round_ends)
         except BaseException as exc:
             failures.append(exc)
     threads = [threading.Thread(target=run_agent, args=item, daemon=True) for item in agents.items()]
