@@ -105,6 +105,25 @@ def test_select_never_offers_an_asked_label_query():
             assert (q.predicate, q.object_id) not in {("red", 12), ("mug", 10)}
 
 
+def test_the_thesis_protocol_never_offers_a_label_query_on_a_labelled_pair():
+    """Chapter 4's thesis protocol: a (predicate, object) pair the agent has a label for, from an
+    earlier dialog (train_labeled) or from this one's answers, is not asked about again."""
+    labelled = grounding(make_state())
+    labelled.predicates[0].train_labeled = [True, True, False]  # red: objects 10 and 11 labelled before
+    labelled.predicates[1].train_labeled = [False, False, False]
+    asked = [Query("example", "mug", False, example=12), Query("example", "tall", True, none_of_these=True)]
+    never = {("red", 10), ("red", 11), ("mug", 12), ("tall", 10), ("tall", 11), ("tall", 12)}
+
+    def offered(turn: int, unlabeled_only: bool) -> set[tuple[str, int]]:
+        labelled.state = make_state(asked=asked, turn=turn, unlabeled_only=unlabeled_only)
+        return {(q.predicate, q.object_id) for q in select(labelled).queries if q.kind == "label"}
+    for turn in range(40):
+        thesis = offered(turn, True)
+        assert thesis and not thesis & never
+    # today's protocol asks them: it excludes only this dialog's own label queries
+    assert set().union(*(offered(turn, False) for turn in range(40))) & never
+
+
 def test_topic_flags_follow_description():
     candidates = select(grounding(make_state(description=["mug"])))
     assert {q.predicate for q in candidates.queries if q.on_topic} == {"mug"}

@@ -23,10 +23,10 @@ def world():
     return features, bank
 
 
-def grounding_of(world, description, index=True):
+def grounding_of(world, description, index=True, train_objects=(50, 51, 52)):
     features, bank = world
     state = DialogState(session="s", agent="a", round=0, training=True, test_objects=[40, 41, 42, 43],
-                        train_objects=[50, 51, 52], description=description)
+                        train_objects=list(train_objects), description=description)
     understanding = Understanding(state=state, intent="describe", predicates=description)
     return ground(understanding, bank, features, {}, ObjectIndex(features) if index else None)
 
@@ -51,6 +51,14 @@ def test_predicate_facts_margin_usage_and_novelty(world):
     assert not infos["red"].new and not infos["big"].new
     assert infos["blue"].new and infos["blue"].train_margin == [0.0] * 3  # heard only now, no classifier
     assert infos["new"].new  # a predicate heard before without labels or dialogs is still new
+
+
+def test_which_training_objects_each_predicate_has_a_label_for(world):
+    """What chapter 4's thesis protocol keeps label queries off (red labels even objects, big every third)."""
+    infos = {info.predicate: info for info in grounding_of(world, ["blue"], train_objects=(0, 1, 3)).predicates}
+    assert infos["red"].train_labeled == [True, False, False]
+    assert infos["big"].train_labeled == [True, False, True]
+    assert infos["blue"].train_labeled == infos["new"].train_labeled == [False] * 3
 
 
 def test_neighbourhood_features_from_the_index(world):

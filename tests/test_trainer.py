@@ -13,7 +13,7 @@ from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage
 from services.trainer.label_store import WAL_LIMIT_BYTES, LabelStore, WritePause, WriteRefused
 from services.trainer.labels import labels_from_answer
 from services.trainer.model_store import KEEP_VERSIONS, ModelStore, agent_of, classifiers_model
-from services.trainer.service import train_bank
+from services.trainer.service import record_labels, train_bank
 
 STATE = DialogState(session="s9", agent="baseline-a", round=1, training=True, test_objects=[1, 2],
                     train_objects=[10, 11, 12], turn=4)
@@ -320,6 +320,25 @@ def test_train_bank_refits_only_changed_predicates(tmp_path):
     refit_all = train_bank(store, "a", X, CONTEXTS, previous, None, seed=0)
     assert refit_all.models["mug"] is not previous.models["mug"]
     assert refit_all.models["mug"].positives == previous.models["mug"].positives
+
+
+def test_record_labels_keeps_the_classifiers_and_takes_the_new_labels_and_predicates(tmp_path):
+    """Chapter 4's thesis protocol between refits: what the agent heard and was told grows, the
+    classifiers stay those of the last refit."""
+    store = LabelStore(tmp_path / "labels.sqlite")
+    store.hear("a", ["red"])
+    store.add([label("red", o, o < 15) for o in (0, 1, 2, 20, 21, 22)])
+    previous = train_bank(store, "a", features(), CONTEXTS, None, None, seed=0)
+    store.add([label("red", o, o < 15, turn=2) for o in (5, 25)])
+    store.hear("a", ["tall"])
+    store.add([label("tall", o, True, turn=3) for o in (3, 4)] + [label("tall", o, False, turn=3) for o in (16, 17)])
+    recorded = record_labels(store, "a", previous, 3, CONTEXTS)
+    red, kept = recorded.models["red"], previous.models["red"]
+    assert red.weights is kept.weights and (red.kappa, red.biases is kept.biases) == (kept.kappa, True)
+    assert (red.positives, red.negatives, red.labeled.tolist()) == (4, 4, [0, 1, 2, 5, 20, 21, 22, 25])
+    tall = recorded.models["tall"]  # enough labels for a classifier, none until the next refit
+    assert not tall.has_classifier and (tall.positives, tall.negatives, tall.labeled.tolist()) == (2, 2, [3, 4, 16, 17])
+    assert train_bank(store, "a", features(), CONTEXTS, recorded, {"red", "tall"}, seed=0).models["tall"].has_classifier
 
 
 def test_an_answer_seen_in_its_understanding_and_in_the_outcome_is_one_label():

@@ -9,11 +9,13 @@ import pytest
 
 from schemas.codec import decode, encode
 from schemas.messages import BusError, DialogState, ModelVersion, Outcome, Query, TrainBarrier
+from services.grounding.classifiers import ClassifierBank
 from services.grounding.service import GroundingService
 from services.runtime.bus import InMemoryBus
 from services.runtime.service import Settings
 from services.simulator.client import DialogClient, DialogTimeout
-from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment
+from services.simulator.experiments.oal_rounds import RoundsConfig, protocol_config, run_experiment
+from services.trainer.model_store import agent_of
 from services.trainer.service import TrainerService
 from services.worlds.context import world_and_features
 from tests.conftest import wait_until
@@ -125,26 +127,73 @@ def test_grounding_on_another_host_fetches_the_model_over_the_bus(tmp_path, bus)
         trainer.stop()
 
 
+def run_rounds(tmp_path: Path, name: str, rounds: RoundsConfig, on_bus=lambda bus: None) -> dict[str, list[Outcome]]:
+    """The chapter 4 experiment on the in-memory bus, every service in this process."""
+    bus = InMemoryBus()
+    on_bus(bus)
+    config = settings(tmp_path, name, train_schedule="barrier")
+    services = [started(cls(bus, config)) for cls in (TrainerService, GroundingService)]
+    from services.runtime.launch import start_in_process
+    services += start_in_process(bus, config, ("nlu", "selection", "policy"))
+    client = DialogClient(bus, "t")
+    world, _ = world_and_features(config)
+    try:
+        return run_experiment(client, world, {"baseline": "baseline", "inquisitive": "inquisitive"}, rounds,
+                              run_id=name)
+    finally:
+        client.shutdown()
+        for service in services:
+            service.stop()
+
+
 def test_barrier_experiments_are_deterministic(tmp_path):
     def run(name: str) -> list[tuple]:
-        bus = InMemoryBus()
-        config = settings(tmp_path, name, train_schedule="barrier")
-        services = [started(cls(bus, config)) for cls in (TrainerService, GroundingService)]
-        from services.runtime.launch import start_in_process
-        services += start_in_process(bus, config, ("nlu", "selection", "policy"))
-        client = DialogClient(bus, "t")
-        world, _ = world_and_features(config)
-        try:
-            results = run_experiment(client, world, {"baseline": "baseline", "inquisitive": "inquisitive"},
-                                     RoundsConfig(rounds=2, dialogs_per_round=4, batch_size=2), run_id=name)
-        finally:
-            client.shutdown()
-            for service in services:
-                service.stop()
+        results = run_rounds(tmp_path, name, RoundsConfig(rounds=2, dialogs_per_round=4, batch_size=2))
         return [(kind, o.state.round, o.guess, len(o.state.asked), tuple(q.predicate for q in o.state.asked))
                 for kind, outcomes in sorted(results.items()) for o in outcomes]
     first, second = run("first"), run("second")
     assert len(first) == 16 and first == second
+
+
+def test_the_thesis_protocol_refits_between_rounds_and_never_asks_a_labelled_pair_again(tmp_path):
+    """Chapter 4's thesis protocol (l.663): after each dialog the agent's labels and vocabulary
+    grow, its classifiers change only at the end of a round; no label query is about a
+    (predicate, object) pair the agent already has a label for."""
+    banks: dict[str, list] = {"baseline": [], "inquisitive": []}  # (barrier, bank) in announcement order
+
+    def keep_banks(bus):
+        def take(key, payload):
+            announced = decode(payload)
+            if announced.name.endswith(".classifiers"):
+                banks[agent_of(announced.name)].append((announced.barrier, ClassifierBank.load(Path(announced.path))))
+        bus.subscribe("opal/t/models/*", take)
+    results = run_rounds(tmp_path, "thesis", protocol_config("thesis", rounds=2, dialogs_per_round=6), keep_banks)
+    round_ends = {f"thesis-{kind}-b{n:04d}" for kind in banks for n in (5, 11)}
+    for kind, announced in banks.items():
+        assert len(announced) == 12
+        refits = []
+        for (_, before), (barrier, after) in zip([(None, ClassifierBank({}, 0))] + announced, announced):
+            classifiers = {p: m.weights for p, m in before.models.items() if m.has_classifier}
+            now = {p: m.weights for p, m in after.models.items() if m.has_classifier}
+            if now.keys() != classifiers.keys() or not all(np.array_equal(now[p], w) for p, w in classifiers.items()):
+                refits.append(barrier)
+            assert all(set(m.labeled) >= set(before.models[p].labeled) for p, m in after.models.items()
+                       if p in before.models)
+        assert refits and set(refits) <= round_ends, (kind, refits)
+        assert sum(len(m.labeled) for m in announced[4][1].models.values()) > \
+            sum(len(m.labeled) for m in announced[0][1].models.values())  # labels recorded within round 1
+        labelled, label_queries = set(), 0
+        for outcome in results[kind]:
+            for query in outcome.state.asked:
+                if query.kind == "label":
+                    label_queries += 1
+                    assert (query.predicate, query.object_id) not in labelled
+                    labelled.add((query.predicate, query.object_id))
+                elif query.example is not None:
+                    labelled.add((query.predicate, query.example))
+                elif query.none_of_these:
+                    labelled.update((query.predicate, o) for o in outcome.state.train_objects)
+        assert label_queries >= 5 and all(o.state.unlabeled_only for o in results[kind])
 
 
 def test_an_outcome_is_resent_until_a_trainer_commits_it(tmp_path, bus):

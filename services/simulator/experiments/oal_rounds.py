@@ -58,6 +58,11 @@ PROTOCOLS = {
 }
 
 
+def protocol_config(protocol: str, **changes) -> RoundsConfig:
+    """The protocol's settings; `changes` (e.g. flags given) override them."""
+    return RoundsConfig(**PROTOCOLS[protocol] | changes)
+
+
 @dataclass(frozen=True)
 class DialogPlan:
     round: int
