@@ -905,6 +905,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "surveys.csv and sessions.json")
     study_export.set_defaults(func=cmd_study_export)
 
+    from services.simulator.experiments.reproduce import add_protocol_arguments
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_deployment_arguments(demo, default=None, help="key namespace of the deployment it starts "
                                                                "(default: a fresh one, demo-<time>)")
@@ -916,10 +917,20 @@ def build_parser() -> argparse.ArgumentParser:
     Settings.add_world_arguments(demo)
     demo.add_argument("--quick", action="store_true", help="a small version (fewer dialogs)")
     demo.add_argument("--json", type=Path, default=None, help="also write results.json here")
+    add_protocol_arguments(demo, seeds_default=1)
+    demo.add_argument("--in-process", action="store_true",
+                      help="run each seed on an in-memory bus, every service in one process (--jobs at once), "
+                           "instead of over Zenoh")
     demo.add_argument("--rounds", type=int, default=3, help="rounds; the last one is the test round (default: 3)")
-    demo.add_argument("--dialogs", type=int, default=None, help="dialogs per agent per round (default 80; quick 12)")
-    demo.add_argument("--batch-size", type=int, default=1,
-                      help="dialogs run together between retrains (default: 1, retrain after every dialog)")
+    demo.add_argument("--dialogs", type=int, default=None,
+                      help="dialogs per agent per round (default: thesis protocol 40, current 80; quick 12)")
+    demo.add_argument("--retrain", choices=["dialog", "round"], default=None,
+                      help="refit the classifiers after every batch of dialogs, or at the end of each round with "
+                           "the labels recorded after every batch (default: thesis protocol round, current dialog)")
+    demo.add_argument("--unlabeled-only", action=argparse.BooleanOptionalAction, default=None,
+                      help="label queries only about (predicate, object) pairs without a label yet (default: "
+                           "thesis protocol yes, current no)")
+    demo.add_argument("--batch-size", type=int, default=1, help="dialogs run together on the same models (default: 1)")
     demo.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for services")
     demo.add_argument("--trainer-timeout", type=float, default=600.0,
                       help="seconds a stalled trainer is waited for (saying so every 10 s) before the demo gives up "

@@ -1,6 +1,11 @@
-"""`opal demo`: the chapter 4 experiment over Zenoh, the Table 4.1 analogue, results.json."""
+"""`opal demo`: the chapter 4 experiment (section 4.5, Table 4.1) over Zenoh, one seed or
+several in turn on one deployment; with --in-process each seed runs on an in-memory bus with
+every service in its own process (--jobs at once). Prints the Table 4.1 analogue and writes
+results.json and a report (table.md, plots per round)."""
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import math
 import sys
@@ -12,10 +17,71 @@ from rich.table import Table
 
 from services.progress import progress_bar
 from services.runtime.service import Settings
-from services.simulator.experiments.oal_rounds import (Incomplete, RoundsConfig, run_experiment, summarize,
-                                                       welch_last_round)
+from services.simulator.experiments.oal_rounds import (Incomplete, RoundsConfig, protocol_config, run_experiment,
+                                                       summarize, welch_last_round)
+from services.simulator.experiments.reproduce import (Comparison, mean_ci95, paired_p, run_seeds, welch_p,
+                                                      write_report)
 
-THESIS_ROUND3 = {"baseline": 0.175, "inquisitive": 0.325}  # Table 4.1
+AGENTS = ("baseline", "inquisitive")
+THESIS = {"baseline": (0.175, 0.225, 0.175), "inquisitive": (0.35, 0.325, 0.325)}  # Table 4.1, rounds 1-3
+
+
+def rounds_config(args) -> RoundsConfig:
+    """The protocol's settings, with the flags given overriding them."""
+    changes = {"rounds": args.rounds, "seed": args.seed, "batch_size": args.batch_size}
+    if args.dialogs or args.quick:
+        changes["dialogs_per_round"] = args.dialogs or 12
+    if args.retrain:
+        changes["retrain"] = args.retrain
+    if args.unlabeled_only is not None:
+        changes["unlabeled_only"] = args.unlabeled_only
+    return protocol_config(args.protocol, **changes)
+
+
+def in_process_seed(settings: Settings, config: RoundsConfig, seed: int) -> dict:
+    """One seed on an in-memory bus, every service in this process, in a run dir of its own."""
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.launch import start_in_process
+    from services.simulator.client import DialogClient
+    from services.worlds.context import world_and_features
+    settings = dataclasses.replace(settings, run_dir=settings.run_dir / "seeds" / str(seed))
+    world, _ = world_and_features(settings, progress=False)
+    bus = InMemoryBus()
+    services = start_in_process(bus, settings)
+    client = DialogClient(bus, settings.ns)
+    try:
+        results = run_experiment(client, world, {kind: kind for kind in AGENTS}, dataclasses.replace(config, seed=seed),
+                                 run_id=f"s{seed}")
+    finally:
+        client.shutdown()
+        for service in services:
+            service.stop()
+    return {"seed": seed, "rows": summarize(results, config.rounds)}
+
+
+def over_seeds(per_seed: list[dict], rounds: int) -> tuple[list[Comparison], dict, dict]:
+    """Table 4.1 (thesis beside ours, 95 % intervals over seeds), the curves per round, and the
+    tests: the thesis names none for chapter 4; Welch's t-test over seeds, as for chapters 5-7,
+    and the paired t-test (both agents get the same dialogs in a seed)."""
+    def per_round(agent: str, r: int, metric: str) -> list[float]:
+        return [row[metric] for seed in per_seed for row in seed["rows"]
+                if row["agent"] == agent and row["round"] == r and row["dialogs"]]
+    comparisons, tests = [], {}
+    for r in range(1, rounds + 1):
+        for agent in AGENTS:
+            thesis = THESIS[agent][r - 1] if rounds == 3 else None
+            comparisons.append(Comparison("4.1", f"round {r}", f"{agent} success rate", thesis,
+                                          mean_ci95(per_round(agent, r, "success_rate"))))
+            comparisons.append(Comparison("4.1", f"round {r}", f"{agent} dialog length", None,
+                                          mean_ci95(per_round(agent, r, "mean_length"))))
+        rates = [per_round(agent, r, "success_rate") for agent in AGENTS]
+        tests[f"round {r}: inquisitive vs baseline success, Welch p over seeds"] = welch_p(rates[1], rates[0])
+        if len(rates[0]) == len(rates[1]):
+            tests[f"round {r}: inquisitive vs baseline success, paired p over seeds"] = paired_p(rates[1], rates[0])
+    curves = {name: {agent: [[row[metric] for row in seed["rows"] if row["agent"] == agent] for seed in per_seed]
+                     for agent in AGENTS}
+              for name, metric in (("success", "success_rate"), ("dialog length", "mean_length"))}
+    return comparisons, curves, tests
 
 
 def run_demo(args) -> int:
@@ -25,86 +91,95 @@ def run_demo(args) -> int:
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results_dir = args.run_dir or Path("runs") / stamp
-    if args.attach:  # asked for: that deployment's services, world and features; its run dir keeps the log
-        running = running_supervisor(args.attach)
-        if running is None:
-            raise NoServices(args.attach)
-        settings = Settings.from_argv(running["settings"])
-        print(f"using the services running in ns {settings.ns} (run dir {settings.run_dir}; results in "
-              f"{results_dir})", file=sys.stderr)
-    else:  # a deployment of its own: nothing learned before leaks into the experiment
-        args.ns = args.ns or f"demo-{stamp}"
-        if running_supervisor(args.ns):
-            raise RuntimeError(f"ns {args.ns} is already running; `--attach {args.ns}` runs the demo on its "
-                               f"services, or leave out --ns for a fresh one")
-        args.run_dir = results_dir
-        args.train_schedule = "barrier"  # experiments retrain after each batch and wait for it
-        settings = _settings(args)
-        print(f"ns {settings.ns}; log, models, labels and results in {results_dir}", file=sys.stderr)
-    config = RoundsConfig(rounds=args.rounds, dialogs_per_round=args.dialogs or (12 if args.quick else 80),
-                          seed=args.seed, batch_size=args.batch_size)
+    config = rounds_config(args)
+    seeds = list(range(args.seed, args.seed + args.seeds))  # the dialogs' seeds; the world is --seed's
     started, started_ns = time.time(), time.time_ns()
     gave_up: Incomplete | None = None
-    if not args.attach:
-        bring_up(settings, args.timeout)
-    try:
-        world, _ = world_and_features(settings)
-        console = Console(width=max(100, Console().width))
-        with _bus(settings) as bus:
-            wait_live(bus, settings.ns, timeout=args.timeout)
-            from services.simulator.client import DialogClient
-            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
-            agents = {kind: f"{kind}-{stamp}" for kind in ("baseline", "inquisitive")}
-            bars = {kind: progress_bar(total=config.rounds * config.dialogs_per_round, desc=f"{kind:12s}",
-                                       unit="dialog", position=i, file=sys.stderr) for i, kind in enumerate(agents)}
-            try:
-                results = run_experiment(client, world, agents, config, run_id=stamp,
-                                         on_dialog=lambda kind, r: bars[kind].update(1))
-            except Incomplete as exc:  # the services stopped answering: keep and report what finished
-                results, gave_up = exc.results, exc
-            for bar in bars.values():
-                bar.close()
-            client.shutdown()
-        time.sleep(1.0)  # let the recorder take the last outcomes
-        recorder = [row for row in status(settings) if row["service"] == "recorder"]
-        log_file = recorder[0].get("log_file") if recorder else None
-    finally:
-        if not args.attach:
-            print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
-            stop_supervisor(settings.ns)
-    rows = summarize(results, config.rounds)
-    p_value = welch_last_round(results, config.rounds, "baseline", "inquisitive")
+    per_seed: list[dict] = []
+    log_file = messages = None
+    if args.in_process:
+        if args.attach:
+            raise RuntimeError("--in-process starts its own services; leave out --attach")
+        args.run_dir, args.train_schedule = results_dir, "barrier"
+        settings = dataclasses.replace(_settings(args), ns="demo")
+        world_and_features(settings)  # computed once here, read from the cache by every seed's process
+        print(f"in process, {len(seeds)} seeds, {args.jobs} at once; models, labels, logs and results in "
+              f"{results_dir}", file=sys.stderr)
+        bar = progress_bar(total=len(seeds), desc="seeds", unit="seed", file=sys.stderr)
+        per_seed = run_seeds(functools.partial(in_process_seed, settings, config), seeds, args.jobs,
+                             lambda: bar.update(1))
+        bar.close()
+    else:
+        if args.attach:  # asked for: that deployment's services, world and features; its run dir keeps the log
+            running = running_supervisor(args.attach)
+            if running is None:
+                raise NoServices(args.attach)
+            settings = Settings.from_argv(running["settings"])
+            print(f"using the services running in ns {settings.ns} (run dir {settings.run_dir}; results in "
+                  f"{results_dir})", file=sys.stderr)
+        else:  # a deployment of its own: nothing learned before leaks into the experiment
+            args.ns = args.ns or f"demo-{stamp}"
+            if running_supervisor(args.ns):
+                raise RuntimeError(f"ns {args.ns} is already running; `--attach {args.ns}` runs the demo on its "
+                                   f"services, or leave out --ns for a fresh one")
+            args.run_dir = results_dir
+            args.train_schedule = "barrier"  # experiments retrain after each batch and wait for it
+            settings = _settings(args)
+            print(f"ns {settings.ns}; log, models, labels and results in {results_dir}", file=sys.stderr)
+            bring_up(settings, args.timeout)
+        try:
+            world, _ = world_and_features(settings)
+            with _bus(settings) as bus:
+                wait_live(bus, settings.ns, timeout=args.timeout)
+                from services.simulator.client import DialogClient
+                client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
+                bars = {kind: progress_bar(total=len(seeds) * config.rounds * config.dialogs_per_round,
+                                           desc=f"{kind:12s}", unit="dialog", position=i, file=sys.stderr)
+                        for i, kind in enumerate(AGENTS)}
+                for seed in seeds:  # one after another; each seed's agents are new (models are scoped by name)
+                    run_id = stamp if len(seeds) == 1 else f"{stamp}-s{seed}"
+                    agents = {kind: f"{kind}-{run_id}" for kind in AGENTS}
+                    try:
+                        results = run_experiment(client, world, agents, dataclasses.replace(config, seed=seed),
+                                                 run_id=run_id, on_dialog=lambda kind, r: bars[kind].update(1))
+                    except Incomplete as exc:  # the services stopped answering: keep and report what finished
+                        results, gave_up = exc.results, exc
+                    per_seed.append({"seed": seed, "rows": summarize(results, config.rounds),
+                                     "p_value_last_round": welch_last_round(results, config.rounds, *AGENTS)})
+                    if gave_up is not None:
+                        break
+                for bar in bars.values():
+                    bar.close()
+                client.shutdown()
+            time.sleep(1.0)  # let the recorder take the last outcomes
+            recorder = [row for row in status(settings) if row["service"] == "recorder"]
+            log_file = recorder[0].get("log_file") if recorder else None
+        finally:
+            if not args.attach:
+                print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
+                stop_supervisor(settings.ns)
+        if log_file:
+            from replay.reader import log_info
+            messages = log_info([Path(log_file).parent], since_ns=started_ns)["messages"]
     wall_s = time.time() - started
-    from replay.reader import log_info
-    messages = log_info([Path(log_file).parent], since_ns=started_ns)["messages"] if log_file else None
+    comparisons, curves, tests = over_seeds(per_seed, config.rounds)
+    # one seed: Welch's t-test over the last round's dialogs (no spread over seeds to test)
+    p_value = per_seed[0].get("p_value_last_round", math.nan) if len(per_seed) == 1 else math.nan
+    print_table(settings, config, args.protocol, per_seed, comparisons, tests, p_value, wall_s, log_file, messages,
+                gave_up)
 
-    table = Table(title=f"Opportunistic active learning, {settings.world} world, {settings.extractor} features "
-                        f"(Table 4.1 analogue)")
-    for column in ("agent", "round", "success rate", "dialogs", "questions / dialog", "thesis"):
-        table.add_column(column, justify="left" if column == "agent" else "right")
-    for row in rows:
-        last = row["round"] == config.rounds
-        table.add_row(row["agent"], f"{row['round']}{' (test)' if last else ''}", f"{row['success_rate']:.3f}",
-                      str(row["dialogs"]), f"{row['mean_questions']:.2f}",
-                      f"{THESIS_ROUND3[row['agent']]:.3f}" if last and config.rounds == 3 else "")
-    console.print(table)
-    console.print(f"success rate: share of dialogs whose guess was the described object, among {config.test_size} "
-                  f"candidates (chance {1 / config.test_size:.2f}); dialogs: per agent and round; questions / "
-                  f"dialog: label and example queries before the guess; thesis: Table 4.1's round-3 success; "
-                  f"round {config.rounds} (test) does not train.")
-    console.print(f"Welch t-test, round {config.rounds}, inquisitive vs baseline: p = {p_value:.4f} (the chance of a "
-                  f"gap this large between the agents if they were equally good; below 0.05 is the usual bar)")
-    console.print(f"wall time {wall_s:.1f} s; {messages} messages logged in {log_file}")
-
-    if gave_up is not None:
-        console.print(f"INCOMPLETE: gave up ({gave_up}); the table has the {sum(map(len, results.values()))} dialogs "
-                      f"that finished")
-    document = {"experiment": "oal-rounds", "complete": gave_up is None, "rows": rows, "log": log_file,
+    document = {"experiment": "oal-rounds", "protocol": args.protocol, "complete": gave_up is None,
+                "seeds": [seed["seed"] for seed in per_seed],
+                "rows": [{"seed": seed["seed"], **row} for seed in per_seed for row in seed["rows"]],
+                "comparison": [dataclasses.asdict(c) for c in comparisons], "tests": tests,
                 "p_value_last_round": None if math.isnan(p_value) else p_value,
-                "wall_time_s": wall_s, "messages": messages, "ns": settings.ns,
+                "log": log_file, "wall_time_s": wall_s, "messages": messages,
+                "ns": None if args.in_process else settings.ns, "in_process": bool(args.in_process),
                 "config": {"rounds": config.rounds, "dialogs_per_round": config.dialogs_per_round,
                            "test_size": config.test_size, "train_size": config.train_size, "seed": config.seed,
-                           "world": settings.world, "n_objects": settings.n_objects, "extractor": settings.extractor}}
+                           "retrain": config.retrain, "unlabeled_only": config.unlabeled_only,
+                           "batch_size": config.batch_size, "world": settings.world,
+                           "n_objects": settings.n_objects, "extractor": settings.extractor}}
     if gave_up is not None:
         document["gave_up"] = str(gave_up)
         document["unstored_label_sessions"] = sorted(gave_up.unstored)  # ended, but no trainer stored their labels
@@ -113,9 +188,55 @@ def run_demo(args) -> int:
     for target in targets:
         Path(target).parent.mkdir(parents=True, exist_ok=True)
         Path(target).write_text(json.dumps(document, indent=2))
-    console.print(f"results: {', '.join(map(str, targets))}")
+    report = write_report(args.report or results_dir / "reports" / f"oal-rounds-{args.protocol}",
+                          f"Chapter 4, Table 4.1: opportunistic active learning ({args.protocol} protocol, "
+                          f"{len(per_seed)} seeds)", comparisons, curves, tests)
+    print(f"results: {', '.join(map(str, targets))}; report: {', '.join(map(str, report))}")
     if gave_up is not None:
         print(f"opal demo: gave up ({gave_up}); {results_dir / 'results.json'} has the dialogs that finished, "
               f"marked incomplete", file=sys.stderr)
         return 1
     return 0
+
+
+def _interval(ours: dict, digits: int = 3) -> str:
+    ci = ours.get("ci95")
+    return f"{ours['mean']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
+
+
+def print_table(settings, config, protocol, per_seed, comparisons, tests, p_value, wall_s, log_file, messages,
+                gave_up) -> None:
+    console = Console(width=max(100, Console().width))
+    table = Table(title=f"Opportunistic active learning, {settings.world} world, {settings.extractor} features, "
+                        f"{protocol} protocol, {len(per_seed)} seeds (Table 4.1 analogue)")
+    for column in ("agent", "round", "success rate [95 %]", "dialogs", "questions / dialog", "asked again", "thesis"):
+        table.add_column(column, justify="left" if column == "agent" else "right")
+    cells = {(c.row, c.metric): c for c in comparisons}
+    for agent in AGENTS:
+        for r in range(1, config.rounds + 1):
+            rows = [row for seed in per_seed for row in seed["rows"] if row["agent"] == agent and row["round"] == r]
+            success = cells[(f"round {r}", f"{agent} success rate")]
+            dialogs = sum(row["dialogs"] for row in rows)
+            questions = sum(row["mean_questions"] * row["dialogs"] for row in rows) / dialogs if dialogs else 0.0
+            table.add_row(agent, f"{r}{' (test)' if r == config.rounds else ''}",
+                          _interval(success.ours) if success.ours["n"] else "-", str(dialogs), f"{questions:.2f}",
+                          str(sum(row["relabelling_queries"] for row in rows)),
+                          "" if success.thesis is None else f"{success.thesis:.3f}")
+    console.print(table)
+    console.print(f"success rate: share of dialogs whose guess was the described object, among {config.test_size} "
+                  f"candidates (chance {1 / config.test_size:.2f}), mean over seeds with its 95 % t interval; "
+                  f"dialogs: per agent and round, all seeds; questions / dialog: label and example queries before "
+                  f"the guess; asked again: label queries about a (predicate, object) pair already labelled; "
+                  f"thesis: Table 4.1; round {config.rounds} (test): both agents ask as many questions. "
+                  f"Classifiers refit {'after every dialog' if config.retrain == 'dialog' else 'between rounds'}.")
+    for name, value in tests.items():
+        if value is not None:
+            console.print(f"{name}: p = {value:.4f}")
+    if not math.isnan(p_value):
+        console.print(f"Welch t-test over the dialogs of round {config.rounds}, inquisitive vs baseline: "
+                      f"p = {p_value:.4f} (the chance of a gap this large between the agents if they were equally "
+                      f"good; below 0.05 is the usual bar)")
+    console.print(f"wall time {wall_s:.1f} s" + (f"; {messages} messages logged in {log_file}" if log_file else ""))
+    if gave_up is not None:
+        finished = sum(row["dialogs"] for seed in per_seed for row in seed["rows"])
+        console.print(f"INCOMPLETE: gave up ({gave_up}); the table has the {finished} dialogs that finished")

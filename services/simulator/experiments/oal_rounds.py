@@ -21,6 +21,7 @@ from scipy import stats
 from schemas.messages import DialogState, Outcome
 from services.simulator.client import DialogClient, DialogTimeout, NotCommitted
 from services.simulator.users import SimulatedUser
+from services.trainer.labels import labels_from_dialog
 
 MAX_TURNS = 30
 
@@ -199,14 +200,32 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
     return results
 
 
+def relabelling_queries(outcomes: list[Outcome]) -> list[int]:
+    """Per dialog (in order), its label queries about a (predicate, object) pair an earlier
+    answer of the agent had labelled (what the thesis protocol never asks)."""
+    labelled: set[tuple[str, int]] = set()
+    counts = []
+    for outcome in outcomes:
+        counts.append(sum((q.predicate, q.object_id) in labelled for q in outcome.state.asked if q.kind == "label"))
+        labelled |= {(label.predicate, label.object_id) for label in labels_from_dialog(outcome.state)}
+    return counts
+
+
 def summarize(results: dict[str, list[Outcome]], rounds: int) -> list[dict]:
+    """Per agent and round: success rate, dialogs, questions and system turns (the guess included,
+    "dialog length") per dialog, and the label queries that asked about a labelled pair again."""
     rows = []
     for kind, outcomes in results.items():
+        relabelling = relabelling_queries(outcomes)
         for r in range(1, rounds + 1):
-            successes = [o.success for o in outcomes if o.state.round == r]
-            questions = [len(o.state.asked) for o in outcomes if o.state.round == r]
-            rows.append({"agent": kind, "round": r, "success_rate": float(np.mean(successes)) if successes else 0.0,
-                         "dialogs": len(successes), "mean_questions": float(np.mean(questions)) if questions else 0.0})
+            ended = [(o, again) for o, again in zip(outcomes, relabelling) if o.state.round == r]
+
+            def mean(values) -> float:
+                return float(np.mean(values)) if ended else 0.0
+            rows.append({"agent": kind, "round": r, "success_rate": mean([o.success for o, _ in ended]),
+                         "dialogs": len(ended), "mean_questions": mean([len(o.state.asked) for o, _ in ended]),
+                         "mean_length": mean([o.state.turn + 1 for o, _ in ended]),
+                         "relabelling_queries": sum(again for _, again in ended)})
     return rows
 
 
