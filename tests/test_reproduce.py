@@ -67,3 +67,30 @@ def test_report_has_the_thesis_beside_ours_and_a_plot_per_curve(tmp_path):
     assert pngs == ["dialog_length.png", "success.png"]
     assert all((tmp_path / "report" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for name in pngs)
     assert json.loads(json.dumps(asdict(cells[0])))["ours"]["n"] == 3
+
+
+def test_bench_reproduce_joins_both_protocols_and_resumes_from_complete_results(tmp_path):
+    """Results already in --out are not run again; their cells are joined on (table, row, metric)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    cells = {"thesis": [Comparison("5.1", "learned", "success", 0.44, mean_ci95([0.5, 0.4])),
+                        Comparison("5.1", "static", "success", 0.29, mean_ci95([0.3, 0.35]))],
+             "current": [Comparison("5.1", "learned", "success", 0.44, mean_ci95([0.2, 0.25]))]}
+    for protocol, comparison in cells.items():
+        (tmp_path / f"chapter5-{protocol}").mkdir()
+        (tmp_path / f"chapter5-{protocol}" / "results.json").write_text(json.dumps(
+            {"complete": True, "protocol": protocol, "comparison": [asdict(c) for c in comparison]}))
+    done = subprocess.run([sys.executable, str(repo / "bench" / "reproduce.py"), "--chapters", "5",
+                           "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = json.loads(done.stdout)["rows"]
+    assert [(r["row"], r["thesis"]) for r in rows] == [("learned", 0.44), ("static", 0.29)]
+    assert rows[0]["ours"]["thesis"]["mean"] == pytest.approx(0.45)
+    assert rows[0]["ours"]["current"]["mean"] == pytest.approx(0.225)
+    assert rows[1]["ours"]["current"] is None  # the current protocol has no static cell here
+    table = (tmp_path / "reproduce.md").read_text()
+    assert "| 5.1 | learned | success | 0.44 | 0.450 [" in table and "| — |" in table
+    assert json.loads(done.stdout)["wall_time_s"] == {"chapter5-thesis": None, "chapter5-current": None}
