@@ -26,7 +26,7 @@ from services.simulator.experiments.reproduce import format_cell, format_thesis,
 # Each chapter's experiment, as `opal` arguments; --protocol, --seeds, --jobs, --json and --report are added.
 CHAPTERS = {
     "3": ["experiment", "commands"],
-    "4": ["demo"],
+    "4": ["demo", "--in-process"],  # each seed on an in-memory bus, --jobs at once
     "5": ["experiment", "oal-policy"],
     "6": ["experiment", "hierarchical"],
     "7": ["experiment", "hierarchical", "--setup", "human-study"],

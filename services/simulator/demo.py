@@ -19,8 +19,8 @@ from services.progress import progress_bar
 from services.runtime.service import Settings
 from services.simulator.experiments.oal_rounds import (Incomplete, RoundsConfig, protocol_config, run_experiment,
                                                        summarize, welch_last_round)
-from services.simulator.experiments.reproduce import (Comparison, mean_ci95, paired_p, run_seeds, welch_p,
-                                                      write_report)
+from services.simulator.experiments.reproduce import (Comparison, format_cell, mean_ci95, paired_p,
+                                                      report_directory, run_seeds, welch_p, write_report)
 
 AGENTS = ("baseline", "inquisitive")
 THESIS = {"baseline": (0.175, 0.225, 0.175), "inquisitive": (0.35, 0.325, 0.325)}  # Table 4.1, rounds 1-3
@@ -188,9 +188,9 @@ def run_demo(args) -> int:
     for target in targets:
         Path(target).parent.mkdir(parents=True, exist_ok=True)
         Path(target).write_text(json.dumps(document, indent=2))
-    report = write_report(args.report or results_dir / "reports" / f"oal-rounds-{args.protocol}",
+    report = write_report(report_directory(args, results_dir, "oal-rounds"),
                           f"Chapter 4, Table 4.1: opportunistic active learning ({args.protocol} protocol, "
-                          f"{len(per_seed)} seeds)", comparisons, curves, tests)
+                          f"{len(per_seed)} seeds, x: round)", comparisons, curves, test_lines(tests))
     print(f"results: {', '.join(map(str, targets))}; report: {', '.join(map(str, report))}")
     if gave_up is not None:
         print(f"opal demo: gave up ({gave_up}); {results_dir / 'results.json'} has the dialogs that finished, "
@@ -199,9 +199,8 @@ def run_demo(args) -> int:
     return 0
 
 
-def _interval(ours: dict, digits: int = 3) -> str:
-    ci = ours.get("ci95")
-    return f"{ours['mean']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
+def test_lines(tests: dict[str, float | None]) -> list[str]:
+    return [f"{name}: p = {p:.4f}" for name, p in tests.items() if p is not None]
 
 
 def print_table(settings, config, protocol, per_seed, comparisons, tests, p_value, wall_s, log_file, messages,
@@ -219,7 +218,7 @@ def print_table(settings, config, protocol, per_seed, comparisons, tests, p_valu
             dialogs = sum(row["dialogs"] for row in rows)
             questions = sum(row["mean_questions"] * row["dialogs"] for row in rows) / dialogs if dialogs else 0.0
             table.add_row(agent, f"{r}{' (test)' if r == config.rounds else ''}",
-                          _interval(success.ours) if success.ours["n"] else "-", str(dialogs), f"{questions:.2f}",
+                          format_cell(success.ours), str(dialogs), f"{questions:.2f}",
                           str(sum(row["relabelling_queries"] for row in rows)),
                           "" if success.thesis is None else f"{success.thesis:.3f}")
     console.print(table)
@@ -229,9 +228,8 @@ def print_table(settings, config, protocol, per_seed, comparisons, tests, p_valu
                   f"the guess; asked again: label queries about a (predicate, object) pair already labelled; "
                   f"thesis: Table 4.1; round {config.rounds} (test): both agents ask as many questions. "
                   f"Classifiers refit {'after every dialog' if config.retrain == 'dialog' else 'between rounds'}.")
-    for name, value in tests.items():
-        if value is not None:
-            console.print(f"{name}: p = {value:.4f}")
+    for line in test_lines(tests):
+        console.print(line)
     if not math.isnan(p_value):
         console.print(f"Welch t-test over the dialogs of round {config.rounds}, inquisitive vs baseline: "
                       f"p = {p_value:.4f} (the chance of a gap this large between the agents if they were equally "
