@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from sklearn.metrics import cohen_kappa_score, f1_score
-from sklearn.model_selection import StratifiedKFold, cross_val_predict
-from sklearn.svm import SVC
+from sklearn.metrics import cohen_kappa_score
+from sklearn.model_selection import StratifiedKFold
+from sklearn.svm import _libsvm as libsvm
 
 from services.artifacts import BOOL, FLOAT, INT, TEXT, check, content_hash, load_npz, require, require_optional, save_npz
 
@@ -50,9 +50,19 @@ class PredicateModel:
         return self.weights is not None
 
 
-def _svm() -> SVC:
-    # labels are imbalanced ("none of these" yields many negatives at once)
-    return SVC(kernel="linear", C=1.0, class_weight="balanced")
+def linear_svm(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
+    """(w, b) of a linear SVM, C = 1, classes weighted as "balanced" (labels are imbalanced: "none
+    of these" yields many negatives at once). The same libsvm call that sklearn's
+    SVC(kernel="linear", class_weight="balanced").fit makes, without its per-call validation,
+    which cost 20x the fit on the few labels of a dialog (a test checks both agree)."""
+    y = np.asarray(y, dtype=np.float64)
+    class_weight = len(y) / (2 * np.bincount(y.astype(np.int64), minlength=2).astype(np.float64))  # "balanced"
+    libsvm.set_verbosity_wrap(0)  # a process-wide setting, which SVC.fit also sets each time
+    support, vectors, _, dual, intercept = libsvm.fit(
+        np.ascontiguousarray(X, dtype=np.float64), y, svm_type=0, sample_weight=np.empty(0),
+        class_weight=class_weight, kernel="linear", C=1.0, nu=0.5, probability=False, degree=3, shrinking=True,
+        tol=1e-3, cache_size=200, coef0=0.0, gamma=1.0 / X.shape[1], epsilon=0.1, max_iter=-1, random_seed=0)[:5]
+    return -(dual @ vectors)[0], -float(intercept[0])  # libsvm's sign is sklearn's, flipped for two classes
 
 
 def _vote(margins: np.ndarray, context_kappa: np.ndarray) -> np.ndarray:
@@ -68,8 +78,10 @@ def agreement(y: np.ndarray, predicted: np.ndarray, confidence: str) -> float:
     0 at or below chance."""
     if confidence == "kappa":
         return max(0.0, float(cohen_kappa_score(y, predicted)))
-    if confidence == "f1":
-        return float(f1_score(y, predicted, zero_division=0.0))
+    if confidence == "f1":  # sklearn's f1_score(zero_division=0), without its validation
+        true_positives = int(np.sum((y == 1) & (predicted == 1)))
+        wrong = int(np.sum(y != predicted))
+        return 2 * true_positives / (2 * true_positives + wrong) if true_positives else 0.0
     raise ValueError(f"unknown confidence {confidence!r}; use 'kappa' or 'f1'")
 
 
@@ -81,17 +93,21 @@ def fit_predicate(predicate: str, X: np.ndarray, y: np.ndarray, contexts: Contex
     if min(positives, negatives) < min_per_class:
         return PredicateModel(predicate, positives, negatives)
     contexts = contexts or {"all": (0, X.shape[1])}
-    folds = StratifiedKFold(n_splits=min(CV_FOLDS, positives, negatives), shuffle=True, random_state=seed)
+    folds = list(StratifiedKFold(n_splits=min(CV_FOLDS, positives, negatives), shuffle=True,
+                                 random_state=seed).split(X, y))
     weights = np.zeros(X.shape[1], dtype=np.float32)
     biases, context_kappa, held_out_margins = [], [], []
     for start, end in contexts.values():
-        block = X[:, start:end]
-        held_out = cross_val_predict(_svm(), block, y, cv=folds, method="decision_function")
+        block = np.asarray(X[:, start:end], dtype=np.float64)
+        held_out = np.zeros(len(y))  # cross-validated margins
+        for fit_on, held in folds:
+            w, b = linear_svm(block[fit_on], y[fit_on])
+            held_out[held] = block[held] @ w + b
         context_kappa.append(agreement(y, (held_out >= 0).astype(int), confidence))  # k_c
         held_out_margins.append(held_out)
-        svm = _svm().fit(block, y)
-        weights[start:end] = svm.coef_[0]
-        biases.append(float(svm.intercept_[0]))
+        w, b = linear_svm(block, y)
+        weights[start:end] = w
+        biases.append(b)
     context_kappa = np.array(context_kappa)
     ensemble = _vote(np.stack(held_out_margins, axis=1), context_kappa)
     kappa = agreement(y, (ensemble > 0).astype(int), confidence) if context_kappa.sum() > 0 else 0.0  # C(p)
