@@ -22,16 +22,26 @@ class ObjectIndex:
         self.index = faiss.IndexFlatIP(self.unit.shape[1])
         self.index.add(self.unit)
         self.centroid = self.unit.mean(axis=0)
+        self.found: dict[tuple[int, int], np.ndarray] = {}  # (object, k) -> its neighbours: the world never changes
 
     def density(self, object_ids: list[int]) -> np.ndarray:
         return 1.0 - self.unit[object_ids] @ self.centroid
 
     def neighbours(self, object_ids: list[int], k: int) -> np.ndarray:
         """(len(object_ids), k) nearest other objects, closest first."""
-        _, found = self.index.search(self.unit[object_ids], k + 1)
-        return np.array([[n for n in row if n != o][:k] for o, row in zip(object_ids, found)])
+        missing = list(dict.fromkeys(o for o in object_ids if (o, k) not in self.found))
+        if missing:
+            _, found = self.index.search(self.unit[missing], k + 1)
+            for o, row in zip(missing, found):
+                self.found[o, k] = np.array([n for n in row if n != o][:k])
+        return np.array([self.found[o, k] for o in object_ids]) if len(object_ids) else np.zeros((0, k), dtype=np.int64)
 
 
 def unlabeled_among(neighbours: np.ndarray, labeled: np.ndarray) -> np.ndarray:
-    """Per row of neighbour ids, the fraction not in `labeled`."""
-    return np.isin(neighbours, labeled, invert=True).mean(axis=1) if neighbours.size else np.ones(len(neighbours))
+    """Per row of neighbour ids, the fraction not in `labeled` (by binary search: np.isin costs
+    ten times more on a dialog's few objects)."""
+    labeled = np.sort(np.asarray(labeled, dtype=np.int64))
+    if not neighbours.size or not len(labeled):
+        return np.ones(len(neighbours))
+    at = np.searchsorted(labeled, neighbours).clip(max=len(labeled) - 1)
+    return (labeled[at] != neighbours).mean(axis=1)

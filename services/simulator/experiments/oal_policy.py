@@ -100,9 +100,18 @@ class Knowledge:
     dialogs: int = 0
     bank: ClassifierBank | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)  # A3C's workers share the knowledge
+    fitted: dict = field(default_factory=dict)  # (predicate, seed) -> (its labels when fit, the model)
 
     def fit(self, predicate: str, seed: int) -> PredicateModel:
-        return fit_labels(predicate, self.labels.get(predicate, {}), self.features, self.contexts, seed, confidence="f1")
+        """The predicate's classifier on its labels so far; refit only when they changed (a fit is
+        deterministic in the labels and the seed, and most predicates get no new label in a batch)."""
+        labels = self.labels.get(predicate, {})
+        known = self.fitted.get((predicate, seed))
+        if known is not None and known[0] == labels:
+            return known[1]
+        model = fit_labels(predicate, labels, self.features, self.contexts, seed, confidence="f1")
+        self.fitted[predicate, seed] = (dict(labels), model)
+        return model
 
     def retrain(self, seed: int) -> None:
         self.bank = ClassifierBank({p: self.fit(p, seed) for p in self.heard}, self.features.shape[1], self.contexts,
