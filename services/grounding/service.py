@@ -30,9 +30,13 @@ def _rounded(values) -> list[float]:
 
 
 def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndarray,
-           model_versions: dict[str, int], index: ObjectIndex | None = None) -> Grounding:
+           model_versions: dict[str, int], index: ObjectIndex | None = None,
+           known: dict[str, tuple] | None = None) -> Grounding:
     """Scores and guess of section 5.4.1, and what selection and a learned policy need to know
-    of every heard predicate (section 5.4.6); the neighbourhood features need `index`."""
+    of every heard predicate (section 5.4.6); the neighbourhood features need `index`.
+    `known`: a dict kept over one dialog's turns, so a predicate whose model, usage and active
+    training objects are unchanged since the last turn is not described again (most of them:
+    a turn refits at most the asked predicate)."""
     state = understanding.state
     test = features[state.test_objects]
     scores = bank.scores(state.description, test)
@@ -43,30 +47,44 @@ def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndar
     most_confident = sorted(trained, key=bank.kappa, reverse=True)[:2]
     top_two_agree = len(most_confident) == 2 and len({int(np.argmax(bank.decision_function(p, test)))
                                                       for p in most_confident}) == 1
-    train = features[state.train_objects]
     heard = bank.predicates + [p for p in state.description if p not in bank]
-    neighbours = index.neighbours(state.train_objects, NEIGHBOURS) if index is not None else None
+    neighbours = None
     infos = []
     for predicate in heard:
         model = bank.models.get(predicate)
         usage = bank.usage.get(predicate, Usage())
-        labels = model.positives + model.negatives if model else 0
-        unlabeled = np.zeros(len(train)) if neighbours is None else \
-            unlabeled_among(neighbours, model.labeled if model else np.zeros(0, dtype=int))
-        margins = bank.decision_function(predicate, train)  # once: the margin and kappa(p, o) both need it
-        infos.append(PredicateInfo(
-            predicate=predicate, positives=model.positives if model else 0,
-            negatives=model.negatives if model else 0, kappa=bank.kappa(predicate),
-            has_classifier=bool(model and model.has_classifier),
-            train_confidence=_rounded(bank.confidence_of(predicate, margins)),
-            train_margin=_rounded(margins), train_unlabeled=_rounded(unlabeled),
-            dialog_fraction=usage.dialogs / bank.dialogs if bank.dialogs else 0.0,
-            dialog_success=usage.successes / usage.dialogs if usage.dialogs else 0.0,
-            new=usage.dialogs == 0 and labels == 0))
-    density = index.density(state.train_objects) if index is not None else np.zeros(len(train))
+        depends = (model, usage, bank.dialogs, tuple(state.train_objects))
+        if known is not None and predicate in known and known[predicate][0] is model \
+                and known[predicate][1:-1] == depends[1:]:
+            infos.append(known[predicate][-1])
+            continue
+        if neighbours is None and index is not None:
+            neighbours = index.neighbours(state.train_objects, NEIGHBOURS)
+        infos.append(describe_predicate(predicate, model, usage, bank, features[state.train_objects], neighbours))
+        if known is not None:
+            known[predicate] = (*depends, infos[-1])
+    density = index.density(state.train_objects) if index is not None else np.zeros(len(state.train_objects))
     return Grounding(state=state, intent=understanding.intent, scores=[float(s) for s in scores],
                      guess=guess, predicates=infos, model_versions=model_versions, votes=[float(v) for v in votes],
                      top_two_agree=bool(top_two_agree), train_density=_rounded(density))
+
+
+def describe_predicate(predicate: str, model, usage: Usage, bank: ClassifierBank, train: np.ndarray,
+                       neighbours: np.ndarray | None) -> PredicateInfo:
+    """What selection and the policy's query features need of one predicate (section 5.4.6)."""
+    labels = model.positives + model.negatives if model else 0
+    unlabeled = np.zeros(len(train)) if neighbours is None else \
+        unlabeled_among(neighbours, model.labeled if model else np.zeros(0, dtype=int))
+    margins = bank.decision_function(predicate, train)  # once: the margin and kappa(p, o) both need it
+    return PredicateInfo(
+        predicate=predicate, positives=model.positives if model else 0,
+        negatives=model.negatives if model else 0, kappa=bank.kappa(predicate),
+        has_classifier=bool(model and model.has_classifier),
+        train_confidence=_rounded(bank.confidence_of(predicate, margins)),
+        train_margin=_rounded(margins), train_unlabeled=_rounded(unlabeled),
+        dialog_fraction=usage.dialogs / bank.dialogs if bank.dialogs else 0.0,
+        dialog_success=usage.successes / usage.dialogs if usage.dialogs else 0.0,
+        new=usage.dialogs == 0 and labels == 0)
 
 
 def ground_attributes(understanding: Understanding, model: HierarchyModel, features: np.ndarray,

@@ -204,10 +204,11 @@ class LearnedPolicy:
 
 
 def candidates_now(knowledge: Knowledge, state: DialogState, config: PolicyExperiment,
-                   rng: np.random.Generator) -> Candidates:
-    """The state as the policy sees it: grounding, guess features and the beam of queries."""
+                   rng: np.random.Generator, known: dict | None = None) -> Candidates:
+    """The state as the policy sees it: grounding, guess features and the beam of queries
+    (`known`: the dialog's predicate descriptions so far, see `ground`)."""
     grounding = ground(Understanding(state=state, intent="describe", predicates=state.description),
-                       knowledge.bank, knowledge.features, {}, knowledge.index)
+                       knowledge.bank, knowledge.features, {}, knowledge.index, known)
     return select_beam(grounding, rng, config.beam)
 
 
@@ -230,10 +231,10 @@ def run_dialog(world, user: SimulatedUser, knowledge: Knowledge, policy, pools: 
     knowledge.hear(description)
     state = DialogState(session="in-process", agent="policy", round=0, training=True, test_objects=test,
                         train_objects=train, description=description, seed=int(rng.integers(2**31)))
-    episode, labels, asked, queried = Episode(), [], [], []
+    episode, labels, asked, queried, known = Episode(), [], [], [], {}
     for turn in range(config.max_turns + 1):
         state = dataclasses.replace(state, turn=turn, asked=asked)
-        candidates = candidates_now(knowledge, state, config, rng)
+        candidates = candidates_now(knowledge, state, config, rng, known)
         features = action_features(candidates)
         choice = 0 if turn == config.max_turns else policy.choose(candidates, features, len(asked), rng)
         if choice == 0:
