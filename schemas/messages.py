@@ -205,6 +205,10 @@ class Grounding:
     votes: list[float] = field(default_factory=list)  # sum_p d(p, o), unweighted, for each test object
     top_two_agree: bool = False  # the two most confident description classifiers pick the same test object
     train_density: list[float] = field(default_factory=list)  # mean cosine distance of each train object to the world
+    # d(p, o) in {-1, 1} of p_best and p_sec, the description's two most confident classifiers (Table 5.2),
+    # for each test object; empty when the description has no such classifier
+    best_decisions: list[float] = field(default_factory=list)
+    second_decisions: list[float] = field(default_factory=list)
 
     def key(self, ns: str) -> str:
         return dialog_key(ns, self.state.session, "grounding")

@@ -47,6 +47,8 @@ def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndar
     most_confident = sorted(trained, key=bank.kappa, reverse=True)[:2]
     top_two_agree = len(most_confident) == 2 and len({int(np.argmax(bank.decision_function(p, test)))
                                                       for p in most_confident}) == 1
+    best_decisions, second_decisions = ([float(d) for d in bank.predict(p, test)] if p else []
+                                        for p in (most_confident + [None, None])[:2])  # p_best, p_sec
     heard = bank.predicates + [p for p in state.description if p not in bank]
     neighbours = None
     infos = []
@@ -66,7 +68,8 @@ def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndar
     density = index.density(state.train_objects) if index is not None else np.zeros(len(state.train_objects))
     return Grounding(state=state, intent=understanding.intent, scores=[float(s) for s in scores],
                      guess=guess, predicates=infos, model_versions=model_versions, votes=[float(v) for v in votes],
-                     top_two_agree=bool(top_two_agree), train_density=_rounded(density))
+                     top_two_agree=bool(top_two_agree), train_density=_rounded(density),
+                     best_decisions=best_decisions, second_decisions=second_decisions)
 
 
 def describe_predicate(predicate: str, model, usage: Usage, bank: ClassifierBank, train: np.ndarray,

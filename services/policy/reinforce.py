@@ -4,7 +4,10 @@ An action a in state s (guess, or one of the candidate queries) has features f(s
   pi(a | s) = softmax_a theta^T f(s, a)                                  (policy)
   G_t = sum_{k >= t} gamma^(k - t) r_k                                    (return)
   grad log pi(a_t | s_t) = f(s_t, a_t) - sum_b pi(b | s_t) f(s_t, b)      (softmax score)
-  theta <- theta + alpha * (G_t - b) * grad log pi(a_t | s_t)             (update; b = mean return of the batch)
+  theta <- theta + alpha * sum_{episodes, t} (G_t - b) * grad log pi(a_t | s_t)   (update; b = mean return of the batch)
+With `average`, the batch's gradient is averaged over its N episodes, the Monte Carlo estimate
+of grad J(theta) (section 5.4.5: theta <- theta + alpha * grad J), so the step size does not
+grow with the batch: theta <- theta + alpha / N * sum_{episodes, t} (G_t - b) * grad log pi.
 Episodes logged with another policy (the thesis' initialisation from static-policy dialogs)
 are used as they are, without importance weights, as in the thesis.
 """
@@ -73,11 +76,13 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
 
 
 class ReinforcePolicy:
-    def __init__(self, dim: int = DIM, learning_rate: float = 1e-3, gamma: float = 1.0, reward_scale: float = 0.01):
+    def __init__(self, dim: int = DIM, learning_rate: float = 1e-3, gamma: float = 1.0, reward_scale: float = 0.01,
+                 average: bool = False):
         self.theta = np.zeros(dim)
         self.learning_rate = learning_rate
         self.gamma = gamma
         self.reward_scale = reward_scale  # returns of +-200 would swamp a linear policy's logits
+        self.average = average  # the batch's mean gradient over episodes, not their sum
 
     def probabilities(self, features: np.ndarray) -> np.ndarray:
         return _softmax(features @ self.theta)
@@ -106,6 +111,8 @@ class ReinforcePolicy:
         for episode, episode_returns in zip((e for e in episodes if e.steps), returns):
             for step, ret in zip(episode.steps, episode_returns):
                 gradient += (ret - baseline) * self.score(step.action_features, step.chosen)
+        if self.average:
+            gradient /= len(returns)
         self.theta += self.learning_rate * gradient
         return float(np.mean([r[0] for r in returns])) / self.reward_scale
 

@@ -63,6 +63,32 @@ class PolicyExperiment:
     seed: int = 0
     retrain_in_dialog: bool = False  # refit an asked predicate at once, so a query can help its own guess
     query_credit: float = 0.0  # > 0: credit queries with the F1 their labels add at the batch's retrain
+    reset_before_training: bool = False  # the training phase starts without classifiers (l.866)
+    average_gradient: bool = False  # REINFORCE steps along the batch's mean gradient, not its sum
+    learning_rate: float = LEARNING_RATE  # REINFORCE's and the actor's step size
+    phase_streams: bool = False  # each phase's dialogs drawn from (seed, phase), so static runs the test phase only
+    val_objects: float = 0.0  # > 0: a policy-val side of at most this fraction of the objects, for choosing
+    report_final_batch: bool = False  # the table reports the final test batch (l.871-873), not all of them
+
+    @property
+    def phases(self) -> list[tuple[str, int]]:
+        return [("initialisation", self.init_batches), ("training", self.train_batches), ("testing", self.test_batches)]
+
+
+# The thesis' protocol (sections 5.5-5.6) and today's defaults. The thesis' learning rate and
+# rewards were chosen on policy_val dialogs (`--select`, docs/chapter5.md); the grid's figures
+# are in docs/chapter5.md and each results JSON records the values used.
+THESIS_LEARNING_RATE = 1.0
+PROTOCOLS = {
+    "current": PolicyExperiment(),
+    "thesis": PolicyExperiment(
+        init_batches=10, train_batches=10, test_batches=10, batch_size=100,  # l.871
+        static_queries=15,  # Table 5.1: the static policy's 16 turns
+        retrain_in_dialog=True,  # l.757: "query actions transition the agent to a new state as one of the classifiers gets updated"
+        reset_before_training=True,  # l.866 (training) and l.868 (testing): start without classifiers
+        average_gradient=True, learning_rate=THESIS_LEARNING_RATE, rewards=Rewards(200.0, -100.0, -1.0),  # l.758
+        phase_streams=True, val_objects=0.15, report_final_batch=True),  # l.856, 871-873: the final test batch
+}
 
 
 def split_by_predicates(world, config: PolicyExperiment) -> dict[str, dict[str, np.ndarray]]:
@@ -70,16 +96,28 @@ def split_by_predicates(world, config: PolicyExperiment) -> dict[str, dict[str, 
     with a test predicate go to policy-test; each side split 60/40 into classifier-train and
     -test pools. The thesis assigns half the predicates (Visual Genome's labels are sparse);
     here predicates are added only while policy-test holds at most half the objects, so a
-    densely annotated world (every tabletop object has 8 attributes) keeps both sides."""
+    densely annotated world (every tabletop object has 8 attributes) keeps both sides.
+    With `config.val_objects`, the other frequent predicates are assigned in turn to a
+    policy-val side (objects with one of them and no test predicate) while it holds at most
+    that fraction of the objects: the dialogs on which the learning rate and rewards are chosen."""
     rng = np.random.default_rng(config.seed)
     has = {a: np.array([world.has(o, a) for o in range(world.n_objects)]) for a in world.attributes}
     frequent = [a for a in world.attributes if has[a].sum() >= config.min_objects_per_predicate]
+    order = rng.permutation(frequent)
     test_side = np.zeros(world.n_objects, dtype=bool)
-    for predicate in rng.permutation(frequent)[: len(frequent) // 2]:
+    for predicate in order[: len(frequent) // 2]:
         if (test_side | has[predicate]).mean() <= 0.5:
             test_side |= has[predicate]
+    val_side = np.zeros(world.n_objects, dtype=bool)
+    if config.val_objects > 0:
+        for predicate in order[len(frequent) // 2:]:
+            if ((val_side | has[predicate]) & ~test_side).mean() <= config.val_objects:
+                val_side |= has[predicate] & ~test_side
+    sides = [("policy-train", np.flatnonzero(~test_side & ~val_side)), ("policy-test", np.flatnonzero(test_side))]
+    if val_side.any():
+        sides.append(("policy-val", np.flatnonzero(val_side)))
     split = {}
-    for side, members in (("policy-train", np.flatnonzero(~test_side)), ("policy-test", np.flatnonzero(test_side))):
+    for side, members in sides:
         members = rng.permutation(members)
         cut = int(0.6 * len(members))
         split[side] = {"classifier-train": members[:cut], "classifier-test": members[cut:]}
@@ -156,10 +194,11 @@ class LearnedPolicy:
     A3C_WORKERS = 4
     workers = 0  # > 0: training batches run by this many asynchronous workers (A3C)
 
-    def __init__(self, ablate: str | None = None, learner: str = "reinforce", learning_rate: float = LEARNING_RATE):
+    def __init__(self, ablate: str | None = None, learner: str = "reinforce", learning_rate: float = LEARNING_RATE,
+                 average_gradient: bool = False):
         self.kind = learner
         if learner == "reinforce":
-            self.learner = ReinforcePolicy(learning_rate=learning_rate)
+            self.learner = ReinforcePolicy(learning_rate=learning_rate, average=average_gradient)
         elif learner == "q":
             self.learner = QLearning(DIM, learning_rate=0.05, gamma=1.0)
         elif learner == "ktdq":
@@ -289,32 +328,41 @@ def run_batch_asynchronously(world, user: SimulatedUser, knowledge: Knowledge, p
 
 
 def run_condition(world, features, contexts, policy, config: PolicyExperiment, split, seed: int,
-                  on_dialog=lambda: None) -> dict:
-    """Initialisation (static dialogs), training and testing phases for one policy."""
+                  on_dialog=lambda: None, test_side: str = "policy-test") -> dict:
+    """Initialisation (static dialogs), training and testing phases for one policy: each phase's
+    outcomes (success, dialog length), batch after batch. The testing phase starts without
+    classifiers (l.868), the training phase too with `config.reset_before_training` (l.866).
+    With `config.phase_streams` each phase draws its dialogs from (seed, phase), and the static
+    policy, which learns nothing and is tested without classifiers, runs the testing phase only.
+    `test_side`: "policy-val" when choosing the learning rate and rewards."""
     rng = np.random.default_rng(seed)
     user = SimulatedUser(world)
     static = StaticPolicy(config.static_queries)
     index = ObjectIndex(features)
     knowledge = Knowledge(features, contexts, index)
     knowledge.retrain(seed)
-    phases = [("initialisation", static, "policy-train", config.init_batches),
-              ("training", policy, "policy-train", config.train_batches),
-              ("testing", policy, "policy-test", config.test_batches)]
+    sides = {"initialisation": "policy-train", "training": "policy-train", "testing": test_side}
     results = {}
-    for phase, acting, side, batches in phases:
-        if phase == "testing":
+    for number, (phase, batches) in enumerate(config.phases):
+        acting = static if phase == "initialisation" else policy
+        if config.phase_streams:
+            rng = np.random.default_rng((seed, number))
+            if isinstance(policy, StaticPolicy) and phase != "testing":
+                results[phase] = []
+                continue
+        if phase == "testing" or (phase == "training" and config.reset_before_training):
             knowledge = Knowledge(features, contexts, index)  # classifiers reset to none
             knowledge.retrain(seed)
         outcomes = []
         for batch in range(batches):
             if phase == "training" and getattr(policy, "workers", 0):
-                outcomes += run_batch_asynchronously(world, user, knowledge, policy, split[side], config,
+                outcomes += run_batch_asynchronously(world, user, knowledge, policy, split[sides[phase]], config,
                                                      (seed, batch), on_dialog)
                 knowledge.retrain(seed)
                 continue
             dialogs = []
             for _ in range(config.batch_size):
-                dialogs.append(run_dialog(world, user, knowledge, acting, split[side], config, rng))
+                dialogs.append(run_dialog(world, user, knowledge, acting, split[sides[phase]], config, rng))
                 outcomes.append((dialogs[-1].success, dialogs[-1].turns))
                 on_dialog()
                 knowledge.learn(dialogs[-1].labels)
@@ -323,6 +371,18 @@ def run_condition(world, features, contexts, policy, config: PolicyExperiment, s
                 policy.update([credited(d, knowledge.bank, config.query_credit) for d in dialogs])
         results[phase] = outcomes
     return results
+
+
+def policy_for(condition: str, config: PolicyExperiment, learner: str = "reinforce"):
+    """The acting policy of a condition: "static", "learned", or "-<group or feature>" (ablated)."""
+    if condition == "static":
+        return StaticPolicy(config.static_queries)
+    return LearnedPolicy(None if condition == "learned" else condition.lstrip("-"), learner, config.learning_rate,
+                         config.average_gradient)
+
+
+def batches_of(outcomes: list, size: int) -> list[list]:
+    return [outcomes[i:i + size] for i in range(0, len(outcomes), size)]
 
 
 def summarise(outcomes: list[tuple[bool, int]]) -> dict:
@@ -335,16 +395,18 @@ def summarise(outcomes: list[tuple[bool, int]]) -> dict:
 def run_experiment(world, features, contexts, config: PolicyExperiment, conditions: list[str],
                    seeds: list[int], learner: str = "reinforce", on_dialog=lambda: None) -> list[dict]:
     """Test-phase rows per condition ("static", "learned", "-guess", "-query", "-<feature>"),
-    pooled over seeds, with Welch's t-test of success against the static policy."""
+    over seeds, with Welch's t-test of success against the static policy: the final test batch
+    with `config.report_final_batch`, else every test batch pooled."""
     split = split_by_predicates(world, config)
-    by_seed: dict[str, list[list]] = {}
-    for condition in conditions:
-        for seed in seeds:
-            policy = StaticPolicy(config.static_queries) if condition == "static" else \
-                LearnedPolicy(None if condition == "learned" else condition.lstrip("-"), learner)
-            by_seed.setdefault(condition, []).append(
-                run_condition(world, features, contexts, policy, config, split, seed, on_dialog)["testing"])
-    return table_rows(by_seed)
+    phases = {condition: [run_condition(world, features, contexts, policy_for(condition, config, learner), config,
+                                        split, seed, on_dialog) for seed in seeds] for condition in conditions}
+    return table_rows(reported(phases, config))
+
+
+def reported(phases: dict[str, list[dict]], config: PolicyExperiment) -> dict[str, list[list]]:
+    """Per condition and seed, the test outcomes the table reports."""
+    return {condition: [batches_of(seed["testing"], config.batch_size)[-1] if config.report_final_batch
+                        else seed["testing"] for seed in seeds] for condition, seeds in phases.items()}
 
 
 def table_rows(by_seed: dict[str, list[list[tuple[bool, int]]]]) -> list[dict]:
