@@ -12,6 +12,7 @@ from pathlib import Path
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.service import Settings, namespace
 from services.runtime.supervisor import REQUIRED_SERVICES, SERVICES
+from services.simulator.experiments.reproduce import add_protocol_arguments
 
 SERVICE_CLASSES = {
     "recorder": "services.recorder.service:RecorderService",
@@ -736,16 +737,24 @@ def build_parser() -> argparse.ArgumentParser:
                     "analogue (with --ablate all also every single-feature ablation, Table 5.2).")
     policy.add_argument("--learner", default="reinforce", choices=["reinforce", "q", "ktdq", "actor-critic", "a3c", "static"])
     Settings.add_arguments(policy)  # the world, and for --bus the deployment
-    policy.add_argument("--batches", type=int, nargs=3, default=[2, 4, 2], metavar=("INIT", "TRAIN", "TEST"),
-                        help="batches per phase (default: 2 4 2)")
-    policy.add_argument("--batch-size", type=int, default=100, help="dialogs per batch (default: 100)")
+    add_protocol_arguments(policy, seeds_default=5)
+    policy.add_argument("--batches", type=int, nargs=3, default=None, metavar=("INIT", "TRAIN", "TEST"),
+                        help="batches per phase (thesis: 10 10 10; current: 2 4 2)")
+    policy.add_argument("--batch-size", type=int, default=None, help="dialogs per batch (default: 100)")
     policy.add_argument("--ablate", default=None, help="guess, query, a feature name, or all")
-    policy.add_argument("--seeds", type=int, default=1, help="seeds from --seed on, pooled (default: 1)")
-    policy.add_argument("--quick", action="store_true", help="batches of 20 dialogs")
-    policy.add_argument("--static-queries", type=int, default=5,
-                        help="questions the static policy asks before its guess (default: 5)")
-    policy.add_argument("--retrain-in-dialog", action="store_true",
-                        help="refit an asked predicate at once, so a query can help its own dialog's guess")
+    policy.add_argument("--quick", action="store_true", help="batches of 20 dialogs (thesis protocol: 2 2 2 of them)")
+    policy.add_argument("--static-queries", type=int, default=None,
+                        help="questions the static policy asks before its guess (thesis: 15; current: 5)")
+    policy.add_argument("--retrain-in-dialog", action=argparse.BooleanOptionalAction, default=None,
+                        help="refit an asked predicate at once, so a query can help its own dialog's guess "
+                             "(thesis: on, l.757; current: off)")
+    policy.add_argument("--learning-rate", type=float, default=None,
+                        help="REINFORCE's step size (thesis: chosen on policy_val, see docs/chapter5.md)")
+    policy.add_argument("--rewards", default=None, metavar="CORRECT,WRONG,QUERY",
+                        help="rewards of a correct guess, a wrong one and a query (default: 200,-100,-1, l.758)")
+    policy.add_argument("--select", action="store_true",
+                        help="choose the learning rate and rewards: run the learned policy with each of a grid "
+                             "and test it on policy_val dialogs (never policy-test); prints and writes the grid")
     policy.add_argument("--query-credit", type=float, default=0.0, metavar="BETA",
                         help="add BETA x (the F1 gain of its predicate at the batch's retrain) to each query's "
                              "reward (default: 0, as in the thesis)")

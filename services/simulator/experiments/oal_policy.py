@@ -507,13 +507,153 @@ def finished_rows(ledger: Ledger) -> list[dict]:
 
 
 def conditions_for(ablate: str | None) -> list[str]:
-    """Table 5.1: learned, -guess, -query, static; `ablate="all"` adds every single feature (Table 5.2)."""
+    """Table 5.1: learned, -guess, -query, static; `ablate="all"` adds every single feature (Table 5.2),
+    the guess, label and example indicators included."""
     conditions = ["learned", "-guess", "-query", "static"]
     if ablate == "all":
-        conditions[3:3] = [f"-{name}" for name in FEATURE_NAMES[1:] if name not in ("label_query", "example_query")]
+        conditions[3:3] = [f"-{name}" for name in FEATURE_NAMES]
     elif ablate:
         conditions[1:1] = [f"-{ablate}"] if f"-{ablate}" not in conditions else []
     return conditions
+
+
+# -- the thesis' figures (Tables 5.1 and 5.2): (success rate, average dialog length) ------------
+THESIS_TABLE_5_1 = {"learned": (0.44, 12.95), "-guess": (0.37, 6.12), "-query": (0.35, 6.16), "static": (0.29, 16.00)}
+THESIS_TABLE_5_2 = {  # the feature ablated -> its row; the thesis lists "p_best same for the top two" twice,
+    # the second (0.32 / 10.01) read as p_sec's
+    "turns": (0.41, 3.8), "density": (0.40, 12.89), "dialog_success": (0.39, 5.46), "top_score": (0.39, 6.3),
+    "unlabeled_neighbours": (0.39, 10.41), "guess": (0.38, 7.21), "lowest_C": (0.37, 6.37),
+    "second_decision_top": (0.37, 11.21), "best_decision_top_minus_mean": (0.36, 2.78), "on_topic": (0.36, 5.25),
+    "best_same_top_two": (0.36, 5.32), "has_classifier": (0.36, 13.97), "dialog_fraction": (0.35, 4.48),
+    "example_query": (0.35, 5.36), "second_C": (0.35, 5.9), "C": (0.35, 6.53), "best_decision_top": (0.34, 3.85),
+    "label_query": (0.34, 7.05), "mean_C": (0.34, 7.63), "margin": (0.34, 8.08), "highest_C": (0.33, 6.31),
+    "second_decision_top_minus_mean": (0.33, 8.84), "top_minus_second": (0.32, 8.05),
+    "second_same_top_two": (0.32, 10.01), "top_minus_mean": (0.31, 7.18)}
+
+
+@dataclass(frozen=True)
+class ConditionJob:
+    """One (condition, seed) of the experiment, run in this or a spawned process (it pickles:
+    the world and features are loaded from the feature cache by its settings)."""
+    settings: Settings
+    config: PolicyExperiment
+    learner: str = "reinforce"
+    test_side: str = "policy-test"
+
+    def __call__(self, item: tuple[str, int]) -> dict:
+        from services.worlds.context import feature_contexts, world_and_features
+        condition, seed = item
+        world, features = world_and_features(self.settings)
+        config = self.config
+        if condition.startswith("grid:"):  # a point of the --select grid: "grid:<learning rate>:<c>,<w>,<q>"
+            _, rate, rewards = condition.split(":")
+            config = dataclasses.replace(config, learning_rate=float(rate), rewards=parse_rewards(rewards))
+            condition = "learned"
+        return run_condition(world, features, feature_contexts(self.settings),
+                             policy_for(condition, config, self.learner), config,
+                             split_by_predicates(world, config), seed, test_side=self.test_side)
+
+
+def parse_rewards(text: str) -> Rewards:
+    correct, wrong, query = (float(v) for v in text.split(","))
+    return Rewards(correct, wrong, query)
+
+
+def per_batch(phases: dict[str, list[dict]], phase: str, size: int) -> dict[str, dict[str, list[list[float]]]]:
+    """The shared plots' curves: per condition and seed, each batch's success rate and dialog length."""
+    curves = {"success": {}, "dialog length": {}}
+    for condition, seeds in phases.items():
+        runs = [batches_of(seed[phase], size) for seed in seeds if seed[phase]]
+        if runs:
+            curves["success"][condition] = [[float(np.mean([s for s, _ in b])) for b in run] for run in runs]
+            curves["dialog length"][condition] = [[float(np.mean([t for _, t in b])) for b in run] for run in runs]
+    return curves
+
+
+def phase_lengths(seeds: list[dict], size: int) -> dict[str, dict]:
+    """A learned policy's average dialog length per phase (mean_ci95 over seeds; the initialisation
+    phase is the static policy's dialogs), and in the first training batch, right after
+    initialisation (l.875: about the static policy's length)."""
+    from services.simulator.experiments.reproduce import mean_ci95
+    lengths = {phase: mean_ci95([np.mean([t for _, t in seed[phase]]) for seed in seeds if seed[phase]])
+               for phase in PHASES}
+    lengths["first training batch"] = mean_ci95([np.mean([t for _, t in batches_of(seed["training"], size)[0]])
+                                                 for seed in seeds if seed["training"]])
+    return lengths
+
+
+def comparisons(rows: dict[str, list[list]]) -> list:
+    """Table 5.1's and 5.2's cells, thesis beside ours: mean_ci95 over seeds of each seed's
+    success rate and dialog length in the reported test batches."""
+    from services.simulator.experiments.reproduce import Comparison, mean_ci95
+    cells = []
+    for condition, seeds in rows.items():
+        feature = condition.lstrip("-")
+        if condition in THESIS_TABLE_5_1:
+            table, row, thesis = "5.1", condition, THESIS_TABLE_5_1[condition]
+        elif feature in THESIS_TABLE_5_2:
+            table, row, thesis = "5.2", condition, THESIS_TABLE_5_2[feature]
+        else:
+            continue
+        cells.append(Comparison(table, row, "success", thesis[0], mean_ci95([np.mean([s for s, _ in o]) for o in seeds])))
+        cells.append(Comparison(table, row, "dialog length", thesis[1],
+                                mean_ci95([np.mean([t for _, t in o]) for o in seeds])))
+    if "learned" in rows:  # Table 5.2's "None" row is the learned policy
+        cells += [dataclasses.replace(c, table="5.2", row="none ablated") for c in cells
+                  if c.table == "5.1" and c.row == "learned"]
+    return cells
+
+
+def welch_lines(rows: dict[str, list[list]]) -> tuple[dict[str, float | None], list[str]]:
+    """Welch's t-test of each condition's success against static over the reported dialogs of all seeds."""
+    from services.simulator.experiments.reproduce import welch_p
+    static = [float(s) for outcomes in rows.get("static", []) for s, _ in outcomes]
+    p_values, lines = {}, []
+    for condition, seeds in rows.items():
+        if condition == "static" or not static:
+            continue
+        successes = [float(s) for outcomes in seeds for s, _ in outcomes]
+        p_values[condition] = welch_p(successes, static)
+        p = p_values[condition]
+        lines.append(f"Welch's t-test, success of {condition} vs static over the reported dialogs "
+                     f"({len(successes)} vs {len(static)}): p = {'undefined' if p is None else f'{p:.4g}'}")
+    return p_values, lines
+
+
+SELECT_LEARNING_RATES = (0.3, 1.0, 3.0)
+SELECT_REWARDS = ("200,-100,-1", "100,-100,-1", "200,-100,-5")
+
+
+def selection_rows(grid: list[str], results: list[dict], seeds: list[int], size: int) -> list[dict]:
+    """Each grid point's final policy_val batch over seeds; the chosen point has the highest mean
+    success (l.758: "the maximum dialog success rate within this dialog length on validation data")."""
+    from services.simulator.experiments.reproduce import mean_ci95
+    rows = []
+    for n, point in enumerate(grid):
+        runs = results[n * len(seeds):(n + 1) * len(seeds)]
+        final = [batches_of(run["testing"], size)[-1] for run in runs]
+        _, rate, rewards = point.split(":")
+        rows.append({"learning_rate": float(rate), "rewards": [float(v) for v in rewards.split(",")],
+                     "val_success": mean_ci95([np.mean([s for s, _ in o]) for o in final]),
+                     "val_dialog_length": mean_ci95([np.mean([t for _, t in o]) for o in final])})
+    best = max(rows, key=lambda row: row["val_success"]["mean"])
+    for row in rows:
+        row["chosen"] = row is best
+    return rows
+
+
+def config_from_args(args) -> PolicyExperiment:
+    """The protocol's settings, each overridden by a flag given explicitly."""
+    config = dataclasses.replace(PROTOCOLS[args.protocol], seed=args.seed, query_credit=args.query_credit)
+    if args.quick:
+        config = dataclasses.replace(config, batch_size=20, **({"init_batches": 2, "train_batches": 2,
+                                                                 "test_batches": 2} if args.protocol == "thesis" else {}))
+    overrides = {"batch_size": args.batch_size, "static_queries": args.static_queries,
+                 "retrain_in_dialog": args.retrain_in_dialog, "learning_rate": args.learning_rate,
+                 "rewards": parse_rewards(args.rewards) if args.rewards else None}
+    if args.batches:
+        overrides.update(init_batches=args.batches[0], train_batches=args.batches[1], test_batches=args.batches[2])
+    return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def run_cli(args) -> int:
@@ -525,7 +665,8 @@ def run_cli(args) -> int:
     from rich.table import Table
 
     from services.progress import progress_bar
-    from services.worlds.context import feature_contexts, world_and_features
+    from services.simulator.experiments.reproduce import report_directory, run_seeds, write_report
+    from services.worlds.context import world_and_features
 
     def refuse(message: str) -> int:
         print(f"opal experiment oal-policy: {message}", file=sys.stderr)
@@ -534,9 +675,11 @@ def run_cli(args) -> int:
     if args.ablate and args.ablate not in ("all", "guess", "query") and args.ablate not in FEATURE_NAMES:
         return refuse(f"unknown feature {args.ablate!r}; features: {', '.join(FEATURE_NAMES)}")
     if args.bus and (args.ablate or args.learner not in ("reinforce", "static") or args.retrain_in_dialog
-                     or args.query_credit or args.static_queries != DialogLimits.static_queries):
-        return refuse("--bus runs the learned (REINFORCE) and static policies as the thesis does; ablations, "
-                      "other learners, --retrain-in-dialog, --query-credit and --static-queries run in-process")
+                     or args.query_credit or args.static_queries not in (None, DialogLimits.static_queries)
+                     or args.protocol == "thesis" or args.select or args.learning_rate or args.rewards):
+        return refuse("--bus runs the learned (REINFORCE) and static policies of the current protocol "
+                      "(--protocol current); the thesis protocol, ablations, other learners, --retrain-in-dialog, "
+                      "--query-credit, --static-queries, --select, --learning-rate and --rewards run in-process")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     if args.bus:
         from services.cli import _settings
@@ -547,51 +690,96 @@ def run_cli(args) -> int:
         settings = _settings(args)
     else:
         settings = Settings.from_args(args)
-    world, features = world_and_features(settings, progress=True)
-    contexts = feature_contexts(settings)
-    config = PolicyExperiment(batch_size=20 if args.quick else args.batch_size, seed=args.seed,
-                              init_batches=args.batches[0], train_batches=args.batches[1],
-                              test_batches=args.batches[2], retrain_in_dialog=args.retrain_in_dialog,
-                              query_credit=args.query_credit, static_queries=args.static_queries)
-    conditions = ["static"] if args.learner == "static" else conditions_for(args.ablate)
+    world, features = world_and_features(settings, progress=True)  # once here: the jobs read the cache
+    config = config_from_args(args)
+    if args.select and "policy-val" not in split_by_predicates(world, config):
+        return refuse("--select needs a policy-val split: the thesis protocol has one (val_objects)")
     seeds = list(range(args.seed, args.seed + args.seeds))
     started = time.monotonic()
     gave_up: GaveUp | None = None
+    phases: dict[str, list[dict]] = {}
+    selection = None
     if args.bus:
         try:
             rows, progress = run_on_services(args, settings, world, config, seeds, stamp)
         except GaveUp as exc:  # a service stopped answering: keep and report what finished
             gave_up, rows, progress = exc, finished_rows(exc.ledger), exc.ledger.progress()
     else:
-        print(f"{len(conditions)} conditions x {len(seeds)} seed(s), batches {args.batches} of {config.batch_size} "
-              f"dialogs, {settings.world} world", file=sys.stderr)
-        total = len(conditions) * len(seeds) * sum(args.batches) * config.batch_size
-        with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
-            rows = run_experiment(world, features, contexts, config, conditions, seeds,
-                                  args.learner if args.learner != "static" else "reinforce", lambda: bar.update(1))
+        learner = args.learner if args.learner != "static" else "reinforce"
+        if args.select:
+            grid = [f"grid:{rate}:{rewards}" for rate in SELECT_LEARNING_RATES for rewards in SELECT_REWARDS]
+            conditions, job = grid, ConditionJob(settings, config, learner, test_side="policy-val")
+        else:
+            conditions = ["static"] if args.learner == "static" else conditions_for(args.ablate)
+            job = ConditionJob(settings, config, learner)
+        items = [(condition, seed) for condition in conditions for seed in seeds]
+        print(f"{args.protocol} protocol: {len(conditions)} conditions x {len(seeds)} seed(s) in {args.jobs} "
+              f"process(es), batches {[b for _, b in config.phases]} of {config.batch_size} dialogs, "
+              f"{settings.world} world", file=sys.stderr)
+        with progress_bar(total=len(items), desc="condition x seed", unit="run", file=sys.stderr) as bar:
+            results = run_seeds(job, items, args.jobs, lambda: bar.update(1))
+        if args.select:
+            selection = selection_rows(conditions, results, seeds, config.batch_size)
+            rows = []
+        else:
+            for (condition, _), result in zip(items, results):
+                phases.setdefault(condition, []).append(result)
+            rows = table_rows(reported(phases, config))
     wall_s = time.monotonic() - started
-    table = Table(title=f"Learned OAL policy vs static, test phase (Table 5.1 analogue), {settings.world}"
-                        f"{', over the services' if args.bus else ''}")
-    for column in ("policy", "success rate", "95% CI", "seeds: mean ± t95", "avg dialog length", "dialogs",
-                   "p vs static (Welch)"):
-        table.add_column(column, justify="left" if column == "policy" else "right")
-    for row in rows:
-        low, high = row["success_ci95"]
-        by_seed = row["success_by_seed"]
-        spread = "" if len(by_seed) < 2 else \
-            f"{np.mean(by_seed):.3f} ± {stats.t.ppf(0.975, len(by_seed) - 1) * stats.sem(by_seed):.3f}"
-        table.add_row(row["policy"], f"{row['success_rate']:.3f}", f"{low:.3f}-{high:.3f}", spread,
-                      f"{row['avg_dialog_length']:.2f}", str(row["dialogs"]),
-                      "" if row["p_vs_static"] is None else f"{row['p_vs_static']:.4f}")
+    if selection is not None:
+        table = Table(title=f"Choosing the learning rate and rewards on policy_val (final val batch), {settings.world}")
+        for column in ("learning rate", "rewards", "val success (mean [95% CI])", "val dialog length", "chosen"):
+            table.add_column(column, justify="right")
+        for row in selection:
+            low, high = row["val_success"]["ci95"]
+            table.add_row(f"{row['learning_rate']:g}", ",".join(f"{v:g}" for v in row["rewards"]),
+                          f"{row['val_success']['mean']:.3f} [{low:.3f}, {high:.3f}]",
+                          f"{row['val_dialog_length']['mean']:.2f}", "*" if row["chosen"] else "")
+    else:
+        table = Table(title=f"Learned OAL policy vs static, test phase ({'final batch' if config.report_final_batch else 'all batches'}; "
+                            f"Table 5.1 analogue), {settings.world}{', over the services' if args.bus else ''}")
+        for column in ("policy", "success rate", "95% CI", "seeds: mean ± t95", "avg dialog length", "dialogs",
+                       "p vs static (Welch)"):
+            table.add_column(column, justify="left" if column == "policy" else "right")
+        for row in rows:
+            low, high = row["success_ci95"]
+            by_seed = row["success_by_seed"]
+            spread = "" if len(by_seed) < 2 else \
+                f"{np.mean(by_seed):.3f} ± {stats.t.ppf(0.975, len(by_seed) - 1) * stats.sem(by_seed):.3f}"
+            table.add_row(row["policy"], f"{row['success_rate']:.3f}", f"{low:.3f}-{high:.3f}", spread,
+                          f"{row['avg_dialog_length']:.2f}", str(row["dialogs"]),
+                          "" if row["p_vs_static"] is None else f"{row['p_vs_static']:.4f}")
     Console(width=120).print(table)
     print(f"thesis: learned 0.44 success / 12.95 turns, static 0.29 / 16; wall time {wall_s:.0f} s")
     if gave_up is not None:
         print(f"INCOMPLETE: gave up ({gave_up}); the table has the test batches that finished. Finished:")
         for line in gave_up.ledger.summary(lambda labels: f"  {labels['policy']} seed {labels['seed']}"):
             print(line)
-    document = {"experiment": "oal-policy", "complete": gave_up is None, "rows": rows, "seeds": seeds,
-                "world": settings.world, "learner": args.learner, "bus": args.bus, "wall_time_s": wall_s,
-                "config": dataclasses.asdict(config)}
+    document = {"experiment": "oal-policy", "protocol": args.protocol, "complete": gave_up is None, "rows": rows,
+                "seeds": seeds, "world": settings.world, "learner": args.learner, "bus": args.bus,
+                "wall_time_s": wall_s, "config": dataclasses.asdict(config),
+                "hyperparameters": {"learning_rate": config.learning_rate,
+                                    "rewards": dataclasses.asdict(config.rewards),
+                                    "chosen_on": "policy_val (--select; docs/chapter5.md)" if args.protocol == "thesis"
+                                    and not (args.learning_rate or args.rewards) else "given"}}
+    if selection is not None:
+        document["selection"] = selection
+    if phases:
+        reported_rows = reported(phases, config)
+        p_values, tests = welch_lines(reported_rows)
+        cells = comparisons(reported_rows)
+        curves = per_batch(phases, "testing", config.batch_size)
+        document.update(comparison=[dataclasses.asdict(c) for c in cells], curves=curves,
+                        training_curves=per_batch(phases, "training", config.batch_size),
+                        learned_dialog_length={c: phase_lengths(seeds_, config.batch_size)
+                                               for c, seeds_ in phases.items() if c != "static"},
+                        welch_p_vs_static=p_values)
+        directory = report_directory(args, settings.run_dir, "oal-policy")
+        document["report"] = [str(path) for path in write_report(
+            directory, f"Chapter 5 ({args.protocol} protocol, {settings.world}, seeds {seeds[0]}-{seeds[-1]})",
+            cells, curves, tests)]
+        for line in tests:
+            print(line)
     if args.bus:
         document["progress"] = progress
     if gave_up is not None:
