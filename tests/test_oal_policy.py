@@ -168,10 +168,10 @@ def test_without_retraining_in_the_dialog_a_query_cannot_change_its_own_guess(wo
 
 
 @pytest.mark.parametrize("extra", [["--ablate", "guess"], ["--learner", "q"], ["--query-credit", "10"],
-                                   ["--static-queries", "15"]])
+                                   ["--static-queries", "15"], ["--select"], ["--protocol", "thesis"]])
 def test_the_bus_variant_refuses_what_runs_in_process_only(extra, capsys):
     from services.cli import main
-    assert main(["experiment", "oal-policy", "--bus", *extra]) == 2
+    assert main(["experiment", "oal-policy", "--bus", "--protocol", "current", *extra]) == 2
     assert "run in-process" in capsys.readouterr().err
 
 

@@ -29,7 +29,7 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("oal-bus")
     ns = f"oalbus{os.getpid()}"
     env = {**os.environ, "OPAL_HOME": str(root / "home")}
-    command = [sys.executable, "-m", "services.cli", "experiment", "oal-policy", "--bus", "--ns", ns,
+    command = [sys.executable, "-m", "services.cli", "experiment", "oal-policy", "--bus", "--protocol", "current", "--seeds", "1", "--ns", ns,
                "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(root / "run"),
                "--cache-dir", str(root / "cache"), "--n-objects", "240", "--extractor", "handcrafted",
                "--batches", "1", "1", "1", "--batch-size", str(BATCH), "--json", str(root / "results.json")]
@@ -98,7 +98,7 @@ def test_a_stalled_trainer_ends_the_experiment_with_what_finished_marked_incompl
     from tests.test_cli import assert_clean, processes_of
     ns = f"oalstall{os.getpid()}"
     env = {**os.environ, "OPAL_HOME": str(tmp_path / "home")}
-    command = [sys.executable, "-m", "services.cli", "experiment", "oal-policy", "--bus", "--ns", ns,
+    command = [sys.executable, "-m", "services.cli", "experiment", "oal-policy", "--bus", "--protocol", "current", "--seeds", "1", "--ns", ns,
                "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(tmp_path / "run"),
                "--cache-dir", str(tmp_path / "cache"), "--n-objects", "240", "--extractor", "handcrafted",
                "--batches", "1", "1", "1", "--batch-size", "4", "--trainer-timeout", "3",
