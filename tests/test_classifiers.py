@@ -198,3 +198,23 @@ def test_chapter_5_confidence_is_f1_of_cross_validated_decisions():
     assert kappa < 0.3 and 0.0 <= f1 <= 1.0  # F1 is not chance-corrected: near 0.5 for random labels
     with pytest.raises(ValueError, match="unknown confidence"):
         fit_predicate("red", X, y, confidence="accuracy")
+
+
+def test_the_direct_libsvm_fit_and_folds_are_sklearns():
+    """linear_svm and stratified_folds skip sklearn's per-call checks; they must give its results."""
+    from sklearn.model_selection import StratifiedKFold
+    from sklearn.svm import SVC
+
+    from services.grounding.classifiers import linear_svm, stratified_folds
+    rng = np.random.default_rng(3)
+    for trial in range(6):
+        n = int(rng.integers(6, 60))
+        X, y = rng.normal(size=(n, 5)), (rng.random(n) < 0.3).astype(int)
+        y[:2], y[2:4] = trial % 2, 1 - trial % 2  # both classes, either first
+        svm = SVC(kernel="linear", C=1.0, class_weight="balanced").fit(X, y)
+        w, b = linear_svm(X, y)
+        assert w == pytest.approx(svm.coef_[0]) and b == pytest.approx(svm.intercept_[0])
+        splits = min(3, int(y.sum()), int(len(y) - y.sum()))
+        theirs = StratifiedKFold(n_splits=splits, shuffle=True, random_state=trial).split(X, y)
+        for (fit_on, held), (their_fit, their_held) in zip(stratified_folds(y, splits, trial), theirs, strict=True):
+            assert fit_on.tolist() == their_fit.tolist() and held.tolist() == their_held.tolist()

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 from sklearn.metrics import cohen_kappa_score
-from sklearn.model_selection import StratifiedKFold
 from sklearn.svm import _libsvm as libsvm
 
 from services.artifacts import BOOL, FLOAT, INT, TEXT, check, content_hash, load_npz, require, require_optional, save_npz
@@ -65,6 +64,23 @@ def linear_svm(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     return -(dual @ vectors)[0], -float(intercept[0])  # libsvm's sign is sklearn's, flipped for two classes
 
 
+def stratified_folds(y: np.ndarray, n_splits: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(fit on, held out) index pairs of StratifiedKFold(n_splits, shuffle=True, random_state=seed),
+    computed as sklearn does (classes in order of appearance, dealt round robin, each class's
+    fold labels shuffled by RandomState(seed)), without its input checks (a test checks both agree)."""
+    _, first, inverse = np.unique(y, return_index=True, return_inverse=True)
+    encoded = np.unique(first, return_inverse=True)[1][inverse]  # 0: the class appearing first
+    order = np.sort(encoded)
+    allocation = np.array([np.bincount(order[i::n_splits], minlength=len(first)) for i in range(n_splits)])
+    rng = np.random.RandomState(seed)
+    test_folds = np.empty(len(y), dtype=int)
+    for k in range(len(first)):
+        folds = np.arange(n_splits).repeat(allocation[:, k])
+        rng.shuffle(folds)
+        test_folds[encoded == k] = folds
+    return [(np.flatnonzero(test_folds != i), np.flatnonzero(test_folds == i)) for i in range(n_splits)]
+
+
 def _vote(margins: np.ndarray, context_kappa: np.ndarray) -> np.ndarray:
     """m(p, o): (objects, contexts) clipped margins -> kappa-weighted vote in [-1, 1]."""
     total = context_kappa.sum()
@@ -93,8 +109,7 @@ def fit_predicate(predicate: str, X: np.ndarray, y: np.ndarray, contexts: Contex
     if min(positives, negatives) < min_per_class:
         return PredicateModel(predicate, positives, negatives)
     contexts = contexts or {"all": (0, X.shape[1])}
-    folds = list(StratifiedKFold(n_splits=min(CV_FOLDS, positives, negatives), shuffle=True,
-                                 random_state=seed).split(X, y))
+    folds = stratified_folds(y, min(CV_FOLDS, positives, negatives), seed)
     weights = np.zeros(X.shape[1], dtype=np.float32)
     biases, context_kappa, held_out_margins = [], [], []
     for start, end in contexts.values():
