@@ -742,6 +742,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="batches per phase (thesis: 10 10 10; current: 2 4 2)")
     policy.add_argument("--batch-size", type=int, default=None, help="dialogs per batch (default: 100)")
     policy.add_argument("--ablate", default=None, help="guess, query, a feature name, or all")
+    policy.add_argument("--conditions", default=None,
+                        help="comma-separated conditions to run instead, e.g. learned,static (or -guess, -<feature>)")
     policy.add_argument("--quick", action="store_true", help="batches of 20 dialogs (thesis protocol: 2 2 2 of them)")
     policy.add_argument("--static-queries", type=int, default=None,
                         help="questions the static policy asks before its guess (thesis: 15; current: 5)")

@@ -674,7 +674,12 @@ def run_cli(args) -> int:
 
     if args.ablate and args.ablate not in ("all", "guess", "query") and args.ablate not in FEATURE_NAMES:
         return refuse(f"unknown feature {args.ablate!r}; features: {', '.join(FEATURE_NAMES)}")
-    if args.bus and (args.ablate or args.learner not in ("reinforce", "static") or args.retrain_in_dialog
+    known = {"learned", "static", "-guess", "-query", *(f"-{name}" for name in FEATURE_NAMES)}
+    unknown = [c for c in (args.conditions or "").split(",") if c and c not in known]
+    if unknown:
+        return refuse(f"unknown condition(s) {', '.join(unknown)}; conditions: learned, static, -guess, -query, "
+                      f"-<feature>")
+    if args.bus and (args.ablate or args.conditions or args.learner not in ("reinforce", "static") or args.retrain_in_dialog
                      or args.query_credit or args.static_queries not in (None, DialogLimits.static_queries)
                      or args.protocol == "thesis" or args.select or args.learning_rate or args.rewards):
         return refuse("--bus runs the learned (REINFORCE) and static policies of the current protocol "
@@ -710,7 +715,8 @@ def run_cli(args) -> int:
             grid = [f"grid:{rate}:{rewards}" for rate in SELECT_LEARNING_RATES for rewards in SELECT_REWARDS]
             conditions, job = grid, ConditionJob(settings, config, learner, test_side="policy-val")
         else:
-            conditions = ["static"] if args.learner == "static" else conditions_for(args.ablate)
+            conditions = ["static"] if args.learner == "static" else \
+                args.conditions.split(",") if args.conditions else conditions_for(args.ablate)
             job = ConditionJob(settings, config, learner)
         items = [(condition, seed) for condition in conditions for seed in seeds]
         print(f"{args.protocol} protocol: {len(conditions)} conditions x {len(seeds)} seed(s) in {args.jobs} "
