@@ -679,8 +679,8 @@ def run_cli(args) -> int:
     if unknown:
         return refuse(f"unknown condition(s) {', '.join(unknown)}; conditions: learned, static, -guess, -query, "
                       f"-<feature>")
-    if args.bus and (args.ablate or args.conditions or args.learner not in ("reinforce", "static") or args.retrain_in_dialog
-                     or args.query_credit or args.static_queries not in (None, DialogLimits.static_queries)
+    if args.bus and (args.ablate or args.conditions or args.learner not in ("reinforce", "static")
+                     or args.retrain_in_dialog or args.query_credit or args.static_queries not in (None, DialogLimits.static_queries)
                      or args.protocol == "thesis" or args.select or args.learning_rate or args.rewards):
         return refuse("--bus runs the learned (REINFORCE) and static policies of the current protocol "
                       "(--protocol current); the thesis protocol, ablations, other learners, --retrain-in-dialog, "
