@@ -84,7 +84,8 @@ PROTOCOLS = {
     "thesis": PolicyExperiment(
         init_batches=10, train_batches=10, test_batches=10, batch_size=100,  # l.871
         static_queries=15,  # Table 5.1: the static policy's 16 turns
-        retrain_in_dialog=True,  # l.757: "query actions transition the agent to a new state as one of the classifiers gets updated"
+        # l.757: "query actions transition the agent to a new state as one of the classifiers gets updated"
+        retrain_in_dialog=True,
         reset_before_training=True,  # l.866 (training) and l.868 (testing): start without classifiers
         average_gradient=True, learning_rate=THESIS_LEARNING_RATE, rewards=Rewards(200.0, -100.0, -1.0),  # l.758
         phase_streams=True, val_objects=0.15, report_final_batch=True),  # l.856, 871-873: the final test batch
@@ -595,7 +596,8 @@ def comparisons(rows: dict[str, list[list]]) -> list:
             table, row, thesis = "5.2", condition, THESIS_TABLE_5_2[feature]
         else:
             continue
-        cells.append(Comparison(table, row, "success", thesis[0], mean_ci95([np.mean([s for s, _ in o]) for o in seeds])))
+        cells.append(Comparison(table, row, "success", thesis[0],
+                                mean_ci95([np.mean([s for s, _ in o]) for o in seeds])))
         cells.append(Comparison(table, row, "dialog length", thesis[1],
                                 mean_ci95([np.mean([t for _, t in o]) for o in seeds])))
     if "learned" in rows:  # Table 5.2's "None" row is the learned policy
@@ -646,8 +648,8 @@ def config_from_args(args) -> PolicyExperiment:
     """The protocol's settings, each overridden by a flag given explicitly."""
     config = dataclasses.replace(PROTOCOLS[args.protocol], seed=args.seed, query_credit=args.query_credit)
     if args.quick:
-        config = dataclasses.replace(config, batch_size=20, **({"init_batches": 2, "train_batches": 2,
-                                                                 "test_batches": 2} if args.protocol == "thesis" else {}))
+        shorter = {"init_batches": 2, "train_batches": 2, "test_batches": 2} if args.protocol == "thesis" else {}
+        config = dataclasses.replace(config, batch_size=20, **shorter)
     overrides = {"batch_size": args.batch_size, "static_queries": args.static_queries,
                  "retrain_in_dialog": args.retrain_in_dialog, "learning_rate": args.learning_rate,
                  "rewards": parse_rewards(args.rewards) if args.rewards else None}
@@ -680,7 +682,8 @@ def run_cli(args) -> int:
         return refuse(f"unknown condition(s) {', '.join(unknown)}; conditions: learned, static, -guess, -query, "
                       f"-<feature>")
     if args.bus and (args.ablate or args.conditions or args.learner not in ("reinforce", "static")
-                     or args.retrain_in_dialog or args.query_credit or args.static_queries not in (None, DialogLimits.static_queries)
+                     or args.retrain_in_dialog or args.query_credit
+                     or args.static_queries not in (None, DialogLimits.static_queries)
                      or args.protocol == "thesis" or args.select or args.learning_rate or args.rewards):
         return refuse("--bus runs the learned (REINFORCE) and static policies of the current protocol "
                       "(--protocol current); the thesis protocol, ablations, other learners, --retrain-in-dialog, "
@@ -742,8 +745,9 @@ def run_cli(args) -> int:
                           f"{row['val_success']['mean']:.3f} [{low:.3f}, {high:.3f}]",
                           f"{row['val_dialog_length']['mean']:.2f}", "*" if row["chosen"] else "")
     else:
-        table = Table(title=f"Learned OAL policy vs static, test phase ({'final batch' if config.report_final_batch else 'all batches'}; "
-                            f"Table 5.1 analogue), {settings.world}{', over the services' if args.bus else ''}")
+        batches = "final batch" if config.report_final_batch else "all batches"
+        table = Table(title=f"Learned OAL policy vs static, test phase ({batches}; Table 5.1 analogue), "
+                            f"{settings.world}{', over the services' if args.bus else ''}")
         for column in ("policy", "success rate", "95% CI", "seeds: mean ± t95", "avg dialog length", "dialogs",
                        "p vs static (Welch)"):
             table.add_column(column, justify="left" if column == "policy" else "right")
