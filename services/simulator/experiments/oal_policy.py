@@ -560,14 +560,21 @@ def parse_rewards(text: str) -> Rewards:
     return Rewards(correct, wrong, query)
 
 
-def per_batch(phases: dict[str, list[dict]], phase: str, size: int) -> dict[str, dict[str, list[list[float]]]]:
-    """The shared plots' curves: per condition and seed, each batch's success rate and dialog length."""
-    curves = {"success": {}, "dialog length": {}}
+def per_batch(phases: dict[str, list[dict]], phase: str, size: int,
+              rewards: Rewards | None = None) -> dict[str, dict[str, list[list[float]]]]:
+    """The shared plots' curves: per condition and seed, each batch's success rate and dialog
+    length; with `rewards` also its mean return (what REINFORCE maximises: the guess's reward and
+    the queries' cost, dialog length - 1 of them)."""
+    curves = {"success": {}, "dialog length": {}, **({"return": {}} if rewards else {})}
     for condition, seeds in phases.items():
         runs = [batches_of(seed[phase], size) for seed in seeds if seed[phase]]
         if runs:
             curves["success"][condition] = [[float(np.mean([s for s, _ in b])) for b in run] for run in runs]
             curves["dialog length"][condition] = [[float(np.mean([t for _, t in b])) for b in run] for run in runs]
+        if runs and rewards:
+            curves["return"][condition] = [[float(np.mean([(rewards.correct if s else rewards.wrong) +
+                                                           rewards.query * (t - 1) for s, t in b])) for b in run]
+                                           for run in runs]
     return curves
 
 
@@ -780,7 +787,8 @@ def run_cli(args) -> int:
         cells = comparisons(reported_rows)
         curves = per_batch(phases, "testing", config.batch_size)
         document.update(comparison=[dataclasses.asdict(c) for c in cells], curves=curves,
-                        training_curves=per_batch(phases, "training", config.batch_size),
+                        training_curves=per_batch(phases, "training", config.batch_size, config.rewards),
+                        test_returns=per_batch(phases, "testing", config.batch_size, config.rewards)["return"],
                         learned_dialog_length={c: phase_lengths(seeds_, config.batch_size)
                                                for c, seeds_ in phases.items() if c != "static"},
                         welch_p_vs_static=p_values)
