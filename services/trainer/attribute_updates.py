@@ -10,25 +10,32 @@ import numpy as np
 from services.grounding.attribute_net import AttributeNet, AttributeNetSettings, attribute_metrics
 
 
+# Where thresholds and F1 are chosen (section 6.4.3, l.1054): "initially the classifier_test subset of the
+# policy_pretrain set", expanded with a fraction of the answered images. "val" (the policy_val split's
+# classifier-test images) is the current protocol's and the services'.
+CALIBRATION_SPLITS = ("pretrain", "val")
+
+
 @dataclass
 class Pretrained:
     net: AttributeNet
-    validation: dict  # metrics on the val split, where the thresholds were chosen
+    validation: dict  # metrics on the calibration images, where the thresholds were chosen
     test: dict  # metrics on the test split's classifier-test pool
     losses: list[float]
+    calibration: str = "val"  # the split whose classifier-test images calibrated the net
 
 
 def pretrain(features: np.ndarray, labels: np.ndarray, pools: dict, settings: AttributeNetSettings,
-             progress=None) -> Pretrained:
-    """Section 6.5.2's classifier pretraining phase."""
+             progress=None, calibration: str = "val") -> Pretrained:
+    """Section 6.5.2's classifier pretraining phase, calibrated on `calibration`'s classifier-test images."""
     train = pools["pretrain"]["classifier-train"]
     net = AttributeNet(features.shape[1], labels.shape[1], settings)
     losses = net.fit(features[train], labels[train], progress=progress)
-    validation_images = pools["val"]["classifier-test"]
+    validation_images = pools[calibration]["classifier-test"]
     validation = net.calibrate(features[validation_images], labels[validation_images])
     test_images = pools["test"]["classifier-test"]
     test = attribute_metrics(net.predict(features[test_images]), labels[test_images])
-    return Pretrained(net, validation, test, losses)
+    return Pretrained(net, validation, test, losses, calibration)
 
 
 @dataclass
@@ -42,13 +49,14 @@ class AttributeKnowledge:
     validation_fraction: float = 0.2
 
     @classmethod
-    def from_pretraining(cls, labels: np.ndarray, pools: dict, validation_fraction: float = 0.2
-                         ) -> "AttributeKnowledge":
+    def from_pretraining(cls, labels: np.ndarray, pools: dict, validation_fraction: float = 0.2,
+                         calibration: str = "val") -> "AttributeKnowledge":
+        """Pretraining's labels; the validation set starts as `calibration`'s classifier-test images."""
+        validation = pools[calibration]["classifier-test"]
         known = np.zeros(labels.shape, dtype=bool)
         known[pools["pretrain"]["classifier-train"]] = True
-        known[pools["val"]["classifier-test"]] = True
-        return cls(np.where(known, labels, 0).astype(np.int8), known, set(pools["val"]["classifier-test"].tolist()),
-                   validation_fraction)
+        known[validation] = True
+        return cls(np.where(known, labels, 0).astype(np.int8), known, set(validation.tolist()), validation_fraction)
 
     def add(self, answers: list[tuple[int, int, bool]], rng: np.random.Generator) -> np.ndarray:
         """Store answers; returns the training images whose labels changed (validation ones excluded)."""

@@ -26,6 +26,12 @@ def split_attributes(labels: np.ndarray, fractions: dict[str, float], rng: np.ra
         attributes[name] = np.sort(order[start:start + count])
         start += count
     attributes["pretrain"] = np.sort(order[start:])
+    return attributes, assign_images(labels, attributes, rng)
+
+
+def assign_images(labels: np.ndarray, attributes: dict[str, np.ndarray], rng: np.random.Generator
+                  ) -> dict[str, dict[str, np.ndarray]]:
+    """Section 6.5.1's precedence (test, val, train, the rest pretrain), then 60/40 pools."""
     unassigned = np.ones(labels.shape[0], dtype=bool)
     images = {}
     for name in ("test", "val", "train"):
@@ -38,7 +44,49 @@ def split_attributes(labels: np.ndarray, fractions: dict[str, float], rng: np.ra
         members = rng.permutation(images[name])
         cut = int(0.6 * len(members))
         pools[name] = {"classifier-train": np.sort(members[:cut]), "classifier-test": np.sort(members[cut:])}
-    return {name: attributes[name] for name in POLICY_SPLITS}, pools
+    return pools
+
+
+def silent_attributes(labels: np.ndarray, attributes: dict[str, np.ndarray],
+                      pools: dict[str, dict[str, np.ndarray]]) -> list[tuple[str, int]]:
+    """(split, attribute) for every new attribute of a policy split that holds for all or for
+    none of the split's classifier-test images (its dialogs' candidates): clarifying it, or
+    learning it, cannot tell those candidates apart."""
+    silent = []
+    for split in ("train", "val", "test"):
+        candidates = pools[split]["classifier-test"]
+        for attribute in attributes[split]:
+            share = labels[candidates, attribute].mean() if len(candidates) else 0.0
+            if share in (0.0, 1.0):
+                silent.append((split, int(attribute)))
+    return silent
+
+
+def split_attributes_bounded(labels: np.ndarray, per_split: int, max_prevalence: float, rng: np.random.Generator,
+                             attempts: int = 100
+                             ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]]]:
+    """Section 6.5.1 on a small world: `per_split` new attributes for each of test, val and
+    train, drawn among the attributes that hold for at most `max_prevalence` of the images (the
+    others, and the undrawn, are pretrain's). With a handful of attributes that each hold for a
+    third to three quarters of the objects (tabletop: size, weight, hardness, ...), a split
+    would otherwise take most images, leave pretraining few, and have new attributes that hold
+    for every candidate. Draws again (from the same rng) while any new attribute is silent in
+    its split's classifier-test pool (`silent_attributes`)."""
+    prevalence = labels.mean(axis=0)
+    eligible = np.flatnonzero((prevalence > 0) & (prevalence <= max_prevalence))
+    if len(eligible) < 3 * per_split:
+        raise ValueError(f"{len(eligible)} attributes hold for at most {max_prevalence:.0%} of the images; "
+                         f"{3 * per_split} are needed for {per_split} per policy split")
+    for _ in range(attempts):
+        order = rng.permutation(eligible)
+        attributes = {name: np.sort(order[i * per_split:(i + 1) * per_split])
+                      for i, name in enumerate(("test", "val", "train"))}
+        drawn = np.concatenate(list(attributes.values()))
+        attributes["pretrain"] = np.setdiff1d(np.arange(labels.shape[1]), drawn)
+        pools = assign_images(labels, attributes, rng)
+        if not silent_attributes(labels, attributes, pools):
+            return {name: attributes[name] for name in POLICY_SPLITS}, pools
+    raise ValueError(f"no split without a silent attribute in {attempts} draws")
 
 
 def attribute_matrix(world) -> np.ndarray:
@@ -54,12 +102,24 @@ def remove_sensitive(pools: dict[str, dict[str, np.ndarray]], labels: np.ndarray
             for split, sides in pools.items()}
 
 
+def policy_split(labels: np.ndarray, split_seed: int, fractions: tuple[float, float, float], sensitive: list[int],
+                 per_split: int | None = None, max_prevalence: float = 1.0
+                 ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]]]:
+    """The attributes and pools of section 6.5.1, without sensitive images: by fractions (test,
+    val, train) of all attributes, or, with `per_split`, that many per policy split among
+    those of prevalence <= max_prevalence (`split_attributes_bounded`)."""
+    rng = np.random.default_rng(split_seed)
+    if per_split is None:
+        attributes, pools = split_attributes(labels, dict(zip(("test", "val", "train"), fractions)), rng)
+    else:
+        attributes, pools = split_attributes_bounded(labels, per_split, max_prevalence, rng)
+    return attributes, remove_sensitive(pools, labels, sensitive)
+
+
 def policy_pools(labels: np.ndarray, split_seed: int, fractions: tuple[float, float, float],
                  sensitive: list[int]) -> dict[str, dict[str, np.ndarray]]:
     """The pools of section 6.5.1 for fractions (test, val, train), without sensitive images."""
-    _, pools = split_attributes(labels, dict(zip(("test", "val", "train"), fractions)),
-                                np.random.default_rng(split_seed))
-    return remove_sensitive(pools, labels, sensitive)
+    return policy_split(labels, split_seed, fractions, sensitive)[1]
 
 
 class PoolCache:
