@@ -654,6 +654,20 @@ def _add_edge_arguments(parser: argparse.ArgumentParser) -> None:
     Settings.add_office_argument(elsewhere)
 
 
+def _reward_grid(text: str) -> tuple[tuple[float, float, float], ...]:
+    """"20,-20,-1;20,-20,-0.5" -> ((20, -20, -1), (20, -20, -0.5)): chapter 6's rewards to choose from."""
+    grid = []
+    for triple in filter(None, text.split(";")):
+        try:
+            values = tuple(float(v) for v in triple.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != 3:
+            raise argparse.ArgumentTypeError(f"{triple!r}: expected correct,wrong,per-question")
+        grid.append(values)
+    return tuple(grid)
+
+
 def _positive_int(text: str) -> int:
     if not text.isdigit() or int(text) < 1:
         raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
@@ -763,8 +777,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "chapter 7's setup, static vs learned, without and with answer noise (Table 7.1).")
     Settings.add_arguments(hierarchical)
     for level, name in (("decision", "pi_D"), ("clarification", "pi_C"), ("al", "pi_AL")):
-        hierarchical.add_argument(f"--{level}", default="static", choices=["static", "q", "a3c"],
-                                  help=f"{name}: static (section 6.4.9) or learned (default: static)")
+        hierarchical.add_argument(f"--{level}", default=None, choices=["static", "q", "a3c"],
+                                  help=f"{name}: static (section 6.4.9) or learned (default: static; the chapter 6 "
+                                       f"thesis protocol without any of the three: Table 6.1's Q/A3C/A3C, Q/Q/Q and "
+                                       f"static)")
     hierarchical.add_argument("--grid", action="store_true", help="all 27 combinations: the Table 6.1 analogue")
     hierarchical.add_argument("--setup", default="chapter6", choices=["chapter6", "human-study"],
                               help="human-study: chapter 7 (100 candidates, a one-attribute description, rewards "
@@ -781,11 +797,19 @@ def build_parser() -> argparse.ArgumentParser:
                               help="comma-separated attributes whose images leave every policy split (section 7.2)")
     hierarchical.add_argument("--batch-size", type=int, default=None,
                               help="dialogs per batch (default: 100; --quick: 20)")
-    hierarchical.add_argument("--batches", type=int, nargs=3, default=[4, 4, 5], metavar=("INIT", "TRAIN", "TEST"),
+    hierarchical.add_argument("--batches", type=int, nargs=3, default=None, metavar=("INIT", "TRAIN", "TEST"),
                               help="batches per phase (default: 4 4 5; only static policies: only TEST)")
-    hierarchical.add_argument("--active-images", type=int, default=1000,
-                              help="K: active test (retrieved) and training images per dialog (default: 1000)")
-    hierarchical.add_argument("--jobs", type=int, default=1, help="conditions run in this many processes (default: 1)")
+    hierarchical.add_argument("--active-images", type=int, default=None,
+                              help="K: active test (retrieved) and training images per dialog (default: 1000; "
+                                   "--quick: 100)")
+    hierarchical.add_argument("--rewards", type=_reward_grid, default=None, metavar="C,W,Q;...",
+                              help="the rewards (correct, wrong, per question) a learned condition chooses from on "
+                                   "policy_val dialogs (default: the chapter 6 thesis protocol's grid "
+                                   "20,-20,-1;20,-20,-0.5;20,-20,-0.1; --protocol current: none, 20,-20,-1)")
+    hierarchical.add_argument("--ablations", action="store_true",
+                              help="chapter 6 thesis protocol: also run the learned conditions without clarifications")
+    from services.simulator.experiments.reproduce import add_protocol_arguments
+    add_protocol_arguments(hierarchical, seeds_default=5)
     _add_bus_arguments(hierarchical, "run the dialogs through the services (nlu, grounding, selection, policy, "
                                      "trainer, recorder) over Zenoh, in a fresh namespace unless --ns")
     hierarchical.add_argument("--quick", action="store_true",

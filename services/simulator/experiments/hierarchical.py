@@ -23,7 +23,7 @@ from services.runtime.seeding import turn_rng
 from services.selection.hierarchical_candidates import DescriptionHistory, Neighbourhood, TurnInputs, turn_candidates
 from services.simulator.noisy_answers import AnswerNoise
 from services.trainer.attribute_updates import AttributeKnowledge, Pretrained, pretrain, update_classifier
-from services.worlds.attribute_splits import attribute_matrix, policy_pools
+from services.worlds.attribute_splits import attribute_matrix, policy_split
 
 
 # -- dialogs (section 6.4) ---------------------------------------------------------
@@ -139,6 +139,9 @@ def run_dialog(env: Environment, policy: HierarchicalPolicy, seed: str) -> Hiera
 @dataclass(frozen=True)
 class HierarchicalExperiment:
     split_fractions: tuple[float, float, float] = (0.03, 0.03, 0.03)  # test, val, train attributes
+    attributes_per_split: int | None = None  # instead of the fractions: this many new attributes per policy split ...
+    max_prevalence: float = 1.0  # ... drawn among those holding for at most this share of the images
+    calibration: str = "val"  # the split whose classifier-test images start the validation set
     batch_size: int = 100
     init_batches: int = 4
     train_batches: int = 4
@@ -147,11 +150,39 @@ class HierarchicalExperiment:
     static: StaticHierarchySettings = StaticHierarchySettings()
     classifier: AttributeNetSettings = AttributeNetSettings()
     noise: AnswerNoise = AnswerNoise()
+    # (correct, wrong, per question) rewards a learned condition chooses from on policy_val dialogs; empty: `dialog`'s
+    reward_grid: tuple[tuple[float, float, float], ...] = ()
     seed: int = 0
 
     def dialogs(self, condition: Condition) -> int:
-        learning = (self.init_batches + self.train_batches) if condition.learned else 0
+        if not condition.learned:
+            return self.test_batches * self.batch_size
+        learning = self.init_batches + self.train_batches
+        if self.reward_grid:  # each reward: learning and the policy_val testing phase; then policy_test once
+            return (len(self.reward_grid) * (learning + self.test_batches) + self.test_batches) * self.batch_size
         return (learning + self.test_batches) * self.batch_size
+
+    def split(self, labels: np.ndarray, sensitive: list[int]):
+        """The policy splits' attributes and image pools (section 6.5.1) of this experiment's seed."""
+        return policy_split(labels, self.seed, self.split_fractions, sensitive, self.attributes_per_split,
+                            self.max_prevalence)
+
+
+# Chapter 6's protocol in the thesis (sections 6.4-6.6), on the tabletop world:
+THESIS_CHAPTER6 = HierarchicalExperiment(
+    # 6.5.1 divides the attributes into four subsets, each policy split bringing new attributes. Tabletop has 43
+    # attributes in 8 families, some holding for a third to three quarters of the objects; 3 per split among those
+    # holding for at most 10 % (the categories and colours) give every split a pool of about 200-260 candidate
+    # images and leave pretraining about half of the images (`split_attributes_bounded`).
+    attributes_per_split=3, max_prevalence=0.1,
+    calibration="pretrain",  # l.1054: thresholds and F1 on policy_pretrain's classifier_test, then expanded
+    batch_size=100, init_batches=4, train_batches=4, test_batches=5,  # 6.5.2, 6.6: 4 / 4 / 5 batches of 100
+    # Table 6.1: dialogs are at most 20 turns, the guess included (the A3C decision rows all end at 20.0); the
+    # static decision policy asks until then (its 20.0 turns, l.1238-1246)
+    dialog=DialogSettings(max_turns=19), static=StaticHierarchySettings(length=19),
+    # l.1082, 1192: the rewards are hyperparameters chosen for the highest success on policy_val dialogs
+    reward_grid=((20.0, -20.0, -1.0), (20.0, -20.0, -0.5), (20.0, -20.0, -0.1)),
+)
 
 
 def run_phase(env: Environment, policy: HierarchicalPolicy, config: HierarchicalExperiment, batches: int,
@@ -175,30 +206,84 @@ def run_phase(env: Environment, policy: HierarchicalPolicy, config: Hierarchical
     return done
 
 
-def run_condition(world, features, labels, pools, pretrained: Pretrained, config: HierarchicalExperiment,
-                  condition: Condition, on_dialog=lambda: None) -> dict[str, list[list[HierarchicalDialog]]]:
-    """Section 6.5.2's phases after pretraining. With only static policies there is only the
-    testing phase. Otherwise the policies are initialised from static dialogs with oracle
-    clarifications, trained on-policy on the train split, then frozen and tested, the classifier
-    reset to its pretrained state."""
+def environment(world, features, labels, pools, pretrained: Pretrained, config: HierarchicalExperiment,
+                split: str) -> Environment:
+    """A phase's environment on a policy split: the pretrained classifier (a copy) and its labels."""
     import copy
+    return Environment(world, features, labels, pools[split], copy.deepcopy(pretrained.net),
+                       pretrained.validation["f1"],
+                       AttributeKnowledge.from_pretraining(labels, pools, calibration=pretrained.calibration),
+                       config.dialog, config.noise)
 
-    def environment(split: str) -> Environment:
-        return Environment(world, features, labels, pools[split], copy.deepcopy(pretrained.net),
-                           pretrained.validation["f1"], AttributeKnowledge.from_pretraining(labels, pools),
-                           config.dialog, config.noise)
 
+def learn_condition(world, features, labels, pools, pretrained: Pretrained, config: HierarchicalExperiment,
+                    condition: Condition, on_dialog=lambda: None
+                    ) -> tuple[HierarchicalPolicy, dict[str, list[list[HierarchicalDialog]]]]:
+    """The condition's policy after section 6.5.2's learning phases, frozen: initialised from
+    static dialogs with oracle clarifications, then trained on-policy, on the train split. Only
+    static policies: nothing to learn."""
     policy = condition.policy(config.static, config.seed)
     results = {}
     if condition.learned:
-        env = environment("train")
+        env = environment(world, features, labels, pools, pretrained, config, "train")
         policy.imitate = True
         results["initialisation"] = run_phase(env, policy, config, config.init_batches, "initialisation", on_dialog)
         policy.imitate = False
         results["training"] = run_phase(env, policy, config, config.train_batches, "training", on_dialog)
         policy.freeze()
-    results["testing"] = run_phase(environment("test"), policy, config, config.test_batches, "testing", on_dialog)
+    return policy, results
+
+
+TESTING_PHASES = {"val": "validation", "test": "testing"}
+
+
+def test_policy(world, features, labels, pools, pretrained: Pretrained, config: HierarchicalExperiment,
+                policy: HierarchicalPolicy, split: str, on_dialog=lambda: None) -> list[list[HierarchicalDialog]]:
+    """The testing phase on a split ("val": hyperparameters are chosen on it; "test": the
+    reported one), the classifier reset to its pretrained state. A frozen policy is not changed
+    by it, so every split meets the same policy."""
+    return run_phase(environment(world, features, labels, pools, pretrained, config, split), policy, config,
+                     config.test_batches, TESTING_PHASES[split], on_dialog)
+
+
+def run_condition(world, features, labels, pools, pretrained: Pretrained, config: HierarchicalExperiment,
+                  condition: Condition, on_dialog=lambda: None) -> dict[str, list[list[HierarchicalDialog]]]:
+    """Section 6.5.2's phases after pretraining: learning (`learn_condition`), then testing on
+    policy_test with the classifier reset to its pretrained state."""
+    policy, results = learn_condition(world, features, labels, pools, pretrained, config, condition, on_dialog)
+    results["testing"] = test_policy(world, features, labels, pools, pretrained, config, policy, "test", on_dialog)
     return results
+
+
+def reward_label(rewards) -> str:
+    return "/".join(f"{r:g}" for r in rewards)
+
+
+def run_condition_choosing_rewards(world, features, labels, pools, pretrained: Pretrained,
+                                   config: HierarchicalExperiment, condition: Condition, on_dialog=lambda: None
+                                   ) -> tuple[dict[str, list[list[HierarchicalDialog]]], dict | None]:
+    """`run_condition`; a learned condition with `config.reward_grid` learns once per reward,
+    each is tested on policy_val, and the one with the highest success over the policy_val
+    testing batches (l.1082: "the maximum dialog success rate within this dialog length on
+    validation data"; the first of equals) is tested on policy_test: never chosen on
+    policy_test. Returns the results (with the chosen reward's "validation" batches) and the
+    choice (None without a grid)."""
+    if not condition.learned or not config.reward_grid:
+        return run_condition(world, features, labels, pools, pretrained, config, condition, on_dialog), None
+    from dataclasses import replace
+    tried = {}
+    for rewards in config.reward_grid:
+        correct, wrong, query = rewards
+        rewarded = replace(config, dialog=replace(config.dialog, correct=correct, wrong=wrong, query=query))
+        policy, results = learn_condition(world, features, labels, pools, pretrained, rewarded, condition, on_dialog)
+        results["validation"] = test_policy(world, features, labels, pools, pretrained, rewarded, policy, "val",
+                                            on_dialog)
+        success = float(np.mean([d.success for batch in results["validation"] for d in batch]))
+        tried[tuple(rewards)] = (success, rewarded, policy, results)
+    chosen = max(tried, key=lambda r: tried[r][0])
+    _, rewarded, policy, results = tried[chosen]
+    results["testing"] = test_policy(world, features, labels, pools, pretrained, rewarded, policy, "test", on_dialog)
+    return results, {"rewards": list(chosen), "validation_success": {reward_label(r): t[0] for r, t in tried.items()}}
 
 
 def batch_row(condition: Condition, batch: list[HierarchicalDialog], number: int | None = None) -> dict:
@@ -229,33 +314,6 @@ def not_worse_than_best(finals: dict[Condition, list[HierarchicalDialog]]) -> di
             p = ttest_ind(rates[best], successes, equal_var=False, alternative="greater").pvalue
             p_values[condition] = 1.0 if np.isnan(p) else float(p)  # nan: both constant and equal
     return p_values
-
-
-def _run_condition_job(job):
-    import torch
-    torch.set_num_threads(1)  # conditions run in parallel processes
-    world, features, labels, pools, pretrained, config, condition = job
-    return condition, run_condition(world, features, labels, pools, pretrained, config, condition)["testing"]
-
-
-def run_conditions(world, features, labels, pools, pretrained, config, conditions: list[Condition], jobs: int,
-                   progress) -> dict[Condition, list[list[HierarchicalDialog]]]:
-    """The testing batches of each condition; with jobs > 1 in that many processes."""
-    if jobs <= 1:
-        return {c: run_condition(world, features, labels, pools, pretrained, config, c, progress)["testing"]
-                for c in conditions}
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    results = {}
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(_run_condition_job, (world, features, labels, pools, pretrained, config, c))
-                   for c in conditions]
-        for future in as_completed(futures):
-            condition, batches = future.result()
-            results[condition] = batches
-            for _ in range(config.dialogs(condition)):
-                progress()
-    return {c: results[c] for c in conditions}
 
 
 # -- the command --------------------------------------------------------------------------
@@ -321,7 +379,7 @@ def attribute_indices(text: str, attributes: list[str]) -> list[int]:
 
 
 def requested_condition(args) -> Condition:
-    condition = Condition(args.decision, args.clarification, args.al)
+    condition = Condition(args.decision or "static", args.clarification or "static", args.al or "static")
     if args.setup == "human-study" and not condition.learned:
         return Condition("q", "q", "q")  # Table 7.1 compares static with a learned policy
     return condition
@@ -386,10 +444,155 @@ def result_rows(results: dict[tuple[Condition, bool], list[list[HierarchicalDial
     return rows, per_batch
 
 
+# -- seeds x conditions, and the Table 6.1 comparison ------------------------------------------
+# Table 6.1 (final test batch): (decision, clarification, active learning) -> (success, average dialog length)
+TABLE_6_1 = {
+    ("q", "q", "q"): (0.12, 15.45), ("q", "q", "a3c"): (0.18, 16.96), ("q", "q", "static"): (0.14, 11.83),
+    ("q", "a3c", "q"): (0.06, 1.0), ("q", "a3c", "a3c"): (0.33, 9.4), ("q", "a3c", "static"): (0.15, 14.16),
+    ("q", "static", "q"): (0.17, 13.96), ("q", "static", "a3c"): (0.09, 1.0), ("q", "static", "static"): (0.17, 3.81),
+    ("a3c", "q", "q"): (0.09, 20.0), ("a3c", "q", "a3c"): (0.19, 20.0), ("a3c", "q", "static"): (0.17, 20.0),
+    ("a3c", "a3c", "q"): (0.13, 20.0), ("a3c", "a3c", "a3c"): (0.09, 20.0), ("a3c", "a3c", "static"): (0.15, 20.0),
+    ("a3c", "static", "q"): (0.12, 20.0), ("a3c", "static", "a3c"): (0.13, 20.0),
+    ("a3c", "static", "static"): (0.16, 20.0),
+    ("static", "q", "q"): (0.29, 20.0), ("static", "q", "a3c"): (0.24, 20.0), ("static", "q", "static"): (0.1, 20.0),
+    ("static", "a3c", "q"): (0.24, 20.0), ("static", "a3c", "a3c"): (0.27, 20.0),
+    ("static", "a3c", "static"): (0.14, 20.0), ("static", "static", "q"): (0.15, 20.0),
+    ("static", "static", "a3c"): (0.16, 20.0), ("static", "static", "static"): (0.17, 20.0),
+}
+# The thesis protocol's conditions: Table 6.1's best cell, its fully Q-learned cell and the fully static one (and
+# the static one without clarifications, which costs little); `--ablations` adds the learned ones without.
+THESIS_CONDITIONS = (Condition("q", "a3c", "a3c"), Condition("q", "q", "q"), Condition(),
+                     Condition().without_clarification())
+
+
+def row_name(condition: Condition) -> str:
+    """Table 6.1's row: "Q/A3C/A3C" (decision / clarification / active learning); "static" for the fully static."""
+    if condition == Condition():
+        return "static"
+    return "/".join({"q": "Q", "a3c": "A3C", "static": "Static", "none": "none"}[kind]
+                    for kind in (condition.decision, condition.clarification, condition.al))
+
+
+@dataclass(frozen=True)
+class SeedRuns:
+    """What every (seed, condition, noise) run shares; picklable, for `reproduce.run_seeds`."""
+    world: object
+    features: np.ndarray
+    labels: np.ndarray
+    sensitive: tuple[int, ...]
+    configs: dict  # noise (bool) -> HierarchicalExperiment (its seed is the run's)
+
+
+_PRETRAINED: dict[tuple, Pretrained] = {}  # per process: one pretraining per seed and classifier
+
+
+def pretrained_for(shared: SeedRuns, config: HierarchicalExperiment, pools) -> Pretrained:
+    key = (config.seed, config.classifier, config.calibration, config.attributes_per_split, config.max_prevalence,
+           config.split_fractions, shared.sensitive, id(shared.labels))
+    if key not in _PRETRAINED:
+        _PRETRAINED.clear()  # keep one: the seeds of a process come one after another
+        _PRETRAINED[key] = pretrain(shared.features, shared.labels, pools, config.classifier,
+                                    calibration=config.calibration)
+    return _PRETRAINED[key]
+
+
+def split_report(labels: np.ndarray, attributes: dict, pools: dict, names: list[str], active_images: int) -> dict:
+    """Each policy split's new attributes with their share of its candidate images, and the pool
+    sizes; `candidates`: the active test set of a dialog on that split (min(K, classifier-test))."""
+    from services.worlds.attribute_splits import POLICY_SPLITS
+    report = {}
+    for split in POLICY_SPLITS:
+        test_pool = pools[split]["classifier-test"]
+        report[split] = {"classifier_train": len(pools[split]["classifier-train"]),
+                         "classifier_test": len(test_pool), "candidates": min(active_images, len(test_pool))}
+        if split != "pretrain":
+            report[split]["attributes"] = {names[w]: float(labels[test_pool, w].mean()) if len(test_pool) else 0.0
+                                           for w in attributes[split]}
+    return report
+
+
+def run_seed_condition(shared: SeedRuns, item: tuple[int, Condition, bool]) -> dict:
+    """One seed of one condition: the seed's split (section 6.5.1), pretraining (once per seed in a
+    process), the phases with the reward choice (`run_condition_choosing_rewards`)."""
+    from dataclasses import replace
+    seed, condition, noise = item
+    config = replace(shared.configs[noise], seed=seed)
+    _, pools = config.split(shared.labels, list(shared.sensitive))
+    pretrained = pretrained_for(shared, config, pools)
+    results, choice = run_condition_choosing_rewards(shared.world, shared.features, shared.labels, pools, pretrained,
+                                                     config, condition)
+    learning = {phase: [batch_row(condition, batch) for batch in results[phase]]
+                for phase in ("initialisation", "training", "validation") if phase in results}
+    return {"seed": seed, "condition": condition, "noise": noise, "testing": results["testing"],
+            "learning": learning, "reward_choice": choice,
+            "attribute_net": {"calibration": pretrained.calibration,
+                              "calibration_mean_f1": float(pretrained.validation["mean_f1"]),
+                              "calibration_f1_above_0": int((np.asarray(pretrained.validation["f1"]) > 0).sum()),
+                              "test_mean_f1": float(pretrained.test["mean_f1"])}}
+
+
+def final_outcomes(batches: list[list[HierarchicalDialog]]) -> tuple[list[float], list[float]]:
+    return [float(d.success) for d in batches[-1]], [float(d.turns) for d in batches[-1]]
+
+
+def table_6_1_comparison(by_run: dict[tuple[Condition, bool], dict[int, list[list[HierarchicalDialog]]]]
+                         ) -> tuple[list, list[str], dict]:
+    """The Comparison cells (success and dialog length of the final test batch, mean over seeds
+    with its 95 % interval, thesis beside), Welch's t-test of each condition against the static
+    one on the final-batch dialogs of all seeds, and the per-batch curves."""
+    from services.simulator.experiments.reproduce import Comparison, mean_ci95, welch_p
+    comparisons, tests, curves = [], [], {"success": {}, "dialog length": {}}
+    runs = {c: seeds for (c, noise), seeds in by_run.items() if not noise}
+    static = runs.get(Condition())
+    for condition, seeds in runs.items():
+        name, thesis = row_name(condition), TABLE_6_1.get((condition.decision, condition.clarification, condition.al))
+        finals = {seed: final_outcomes(batches) for seed, batches in seeds.items()}
+        for metric, index in (("success", 0), ("dialog length", 1)):
+            ours = mean_ci95([float(np.mean(f[index])) for f in finals.values()])
+            comparisons.append(Comparison("6.1", name, metric, None if thesis is None else thesis[index], ours))
+        curves["success"][name] = [[float(np.mean([d.success for d in b])) for b in batches]
+                                   for batches in seeds.values()]
+        curves["dialog length"][name] = [[float(np.mean([d.turns for d in b])) for b in batches]
+                                         for batches in seeds.values()]
+        if static is not None and condition != Condition():
+            mine = [s for f in finals.values() for s in f[0]]
+            theirs = [s for batches in static.values() for s in final_outcomes(batches)[0]]
+            p = welch_p(mine, theirs)
+            tests.append(f"{name} vs static, success on the final test batch ({len(mine)} vs {len(theirs)} dialogs "
+                         f"over {len(seeds)} seeds): {np.mean(mine):.3f} vs {np.mean(theirs):.3f}, Welch p = "
+                         + ("undefined" if p is None else f"{p:.3g}"))
+    return comparisons, tests, curves
+
+
+def protocol_config(args, human: bool) -> HierarchicalExperiment:
+    """The experiment's settings: chapter 6's thesis protocol (THESIS_CHAPTER6) or today's
+    (`--protocol current`, and chapter 7's setup), each overridden by the flags given."""
+    from dataclasses import replace
+    if args.protocol == "thesis" and not human:
+        config = THESIS_CHAPTER6
+        dialog = replace(config.dialog, active_images=args.active_images or (100 if args.quick else 1000))
+        config = replace(config, dialog=dialog, batch_size=args.batch_size or (20 if args.quick else config.batch_size),
+                         classifier=AttributeNetSettings(epochs=10 if args.quick else 30), seed=args.seed)
+        if args.batches:
+            config = replace(config, init_batches=args.batches[0], train_batches=args.batches[1],
+                             test_batches=args.batches[2])
+        if args.rewards is not None:
+            config = replace(config, reward_grid=args.rewards)
+        return config
+    batches = args.batches or [4, 4, 5]
+    dialog = DialogSettings(active_images=100 if human else (args.active_images or (100 if args.quick else 1000)),
+                            correct=25.0 if human else 20.0, wrong=-25.0 if human else -20.0, one_attribute=human)
+    return HierarchicalExperiment(batch_size=args.batch_size or (20 if args.quick else 100),
+                                  init_batches=batches[0], train_batches=batches[1], test_batches=batches[2],
+                                  dialog=dialog, reward_grid=args.rewards or (),
+                                  classifier=AttributeNetSettings(epochs=10 if args.quick else 30), seed=args.seed)
+
+
 def run_cli(args) -> int:
     import sys
     import time
     from dataclasses import replace
+    from functools import partial
     from pathlib import Path
 
     from rich.console import Console
@@ -398,9 +601,14 @@ def run_cli(args) -> int:
     from services.progress import progress_bar
     from services.runtime.service import Settings
     from services.simulator.experiments.partial import GaveUp, partial_fields
+    from services.simulator.experiments.reproduce import comparison_markdown, report_directory, run_seeds, write_report
+    from services.worlds.attribute_splits import silent_attributes
     from services.worlds.context import world_and_features
 
+    human = args.setup == "human-study"
     if args.bus:
+        if args.protocol == "thesis" and not human:
+            raise SystemExit("error: chapter 6's thesis protocol runs in-process; with --bus use --protocol current")
         from services.cli import _settings
         if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
             args.ns = f"hierarchical-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -410,89 +618,133 @@ def run_cli(args) -> int:
     else:
         settings = Settings.from_args(args)
     world, features = world_and_features(settings, progress=True)
-    human = args.setup == "human-study"
-    dialog = DialogSettings(active_images=100 if human else (100 if args.quick else args.active_images),
-                            correct=25.0 if human else 20.0, wrong=-25.0 if human else -20.0, one_attribute=human)
-    config = HierarchicalExperiment(batch_size=args.batch_size or (20 if args.quick else 100),
-                                    init_batches=args.batches[0], train_batches=args.batches[1],
-                                    test_batches=args.batches[2], dialog=dialog,
-                                    classifier=AttributeNetSettings(epochs=10 if args.quick else 30), seed=args.seed)
+    config = protocol_config(args, human)
     labels = attribute_matrix(world)
     sensitive = attribute_indices(args.sensitive, world.attributes)
-    pools = policy_pools(labels, config.seed, config.split_fractions, sensitive)
-    if any(len(images) < 2 for sides in pools.values() for images in sides.values()):
-        raise SystemExit("error: a policy split has fewer than 2 images left (too small a world, or too many "
-                         "sensitive attributes)")
-    with progress_bar(total=config.classifier.epochs, desc="pretraining", unit="epoch", file=sys.stderr) as bar:
-        pretrained = pretrain(features, labels, pools, config.classifier, progress=lambda: bar.update(1))
-    print(f"attribute-net: mean per-attribute F1 {pretrained.validation['mean_f1']:.3f} (val), "
-          f"{pretrained.test['mean_f1']:.3f} (test)", file=sys.stderr)
+    # the world is the one of --seed; each seed draws its own split, users, and learners' initialisation
+    seeds = [config.seed] if args.bus else list(range(config.seed, config.seed + max(1, args.seeds)))
+    splits = {}
+    for seed in seeds:
+        attributes, pools = replace(config, seed=seed).split(labels, sensitive)
+        if any(len(images) < 2 for sides in pools.values() for images in sides.values()):
+            raise SystemExit("error: a policy split has fewer than 2 images left (too small a world, or too many "
+                             "sensitive attributes)")
+        splits[seed] = {"pools": pools, "report": split_report(labels, attributes, pools, world.attributes,
+                                                               config.dialog.active_images),
+                        "silent": [(split, world.attributes[w]) for split, w in
+                                   silent_attributes(labels, attributes, pools)]}
+    first = splits[seeds[0]]["report"]
+    print(f"split (seed {seeds[0]}): " + "; ".join(
+        f"{split} {', '.join(first[split].get('attributes', {})) or '-'}: {first[split]['candidates']} candidates"
+        for split in ("train", "val", "test")), file=sys.stderr)
 
     requested = requested_condition(args)
+    explicit = any(getattr(args, level) is not None for level in ("decision", "clarification", "al"))
     noisy = AnswerNoise(args.flip_rate, args.confusion_rate, parse_pairs(args.confusable, world.attributes))
     if args.grid:
         runs = [(c, False) for c in (Condition(d, c, a) for d in POLICY_KINDS for c in POLICY_KINDS
                                      for a in POLICY_KINDS)]
     elif human:
         runs = [(c, noise) for noise in (False, True) for c in (Condition(), requested)]
+    elif args.protocol == "thesis" and not explicit:
+        conditions = [*THESIS_CONDITIONS, *([Condition("q", "a3c", "a3c").without_clarification(),
+                                              Condition("q", "q", "q").without_clarification()]
+                                             if args.ablations else [])]
+        runs = [(c, False) for c in conditions]
     else:
         runs = list(dict.fromkeys([(requested, False), (requested.without_clarification(), False),
                                    (Condition(), False), (Condition().without_clarification(), False)]))
     configs = {noise: replace(config, noise=noisy if noise else AnswerNoise()) for noise in (False, True)}
-    results: dict[tuple[Condition, bool], list[list[HierarchicalDialog]]] = {}
-    total = sum(configs[noise].dialogs(c) for c, noise in runs)
-    started = time.monotonic()
+    by_run: dict[tuple[Condition, bool], dict[int, list[list[HierarchicalDialog]]]] = {run: {} for run in runs}
+    seed_results: list[dict] = []
+    started, process_started = time.monotonic(), time.process_time()
     gave_up, progress = None, None
-    with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
-        if args.bus:
+    if args.bus:
+        pools = splits[seeds[0]]["pools"]
+        total = sum(configs[noise].dialogs(c) for c, noise in runs)
+        with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
             try:
                 results, progress = run_on_services(args, settings, world, labels, pools, configs, runs, sensitive,
                                                     lambda: bar.update(1))
             except GaveUp as exc:  # a service stopped answering: keep and report what finished
                 gave_up, results, progress = exc, finished_testing(exc.ledger, runs), exc.ledger.progress()
-        else:
-            for noise in (False, True):
-                conditions = [c for c, n in runs if n == noise]
-                if conditions:
-                    batches = run_conditions(world, features, labels, pools, pretrained, configs[noise], conditions,
-                                             args.jobs, lambda: bar.update(1))
-                    results.update({(c, noise): b for c, b in batches.items()})
+        by_run = {run: {seeds[0]: batches} for run, batches in results.items()}
+        total_ran = total if gave_up is None else sum(len(b.ended) for b in gave_up.ledger.batches)
+    else:
+        items = [(seed, c, noise) for seed in seeds for c, noise in runs]
+        job = partial(run_seed_condition, SeedRuns(world, features, labels, tuple(sensitive), configs))
+        with progress_bar(total=len(items), desc="runs (seed x condition)", unit="run", file=sys.stderr) as bar:
+            seed_results = run_seeds(job, items, args.jobs, lambda: bar.update(1))
+        for result in seed_results:
+            by_run[(result["condition"], result["noise"])][result["seed"]] = result["testing"]
+        total_ran = sum(configs[noise].dialogs(c) for _, c, noise in items)
     wall_s = time.monotonic() - started
-    ran = total if gave_up is None else sum(len(b.ended) for b in gave_up.ledger.batches)
-    print(f"{'over the services' if args.bus else 'in-process'}: {ran} dialogs in {wall_s:.0f} s", file=sys.stderr)
+    print(f"{'over the services' if args.bus else 'in-process'}: {total_ran} dialogs in {wall_s:.0f} s "
+          f"({time.process_time() - process_started:.0f} s of this process' CPU)", file=sys.stderr)
 
-    rows, per_batch = result_rows(results, config.test_batches)
+    rows, per_batch = [], []
+    for seed in seeds:
+        seed_rows, seed_batches = result_rows({run: b[seed] for run, b in by_run.items() if seed in b},
+                                              config.test_batches)
+        rows += [{**row, "seed": seed} for row in seed_rows]
+        per_batch += [{**row, "seed": seed} for row in seed_batches]
     title = ("Table 7.1 analogue: static vs learned, without and with answer noise" if human else
              "Table 6.1 analogue" if args.grid else "Hierarchical policy, final test batch")
     table = Table(title=f"{title} ({settings.world}; * = not significantly worse than the best, Welch p >= 0.05)")
-    for column in ("decision", "clarification", "AL", *(["noise"] if human else []), "success rate", "avg length",
-                   "avg return", "clar.", "label q.", "example q.", "p vs best"):
+    for column in ("seed", "decision", "clarification", "AL", *(["noise"] if human else []), "success rate",
+                   "avg length", "avg return", "clar.", "label q.", "example q.", "p vs best"):
         table.add_column(column, justify="left" if column in ("decision", "clarification", "AL", "noise") else "right")
     for row in rows:
-        table.add_row(row["decision"], row["clarification"], row["al"], *(["yes" if row["noise"] else "no"] * human),
+        table.add_row(str(row["seed"]), row["decision"], row["clarification"], row["al"],
+                      *(["yes" if row["noise"] else "no"] * human),
                       f"{row['success_rate']:.3f}{' *' if row['not_worse_than_best'] else ''}",
                       f"{row['avg_dialog_length']:.2f}", f"{row['avg_return']:.1f}", f"{row['clarifications']:.2f}",
                       f"{row['label_queries']:.2f}", f"{row['example_queries']:.2f}", f"{row['p_worse_than_best']:.3f}")
-    Console(width=130).print(table)
+    Console(width=140).print(table)
     if gave_up is not None:
         print(f"INCOMPLETE: gave up ({gave_up}); the table has the conditions whose test batches all finished. "
               f"Finished:")
         for line in gave_up.ledger.summary(lambda c: f"  D {c['decision']} / C {c['clarification']} / AL {c['al']}"
                                                      f"{' (noise)' if c['noise'] else ''}"):
             print(line)
+    complete_runs = {run: b for run, b in by_run.items() if b and all(len(x) == config.test_batches
+                                                                       for x in b.values())}
+    comparison, tests, curves = ([], [], {}) if human else table_6_1_comparison(complete_runs)
+    if comparison:
+        print(comparison_markdown(comparison))
+        for line in tests:
+            print(f"- {line}")
+        directory = report_directory(args, settings.run_dir, "hierarchical")
+        for path in write_report(directory, f"Table 6.1 ({args.protocol} protocol, {len(seeds)} seeds)", comparison,
+                                 curves, tests):
+            print(f"wrote {path}", file=sys.stderr)
     if args.plots:
-        shown = {c: b for (c, n), b in results.items() if not n and b}
+        shown = {c: b[seeds[0]] for (c, n), b in by_run.items() if not n and b.get(seeds[0])}
         if args.grid:  # the figures of the best condition and the static ones
             best = max(shown, key=lambda c: np.mean([d.success for d in shown[c][-1]]))
             shown = {c: shown[c] for c in dict.fromkeys([best, Condition(), Condition().without_clarification()])
                      if c in shown}
         for path in plot_testing(shown, args.plots):
             print(f"wrote {path}", file=sys.stderr)
-    document = {"experiment": "hierarchical", "complete": gave_up is None, "setup": args.setup,
-                "world": settings.world, "seed": config.seed, "bus": args.bus, "wall_time_s": wall_s,
-                "rows": rows, "batches": per_batch, "sensitive": [world.attributes[w] for w in sensitive],
-                "attribute_net": {"val_mean_f1": pretrained.validation["mean_f1"],
-                                  "test_mean_f1": pretrained.test["mean_f1"]}}
+    from dataclasses import asdict
+    document = {"experiment": "hierarchical", "protocol": args.protocol, "complete": gave_up is None,
+                "setup": args.setup, "world": settings.world, "seed": config.seed, "seeds": seeds, "bus": args.bus,
+                "wall_time_s": wall_s, "rows": rows, "batches": per_batch,
+                "sensitive": [world.attributes[w] for w in sensitive],
+                "settings": {"batch_size": config.batch_size,
+                             "batches": [config.init_batches, config.train_batches, config.test_batches],
+                             "active_images": config.dialog.active_images, "max_turns": config.dialog.max_turns,
+                             "static_length": config.static.length, "calibration": config.calibration,
+                             "attributes_per_split": config.attributes_per_split,
+                             "max_prevalence": config.max_prevalence, "split_fractions": list(config.split_fractions),
+                             "reward_grid": [list(r) for r in config.reward_grid],
+                             "rewards": [config.dialog.correct, config.dialog.wrong, config.dialog.query]},
+                "splits": {str(seed): {**splits[seed]["report"], "silent": splits[seed]["silent"]} for seed in seeds},
+                "comparison": [asdict(c) for c in comparison], "tests": tests,
+                "runs": [{"seed": r["seed"], "decision": r["condition"].decision,
+                          "clarification": r["condition"].clarification, "al": r["condition"].al, "noise": r["noise"],
+                          "reward_choice": r["reward_choice"], "learning": r["learning"]} for r in seed_results],
+                "attribute_net": {str(r["seed"]): r["attribute_net"] for r in seed_results}}
     if args.bus:
         document["progress"] = progress
     if gave_up is not None:
