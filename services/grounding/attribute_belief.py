@@ -14,7 +14,6 @@ from __future__ import annotations
 import re
 
 import numpy as np
-from scipy.special import logsumexp
 
 from services.runtime.seeding import turn_rng
 
@@ -27,6 +26,25 @@ def description_attributes(text: str, synonyms: dict[str, list[str]]) -> list[st
     lowered = " " + " ".join(re.findall(r"[a-z0-9]+", text.lower())) + " "
     return [attribute for attribute, others in synonyms.items()
             if any(f" {name.lower()} " in lowered for name in [attribute, *others])]
+
+
+def logsumexp(a: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """scipy.special.logsumexp of a real array, computed as scipy computes it (the maxima kept out
+    of the sum, log1p), to the last bit, without its per-call dispatch (a third of a dialog's
+    time: it runs several times a turn on a few hundred numbers)."""
+    a = np.asarray(a, dtype=np.float64)
+    axes = tuple(range(a.ndim)) if axis is None else axis
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        fallback = np.log(np.sum(np.exp(a), axis=axes, keepdims=True))
+        a_max = np.max(a, axis=axes, keepdims=True)
+        maxima = a == a_max
+        count = np.sum(maxima.astype(a.dtype), axis=axes, keepdims=True, dtype=a.dtype)
+        shifted = np.exp(np.where(maxima, -np.inf, a) - a_max)
+        total = np.sum(shifted, axis=axes, keepdims=True, dtype=shifted.dtype)
+        total = np.where(total == 0, total, total / count)
+        out = np.log1p(total) + np.log(count) + a_max
+    out = np.squeeze(np.where(np.isfinite(out), out, fallback), axis=axes)
+    return out[()] if out.ndim == 0 else out
 
 
 def log_belief(probabilities: np.ndarray, described: list[int], confirmed: list[int] = (),

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from sklearn.metrics import precision_recall_curve, precision_recall_fscore_support
+from sklearn.metrics import precision_recall_curve
 from torch import nn
 
 
@@ -81,14 +81,18 @@ def best_thresholds(probabilities: np.ndarray, labels: np.ndarray, known: np.nda
 def attribute_metrics(decisions: np.ndarray, labels: np.ndarray, known: np.ndarray | None = None
                       ) -> dict[str, np.ndarray | float]:
     """Per-attribute precision, recall and F1 over the known labels, and their mean F1 (the
-    design criterion)."""
-    if known is None:
-        precision, recall, f1, _ = precision_recall_fscore_support(labels, decisions, average=None, zero_division=0.0)
-    else:
-        known = known.astype(bool)
-        precision, recall, f1 = np.array([
-            precision_recall_fscore_support(labels[known[:, w], w], decisions[known[:, w], w], average="binary",
-                                            zero_division=0.0)[:3] for w in range(labels.shape[1])]).T
+    design criterion). As sklearn's precision_recall_fscore_support with zero_division=0
+    (F1 = 2 tp / (true + predicted)), for every attribute at once."""
+    known = np.ones(np.shape(labels), dtype=bool) if known is None else np.asarray(known, dtype=bool)
+    predicted = np.asarray(decisions).astype(bool) & known
+    true = np.asarray(labels).astype(bool) & known
+    tp, predicted, true = (predicted & true).sum(axis=0), predicted.sum(axis=0), true.sum(axis=0)
+
+    def divide(numerator, denominator):
+        return np.divide(numerator, denominator, out=np.zeros(len(numerator)), where=denominator > 0)
+
+    precision, recall = divide(tp, predicted), divide(tp, true)
+    f1 = divide(2.0 * tp, true.astype(np.float64) + predicted)
     return {"precision": precision, "recall": recall, "f1": f1, "mean_f1": float(np.mean(f1))}
 
 

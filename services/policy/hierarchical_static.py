@@ -18,9 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
-from services.grounding.attribute_belief import EPSILON, log_belief
+from services.grounding.attribute_belief import EPSILON, log_belief, logsumexp
 
 
 @dataclass(frozen=True)
@@ -72,7 +71,8 @@ def static_decision(top_belief: float, best_gain: float | None, clarifications: 
 
 
 def oracle_clarification(test_probabilities: np.ndarray, target: int, described: list[int], confirmed: list[int],
-                         denied: list[int], candidates: list[int], truth: np.ndarray) -> int | None:
+                         denied: list[int], candidates: list[int], truth: np.ndarray,
+                         log_b: np.ndarray | None = None) -> int | None:
     """The candidate attribute whose true answer for the target (`truth[w]`) raises the target's
     belief most (the policy-initialisation phase's clarifications), all candidates at once:
     log b'(target) = log b(target) + log q_w(target) - logsumexp_i(log b(i) + log q_w(i)),
@@ -80,7 +80,8 @@ def oracle_clarification(test_probabilities: np.ndarray, target: int, described:
     if not candidates:
         return None
     candidates = np.asarray(candidates)
-    log_b = log_belief(test_probabilities, described, confirmed, denied)
+    if log_b is None:  # the belief of those answers, if the caller has not got it
+        log_b = log_belief(test_probabilities, described, confirmed, denied)
     p = np.clip(test_probabilities[:, candidates], EPSILON, 1.0 - EPSILON)
     log_q = np.where(truth[candidates].astype(bool), np.log(p), np.log1p(-p))
     after = log_b[target] + log_q[target] - logsumexp(log_b[:, None] + log_q, axis=0)

@@ -16,7 +16,7 @@ from services.policy.hierarchical_static import (Action, StaticHierarchySettings
                                                  best_clarification, oracle_clarification)
 from services.selection.hierarchical_features import (al_feature_rows, belief_summary, clarification_features,
                                                       reduced_al_queries)
-from services.selection.information_gain import information_gain
+from services.selection.information_gain import Answers
 from services.selection.neighbours import NEIGHBOURS, ObjectIndex
 
 
@@ -99,7 +99,8 @@ def turn_candidates(turn: TurnInputs, static: StaticHierarchySettings, clarify: 
     """oracle: the target's place in the active test set and its true labels (imitating only)."""
     belief = np.exp(turn.log_b)
     attributes = turn.p_test.shape[1]
-    gains = information_gain(belief, turn.p_test)
+    answers = Answers.of(belief, turn.p_test)
+    gains = answers.gains()
     clarified = {w for kind, w, *_ in turn.asked if kind == "clarify"}
     static_clarification, candidates, rows = None, np.zeros(0, dtype=int), np.zeros((0, 0))
     if clarify:
@@ -107,10 +108,10 @@ def turn_candidates(turn: TurnInputs, static: StaticHierarchySettings, clarify: 
         if imitate and static_clarification is not None and oracle is not None:
             unasked = [w for w in range(attributes) if w not in clarified]
             static_clarification = oracle_clarification(turn.p_test, oracle[0], turn.described, turn.confirmed,
-                                                        turn.denied, unasked, oracle[1])
+                                                        turn.denied, unasked, oracle[1], turn.log_b)
         if learned_clarification:
             candidates = np.array([w for w in range(attributes) if w not in clarified], dtype=int)
-            rows = with_bias(clarification_features(belief, turn.p_test, turn.f1)[candidates])
+            rows = with_bias(clarification_features(belief, turn.p_test, turn.f1, answers)[candidates])
     def margin(action: Action | None) -> float | None:
         if action is None or action.kind != "label":
             return None
@@ -132,6 +133,6 @@ def turn_candidates(turn: TurnInputs, static: StaticHierarchySettings, clarify: 
                                                     set(turn.described),
                                                     np.abs(turn.p_train[shown, chosen_attributes] - 0.5),
                                                     turn.density[places], unlabeled))
-    return TurnCandidates(belief_summary(belief), gains, static_clarification, static_active, margin(static_active),
-                          candidates, rows, actions, action_rows, [margin(a) for a in actions], turn.f1,
+    return TurnCandidates(belief_summary(belief, answers.entropy_now), gains, static_clarification, static_active,
+                          margin(static_active), candidates, rows, actions, action_rows, [margin(a) for a in actions], turn.f1,
                           float(np.mean(turn.f1[turn.described])) if turn.described else 0.0)

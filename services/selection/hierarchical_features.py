@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.selection.information_gain import answer_beliefs, entropy, information_gain
+from services.selection.information_gain import Answers, entropy
 
 BELIEF_FEATURES = ("entropy", "top", "second", "top_minus_second", "max_minus_mean")
 CLARIFICATION_FEATURES = (*BELIEF_FEATURES, *(f"yes_{n}" for n in BELIEF_FEATURES),
@@ -27,21 +27,27 @@ DECISION_FEATURES = (*BELIEF_FEATURES, "best_gain", "best_label_margin", "clarif
                      "description_f1", "turns")
 
 
-def belief_summary(belief: np.ndarray) -> np.ndarray:
-    """(5,) for a belief vector, or (5, k) for k beliefs in the columns of an (images, k) array."""
-    ordered = -np.sort(-belief, axis=0)
-    top = ordered[0]
-    second = ordered[1] if len(ordered) > 1 else np.zeros_like(top)
-    return np.stack([entropy(belief), top, second, top - second, top - belief.mean(axis=0)])
+def belief_summary(belief: np.ndarray, entropies: np.ndarray | None = None) -> np.ndarray:
+    """(5,) for a belief vector, or (5, k) for k beliefs in the columns of an (images, k) array;
+    `entropies`: their entropies if already known."""
+    if len(belief) > 1:  # the two highest: a partition, not a sort
+        second, top = np.partition(belief, len(belief) - 2, axis=0)[-2:]
+    else:
+        top = belief[0]
+        second = np.zeros_like(top)
+    return np.stack([entropy(belief) if entropies is None else entropies, top, second, top - second,
+                     top - belief.mean(axis=0)])
 
 
-def clarification_features(belief: np.ndarray, test_probabilities: np.ndarray, f1: np.ndarray) -> np.ndarray:
-    """(attributes, len(CLARIFICATION_FEATURES)): one row per candidate clarification."""
-    _, after_yes, after_no = answer_beliefs(belief, test_probabilities)
+def clarification_features(belief: np.ndarray, test_probabilities: np.ndarray, f1: np.ndarray,
+                           answers: Answers | None = None) -> np.ndarray:
+    """(attributes, len(CLARIFICATION_FEATURES)): one row per candidate clarification
+    (`answers`: `Answers.of(belief, test_probabilities)` if already computed)."""
+    answers = answers or Answers.of(belief, test_probabilities)
     attributes = test_probabilities.shape[1]
-    now = np.repeat(belief_summary(belief)[None, :], attributes, axis=0)
-    return np.column_stack([now, belief_summary(after_yes).T, belief_summary(after_no).T,
-                            information_gain(belief, test_probabilities), f1])
+    now = np.repeat(belief_summary(belief, answers.entropy_now)[None, :], attributes, axis=0)
+    return np.column_stack([now, belief_summary(answers.after_yes, answers.entropy_yes).T,
+                            belief_summary(answers.after_no, answers.entropy_no).T, answers.gains(), f1])
 
 
 def reduced_al_queries(train_probabilities: np.ndarray, asked: set[tuple]

@@ -10,6 +10,8 @@ of baal's heuristics.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.special import entr
 
@@ -29,8 +31,28 @@ def answer_beliefs(belief: np.ndarray, probabilities: np.ndarray) -> tuple[np.nd
     return p_yes, after_yes, after_no
 
 
+@dataclass
+class Answers:
+    """A clarification's answers for every attribute at once: P(yes | w), the beliefs after yes
+    and after no, and the entropies H(b), H(b_yes), H(b_no); computed once per turn, shared by
+    J and the clarification features."""
+    p_yes: np.ndarray
+    after_yes: np.ndarray
+    after_no: np.ndarray
+    entropy_now: float
+    entropy_yes: np.ndarray
+    entropy_no: np.ndarray
+
+    @classmethod
+    def of(cls, belief: np.ndarray, probabilities: np.ndarray) -> "Answers":
+        p_yes, after_yes, after_no = answer_beliefs(belief, probabilities)
+        return cls(p_yes, after_yes, after_no, entropy(belief), entropy(after_yes), entropy(after_no))
+
+    def gains(self) -> np.ndarray:
+        expected = self.p_yes * self.entropy_yes + (1.0 - self.p_yes) * self.entropy_no
+        return np.maximum(self.entropy_now - expected, 0.0)  # >= 0 up to rounding
+
+
 def information_gain(belief: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
     """J(w) for each attribute (column of the (images, attributes) probabilities)."""
-    p_yes, after_yes, after_no = answer_beliefs(belief, probabilities)
-    expected = p_yes * entropy(after_yes) + (1.0 - p_yes) * entropy(after_no)
-    return np.maximum(entropy(belief) - expected, 0.0)  # >= 0 up to rounding
+    return Answers.of(belief, probabilities).gains()
