@@ -1195,8 +1195,8 @@ def trainer_restart(root: Path, ns: str, args) -> dict:
     once its first batch was learned: does the experiment finish with its results?"""
     results = root / "hierarchical.json"
     experiment = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "experiment", "hierarchical", "--bus", "--quick", "--ns", ns,
-         "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(root / "run"), "--cache-dir", str(args.cache_dir), "--extractor", "handcrafted",
+        [sys.executable, "-m", "services.cli", "experiment", "hierarchical", "--bus", "--protocol", "current", "--quick",
+         "--ns", ns, "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(root / "run"), "--cache-dir", str(args.cache_dir), "--extractor", "handcrafted",
          "--n-objects", str(args.n_objects), "--batches", "1", "2", "1", "--json", str(results)],
         cwd=root, env=opal_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     dep = Deployment(root, ns, args, run_dir=root / "run")

@@ -15,7 +15,8 @@ from schemas.codec import decode
 from schemas.messages import ModelVersion
 from tests.conftest import free_port
 
-COMMON = ["--n-objects", "800", "--extractor", "handcrafted", "--quick", "--batches", "1", "1", "2",
+COMMON = ["--protocol", "current", "--seeds", "1", "--n-objects", "800", "--extractor", "handcrafted", "--quick",
+          "--batches", "1", "1", "2",
           "--batch-size", "5", "--decision", "a3c", "--clarification", "q", "--al", "q"]
 
 

@@ -117,8 +117,8 @@ def test_the_hierarchical_command_runs_the_static_testing_phase_and_plots(tmp_pa
     import json
     from services.cli import main
     out, plots = tmp_path / "results.json", tmp_path / "plots"
-    common = ["experiment", "hierarchical", "--quick", "--n-objects", "800", "--extractor", "handcrafted",
-              "--cache-dir", str(tmp_path / "cache"), "--json", str(out)]
+    common = ["experiment", "hierarchical", "--protocol", "current", "--seeds", "1", "--quick", "--n-objects", "800",
+              "--extractor", "handcrafted", "--cache-dir", str(tmp_path / "cache"), "--json", str(out)]
     assert main([*common, "--batches", "1", "1", "2", "--plots", str(plots)]) == 0
     result = json.loads(out.read_text())
     rows = result["rows"]
@@ -143,9 +143,9 @@ def test_the_grid_runs_all_27_combinations_in_parallel_processes(tmp_path):
     import json
     from services.cli import main
     out = tmp_path / "grid.json"
-    assert main(["experiment", "hierarchical", "--quick", "--n-objects", "800", "--extractor", "handcrafted",
-                 "--cache-dir", str(tmp_path / "cache"), "--batches", "1", "1", "1", "--batch-size", "4",
-                 "--grid", "--jobs", "2", "--json", str(out)]) == 0
+    assert main(["experiment", "hierarchical", "--protocol", "current", "--seeds", "1", "--quick", "--n-objects",
+                 "800", "--extractor", "handcrafted", "--cache-dir", str(tmp_path / "cache"), "--batches", "1", "1",
+                 "1", "--batch-size", "4", "--grid", "--jobs", "2", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     assert len({(r["decision"], r["clarification"], r["al"]) for r in rows}) == 27
     assert all(r["dialogs"] == 4 for r in rows)
@@ -157,9 +157,9 @@ def test_the_human_study_setup_compares_static_and_learned_without_and_with_nois
     import json
     from services.cli import main
     out = tmp_path / "human.json"
-    assert main(["experiment", "hierarchical", "--quick", "--n-objects", "800", "--extractor", "handcrafted",
-                 "--cache-dir", str(tmp_path / "cache"), "--batches", "1", "1", "1", "--batch-size", "5",
-                 "--setup", "human-study", "--sensitive", "red", "--json", str(out)]) == 0
+    assert main(["experiment", "hierarchical", "--protocol", "current", "--seeds", "1", "--quick", "--n-objects",
+                 "800", "--extractor", "handcrafted", "--cache-dir", str(tmp_path / "cache"), "--batches", "1", "1",
+                 "1", "--batch-size", "5", "--setup", "human-study", "--sensitive", "red", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert [(r["decision"], r["noise"]) for r in result["rows"]] == \
         [("static", False), ("q", False), ("static", True), ("q", True)]
