@@ -806,6 +806,9 @@ def build_parser() -> argparse.ArgumentParser:
                               help="the rewards (correct, wrong, per question) a learned condition chooses from on "
                                    "policy_val dialogs (default: the chapter 6 thesis protocol's grid "
                                    "20,-20,-1;20,-20,-0.5;20,-20,-0.1; --protocol current: none, 20,-20,-1)")
+    hierarchical.add_argument("--counterfactual-guess", action="store_true",
+                              help="not in the thesis, in-process only: a Q-learning pi_D also learns at each of its "
+                                   "turns what a guess would have earned there")
     hierarchical.add_argument("--ablations", action="store_true",
                               help="chapter 6 thesis protocol: also run the learned conditions without clarifications")
     from services.simulator.experiments.reproduce import add_protocol_arguments

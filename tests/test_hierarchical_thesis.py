@@ -198,3 +198,28 @@ def test_the_thesis_protocol_runs_in_process_only():
     from services.cli import main
     with pytest.raises(SystemExit, match="runs in-process"):
         main(["experiment", "hierarchical", "--bus", "--quick"])
+
+
+def test_a_counterfactual_guess_teaches_q_learnings_decision_what_guessing_would_have_earned(thesis_world):
+    from dataclasses import replace
+    from services.policy.hierarchical_learned import Condition, LevelLearner, Step
+    from services.simulator.experiments.hierarchical import environment, run_dialog
+    rows = np.eye(3)
+    values = {}
+    for guess_reward in (None, -20.0):
+        level = LevelLearner("q", 3, seed=0)
+        level.dialog = [Step(0, rows, 1, guess_reward)]  # asked, then the forced guess failed
+        level.end_dialog([-1.0, -20.0])
+        before = level.learner.values(rows)
+        level.update()
+        values[guess_reward] = level.learner.values(rows) - before
+    assert values[-20.0][0] < values[None][0] - 0.01  # the guess row learned towards -20 (scaled) as well
+    world, features, labels, attributes, pools, pretrained, config = thesis_world
+    config = replace(config, dialog=replace(config.dialog, counterfactual_guess=True))
+    env = environment(world, features, labels, pools, pretrained, config, "train")
+    policy = Condition("q", "static", "static").policy(config.static, 0)
+    policy.imitate = True  # the static decisions: it asks until the forced guess
+    dialog = run_dialog(env, policy, "t/0")
+    (steps, _), = policy.decision.batch
+    assert len(steps) == dialog.turns - 1 and all(s.chosen != 0 for s in steps)
+    assert all(s.guess_reward in (config.dialog.correct, config.dialog.wrong) for s in steps)

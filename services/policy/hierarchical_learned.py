@@ -34,6 +34,8 @@ class Step:
     turn: int
     rows: np.ndarray
     chosen: int
+    # pi_D in simulation only (`DialogSettings.counterfactual_guess`): what guessing (row 0) would have earned here
+    guess_reward: float | None = None
 
 
 @dataclass
@@ -86,6 +88,8 @@ class LevelLearner:
                 reward = sum(rewards[step.turn:following.turn if following else None]) * REWARD_SCALE
                 if self.kind == "q":
                     self.learner.update(step.rows[step.chosen], reward, following.rows if following else None)
+                    if step.guess_reward is not None and step.chosen != 0:  # the guess not taken, a terminal step
+                        self.learner.update(step.rows[0], step.guess_reward * REWARD_SCALE, None)
                 else:
                     self.learner.update(step.rows, step.chosen, reward, following.rows if following else None,
                                         following.chosen if following else None)

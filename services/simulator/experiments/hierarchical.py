@@ -35,6 +35,10 @@ class DialogSettings:
     wrong: float = -20.0
     query: float = -1.0
     one_attribute: bool = False  # chapter 7: the description names one attribute, sampled from the target's
+    # Not in the thesis: a Q-learning pi_D also learns, at each of its turns, the reward a guess would have earned
+    # there (the simulator knows the target). Imitating a static policy that asks until the forced guess never
+    # shows pi_D a guess, so without it Q(s, guess) keeps its initial value and every max over next actions with it.
+    counterfactual_guess: bool = False
 
 
 @dataclass
@@ -103,6 +107,9 @@ def run_dialog(env: Environment, policy: HierarchicalPolicy, seed: str) -> Hiera
                                   (int(target_at[0]), labels[target]) if policy.imitate and len(target_at) else None)
         _, action = choose_turn(policy, offered, counts["clarify"], turn, settings.max_turns, seed)
         if policy.decision is not None:
+            if settings.counterfactual_guess and policy.decision.pending is not None:
+                right = int(test[guess(inputs.log_b)]) == target
+                policy.decision.pending.guess_reward = settings.correct if right else settings.wrong
             policy.decision.executed()
         if action is None:  # a guess, or nothing left to ask
             success = int(test[guess(inputs.log_b)]) == target
@@ -514,7 +521,9 @@ def split_report(labels: np.ndarray, attributes: dict, pools: dict, names: list[
 def run_seed_condition(shared: SeedRuns, item: tuple[int, Condition, bool]) -> dict:
     """One seed of one condition: the seed's split (section 6.5.1), pretraining (once per seed in a
     process), the phases with the reward choice (`run_condition_choosing_rewards`)."""
+    import time
     from dataclasses import replace
+    started, cpu = time.monotonic(), time.process_time()
     seed, condition, noise = item
     config = replace(shared.configs[noise], seed=seed)
     _, pools = config.split(shared.labels, list(shared.sensitive))
@@ -524,7 +533,8 @@ def run_seed_condition(shared: SeedRuns, item: tuple[int, Condition, bool]) -> d
     learning = {phase: [batch_row(condition, batch) for batch in results[phase]]
                 for phase in ("initialisation", "training", "validation") if phase in results}
     return {"seed": seed, "condition": condition, "noise": noise, "testing": results["testing"],
-            "learning": learning, "reward_choice": choice,
+            "learning": learning, "reward_choice": choice, "dialogs": config.dialogs(condition),
+            "wall_s": time.monotonic() - started, "cpu_s": time.process_time() - cpu,
             "attribute_net": {"calibration": pretrained.calibration,
                               "calibration_mean_f1": float(pretrained.validation["mean_f1"]),
                               "calibration_f1_above_0": int((np.asarray(pretrained.validation["f1"]) > 0).sum()),
@@ -570,7 +580,8 @@ def protocol_config(args, human: bool) -> HierarchicalExperiment:
     from dataclasses import replace
     if args.protocol == "thesis" and not human:
         config = THESIS_CHAPTER6
-        dialog = replace(config.dialog, active_images=args.active_images or (100 if args.quick else 1000))
+        dialog = replace(config.dialog, active_images=args.active_images or (100 if args.quick else 1000),
+                         counterfactual_guess=args.counterfactual_guess)
         config = replace(config, dialog=dialog, batch_size=args.batch_size or (20 if args.quick else config.batch_size),
                          classifier=AttributeNetSettings(epochs=10 if args.quick else 30), seed=args.seed)
         if args.batches:
@@ -581,7 +592,8 @@ def protocol_config(args, human: bool) -> HierarchicalExperiment:
         return config
     batches = args.batches or [4, 4, 5]
     dialog = DialogSettings(active_images=100 if human else (args.active_images or (100 if args.quick else 1000)),
-                            correct=25.0 if human else 20.0, wrong=-25.0 if human else -20.0, one_attribute=human)
+                            correct=25.0 if human else 20.0, wrong=-25.0 if human else -20.0, one_attribute=human,
+                            counterfactual_guess=args.counterfactual_guess)
     return HierarchicalExperiment(batch_size=args.batch_size or (20 if args.quick else 100),
                                   init_batches=batches[0], train_batches=batches[1], test_batches=batches[2],
                                   dialog=dialog, reward_grid=args.rewards or (),
@@ -609,6 +621,8 @@ def run_cli(args) -> int:
     if args.bus:
         if args.protocol == "thesis" and not human:
             raise SystemExit("error: chapter 6's thesis protocol runs in-process; with --bus use --protocol current")
+        if args.counterfactual_guess:
+            raise SystemExit("error: --counterfactual-guess runs in-process only")
         from services.cli import _settings
         if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
             args.ns = f"hierarchical-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -738,12 +752,14 @@ def run_cli(args) -> int:
                              "attributes_per_split": config.attributes_per_split,
                              "max_prevalence": config.max_prevalence, "split_fractions": list(config.split_fractions),
                              "reward_grid": [list(r) for r in config.reward_grid],
+                             "counterfactual_guess": config.dialog.counterfactual_guess,
                              "rewards": [config.dialog.correct, config.dialog.wrong, config.dialog.query]},
                 "splits": {str(seed): {**splits[seed]["report"], "silent": splits[seed]["silent"]} for seed in seeds},
                 "comparison": [asdict(c) for c in comparison], "tests": tests,
                 "runs": [{"seed": r["seed"], "decision": r["condition"].decision,
                           "clarification": r["condition"].clarification, "al": r["condition"].al, "noise": r["noise"],
-                          "reward_choice": r["reward_choice"], "learning": r["learning"]} for r in seed_results],
+                          "reward_choice": r["reward_choice"], "learning": r["learning"], "dialogs": r["dialogs"],
+                          "wall_s": r["wall_s"], "cpu_s": r["cpu_s"]} for r in seed_results],
                 "attribute_net": {str(r["seed"]): r["attribute_net"] for r in seed_results}}
     if args.bus:
         document["progress"] = progress
