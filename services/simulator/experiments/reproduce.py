@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 PROTOCOLS = ("thesis", "current")
 
@@ -64,6 +63,7 @@ def run_seeds(job: Callable, items: Sequence, jobs: int = 1, progress: Callable[
 
 def mean_ci95(values: Sequence[float]) -> dict:
     """The mean over seeds (or dialogs) with Student's t 95 % interval; one value has no interval."""
+    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     values = [float(v) for v in values]
     mean = float(np.mean(values)) if values else math.nan
     if len(values) < 2:
@@ -82,6 +82,7 @@ def _p(result) -> float | None:
 
 def welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:
     """Welch's two-sided t-test (chapters 5-7); None when it is undefined (fewer than 2 each, both constant)."""
+    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     if len(a) < 2 or len(b) < 2 or (np.var(a) == 0 and np.var(b) == 0):
         return None
     return _p(stats.ttest_ind(a, b, equal_var=False))
@@ -89,6 +90,7 @@ def welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:
 
 def paired_p(a: Sequence[float], b: Sequence[float]) -> float | None:
     """The paired t-test (chapter 3: the same test dialogs for both agents); None when undefined."""
+    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     if len(a) != len(b):
         raise ValueError(f"paired samples differ in length: {len(a)} vs {len(b)}")
     if len(a) < 2 or np.var(np.subtract(a, b)) == 0:
@@ -133,6 +135,7 @@ def comparison_markdown(comparisons: Sequence[Comparison]) -> str:
 
 def plot_curve(per_condition: dict[str, list[list[float]]], ylabel: str, title: str, path: Path) -> Path:
     """One line per condition: the mean over seeds of each batch's value, with its 95 % band."""
+    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
