@@ -7,7 +7,11 @@ classifier's updates are services/trainer/attribute_updates.py.
 Then each condition (static or learned pi_D, pi_C, pi_AL) runs section 6.5.2's phases
 (`run_condition`): initialisation (static policies with oracle clarifications act, the
 learned levels learn), training and testing, in batches of dialogs (`run_phase`,
-`run_dialog`); `run_cli` adds the grid, chapter 7's setup, the Welch test and the plots.
+`run_dialog`); a learned condition may choose its rewards on policy_val first
+(`run_condition_choosing_rewards`). `run_cli` runs the (seed, condition) pairs
+(`run_seed_condition`, through reproduce.run_seeds), with the protocol's settings
+(`protocol_config`: THESIS_CHAPTER6 or today's), the grid, chapter 7's setup, the Welch tests,
+Table 6.1's comparison and the plots.
 """
 from __future__ import annotations
 
