@@ -55,21 +55,47 @@ def test_a3c_workers_share_one_set_of_parameters():
     assert shared.probabilities(Chain.observe(0)[1])[1] > 0.9
 
 
-def test_the_q_critic_actor_critic_learns_the_better_path_and_q_under_it():
+def test_a3c_with_a_critic_network_learns_the_better_path_and_its_value():
     from services.policy.actor_critic import QActorCritic
-    learner = QActorCritic(4, actor_rate=0.05, critic_rate=0.1, gamma=GAMMA)
+    learner = QActorCritic(4, actor_rate=0.1, critic_rate=0.05, gamma=GAMMA, hidden=100)
+    assert [p.shape for p in learner.critic.network.parameters()][:2] == [(100, 4), (100,)]  # like the Q network
     environment, rng = Chain(), np.random.default_rng(0)
-    for _ in range(3000):
+    for _ in range(1500):
         state = environment.reset()
-        features, chosen = state[1], learner.act(state[1], rng)
-        while True:
+        while state is not None:
+            chosen = learner.act(state[1], rng)
             reward, following = environment.step(chosen)
-            if following is None:
-                learner.update(features, chosen, reward, None, None)
-                break
-            next_chosen = learner.act(following[1], rng)
-            learner.update(features, chosen, reward, following[1], next_chosen)
-            features, chosen = following[1], next_chosen
+            learner.update(state[1], chosen, reward, None if following is None else following[1])
+            state = following
     assert learner.probabilities(Chain.observe(0)[1])[1] > 0.9
     assert learner.probabilities(Chain.observe(1)[1])[0] > 0.9
-    assert learner.q(Chain.observe(1)[1])[0] == pytest.approx(2.0, abs=0.2)  # Q(s1, a0)
+    returns = 2.0 * learner.probabilities(Chain.observe(1)[1])[0]  # the return from s1 under the actor
+    assert learner.value(Chain.observe(1)[1]) == pytest.approx(returns, abs=0.15)
+    assert learner.value(Chain.observe(0)[1]) == pytest.approx(GAMMA * 2.0, abs=0.3)  # V(s0) under a near-greedy pi
+
+
+def test_a3c_on_a_bandit_prefers_the_better_arm_and_its_critic_approaches_the_return():
+    from services.policy.actor_critic import QActorCritic
+    learner = QActorCritic(2, actor_rate=0.05, critic_rate=0.05, gamma=1.0)
+    arms, rng = np.eye(2), np.random.default_rng(1)
+    before = learner.probabilities(arms)[1]
+    for _ in range(800):
+        chosen = learner.act(arms, rng)
+        learner.update(arms, chosen, float(rng.normal(1.0 if chosen == 1 else -1.0, 0.5)), None)
+    assert before == pytest.approx(0.5) and learner.probabilities(arms)[1] > 0.95
+    expected = learner.probabilities(arms) @ np.array([-1.0, 1.0])
+    assert learner.value(arms) == pytest.approx(expected, abs=0.2)
+
+
+def test_the_sign_of_the_advantage_r_plus_v_next_minus_v_moves_the_actor():
+    from services.policy.actor_critic import QActorCritic
+    arms = np.eye(3)
+    for sign in (1.0, -1.0):
+        learner = QActorCritic(3, actor_rate=0.5, seed=2)
+        value = learner.value(arms)
+        assert learner.update(arms, 0, value + sign, None) == pytest.approx(sign)  # A = r - V(s) at the end
+        assert np.sign(learner.probabilities(arms)[0] - 1 / 3) == sign
+        learner = QActorCritic(3, actor_rate=0.5, seed=2)
+        following = learner.value(arms[1:])  # V(s'): over the actions available next
+        assert learner.update(arms, 2, -following + value + sign, arms[1:]) == pytest.approx(sign)
+        assert np.sign(learner.probabilities(arms)[2] - 1 / 3) == sign

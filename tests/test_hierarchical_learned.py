@@ -24,7 +24,7 @@ def test_a_level_learns_from_its_carried_out_turns_with_the_rewards_until_its_ne
     assert seen[0][2][0, 0] == 2 and seen[2][2] is None  # the next state: the level's next turn's rows
 
 
-def test_a_frozen_level_records_nothing_and_a3c_learns_with_the_next_choice():
+def test_a_frozen_level_records_nothing_and_a3c_learns_from_the_semi_mdp_transitions():
     frozen = LevelLearner("a3c", dim=2, training=False)
     frozen.choose(np.ones((2, 2)), 0, np.random.default_rng(0))
     frozen.executed()
@@ -33,12 +33,15 @@ def test_a_frozen_level_records_nothing_and_a3c_learns_with_the_next_choice():
     level = LevelLearner("a3c", dim=2)
     calls = []
     level.learner.update = lambda *args: calls.append(args)
-    for turn in range(2):
-        level.choose(np.eye(2), turn, np.random.default_rng(turn), imitate=turn)
-        level.executed()
-    level.end_dialog([-1.0, 20.0])
+    for turn in range(3):
+        level.choose(np.eye(2) * (turn + 1), turn, np.random.default_rng(turn), imitate=turn % 2)
+        if turn != 1:
+            level.executed()  # turn 1: another level's query was carried out
+    level.end_dialog([-1.0, -1.0, 20.0])
     level.update()
-    assert [(chosen, next_chosen) for _, chosen, _, _, next_chosen in calls] == [(0, 1), (1, None)]
+    assert [(rows[0, 0], chosen) for rows, chosen, _, _ in calls] == [(1, 0), (3, 0)]
+    assert [reward for _, _, reward, _ in calls] == pytest.approx([-2 * REWARD_SCALE, 20 * REWARD_SCALE])
+    assert calls[0][3][0, 0] == 3 and calls[1][3] is None  # V(s'): at the level's next carried-out turn
     with pytest.raises(ValueError, match="unknown learner"):
         LevelLearner("sarsa", dim=2)
 

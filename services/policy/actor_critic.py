@@ -8,12 +8,7 @@ Critic: V(s) = w^T phi(s)
 A3C: several workers, each with its own environment, update the same shared parameters
 asynchronously (here: threads, each update under a lock so no update is torn).
 
-With a Q critic (chapter 6's A3C, section 6.4.5; `QActorCritic`):
-  Q(s, a) = w^T f(s, a)
-  delta   = r + gamma * Q(s', a') - Q(s, a)               (a' the next action taken; r - Q(s, a) at the end)
-  w      <- w + beta * delta * f(s, a)                    (critic: SARSA(0))
-  A(s, a) = Q(s, a) - sum_b pi(b | s) Q(s, b)             (advantage under the actor)
-  theta  <- theta + alpha * A(s, a) * grad log pi(a | s)
+Chapter 6's A3C (section 6.4.5) is `QActorCritic`: the same actor with a critic network.
 """
 from __future__ import annotations
 
@@ -21,6 +16,8 @@ import threading
 from collections.abc import Callable
 
 import numpy as np
+
+from services.policy.neural_q import NeuralQ
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:
@@ -94,26 +91,41 @@ def a3c(shared: ActorCritic, make_environment: Callable[[int], object], workers:
     return shared
 
 
-class QActorCritic(_SoftmaxActor):
-    """Linear-softmax actor over f(s, a) and a linear Q critic over the same features."""
+class QActorCritic:
+    """Chapter 6's A3C (section 6.4.5, l.1096-1106) over one row phi(s, a) per available action:
+      actor    pi(a | s) = softmax_a theta^T phi(s, a)                                   (l.1100)
+      critic   Q(s, a): a network like the Q-learner's, one hidden layer of 100 (l.1098)
+               V(s) = sum_a pi(a | s) Q(s, a)                                            (l.1106)
+      A(s, a) = r + gamma * V(s') - V(s)                  (r - V(s) at the end)          (l.1104)
+      theta  <- theta + alpha * A(s, a) * grad log pi(a | s),  alpha = 0.01              (l.1102)
+      critic: one SGD step of Q(s, a) towards r + gamma * V(s') ("updated similar to Q-learning",
+              l.1102; V(s') rather than max Q(s', .), so that Q and V are those of the actor's policy).
+    Transitions are (F(s), a, r, F(s')), F the rows of the actions available (None at the end)."""
 
-    def __init__(self, dim: int, actor_rate: float = 0.01, critic_rate: float = 0.05, gamma: float = 1.0):
-        super().__init__(dim, dim, actor_rate, critic_rate, gamma)
+    def __init__(self, dim: int, actor_rate: float = 0.01, critic_rate: float = 0.01, gamma: float = 1.0,
+                 hidden: int = 100, seed: int = 0):
+        self.theta = np.zeros(dim)
+        self.critic = NeuralQ(dim, hidden=hidden, learning_rate=critic_rate, gamma=gamma, seed=seed)
+        self.actor_rate = actor_rate
+        self.gamma = gamma
 
-    def q(self, action_features: np.ndarray) -> np.ndarray:
-        return action_features @ self.w
+    def probabilities(self, rows: np.ndarray) -> np.ndarray:
+        return _softmax(rows @ self.theta)
 
-    def update(self, action_features: np.ndarray, chosen: int, reward: float,
-               next_action_features: np.ndarray | None, next_chosen: int | None) -> float:
-        """One transition (next_* None when terminal); returns delta."""
-        with self.lock:
-            following = 0.0 if next_action_features is None else float(next_action_features[next_chosen] @ self.w)
-            values = self.q(action_features)
-            delta = reward + self.gamma * following - values[chosen]
-            pi = self.probabilities(action_features)
-            advantage = values[chosen] - pi @ values
-            score = action_features[chosen] - pi @ action_features
-            self.w += self.critic_rate * delta * action_features[chosen]
-            self.theta += self.actor_rate * advantage * score
-            self.updates += 1
-        return float(delta)
+    def act(self, rows: np.ndarray, rng: np.random.Generator) -> int:
+        return int(rng.choice(len(rows), p=self.probabilities(rows)))
+
+    def value(self, rows: np.ndarray | None) -> float:
+        """V(s) = sum_a pi(a | s) Q(s, a); 0 after the end."""
+        if rows is None or len(rows) == 0:
+            return 0.0
+        return float(self.probabilities(rows) @ self.critic.values(rows))
+
+    def update(self, rows: np.ndarray, chosen: int, reward: float, next_rows: np.ndarray | None) -> float:
+        """One transition; returns the advantage A(s, a)."""
+        following = self.value(next_rows)
+        advantage = reward + self.gamma * following - self.value(rows)
+        pi = self.probabilities(rows)
+        self.theta += self.actor_rate * advantage * (rows[chosen] - pi @ rows)  # grad log pi(a | s)
+        self.critic.fit(rows[chosen], reward + self.gamma * following)
+        return advantage

@@ -1,7 +1,7 @@
 """Chapter 6's learned hierarchical policy (sections 6.4.4-6.4.5): three policies, each a
 Q-learning network (one hidden layer of 100, epsilon = 0.1 in training, greedy in testing) or
-A3C's linear-softmax actor theta^T phi(s, a) with a Q critic (alpha = 0.01), gamma = 1, over
-one row phi(s, a) per available action:
+A3C's linear-softmax actor theta^T phi(s, a) with a critic network like the Q-learner's and the
+advantage r + V(s') - V(s) (alpha = 0.01), gamma = 1, over one row phi(s, a) per available action:
   pi_C   a row per attribute not yet clarified: the clarification features (6.4.6)
   pi_AL  a row per query of the reduced active-learning space (6.4.7)
   pi_D   the decision features (6.4.8) in the block of guess, a*_C or a*_AL
@@ -50,7 +50,7 @@ class LevelLearner:
         if self.kind == "q":
             self.learner = NeuralQ(self.dim, hidden=100, gamma=1.0, epsilon=0.1, seed=self.seed)
         elif self.kind == "a3c":
-            self.learner = QActorCritic(self.dim, actor_rate=0.01, gamma=1.0)
+            self.learner = QActorCritic(self.dim, actor_rate=0.01, gamma=1.0, hidden=100, seed=self.seed)
         else:
             raise ValueError(f"unknown learner {self.kind!r}; use one of {', '.join(LEARNERS)}")
 
@@ -87,25 +87,26 @@ class LevelLearner:
                 if self.kind == "q":
                     self.learner.update(step.rows[step.chosen], reward, following.rows if following else None)
                 else:
-                    self.learner.update(step.rows, step.chosen, reward, following.rows if following else None,
-                                        following.chosen if following else None)
+                    self.learner.update(step.rows, step.chosen, reward, following.rows if following else None)
                 transitions += 1
         self.batch = []
         return transitions
 
+    def _network(self) -> torch.nn.Module:
+        return self.learner.network if self.kind == "q" else self.learner.critic.network
+
     def parameters(self) -> list[np.ndarray]:
-        if self.kind == "q":
-            return [p.detach().numpy().copy() for p in self.learner.network.parameters()]
-        return [self.learner.theta.copy(), self.learner.w.copy()]
+        """The Q network's parameters; for A3C theta, then its critic network's."""
+        network = [p.detach().numpy().copy() for p in self._network().parameters()]
+        return network if self.kind == "q" else [self.learner.theta.copy(), *network]
 
     def set_parameters(self, values: list[np.ndarray]) -> None:
         """The inverse of `parameters` (a model loaded from its artifact)."""
-        if self.kind == "q":
-            with torch.no_grad():
-                for parameter, value in zip(self.learner.network.parameters(), values, strict=True):
-                    parameter.copy_(torch.as_tensor(value))
-        else:
-            self.learner.theta, self.learner.w = (np.array(v, dtype=float) for v in values)
+        if self.kind == "a3c":
+            self.learner.theta, values = np.array(values[0], dtype=float), values[1:]
+        with torch.no_grad():
+            for parameter, value in zip(self._network().parameters(), values, strict=True):
+                parameter.copy_(torch.as_tensor(value))
 
 
 DECISIONS = ("guess", "clarify", "active")

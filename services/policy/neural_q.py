@@ -41,7 +41,10 @@ class NeuralQ:
 
     def update(self, features: np.ndarray, reward: float, next_features: np.ndarray | None) -> float:
         """One transition; returns the TD error y - Q(s, a) before the step."""
-        y = self.target(reward, next_features)
+        return self.fit(features, self.target(reward, next_features))
+
+    def fit(self, features: np.ndarray, y: float) -> float:
+        """One SGD step of Q(s, a) (features: its row) towards y; returns y - Q(s, a) before it."""
         q = self.network(torch.as_tensor(np.asarray(features, dtype=np.float32))).squeeze()
         loss = (q - y) ** 2
         self.optimiser.zero_grad()
