@@ -58,7 +58,7 @@ def test_a3c_workers_share_one_set_of_parameters():
 def test_a3c_with_a_critic_network_learns_the_better_path_and_its_value():
     from services.policy.actor_critic import QActorCritic
     learner = QActorCritic(4, actor_rate=0.1, critic_rate=0.05, gamma=GAMMA, hidden=100)
-    assert [p.shape for p in learner.critic.network.parameters()][:2] == [(100, 4), (100,)]  # like the Q network
+    assert [p.shape for p in learner.critic.parameters()][:2] == [(100, 4), (100,)]  # like the Q network
     environment, rng = Chain(), np.random.default_rng(0)
     for _ in range(1500):
         state = environment.reset()

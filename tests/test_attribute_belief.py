@@ -79,3 +79,28 @@ def test_a_denied_attribute_the_classifier_is_sure_of_does_not_zero_every_belief
     p = np.array([[1.0, 0.9], [1.0, 0.1]], dtype=np.float32)
     log_b = log_belief(p, described=[1], denied=[0])
     assert np.all(np.isfinite(log_b)) and guess(log_b) == 0
+
+
+def test_the_belief_normalises_exactly_as_scipys_logsumexp():
+    from scipy.special import logsumexp
+    from services.grounding.attribute_belief import _logsumexp
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 100):
+        for scale in (0.1, 30.0):
+            scores = rng.normal(size=n) * scale
+            scores[-1] = scores.max()  # several maxima
+            assert _logsumexp(scores) == logsumexp(scores) and _logsumexp(np.round(scores)) == logsumexp(np.round(scores))
+
+
+def test_chapter_7s_candidates_are_random_images_with_the_target_among_them():
+    from services.grounding.attribute_belief import random_candidates
+    pool = np.arange(100, 400)
+    seen = np.zeros(400, dtype=int)
+    for draw in range(200):
+        target = int(pool[draw % len(pool)])
+        candidates = random_candidates(pool, target, 100, np.random.default_rng(draw))
+        assert len(set(candidates.tolist())) == 100 and target in candidates and np.isin(candidates, pool).all()
+        seen[candidates] += 1
+    # uniform over the pool: every image is drawn, none far more often than 200 x 100 / 300 ~ 67 times
+    assert (seen[pool] > 0).all() and seen[pool].max() < 120 and not seen[:100].any()
+    assert len(random_candidates(pool[:30], 100, 100, np.random.default_rng(0))) == 30  # a pool smaller than K

@@ -86,3 +86,24 @@ def test_neural_q_saves_a_state_dict(tmp_path):
     other = NeuralQ(4, seed=2)
     other.load_weights(tmp_path / "q.pt")
     assert np.allclose(other.values(actions(0)), learner.values(actions(0)))
+
+
+def test_neural_q_is_torchs_network_and_sgd_step_computed_in_numpy():
+    import torch
+    from torch import nn
+    from services.policy.neural_q import NeuralQ
+    learner = NeuralQ(6, hidden=100, learning_rate=0.05, seed=3)
+    torch.manual_seed(3)
+    reference = nn.Sequential(nn.Linear(6, 100), nn.ReLU(), nn.Linear(100, 1))
+    optimiser = torch.optim.SGD(reference.parameters(), lr=0.05)
+    rows = np.random.default_rng(0).normal(size=(5, 6)).astype(np.float32)
+    for row, y in zip(rows, (1.0, -2.0, 0.5, 3.0, -1.0)):
+        expected = reference(torch.as_tensor(rows)).squeeze(-1).detach().numpy()
+        assert learner.values(rows) == pytest.approx(expected, abs=1e-5)
+        loss = (reference(torch.as_tensor(row)).squeeze() - y) ** 2
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        learner.fit(row, y)
+    for ours, theirs in zip(learner.parameters(), reference.parameters(), strict=True):
+        assert ours == pytest.approx(theirs.detach().numpy(), abs=1e-5)

@@ -14,8 +14,6 @@ from __future__ import annotations
 import re
 
 import numpy as np
-from scipy.special import logsumexp
-
 from services.runtime.seeding import turn_rng
 
 EPSILON = 1e-12  # keeps log p finite for probabilities that round to 0 or 1
@@ -35,7 +33,17 @@ def log_belief(probabilities: np.ndarray, described: list[int], confirmed: list[
     p = np.clip(np.asarray(probabilities, dtype=np.float64), EPSILON, 1.0 - EPSILON)  # 1 - 1e-12 is 1 in float32
     positive = list(described) + list(confirmed)
     scores = np.log(p[:, positive]).sum(axis=1) + np.log1p(-p[:, list(denied)]).sum(axis=1)
-    return scores - logsumexp(scores)
+    return scores - _logsumexp(scores)
+
+
+def _logsumexp(scores: np.ndarray) -> np.ndarray:
+    """scipy.special.logsumexp of a vector, its arithmetic step for step (the maxima kept out of the
+    sum), without its per-call overhead (~0.3 ms, the dialog turn's largest cost)."""
+    top = scores.max()
+    at_top = scores == top
+    count = at_top.sum(dtype=scores.dtype)
+    rest = np.exp(np.where(at_top, -np.inf, scores) - top).sum()
+    return np.log1p(rest / count) + np.log(count) + top
 
 
 def guess(log_b: np.ndarray) -> int:
@@ -55,12 +63,23 @@ def retrieve(decisions: np.ndarray, described: list[int], k: int, rng: np.random
     return order[:k]
 
 
+def random_candidates(pool: np.ndarray, target: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Chapter 7's active test set (l.1309): k random images of the pool with the target among
+    them, in random order (the same as drawing k images, then the target among them)."""
+    others = rng.choice(pool[pool != target], min(k, len(pool)) - 1, replace=False)
+    return rng.permutation(np.append(others, target))
+
+
 def active_sets(net, features: np.ndarray, pools: dict[str, np.ndarray], described: list[int], k: int,
-                seed: str) -> tuple[np.ndarray, np.ndarray]:
+                seed: str, target: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Section 6.4.3: the active test set (image ids: retrieval's top k of the classifier-test
-    pool by the net's decisions) and the active training set (k random places in the
-    classifier-training pool), drawn from the dialog's seed."""
+    pool by the net's decisions; given the target, chapter 7's k random images with it among
+    them) and the active training set (k random places in the classifier-training pool), drawn
+    from the dialog's seed."""
     test_pool, train_pool = pools["classifier-test"], pools["classifier-train"]
-    test = test_pool[retrieve(net.predict(features[test_pool]), described, k, turn_rng(seed, "retrieval"))]
+    if target is None:
+        test = test_pool[retrieve(net.predict(features[test_pool]), described, k, turn_rng(seed, "retrieval"))]
+    else:
+        test = random_candidates(test_pool, target, k, turn_rng(seed, "candidates"))
     positions = turn_rng(seed, "training-images").choice(len(train_pool), min(k, len(train_pool)), replace=False)
     return test, positions

@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
 from services.policy.actor_critic import QActorCritic
 from services.policy.neural_q import NeuralQ
@@ -92,21 +91,19 @@ class LevelLearner:
         self.batch = []
         return transitions
 
-    def _network(self) -> torch.nn.Module:
-        return self.learner.network if self.kind == "q" else self.learner.critic.network
-
     def parameters(self) -> list[np.ndarray]:
         """The Q network's parameters; for A3C theta, then its critic network's."""
-        network = [p.detach().numpy().copy() for p in self._network().parameters()]
-        return network if self.kind == "q" else [self.learner.theta.copy(), *network]
+        if self.kind == "q":
+            return [p.copy() for p in self.learner.parameters()]
+        return [self.learner.theta.copy(), *(p.copy() for p in self.learner.critic.parameters())]
 
     def set_parameters(self, values: list[np.ndarray]) -> None:
         """The inverse of `parameters` (a model loaded from its artifact)."""
-        if self.kind == "a3c":
-            self.learner.theta, values = np.array(values[0], dtype=float), values[1:]
-        with torch.no_grad():
-            for parameter, value in zip(self._network().parameters(), values, strict=True):
-                parameter.copy_(torch.as_tensor(value))
+        if self.kind == "q":
+            self.learner.set_parameters(values)
+        else:
+            self.learner.theta = np.array(values[0], dtype=float)
+            self.learner.critic.set_parameters(values[1:])
 
 
 DECISIONS = ("guess", "clarify", "active")

@@ -35,6 +35,7 @@ class DialogSettings:
     wrong: float = -20.0
     query: float = -1.0
     one_attribute: bool = False  # chapter 7: the description names one attribute, sampled from the target's
+    random_candidates: bool = False  # chapter 7 (l.1309): K random test images with the target, not retrieval's
 
 
 @dataclass
@@ -84,7 +85,8 @@ def run_dialog(env: Environment, policy: HierarchicalPolicy, seed: str) -> Hiera
                  for a in description_attributes(env.world.describe(target, user), env.world.synonyms)]
     if settings.one_attribute and described:
         described = [described[int(user.integers(len(described)))]]
-    test, positions = active_sets(env.net, features, env.pools, described, settings.active_images, seed)
+    test, positions = active_sets(env.net, features, env.pools, described, settings.active_images, seed,
+                                  target if settings.random_candidates else None)
     train = env.pools["classifier-train"][positions]
     p_test, p_train = env.net.predict_proba(features[test]), env.net.predict_proba(features[train])
     target_at = np.flatnonzero(test == target)  # the target's place in the active test set (empty: not retrieved)
