@@ -768,8 +768,8 @@ def build_parser() -> argparse.ArgumentParser:
     hierarchical.add_argument("--grid", action="store_true", help="all 27 combinations: the Table 6.1 analogue")
     hierarchical.add_argument("--setup", default="chapter6", choices=["chapter6", "human-study"],
                               help="human-study: chapter 7 (100 candidates, a one-attribute description, rewards "
-                                   "+25/-25/-1), static vs learned (q for every level unless one is given), "
-                                   "without and with answer noise")
+                                   "+25/-25/-1), static vs learned (the protocol's: thesis q/a3c/a3c, current "
+                                   "q/q/q, unless a level is given), without and with answer noise")
     hierarchical.add_argument("--flip-rate", type=float, default=0.1,
                               help="answer noise: a yes/no answer is flipped with this probability (default: 0.1)")
     hierarchical.add_argument("--confusable", default="red:orange",
@@ -781,11 +781,13 @@ def build_parser() -> argparse.ArgumentParser:
                               help="comma-separated attributes whose images leave every policy split (section 7.2)")
     hierarchical.add_argument("--batch-size", type=int, default=None,
                               help="dialogs per batch (default: 100; --quick: 20)")
-    hierarchical.add_argument("--batches", type=int, nargs=3, default=[4, 4, 5], metavar=("INIT", "TRAIN", "TEST"),
-                              help="batches per phase (default: 4 4 5; only static policies: only TEST)")
+    hierarchical.add_argument("--batches", type=int, nargs=3, default=None, metavar=("INIT", "TRAIN", "TEST"),
+                              help="batches per phase (default: 4 4 5; human-study: the protocol's, thesis 10 10 5; "
+                                   "only static policies: only TEST)")
     hierarchical.add_argument("--active-images", type=int, default=1000,
                               help="K: active test (retrieved) and training images per dialog (default: 1000)")
-    hierarchical.add_argument("--jobs", type=int, default=1, help="conditions run in this many processes (default: 1)")
+    from services.simulator.experiments.reproduce import add_protocol_arguments
+    add_protocol_arguments(hierarchical, seeds_default=5)
     _add_bus_arguments(hierarchical, "run the dialogs through the services (nlu, grounding, selection, policy, "
                                      "trainer, recorder) over Zenoh, in a fresh namespace unless --ns")
     hierarchical.add_argument("--quick", action="store_true",

@@ -402,6 +402,13 @@ def run_cli(args) -> int:
     from services.simulator.experiments.partial import GaveUp, partial_fields
     from services.worlds.context import world_and_features
 
+    if args.setup == "human-study" and not args.bus:  # chapter 7: its protocols over seeds (human_study.py)
+        from services.simulator.experiments.human_study import run_cli as run_human_study
+        return run_human_study(args)
+    if args.setup == "human-study" and args.protocol == "thesis":
+        raise SystemExit("error: --setup human-study --protocol thesis runs in-process only (its random candidates "
+                         "are drawn with the target); over the services use --protocol current")
+    args.batches = args.batches or [4, 4, 5]
     if args.bus:
         from services.cli import _settings
         if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment

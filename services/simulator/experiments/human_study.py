@@ -115,7 +115,7 @@ def run_seed(spec: HumanStudySpec, seed: int) -> dict:
     runs = {}
     for noise in (False, True):
         for name, condition in (("static", Condition()), ("learned", spec.learned)):
-            started = time.monotonic()
+            started, cpu = time.monotonic(), time.process_time()
             phases = run_condition(world, features, labels, pools, pretrained,
                                    replace(config, noise=noisy if noise else AnswerNoise()), condition)
             final = phases["testing"][-1]
@@ -124,10 +124,119 @@ def run_seed(spec: HumanStudySpec, seed: int) -> dict:
                 "phases": {phase: [batch_summary(batch) for batch in batches] for phase, batches in phases.items()},
                 "final_successes": [int(d.success) for d in final], "final_lengths": [d.turns for d in final],
                 "dialogs": sum(len(batch) for batches in phases.values() for batch in batches),
-                "wall_time_s": time.monotonic() - started}
+                "wall_time_s": time.monotonic() - started, "cpu_time_s": time.process_time() - cpu}
     return {"seed": seed, "runs": runs, "attribute_net": {"val_mean_f1": pretrained.validation["mean_f1"],
                                                           "test_mean_f1": pretrained.test["mean_f1"]}}
 
 
 def run_name(policy: str, noise: bool) -> str:
     return f"{policy}, noise" if noise else policy
+
+
+RUNS = tuple(run_name(policy, noise) for noise in (False, True) for policy in POLICIES)
+METRICS = ("success", "dialog length")
+
+
+def compare(results: list[dict]) -> tuple[list, dict, list[str]]:
+    """Table 7.1's cells (the final test batch; mean and 95 % interval over seeds), Welch's
+    t-test learned vs static without and with noise (over the seeds' final batches, and over
+    their dialogs pooled, as the thesis tests one batch's dialogs), and the tests' lines."""
+    from services.simulator.experiments.reproduce import Comparison, mean_ci95, welch_p
+    finals = {run: [seed["runs"][run]["phases"]["testing"][-1] for seed in results] for run in RUNS}
+    comparison = [Comparison("7.1", run, metric, None if ", noise" in run else THESIS_TABLE[(run, metric)],
+                             mean_ci95([final[metric] for final in finals[run]]))
+                  for run in RUNS for metric in METRICS]
+    tests, lines = {}, []
+    for noise in (False, True):
+        static, learned = run_name("static", noise), run_name("learned", noise)
+        dialogs = {run: {"success": [s for seed in results for s in seed["runs"][run]["final_successes"]],
+                         "dialog length": [t for seed in results for t in seed["runs"][run]["final_lengths"]]}
+                   for run in (static, learned)}
+        cell = tests[("noise" if noise else "no noise")] = {}
+        for metric in METRICS:
+            cell[metric] = {"seeds": welch_p([f[metric] for f in finals[learned]], [f[metric] for f in finals[static]]),
+                            "dialogs": welch_p(dialogs[learned][metric], dialogs[static][metric])}
+            lines.append(f"Welch's t-test, learned vs static, {metric}, {'with' if noise else 'without'} noise: "
+                         f"p = {_p_text(cell[metric]['seeds'])} over {len(results)} seeds' final batches, "
+                         f"p = {_p_text(cell[metric]['dialogs'])} over their {len(dialogs[learned][metric])} "
+                         f"dialogs each")
+    return comparison, tests, lines
+
+
+def _p_text(p: float | None) -> str:
+    return "undefined" if p is None else f"{p:.3g}"
+
+
+def curves(results: list[dict]) -> dict[str, dict[str, list[list[float]]]]:
+    """The report's plots: success and dialog length per test batch for each run, and the learned
+    policy's per batch of initialisation and training (its learning curve)."""
+    plots = {metric: {run: [[b[metric] for b in seed["runs"][run]["phases"]["testing"]] for seed in results]
+                      for run in RUNS} for metric in METRICS}
+    for metric in ("success", "return"):
+        plots[f"learning: {metric} per initialisation and training batch"] = {
+            run: [[b[metric] for phase in ("initialisation", "training") for b in seed["runs"][run]["phases"][phase]]
+                  for seed in results] for run in RUNS if run.startswith("learned")}
+    return plots
+
+
+def run_cli(args) -> int:
+    """`opal experiment hierarchical --setup human-study` in-process: the protocol's Table 7.1 over
+    --seeds seeds (--jobs processes), the results JSON and the report."""
+    import sys
+    from dataclasses import asdict
+    from functools import partial
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from services.progress import progress_bar
+    from services.runtime.service import Settings
+    from services.simulator.experiments.partial import write_results
+    from services.simulator.experiments.reproduce import format_cell, report_directory, run_seeds, write_report
+
+    protocol = PROTOCOLS[args.protocol]
+    settings = Settings.from_args(args)
+    requested = Condition(args.decision, args.clarification, args.al)
+    config = experiment_config(protocol, args.batches, args.batch_size or (20 if args.quick else 100),
+                               epochs=10 if args.quick else 30)
+    spec = HumanStudySpec(settings.world, settings.n_objects, settings.extractor, str(Path(settings.cache_dir).resolve()),
+                          config, requested if requested.learned else protocol.learned, args.flip_rate,
+                          args.confusion_rate, args.confusable, tuple(filter(None, args.sensitive.split(","))))
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    print(f"chapter 7, {args.protocol} protocol: {len(seeds)} seed(s), batches {config.init_batches}/"
+          f"{config.train_batches}/{config.test_batches} of {config.batch_size}, learned D {spec.learned.decision} / "
+          f"C {spec.learned.clarification} / AL {spec.learned.al}, "
+          f"{'random candidates with the target' if config.dialog.random_candidates else 'retrieval top K'}",
+          file=sys.stderr)
+    started = time.monotonic()
+    with progress_bar(total=len(seeds), desc="seeds", unit="seed", file=sys.stderr) as bar:
+        results = run_seeds(partial(run_seed, spec), seeds, args.jobs, lambda: bar.update(1))
+    wall_s = time.monotonic() - started
+    comparison, tests, lines = compare(results)
+
+    table = Table(title=f"Table 7.1 analogue, {args.protocol} protocol ({settings.world}, seeds {seeds[0]}-"
+                        f"{seeds[-1]}): the final test batch, mean [95 % CI] over seeds")
+    for column in ("policy", "metric", "thesis", "ours"):
+        table.add_column(column, justify="left" if column in ("policy", "metric") else "right")
+    for cell in comparison:
+        table.add_row(cell.row, cell.metric, "—" if cell.thesis is None else f"{cell.thesis:g}", format_cell(cell.ours))
+    Console(width=130).print(table)
+    for line in lines:
+        print(line)
+    report = report_directory(args, settings.run_dir, "human-study")
+    for path in write_report(report, f"Table 7.1 ({args.protocol} protocol)", comparison, curves(results), lines):
+        print(f"wrote {path}", file=sys.stderr)
+    dialogs = sum(run["dialogs"] for seed in results for run in seed["runs"].values())
+    print(f"in-process: {dialogs} dialogs in {wall_s:.0f} s", file=sys.stderr)
+    document = {"experiment": "hierarchical", "setup": "human-study", "protocol": args.protocol, "complete": True,
+                "world": settings.world, "seeds": seeds, "bus": False, "wall_time_s": wall_s,
+                "settings": {"batches": [config.init_batches, config.train_batches, config.test_batches],
+                             "batch_size": config.batch_size, "learned": asdict(spec.learned),
+                             "random_candidates": config.dialog.random_candidates,
+                             "active_images": config.dialog.active_images, "max_turns": config.dialog.max_turns,
+                             "static_length": config.static.length, "rewards": list(REWARDS),
+                             "noise": {"flip_rate": spec.flip_rate, "confusion_rate": spec.confusion_rate,
+                                       "confusable": spec.confusable}},
+                "comparison": [asdict(cell) for cell in comparison], "tests": tests, "per_seed": results,
+                "sensitive": list(spec.sensitive)}
+    return write_results("hierarchical", document, settings.run_dir, False, args.json, None)
