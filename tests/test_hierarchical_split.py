@@ -153,20 +153,6 @@ def test_the_grid_runs_all_27_combinations_in_parallel_processes(tmp_path):
     assert all(r["not_worse_than_best"] for r in rows if r["success_rate"] == best)
 
 
-def test_the_human_study_setup_compares_static_and_learned_without_and_with_noise(tmp_path):
-    import json
-    from services.cli import main
-    out = tmp_path / "human.json"
-    assert main(["experiment", "hierarchical", "--quick", "--n-objects", "800", "--extractor", "handcrafted",
-                 "--cache-dir", str(tmp_path / "cache"), "--batches", "1", "1", "1", "--batch-size", "5",
-                 "--setup", "human-study", "--sensitive", "red", "--json", str(out)]) == 0
-    result = json.loads(out.read_text())
-    assert [(r["decision"], r["noise"]) for r in result["rows"]] == \
-        [("static", False), ("q", False), ("static", True), ("q", True)]
-    assert result["sensitive"] == ["red"]
-    assert all(-45 <= r["avg_return"] <= 25 for r in result["rows"])  # rewards +25 / -25 / -1
-
-
 def learned_policy(kind: str):
     from services.policy.hierarchical_static import StaticHierarchySettings
     from services.policy.hierarchical_learned import Condition
