@@ -81,17 +81,6 @@ def test_a_denied_attribute_the_classifier_is_sure_of_does_not_zero_every_belief
     assert np.all(np.isfinite(log_b)) and guess(log_b) == 0
 
 
-def test_the_belief_normalises_exactly_as_scipys_logsumexp():
-    from scipy.special import logsumexp
-    from services.grounding.attribute_belief import _logsumexp
-    rng = np.random.default_rng(0)
-    for n in (1, 2, 100):
-        for scale in (0.1, 30.0):
-            scores = rng.normal(size=n) * scale
-            scores[-1] = scores.max()  # several maxima
-            assert _logsumexp(scores) == logsumexp(scores) and _logsumexp(np.round(scores)) == logsumexp(np.round(scores))
-
-
 def test_chapter_7s_candidates_are_random_images_with_the_target_among_them():
     from services.grounding.attribute_belief import random_candidates
     pool = np.arange(100, 400)

@@ -14,6 +14,8 @@ from __future__ import annotations
 import re
 
 import numpy as np
+from scipy.special import logsumexp
+
 from services.runtime.seeding import turn_rng
 
 EPSILON = 1e-12  # keeps log p finite for probabilities that round to 0 or 1
@@ -33,17 +35,7 @@ def log_belief(probabilities: np.ndarray, described: list[int], confirmed: list[
     p = np.clip(np.asarray(probabilities, dtype=np.float64), EPSILON, 1.0 - EPSILON)  # 1 - 1e-12 is 1 in float32
     positive = list(described) + list(confirmed)
     scores = np.log(p[:, positive]).sum(axis=1) + np.log1p(-p[:, list(denied)]).sum(axis=1)
-    return scores - _logsumexp(scores)
-
-
-def _logsumexp(scores: np.ndarray) -> np.ndarray:
-    """scipy.special.logsumexp of a vector, its arithmetic step for step (the maxima kept out of the
-    sum), without its per-call overhead (~0.3 ms, the dialog turn's largest cost)."""
-    top = scores.max()
-    at_top = scores == top
-    count = at_top.sum(dtype=scores.dtype)
-    rest = np.exp(np.where(at_top, -np.inf, scores) - top).sum()
-    return np.log1p(rest / count) + np.log(count) + top
+    return scores - logsumexp(scores)
 
 
 def guess(log_b: np.ndarray) -> int:
