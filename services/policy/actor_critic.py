@@ -93,13 +93,13 @@ def a3c(shared: ActorCritic, make_environment: Callable[[int], object], workers:
 
 class QActorCritic:
     """Chapter 6's A3C (section 6.4.5, l.1096-1106) over one row phi(s, a) per available action:
-      actor    pi(a | s) = softmax_a theta^T phi(s, a)                                   (l.1100)
-      critic   Q(s, a): a network like the Q-learner's, one hidden layer of 100 (l.1098)
+      actor    pi(a | s) = softmax_a theta^T phi(s, a)                                   (l.1098)
+      critic   Q(s, a): a network like the Q-learner's, one hidden layer of 100 (l.1096)
                V(s) = sum_a pi(a | s) Q(s, a)                                            (l.1106)
       A(s, a) = r + gamma * V(s') - V(s)                  (r - V(s) at the end)          (l.1104)
-      theta  <- theta + alpha * A(s, a) * grad log pi(a | s),  alpha = 0.01              (l.1102)
+      theta  <- theta + alpha * A(s, a) * grad log pi(a | s),  alpha = 0.01       (l.1102, 1108)
       critic: one SGD step of Q(s, a) towards r + gamma * V(s') ("updated similar to Q-learning",
-              l.1102; V(s') rather than max Q(s', .), so that Q and V are those of the actor's policy).
+              l.1100; V(s') rather than max Q(s', .), so that Q and V are those of the actor's policy).
     Transitions are (F(s), a, r, F(s')), F the rows of the actions available (None at the end)."""
 
     def __init__(self, dim: int, actor_rate: float = 0.01, critic_rate: float = 0.01, gamma: float = 1.0,
