@@ -73,12 +73,23 @@ def retrieve(decisions: np.ndarray, described: list[int], k: int, rng: np.random
     return order[:k]
 
 
+def random_candidates(pool: np.ndarray, target: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Chapter 7's active test set (l.1309): k random images of the pool with the target among
+    them, in random order (the same as drawing k images, then the target among them)."""
+    others = rng.choice(pool[pool != target], min(k, len(pool)) - 1, replace=False)
+    return rng.permutation(np.append(others, target))
+
+
 def active_sets(net, features: np.ndarray, pools: dict[str, np.ndarray], described: list[int], k: int,
-                seed: str) -> tuple[np.ndarray, np.ndarray]:
+                seed: str, target: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Section 6.4.3: the active test set (image ids: retrieval's top k of the classifier-test
-    pool by the net's decisions) and the active training set (k random places in the
-    classifier-training pool), drawn from the dialog's seed."""
+    pool by the net's decisions; given the target, chapter 7's k random images with it among
+    them) and the active training set (k random places in the classifier-training pool), drawn
+    from the dialog's seed."""
     test_pool, train_pool = pools["classifier-test"], pools["classifier-train"]
-    test = test_pool[retrieve(net.predict(features[test_pool]), described, k, turn_rng(seed, "retrieval"))]
+    if target is None:
+        test = test_pool[retrieve(net.predict(features[test_pool]), described, k, turn_rng(seed, "retrieval"))]
+    else:
+        test = random_candidates(test_pool, target, k, turn_rng(seed, "candidates"))
     positions = turn_rng(seed, "training-images").choice(len(train_pool), min(k, len(train_pool)), replace=False)
     return test, positions

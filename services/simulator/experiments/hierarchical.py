@@ -43,6 +43,7 @@ class DialogSettings:
     # there (the simulator knows the target). Imitating a static policy that asks until the forced guess never
     # shows pi_D a guess, so without it Q(s, guess) keeps its initial value and every max over next actions with it.
     counterfactual_guess: bool = False
+    random_candidates: bool = False  # chapter 7 (l.1309): K random test images with the target, not retrieval's
 
 
 @dataclass
@@ -92,7 +93,8 @@ def run_dialog(env: Environment, policy: HierarchicalPolicy, seed: str) -> Hiera
                  for a in description_attributes(env.world.describe(target, user), env.world.synonyms)]
     if settings.one_attribute and described:
         described = [described[int(user.integers(len(described)))]]
-    test, positions = active_sets(env.net, features, env.pools, described, settings.active_images, seed)
+    test, positions = active_sets(env.net, features, env.pools, described, settings.active_images, seed,
+                                  target if settings.random_candidates else None)
     train = env.pools["classifier-train"][positions]
     p_test, p_train = env.net.predict_proba(features[test]), env.net.predict_proba(features[train])
     target_at = np.flatnonzero(test == target)  # the target's place in the active test set (empty: not retrieved)
@@ -622,6 +624,12 @@ def run_cli(args) -> int:
     from services.worlds.context import world_and_features
 
     human = args.setup == "human-study"
+    if args.setup == "human-study" and not args.bus:  # chapter 7: its protocols over seeds (human_study.py)
+        from services.simulator.experiments.human_study import run_cli as run_human_study
+        return run_human_study(args)
+    if args.setup == "human-study" and args.protocol == "thesis":
+        raise SystemExit("error: --setup human-study --protocol thesis runs in-process only (its random candidates "
+                         "are drawn with the target); over the services use --protocol current")
     if args.bus:
         if args.protocol == "thesis" and not human:
             raise SystemExit("error: chapter 6's thesis protocol runs in-process; with --bus use --protocol current")
