@@ -25,7 +25,7 @@ SERVICE_CLASSES = {
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
 # services.simulator.experiments.commands.AGENTS, named here so that `opal --help` imports no science stack
-COMMAND_AGENTS = ("initial", "parser", "dialog", "full", "batchwise")
+COMMAND_AGENTS = ("initial", "parser", "dialog", "full", "batchwise", "batchwise-top1")
 
 
 def service_class(name: str):

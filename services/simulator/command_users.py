@@ -76,6 +76,12 @@ class Paraphraser:
                 core = choose(NEEDS, rng).format(recipient=recipient, item=item)
         return self.misspell(choose(PREFIXES, rng) + core + choose(SUFFIXES, rng), rng)
 
+    def yes(self, rng: np.random.Generator) -> str:
+        return choose(YES, rng)
+
+    def no(self, rng: np.random.Generator) -> str:
+        return choose(NO, rng)
+
     def misspell(self, text: str, rng: np.random.Generator) -> str:
         words = text.split(" ")
         for n, word in enumerate(words):
@@ -111,6 +117,171 @@ class HeldoutParaphraser(Paraphraser):
         return self.misspell(choose(HELDOUT_PREFIXES, rng) + core + choose(HELDOUT_SUFFIXES, rng), rng)
 
 
+# People's language (the thesis protocol's users, section 3.6.1: Mechanical Turk users whose
+# language was unrestricted, l.479), modelled on the hand-written commands
+# (bench/data/commands_handwritten.jsonl): verbs, frames, names, politeness and answers the seed
+# lexicon and its template pairs do not have. Each slot has words the training users say too
+# (the parser can learn them from training dialogs) and words only test users say
+# (HELDOUT_*: kept out of training altogether).
+PEOPLE_NAVIGATE = ("drive to {place}", "roll over to {place}", "hurry to {place}", "return to {place}",
+                   "zip over to {place}", "scoot to {place}", "go check {place}", "wander over to {place}")
+PEOPLE_BRING = ("fetch {item} for {recipient}", "grab {recipient} {item}", "grab {item} for {recipient}",
+                "carry {item} over to {recipient}", "send {item} to {recipient}", "pass {recipient} {item}",
+                "{recipient} asked for {item}", "{recipient} requested {item}")
+PEOPLE_PREFIXES = ("yo, ", "sorry to bother you, ", "hey there! ", "when you have a sec, ")
+PEOPLE_SUFFIXES = (" when you have a sec", " for the meeting", " and wait there", " cheers")
+PEOPLE_YES = ("yup", "absolutely", "exactly", "yes it is")
+PEOPLE_NO = ("nah", "negative", "not quite", "no it isn't")
+HELDOUT_YES = ("affirmative", "uh huh", "you got it", "spot on")
+HELDOUT_NO = ("not at all", "definitely not", "nope, wrong one", "that is incorrect")
+# per entity id of the default building (Figure 3.1's); other buildings' users use the generator's names
+PEOPLE_ITEMS = {"hamburger": "cheeseburger", "calendar": "agenda", "coffee": "latte", "juice": "oj",
+                "chips": "snacks", "stapler": "staple gun", "pen": "biro", "notebook": "jotter", "water": "h2o",
+                "sandwich": "sammich", "laptop": "macbook", "mail": "envelope"}
+HELDOUT_ITEMS = {"hamburger": "whopper", "calendar": "datebook", "coffee": "espresso", "juice": "smoothie",
+                 "chips": "potato crisps", "stapler": "stapling thing", "pen": "marker", "notebook": "writing pad",
+                 "water": "bottled water", "sandwich": "hoagie", "laptop": "thinkpad", "mail": "parcel"}
+PEOPLE_ROOMS = {"kitchen": "pantry", "lab": "workshop", "conference_room": "boardroom"}
+HELDOUT_ROOMS = {"kitchen": "kitchenette", "lab": "research lab", "conference_room": "meeting space"}
+PEOPLE_OFFICES = ("{name}'s desk", "{name}'s place")
+HELDOUT_OFFICES = ("{name}'s cubicle", "where {name} sits")
+
+
+class PeopleParaphraser(Paraphraser):
+    """The thesis protocol's users: each slot of a command or answer (the frame, a name, the
+    politeness, a yes or no) comes with probability `people_rate` from people's language instead
+    of the generator's. In the "test" phase half of those draws are HELDOUT_* words no training
+    user says, and misspellings also drop letters ("kitchn"), which no training user does."""
+
+    def __init__(self, world: OfficeWorld, phase: str, people_rate: float = 0.5, heldout_share: float = 0.5, **kw):
+        super().__init__(world, **kw)
+        if phase not in ("train", "test"):
+            raise ValueError(f"phase: train or test, not {phase!r}")
+        self.phase, self.people_rate, self.heldout_share = phase, people_rate, heldout_share
+
+    def _source(self, rng: np.random.Generator) -> str:
+        """"generator", "people" or "heldout"."""
+        if rng.random() >= self.people_rate:
+            return "generator"
+        return "heldout" if self.phase == "test" and rng.random() < self.heldout_share else "people"
+
+    def person(self, person_id: str, rng: np.random.Generator) -> str:
+        source = self._source(rng)
+        person = self.world.people[person_id]
+        first, last = person.first.lower(), person.last.lower()
+        title = (person.title or "").lower()
+        if source == "people":
+            return choose((f"{first} {last[0]}", f"professor {last}" if title == "phd" else f"our {title}" if title else f"{last} {first}"), rng)
+        if source == "heldout":
+            dropped = first[:-2] + first[-1] if len(first) > 3 else first  # "alce", "georg" -> "geoge"
+            return choose((dropped, f"doc {last}" if title == "phd" else f"{first} the {title or 'colleague'}"), rng)
+        return super().person(person_id, rng)
+
+    def place(self, place_id: str, rng: np.random.Generator) -> str:
+        source = self._source(rng)
+        place = self.world.places[place_id]
+        if source == "generator":
+            return super().place(place_id, rng)
+        if place.owner is not None:
+            return choose(PEOPLE_OFFICES if source == "people" else HELDOUT_OFFICES, rng).format(
+                name=self.person(place.owner, rng))
+        names = (PEOPLE_ROOMS if source == "people" else HELDOUT_ROOMS).get(place_id)
+        return "the " + names if names else super().place(place_id, rng)
+
+    def item(self, item_id: str, rng: np.random.Generator) -> str:
+        source = self._source(rng)
+        name = {"people": PEOPLE_ITEMS, "heldout": HELDOUT_ITEMS}.get(source, {}).get(item_id)
+        return choose(("", "a ", "the "), rng) + name if name else super().item(item_id, rng)
+
+    def command(self, goal: Goal, rng: np.random.Generator) -> str:
+        source = self._source(rng)
+        if source == "generator":
+            return super().command(goal, rng)
+        args = goal.arguments
+        if goal.action == "navigate":
+            frames = PEOPLE_NAVIGATE if source == "people" else HELDOUT_NAVIGATE
+            core = choose(frames, rng).format(place=self.place(args["location"], rng))
+        else:
+            frames = PEOPLE_BRING if source == "people" else HELDOUT_BRING
+            core = choose(frames, rng).format(item=self.item(args["item"], rng),
+                                              recipient=self.person(args["recipient"], rng))
+        prefixes, suffixes = (PEOPLE_PREFIXES, PEOPLE_SUFFIXES) if source == "people" else \
+            (HELDOUT_PREFIXES, HELDOUT_SUFFIXES)
+        polite = rng.random() < 0.5
+        return self.misspell((choose(prefixes, rng) if polite else "") + core + (choose(suffixes, rng) if polite else ""),
+                             rng)
+
+    def yes(self, rng: np.random.Generator) -> str:
+        source = self._source(rng)
+        return choose({"people": PEOPLE_YES, "heldout": HELDOUT_YES}.get(source, YES), rng)
+
+    def no(self, rng: np.random.Generator) -> str:
+        source = self._source(rng)
+        return choose({"people": PEOPLE_NO, "heldout": HELDOUT_NO}.get(source, NO), rng)
+
+    def misspell(self, text: str, rng: np.random.Generator) -> str:
+        if self.phase == "train":
+            return super().misspell(text, rng)
+        words = text.split(" ")
+        for n, word in enumerate(words):
+            if rng.random() < self.misspelling_rate / 2 and len(word) >= 5 and word.isalpha():
+                at = int(rng.integers(1, len(word) - 1))
+                words[n] = word[:at] + word[at + 1:]  # a letter dropped: held out of training
+        return super().misspell(" ".join(words), rng)
+
+
+def generator_words(world: OfficeWorld) -> set[str]:
+    """Every word the generator's users (`Paraphraser`) can say, before misspellings."""
+    from services.nlu.ccg.lexicon import tokenize
+    texts = (*NAVIGATE_VERBS, *BRING_TO, *BRING_RECIPIENT_FIRST, *NEEDS, *PREFIXES, *SUFFIXES, *YES, *NO, *OFF_TOPIC,
+             *MISSPELLINGS.values(), "the office of 's a", *(n for p in world.people.values() for n in p.names),
+             *(n for p in world.places.values() for n in p.names), *(n for i in world.items.values() for n in i.names))
+    return {w for text in texts for w in tokenize(text.replace("{", " ").replace("}", " "))} - {"recipient", "item"}
+
+
+def people_words(phase: str) -> set[str]:
+    """The words of people's language that the users of `phase` ("train" or "heldout") say in
+    frames, politeness, answers, and item and room names (not the names made from people's)."""
+    texts = (PEOPLE_NAVIGATE + PEOPLE_BRING + PEOPLE_PREFIXES + PEOPLE_SUFFIXES + PEOPLE_YES + PEOPLE_NO
+             + tuple(PEOPLE_ITEMS.values()) + tuple(PEOPLE_ROOMS.values()) + PEOPLE_OFFICES) if phase == "train" else \
+        (HELDOUT_NAVIGATE + HELDOUT_BRING + HELDOUT_PREFIXES + HELDOUT_SUFFIXES + HELDOUT_YES + HELDOUT_NO
+         + tuple(HELDOUT_ITEMS.values()) + tuple(HELDOUT_ROOMS.values()) + HELDOUT_OFFICES)
+    from services.nlu.ccg.lexicon import tokenize
+    words = {w for text in texts for w in tokenize(text.replace("{", " ").replace("}", " "))}
+    return words - {"place", "item", "recipient", "name"}
+
+
+class RecognitionNoise:
+    """Speech-recognition-like noise on what the system hears: each word is, with probability
+    `rate`, dropped (half the time) or heard as a similar-sounding word of `vocabulary` (the
+    closest spellings, one drawn at random)."""
+
+    def __init__(self, rate: float, vocabulary: set[str]):
+        self.rate = rate
+        self.vocabulary = sorted(vocabulary)
+        self._close: dict[str, list[str]] = {}
+
+    def similar(self, word: str) -> list[str]:
+        if word not in self._close:
+            from difflib import get_close_matches
+            self._close[word] = [w for w in get_close_matches(word, self.vocabulary, n=4, cutoff=0.5) if w != word]
+        return self._close[word]
+
+    def hear(self, text: str, rng: np.random.Generator) -> str:
+        if self.rate <= 0:
+            return text
+        heard = []
+        for word in text.split():
+            if rng.random() >= self.rate:
+                heard.append(word)
+            elif rng.random() < 0.5:
+                continue  # dropped
+            else:
+                options = self.similar(word) or self.vocabulary
+                heard.append(choose(options, rng))
+        return " ".join(heard)
+
+
 class CommandUser:
     """Answers the system's acts for one goal; `respond` returns None when the user gives up."""
 
@@ -134,7 +305,7 @@ class CommandUser:
         if rng.random() < self.say.off_topic_rate:
             return choose(OFF_TOPIC, rng)
         if act.kind == "confirm":
-            return choose(YES if self.wants(act) else NO, rng)
+            return self.say.yes(rng) if self.wants(act) else self.say.no(rng)
         if act.kind == "request" and act.role in self.goal.arguments and rng.random() < 0.8:
             value = self.goal.arguments[act.role]
             answer = self.say.argument(act.role, value, rng)

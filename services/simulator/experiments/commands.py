@@ -35,17 +35,27 @@ from services.policy.command_ktdq import CommandPolicy, Step, episode
 from services.policy.command_summary import MAX_TURNS
 from services.runtime.seeding import turn_rng
 from services.selection.command_candidates import command_candidates
-from services.simulator.command_users import CommandUser, HeldoutParaphraser, Paraphraser
+from services.simulator.command_users import (CommandUser, HeldoutParaphraser, Paraphraser, PeopleParaphraser,
+                                              RecognitionNoise, generator_words, people_words)
 from services.worlds.office import Goal, OfficeWorld
 
-# which models an agent updates, and when ("batch": after every batch, "end": once after all)
+# which models an agent updates, and when ("batch": after every batch, "end": once after all), and
+# the beam its belief is fed in training and testing (default 10)
 AGENTS = {
     "initial": {"parser": False, "policy": False, "when": "batch"},
     "parser": {"parser": True, "policy": False, "when": "batch"},
     "dialog": {"parser": False, "policy": True, "when": "batch"},
     "full": {"parser": True, "policy": True, "when": "end"},
     "batchwise": {"parser": True, "policy": True, "when": "batch"},
+    # Table 3.4 (l.580-582): batchwise learning, but the belief fed only the top parse, in
+    # training as in testing ("otherwise trained using similar interactions")
+    "batchwise-top1": {"parser": True, "policy": True, "when": "batch", "beam": 1},
 }
+DEFAULT_BEAM = 10
+
+
+def agent_beam(name: str) -> int:
+    return AGENTS[name].get("beam", DEFAULT_BEAM)
 
 
 @dataclass
@@ -55,15 +65,30 @@ class CommandDomain:
     space: GoalSpace = field(init=False)
     paraphraser: Paraphraser = field(init=False)  # the training users' (and by default the test users')
     heldout: Paraphraser = field(init=False)  # templates kept out of training (--test-users heldout)
+    people: dict[str, PeopleParaphraser] = field(init=False)  # --users people: "train" and "test" phase
 
     def __post_init__(self):
         self.kb = KnowledgeBase(self.world)
         self.space = GoalSpace(self.world)
         self.paraphraser = Paraphraser(self.world)
         self.heldout = HeldoutParaphraser(self.world)
+        self.people = {phase: PeopleParaphraser(self.world, phase) for phase in ("train", "test")}
+
+    def train_users(self, config: CommandExperiment) -> Paraphraser:
+        return self.people["train"] if config.users == "people" else self.paraphraser
 
     def test_users(self, config: CommandExperiment) -> Paraphraser:
+        if config.users == "people":
+            return self.people["test"]
         return self.heldout if config.test_users == "heldout" else self.paraphraser
+
+    def noise(self, config: CommandExperiment) -> RecognitionNoise | None:
+        """--asr-noise: what the system hears is the users' words with some dropped or misheard
+        as another word the users or the seed lexicon know."""
+        if config.asr_noise <= 0:
+            return None
+        lexicon = SemanticParser(self.world, encoder=None).lexicon.seed_words
+        return RecognitionNoise(config.asr_noise, generator_words(self.world) | people_words("train") | lexicon)
 
 
 @dataclass
@@ -124,15 +149,19 @@ def in_process_turn(domain: CommandDomain, agent: CommandAgent) -> Callable[[Use
 
 
 def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct], state: DialogState,
-                goal: Goal, opening: str | None = None, users: Paraphraser | None = None) -> CommandDialog:
+                goal: Goal, opening: str | None = None, users: Paraphraser | None = None,
+                noise: RecognitionNoise | None = None) -> CommandDialog:
     """The simulated user with `goal` talks until the system executes or the user gives up;
     `opening`: its first sentence instead of a paraphrase of its own; `users`: its paraphraser
-    (default: the training users')."""
+    (default: the training users'); `noise`: what the system hears instead of what was said."""
     users = users or domain.paraphraser
     user = CommandUser(users, goal, max_turns=state.commands.max_turns)
     user_rng = turn_rng("commands-user", state.commands.dialog_seed)
+    noise_rng = turn_rng("commands-recognition", state.commands.dialog_seed)  # its own draws: users say the same
     text = users.command(goal, user_rng) if opening is None else opening
     while True:
+        if noise is not None:
+            text = noise.hear(text, noise_rng)
         act = take_turn(UserTurn(state=state, text=text))
         state = act.state
         if act.command.kind == "execute":
@@ -144,9 +173,9 @@ def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct
 
 def run_dialog(domain: CommandDomain, agent: CommandAgent, goal: Goal, seed: str, explore: bool,
                beam_size: int = 10, opening: str | None = None, speaker: str = "",
-               users: Paraphraser | None = None) -> CommandDialog:
+               users: Paraphraser | None = None, noise: RecognitionNoise | None = None) -> CommandDialog:
     state = dialog_state(seed, "in-process", seed, agent.static, explore, beam_size, speaker)
-    return play_dialog(domain, in_process_turn(domain, agent), state, goal, opening, users)
+    return play_dialog(domain, in_process_turn(domain, agent), state, goal, opening, users, noise)
 
 
 def split_goals(world: OfficeWorld, seed: int, test_fraction: float = 0.25) -> tuple[list[Goal], list[Goal]]:
@@ -162,13 +191,14 @@ def draw_goals(goals: list[Goal], count: int, seed: str) -> list[Goal]:
     return [goals[int(rng.integers(len(goals)))] for _ in range(count)]
 
 
-def initial_agent(domain: CommandDomain, train_goals: list[Goal], seed: int,
-                  imitation_dialogs: int = 100) -> tuple[CommandAgent, dict, list[tuple[str, str]]]:
+def initial_agent(domain: CommandDomain, train_goals: list[Goal], seed: int, imitation_dialogs: int = 100,
+                  users: Paraphraser | None = None,
+                  noise: RecognitionNoise | None = None) -> tuple[CommandAgent, dict, list[tuple[str, str]]]:
     """The seed parser trained on template pairs, and KTD-Q imitating the static policy on
-    dialogs of that parser."""
+    dialogs of that parser with the training users."""
     parser, seed_pairs = seed_parser(domain.world, train_goals)
     static = CommandAgent(parser, CommandPolicy(), static=True)
-    dialogs = [run_dialog(domain, static, goal, f"{seed}/imitate/{n}", explore=False)
+    dialogs = [run_dialog(domain, static, goal, f"{seed}/imitate/{n}", explore=False, users=users, noise=noise)
                for n, goal in enumerate(draw_goals(train_goals, imitation_dialogs, f"{seed}/imitate"))]
     policy = CommandPolicy()
     agreement = policy.imitate([d.steps for d in dialogs])
@@ -214,8 +244,10 @@ class CommandExperiment:
     heldout_commands: int = 200
     imitation_dialogs: int = 100  # the static policy's dialogs KTD-Q starts from
     seed: int = 0
-    agents: tuple[str, ...] = tuple(AGENTS)
+    agents: tuple[str, ...] = tuple(a for a in AGENTS if a != "batchwise-top1")
     test_users: str = "paraphrase"  # | "heldout": test dialogs and held-out commands from templates kept out of training
+    users: str = "generator"  # | "people": people's language, with words only test users say (PeopleParaphraser)
+    asr_noise: float = 0.0  # recognition-like noise: the rate of dropped or misheard words
 
 
 def heldout_commands(domain: CommandDomain, test_goals: list[Goal], config: CommandExperiment) -> list[tuple[str, Goal]]:
@@ -228,53 +260,67 @@ def heldout_commands(domain: CommandDomain, test_goals: list[Goal], config: Comm
 
 def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: None) -> dict:
     domain = CommandDomain(world)
+    train_users, test_users, noise = domain.train_users(config), domain.test_users(config), domain.noise(config)
     train_goals, test_goals = split_goals(world, config.seed)
-    start, setup, seed_pairs = initial_agent(domain, train_goals, config.seed, config.imitation_dialogs)
+    start, setup, seed_pairs = initial_agent(domain, train_goals, config.seed, config.imitation_dialogs,
+                                             train_users, noise)
     train_draws = [draw_goals(train_goals, config.batch_size, f"{config.seed}/train/{b}") for b in range(config.batches)]
     test_draws = draw_goals(test_goals, config.test_dialogs, f"{config.seed}/test")
     heldout = heldout_commands(domain, test_goals, config)
     initial_recall = {k: recall(start.parser, domain.kb, heldout, k) for k in (1, 10)}
     results = {"setup": {**setup, "train_goals": len(train_goals), "test_goals": len(test_goals)}, "agents": {}}
     for name in config.agents:
-        schedule, agent = AGENTS[name], start.copy()
+        schedule, agent, beam = AGENTS[name], start.copy(), agent_beam(name)
         dialogs: list[CommandDialog] = []
-        per_batch = []
+        per_batch, lengths = [], []
         for b, goals in enumerate(train_draws):
             new = []
             for n, goal in enumerate(goals):
-                new.append(run_dialog(domain, agent, goal, f"{config.seed}/train/{b}/{n}", explore=schedule["policy"]))
+                new.append(run_dialog(domain, agent, goal, f"{config.seed}/train/{b}/{n}", explore=schedule["policy"],
+                                      beam_size=beam, users=train_users, noise=noise))
                 tick()
             dialogs += new
             per_batch.append(float(np.mean([d.success for d in new])))
+            lengths.append(float(np.mean([d.length for d in new])))
             last = b == config.batches - 1
             if schedule["when"] == "batch" or last:
                 learn(agent, schedule, domain, start.parser, seed_pairs, dialogs,
                       new if schedule["when"] == "batch" else dialogs)
         tested = {}
-        for beam_size in (10, 1):
+        for beam_size in dict.fromkeys((beam, 1)):  # and the beam switched off at test (Table 3.4's other row)
             runs = []
             for n, goal in enumerate(test_draws):
                 runs.append(run_dialog(domain, agent, goal, f"{config.seed}/test/{n}", explore=False, beam_size=beam_size,
-                                       users=domain.test_users(config)))
+                                       users=test_users, noise=noise))
                 tick()
             tested[beam_size] = runs
         hits = {k: recall(agent.parser, domain.kb, heldout, k) for k in (1, 10)}
-        results["agents"][name] = {"train_success": per_batch, "test": tested, "recall": hits, "agent": agent}
+        results["agents"][name] = {"train_success": per_batch, "train_length": lengths, "test": tested,
+                                   "recall": hits, "agent": agent, "beam": beam}
     results["initial_recall"] = initial_recall
     return results
 
 
+def test_dialog_count(config: CommandExperiment) -> int:
+    """Test dialogs over all agents: each with its own beam, and with the beam switched off."""
+    return sum(config.test_dialogs * len({agent_beam(a), 1}) for a in config.agents)
+
+
 def summary_rows(results: dict) -> list[dict]:
     """One row per agent: Table 3.2 (test success, length of successful dialogs), Table 3.3
-    (held-out recall, paired t-tests against the initial parser) and Table 3.4 (top-1 belief)."""
+    (held-out recall, paired t-tests against the initial parser) and Table 3.4 (top-1 belief:
+    the beam switched off at test; the top-1 agent was also trained so)."""
     rows = []
     initial = results["initial_recall"]
     for name, measured in results["agents"].items():
-        beam, top1 = measured["test"][10], measured["test"][1]
+        beam_size = measured.get("beam", DEFAULT_BEAM)
+        beam, top1 = measured["test"][beam_size], measured["test"][1]
         successes = np.array([d.success for d in beam], dtype=float)
         lengths = [d.length for d in beam if d.success]
+        top1_lengths = [d.length for d in top1 if d.success]
         rows.append({
             "agent": name,
+            "beam": beam_size,
             "success_rate": float(successes.mean()),
             "avg_success_length": float(np.mean(lengths)) if lengths else None,
             "recall_at_1": float(measured["recall"][1].mean()),
@@ -282,9 +328,11 @@ def summary_rows(results: dict) -> list[dict]:
             "recall_at_1_p": paired_p(measured["recall"][1], initial[1]),
             "recall_at_10_p": paired_p(measured["recall"][10], initial[10]),
             "top1_success_rate": float(np.mean([d.success for d in top1])),
+            "top1_avg_success_length": float(np.mean(top1_lengths)) if top1_lengths else None,
             "top1_success_p": paired_p(successes, np.array([d.success for d in top1], dtype=float)),
             "gave_up": float(np.mean([d.gave_up for d in beam])),
             "train_success_per_batch": measured["train_success"],
+            "train_length_per_batch": measured.get("train_length"),
         })
     return rows
 
@@ -301,7 +349,7 @@ def results_document(config: CommandExperiment, results: dict, bus: bool, progre
     from services.simulator.experiments.partial import partial_fields
     document = {"experiment": "commands", "complete": gave_up is None, "bus": bus, "config": config.__dict__,
                 "setup": results.get("setup"), "rows": summary_rows(results) if "initial_recall" in results else [],
-                "test_dialogs": {name: dialog_rows(measured["test"][10])
+                "test_dialogs": {name: dialog_rows(measured["test"][measured.get("beam", DEFAULT_BEAM)])
                                  for name, measured in results.get("agents", {}).items()}}
     if progress is not None:
         document["progress"] = progress

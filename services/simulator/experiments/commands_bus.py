@@ -14,8 +14,8 @@ from schemas.messages import CommandBarrier, CommandReset, DialogState, ModelVer
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import parser_model
 from services.simulator.experiments.commands import (AGENTS, CommandDialog, CommandDomain, CommandExperiment,
-                                                      dialog_state, draw_goals, heldout_commands, play_dialog,
-                                                      recall, split_goals)
+                                                      agent_beam, dialog_state, draw_goals, heldout_commands,
+                                                      play_dialog, recall, split_goals)
 from services.simulator.experiments.partial import Ledger
 from services.trainer.model_store import command_policy_model
 
@@ -50,7 +50,7 @@ class BusAgent:
                                     lambda path: SemanticParser.load(world, path))
 
     def dialog(self, goal, seed: str, session: str, static: bool, explore: bool, beam_size: int = 10,
-               report: bool = True, users=None) -> CommandDialog:
+               report: bool = True, users=None, noise=None) -> CommandDialog:
         client = self.client
 
         def take(turn: UserTurn) -> SystemAct:
@@ -59,7 +59,7 @@ class BusAgent:
         state: DialogState = dialog_state(session, self.agent, seed, static, explore, beam_size)
         client.open(session)
         try:
-            dialog = play_dialog(self.domain, take, state, goal, users=users)
+            dialog = play_dialog(self.domain, take, state, goal, users=users, noise=noise)
         finally:
             client.close(session)
         if report:
@@ -88,13 +88,15 @@ def _run_agents(client, store, domain, config, run_id, concurrency, tick, timeou
     world = domain.world
     train_goals, test_goals = split_goals(world, config.seed)
     goal_ids = [domain.space.index[g] for g in train_goals]
+    train_users, test_users, noise = domain.train_users(config), domain.test_users(config), domain.noise(config)
 
     def batch(agent: BusAgent, part: dict, phase: str, number: int, goals, seeds, sessions, static: bool,
               explore: bool, beam_size: int = 10, report: bool = True, users=None):
+        users = users or train_users
         started = ledger.batch(part, phase, number, len(goals))
 
         def one(i: int) -> CommandDialog:
-            dialog = agent.dialog(goals[i], seeds[i], sessions[i], static, explore, beam_size, report, users)
+            dialog = agent.dialog(goals[i], seeds[i], sessions[i], static, explore, beam_size, report, users, noise)
             tick()
             return dialog
         return started, ledger.run(started, one, concurrency,
@@ -121,30 +123,31 @@ def _run_agents(client, store, domain, config, run_id, concurrency, tick, timeou
     train_draws = [draw_goals(train_goals, config.batch_size, f"{config.seed}/train/{b}") for b in range(config.batches)]
     test_draws = draw_goals(test_goals, config.test_dialogs, f"{config.seed}/test")
     for name in config.agents:
-        schedule = AGENTS[name]
+        schedule, beam = AGENTS[name], agent_beam(name)
         agent = BusAgent(client, domain, f"{run_id}-{name}", timeout)
         ledger.wait(lambda: agent.reset(goal_ids, policy_from=imitation.agent))
-        every, per_batch = [], []
+        every, per_batch, lengths = [], [], []
         for b, goals in enumerate(train_draws):
             sessions = [f"{agent.agent}-b{b:03d}-d{n:04d}" for n in range(len(goals))]
             trained, new = batch(agent, {"agent": name}, "training", b, goals,
                                  [f"{config.seed}/train/{b}/{n}" for n in range(len(goals))], sessions,
-                                 static=False, explore=schedule["policy"])
+                                 static=False, explore=schedule["policy"], beam_size=beam)
             every += sessions
             per_batch.append(sum(d.success for d in new) / len(new))
+            lengths.append(sum(d.length for d in new) / len(new))
             if schedule["when"] == "batch" or b == config.batches - 1:
                 learning = sessions if schedule["when"] == "batch" else every
                 ledger.barrier(trained, lambda: agent.barrier(f"{agent.agent}/b{b}", learning,
                                                               parser=schedule["parser"],
                                                               policy="learn" if schedule["policy"] else ""))
         tested = {}
-        for beam_size in (10, 1):
+        for beam_size in dict.fromkeys((beam, 1)):
             sessions = [f"{agent.agent}-test{beam_size}-d{n:04d}" for n in range(len(test_draws))]
             _, tested[beam_size] = batch(agent, {"agent": name, "beam_size": beam_size}, "testing", 0, test_draws,
                                          [f"{config.seed}/test/{n}" for n in range(len(test_draws))], sessions,
                                          static=False, explore=False, beam_size=beam_size, report=False,
-                                         users=domain.test_users(config))
+                                         users=test_users)
         parser = agent.parser(store)
-        results["agents"][name] = {"train_success": per_batch, "test": tested,
+        results["agents"][name] = {"train_success": per_batch, "train_length": lengths, "test": tested, "beam": beam,
                                    "recall": {k: recall(parser, domain.kb, heldout, k) for k in (1, 10)}}
     return results
