@@ -18,11 +18,15 @@ class Category:
     argument: Category | None = None
     atom: str = ""
 
-    def __eq__(self, other) -> bool:
-        return isinstance(other, Category) and str(self) == str(other)
+    def __eq__(self, other) -> bool:  # the parser's hot path: identity first, then the cached text
+        return self is other or (isinstance(other, Category) and self.text == other.text)
 
     def __hash__(self) -> int:  # categories key every chart cell: hash the cached text, not the tree
-        return hash(str(self))
+        return self._hash
+
+    @cached_property
+    def _hash(self) -> int:
+        return hash(self.text)
 
     @property
     def is_function(self) -> bool:

@@ -179,10 +179,14 @@ class Lexicon:
             self.carried.setdefault(key, set()).add(phrase)
         self.encoder = encoder
         self._candidates: dict[str, tuple[Entry, ...]] = {}
+        self.applied: dict[tuple[str, str], Term] = {}  # the parsers' β-reductions, by (function, argument) text
         self.fillers = {tuple(phrase.split()) for phrase in (*FILLERS, *FILLER_PHRASES)}
         # words with a seed entry of their own (one-word fillers' is skipping): no candidates for them
         self.seed_words = {w for words in self.phrases for w in words} | {f[0] for f in self.fillers if len(f) == 1}
         self.meanings = meanings  # every (category, meaning) of the seed, with the words that carry it
+
+    def __deepcopy__(self, memo) -> Lexicon:
+        return self  # immutable but for caches of pure functions of a word: copies of a parser share it
 
     @staticmethod
     def _entry(words: tuple[str, ...], cat: Category, meaning: Term | None,

@@ -16,6 +16,7 @@ form), if the best parse's meaning is wrong and some parse in the chart has the 
 """
 from __future__ import annotations
 
+import copy
 from collections import Counter
 from dataclasses import dataclass
 from functools import cache
@@ -37,6 +38,14 @@ DEFAULT_ENCODER = object()  # the process-wide MiniLM encoder
 def default_encoder():
     from services.grounding.text_encoder import TextEncoder
     return TextEncoder()
+@cache
+def shared_lexicon(world: OfficeWorld, encoder) -> Lexicon:
+    """One lexicon per building and encoder: it depends on nothing else, and its candidate
+    entries (character similarities, encoder calls) are worth computing once per process rather
+    than once per retrained parser."""
+    return Lexicon(world, encoder)
+
+
 INITIAL_WEIGHTS = {"unknown": -1.0, "similar": 2.0, "meaning": 4.0, "skip": -0.5, "phrase": 0.5, "verbless": -0.25}
 
 
@@ -69,7 +78,7 @@ class Parse:
 
 def _keep(cell: dict, item: Item) -> None:
     """A cell keeps the best item per (category, meaning)."""
-    key = (item.category, item.meaning.text if item.meaning is not None else None)
+    key = (item.category.text, item.meaning.text if item.meaning is not None else None)  # str keys: hashed in C
     if key not in cell or cell[key].score < item.score:
         cell[key] = item
 
@@ -80,13 +89,25 @@ class SemanticParser:
         """`encoder`: the text encoder of the zero-shot `meaning` feature (default: the packaged
         MiniLM, one per process, loaded when an unknown word first needs it), None for none."""
         self.world = world
-        self.lexicon = Lexicon(world, default_encoder() if encoder is DEFAULT_ENCODER else encoder)
+        self.lexicon = shared_lexicon(world, default_encoder() if encoder is DEFAULT_ENCODER else encoder)
         self.weights = dict(INITIAL_WEIGHTS if weights is None else weights)
         self.beam_size = beam_size
         self.cell_size = cell_size
         self._charts: dict[tuple[str, ...], list[Item]] = {}
         self._candidates: dict[str, list[Entry]] = {}
-        self._applied: dict[tuple[str, str], Term] = {}  # β-reductions already done (meanings are immutable)
+        self._applied = self.lexicon.applied  # β-reductions already done (meanings are immutable): shared
+
+    def __deepcopy__(self, memo) -> SemanticParser:
+        """A copy learns on its own weights; the lexicon and the caches' immutable items are shared."""
+        copied = copy.copy(self)
+        copied.weights = dict(self.weights)
+        copied._charts, copied._candidates = dict(self._charts), dict(self._candidates)
+        return copied
+
+    def __getstate__(self) -> dict:
+        """Pickled without its caches (they are recomputed, and a chart's SKIP items would not
+        be the lexicon module's SKIP once unpickled)."""
+        return {**self.__dict__, "_charts": {}, "_candidates": {}}
 
     # --- scoring and parsing -------------------------------------------------------------
 
@@ -128,7 +149,7 @@ class SemanticParser:
                 for split in range(start + 1, end):
                     for left_category, lefts in chart[(start, split)].items():
                         for right_category, rights in chart[(split, end)].items():
-                            if not (left_category == SKIP or right_category == SKIP
+                            if not (left_category is SKIP or right_category is SKIP  # skips are SKIP itself
                                     or combine(left_category, right_category)):
                                 continue
                             for left in lefts:
@@ -149,9 +170,9 @@ class SemanticParser:
 
     def _combine(self, left: Item, right: Item) -> Item | None:
         leaves, score = left.leaves + right.leaves, left.score + right.score
-        if right.category == SKIP:
+        if right.category is SKIP:
             return Item(left.category, left.meaning, leaves, score)
-        if left.category == SKIP:
+        if left.category is SKIP:
             return Item(right.category, right.meaning, leaves, score)
         rule = combine(left.category, right.category)
         if rule is None:
