@@ -819,18 +819,29 @@ def build_parser() -> argparse.ArgumentParser:
         description="Chapter 3 (sections 3.6-3.7): training in batches, then test dialogs on unseen (action, "
                     "arguments) combinations; prints the Table 3.2-3.4 analogues.")
     Settings.add_arguments(commands)  # --office, --seed (the goal split and every draw), and for --bus the deployment
-    commands.add_argument("--batches", type=int, default=4, help="training batches (default: 4)")
-    commands.add_argument("--batch-size", type=int, default=None, help="dialogs per batch (default: 50; --quick 10)")
-    commands.add_argument("--test-dialogs", type=int, default=None, help="test dialogs (default: 100; --quick 30)")
+    from services.simulator.experiments.reproduce import add_protocol_arguments
+    add_protocol_arguments(commands, seeds_default=5)
+    commands.add_argument("--batches", type=int, default=None, help="training batches (default: 4)")
+    commands.add_argument("--batch-size", type=int, default=None,
+                          help="training dialogs per agent and batch (default: thesis 12, l.487; current 50; "
+                               "--quick 6 / 10)")
+    commands.add_argument("--test-dialogs", type=int, default=None, help="test dialogs per agent (default: 100; --quick 30)")
     commands.add_argument("--heldout", type=int, default=None,
                           help="held-out annotated commands for parser recall (default: 200; --quick 60)")
-    commands.add_argument("--agents", nargs="+", default=list(COMMAND_AGENTS), choices=list(COMMAND_AGENTS),
-                          help="which agents (default: all; 'initial' never learns)")
+    commands.add_argument("--agents", nargs="+", default=None, choices=list(COMMAND_AGENTS),
+                          help="which agents (default: thesis all, current all but batchwise-top1; 'initial' never "
+                               "learns; 'batchwise-top1' learns batchwise with the belief fed the top parse only)")
     commands.add_argument("--imitation", type=int, default=None,
                           help="the static policy's dialogs KTD-Q is initialised from (default: 100; --quick 30)")
+    commands.add_argument("--users", default=None, choices=["generator", "people"],
+                          help="the simulated users' language: the paraphrase generator's, or people's, with words "
+                               "and frames only test users say (default: thesis people, current generator)")
     commands.add_argument("--test-users", default="paraphrase", choices=["paraphrase", "heldout"],
-                          help="test dialogs and held-out commands from the training users' paraphrases, or from "
-                               "templates kept out of training (default: paraphrase)")
+                          help="with --users generator: test dialogs and held-out commands from the training users' "
+                               "paraphrases, or from templates kept out of training (default: paraphrase)")
+    commands.add_argument("--asr-noise", type=float, default=None, metavar="RATE",
+                          help="recognition-like noise: each word the users say is dropped or misheard with this "
+                               "probability (default: 0; the thesis' users typed)")
     commands.add_argument("--quick", action="store_true", help="small batches, for a look")
     _add_bus_arguments(commands, "run it over the Zenoh services (a deployment of its own)")
     commands.add_argument("--json", type=Path, default=None, help="write results.json here")

@@ -398,14 +398,172 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> tup
     return results, ledger.progress()
 
 
+# The protocols' settings: "thesis" is section 3.6's (4 batches of 50 training dialogs across the
+# four agents, i.e. about 12 per agent per batch, l.487; 100 test dialogs, l.489; the people's
+# language of the Mechanical Turk users, l.479; typed, so no recognition noise; the top-1 agent
+# of Table 3.4, l.580); "current" is opal's before the reproduction (50 a batch per agent, the
+# generator's users).
+CURRENT_AGENTS = ("initial", "parser", "dialog", "full", "batchwise")
+PROTOCOLS = {
+    "thesis": {"batches": 4, "batch_size": 12, "test_dialogs": 100, "heldout": 200, "imitation": 100,
+               "users": "people", "asr_noise": 0.0, "agents": tuple(AGENTS)},
+    "current": {"batches": 4, "batch_size": 50, "test_dialogs": 100, "heldout": 200, "imitation": 100,
+                "users": "generator", "asr_noise": 0.0, "agents": CURRENT_AGENTS},
+}
+QUICK = {"thesis": {"batch_size": 6, "test_dialogs": 30, "heldout": 60, "imitation": 30},
+         "current": {"batch_size": 10, "test_dialogs": 30, "heldout": 60, "imitation": 30}}
+
+
+def protocol_config(protocol: str, quick: bool = False, seed: int = 0, **overrides) -> CommandExperiment:
+    """The protocol's experiment; `overrides` (None: the protocol's) are the flags given."""
+    settings = {**PROTOCOLS[protocol], **(QUICK[protocol] if quick else {})}
+    settings.update({k: v for k, v in overrides.items() if v is not None and k in settings})
+    return CommandExperiment(batches=settings["batches"], batch_size=settings["batch_size"],
+                             test_dialogs=settings["test_dialogs"], heldout_commands=settings["heldout"],
+                             imitation_dialogs=settings["imitation"], seed=seed, agents=tuple(settings["agents"]),
+                             test_users=overrides.get("test_users") or "paraphrase", users=settings["users"],
+                             asr_noise=settings["asr_noise"])
+
+
+def seed_summary(results: dict) -> dict:
+    """One seed's results as plain data (what a seed's process sends back): the rows, the test
+    dialogs, and per dialog and command the outcomes the tests pair."""
+    outcomes = {}
+    for name, measured in results["agents"].items():
+        beam = measured.get("beam", DEFAULT_BEAM)
+        outcomes[name] = {"success": [float(d.success) for d in measured["test"][beam]],
+                          "success_lengths": [d.length for d in measured["test"][beam] if d.success],
+                          "top1_success": [float(d.success) for d in measured["test"][1]],
+                          "top1_success_lengths": [d.length for d in measured["test"][1] if d.success],
+                          "recall_at_1": measured["recall"][1].tolist(), "recall_at_10": measured["recall"][10].tolist()}
+    outcomes["initial-parser"] = {"recall_at_1": results["initial_recall"][1].tolist(),
+                                  "recall_at_10": results["initial_recall"][10].tolist()}
+    return {"setup": results["setup"], "rows": summary_rows(results), "outcomes": outcomes,
+            "test_dialogs": {name: dialog_rows(measured["test"][measured.get("beam", DEFAULT_BEAM)])
+                             for name, measured in results["agents"].items()}}
+
+
+def seed_job(item: tuple[str | None, dict]) -> dict:
+    """One seed in its own process: (the building's file or None, the experiment's fields)."""
+    office, fields = item
+    return seed_summary(run_experiment(OfficeWorld.load(office), CommandExperiment(**fields)))
+
+
+# The thesis' rows and figures (section 3.7): Table 3.2 in percent and turns, Table 3.3 as
+# fractions, Table 3.4 as a fraction and turns; dialog lengths are of successful dialogs (l.559, 588)
+TABLE_3_2 = {"initial": ("None (initial agent)", None, None), "parser": ("Parser", 75, 12.43),
+             "dialog": ("Dialog", 59, 11.73), "full": ("Parser & Dialog - full", 72, 12.76),
+             "batchwise": ("Parser & Dialog - batchwise", 78, 10.61)}
+TABLE_3_3 = {"initial": ("None", 0.564, 0.611), "parser": ("Only parser", 0.588, 0.671),
+             "dialog": ("Only dialog", 0.564, 0.623), "full": ("Parser and dialog - full", 0.588, 0.647),
+             "batchwise": ("Parser and dialog - batchwise", 0.576, 0.670),
+             "batchwise-top1": ("Parser and dialog - batchwise, top parse only (trained so)", None, None)}
+TOP1_TRAINED, TOP1_AT_TEST = "1", "1 (batchwise agent, beam switched off at test only)"
+
+
+def comparisons(summaries: list[dict]) -> list:
+    """The Comparison cells of Tables 3.2-3.4, each over the seeds."""
+    from services.simulator.experiments.reproduce import Comparison, mean_ci95
+
+    def over_seeds(agent: str, key: str, scale: float = 1.0):
+        values = [row[key] for s in summaries for row in s["rows"] if row["agent"] == agent and row[key] is not None]
+        return mean_ci95([v * scale for v in values])
+    agents = [row["agent"] for row in summaries[0]["rows"]]
+    cells = []
+    for agent in agents:
+        if agent in TABLE_3_2:
+            name, success, length = TABLE_3_2[agent]
+            cells += [Comparison("3.2", name, "% successful dialogs", success, over_seeds(agent, "success_rate", 100)),
+                      Comparison("3.2", name, "Average dialog length", length, over_seeds(agent, "avg_success_length"))]
+    for agent in agents:
+        name, at_1, at_10 = TABLE_3_3[agent]
+        cells += [Comparison("3.3", name, "Recall@1", at_1, over_seeds(agent, "recall_at_1")),
+                  Comparison("3.3", name, "Recall@10", at_10, over_seeds(agent, "recall_at_10"))]
+    if "batchwise-top1" in agents:
+        cells += [Comparison("3.4", TOP1_TRAINED, "% successful dialogs", 0.59, over_seeds("batchwise-top1", "success_rate")),
+                  Comparison("3.4", TOP1_TRAINED, "Dialog length", 9.17, over_seeds("batchwise-top1", "avg_success_length"))]
+    if "batchwise" in agents:
+        cells += [Comparison("3.4", "10", "% successful dialogs", 0.64, over_seeds("batchwise", "success_rate")),
+                  Comparison("3.4", "10", "Dialog length", 12.18, over_seeds("batchwise", "avg_success_length")),
+                  Comparison("3.4", TOP1_AT_TEST, "% successful dialogs", None,
+                             over_seeds("batchwise", "top1_success_rate")),
+                  Comparison("3.4", TOP1_AT_TEST, "Dialog length", None,
+                             over_seeds("batchwise", "top1_avg_success_length"))]
+    return cells
+
+
+def significance(summaries: list[dict]) -> list[dict]:
+    """The thesis' tests: paired t-tests (scipy.stats.ttest_rel) of success between agents on the
+    same test users, over the seeds' success rates and over every test dialog (the thesis'
+    unit); Recall paired over the same held-out commands against the initial parser (Table
+    3.3); the lengths of successful dialogs, which do not pair, by Welch's test."""
+    from services.simulator.experiments.reproduce import paired_p, welch_p
+
+    def pooled(agent: str, key: str) -> list[float]:
+        return [v for s in summaries for v in s["outcomes"][agent][key]]
+
+    def seed_means(agent: str, key: str) -> list[float]:
+        return [float(np.mean(s["outcomes"][agent][key])) for s in summaries]
+    agents = list(summaries[0]["outcomes"])
+    found = []
+
+    def success_test(table: str, a: str, key_a: str, b: str, key_b: str, label: str) -> None:
+        found.append({"table": table, "test": f"success, {label}", "paired_over_seeds": paired_p(
+            seed_means(a, key_a), seed_means(b, key_b)), "paired_over_dialogs": paired_p(pooled(a, key_a), pooled(b, key_b)),
+            "seeds": len(summaries), "dialogs": len(pooled(a, key_a))})
+        length_a, length_b = pooled(a, key_a + "_lengths"), pooled(b, key_b + "_lengths")
+        found.append({"table": table, "test": f"length of successful dialogs, {label}",
+                      "welch_over_dialogs": welch_p(length_a, length_b), "dialogs": [len(length_a), len(length_b)]})
+    if "batchwise" in agents:
+        for other in ("parser", "dialog", "full", "initial"):
+            if other in agents:
+                success_test("3.2", "batchwise", "success", other, "success", f"batchwise vs {other}")
+    for agent in agents:
+        if agent in ("initial", "initial-parser"):
+            continue
+        for k in (1, 10):
+            key = f"recall_at_{k}"
+            found.append({"table": "3.3", "test": f"Recall@{k}, {agent} vs the initial parser",
+                          "paired_over_commands": paired_p(pooled(agent, key), pooled("initial-parser", key)),
+                          "commands": len(pooled(agent, key))})
+    if "batchwise" in agents:
+        if "batchwise-top1" in agents:
+            success_test("3.4", "batchwise", "success", "batchwise-top1", "success", "beam of 10 vs the top-1 agent")
+        success_test("3.4", "batchwise", "success", "batchwise", "top1_success", "beam of 10 vs beam switched off at test")
+    return found
+
+
+def test_lines(tests: list[dict]) -> list[str]:
+    def p(value) -> str:
+        return "undefined" if value is None else f"{value:.3g}"
+    lines = []
+    for test in tests:
+        ps = ", ".join(f"{key.replace('_', ' ')} p = {p(value)}" for key, value in test.items()
+                       if key.startswith(("paired", "welch")))
+        lines.append(f"Table {test['table']}, {test['test']}: {ps}")
+    return lines
+
+
+def curves(summaries: list[dict]) -> dict:
+    """Training success and dialog length per batch, per agent, per seed."""
+    found = {"success": {}, "dialog length": {}}
+    for summary in summaries:
+        for row in summary["rows"]:
+            found["success"].setdefault(row["agent"], []).append(row["train_success_per_batch"])
+            found["dialog length"].setdefault(row["agent"], []).append(row["train_length_per_batch"])
+    return found
+
+
 def run_cli(args) -> int:
+    import dataclasses
     import sys
+    from pathlib import Path
 
     from rich.console import Console
-    from rich.table import Table
 
     from services.progress import progress_bar
-    from services.simulator.experiments.partial import GaveUp
+    from services.simulator.experiments.partial import GaveUp, write_results
+    from services.simulator.experiments.reproduce import comparison_markdown, report_directory, run_seeds, write_report
     from services.worlds.office import OfficeError
 
     try:
@@ -413,59 +571,58 @@ def run_cli(args) -> int:
     except OfficeError as exc:
         print(f"opal experiment commands: {exc}", file=sys.stderr)
         return 2
-    sizes = {"batch_size": 10, "test_dialogs": 30, "heldout": 60, "imitation": 30} if args.quick else \
-        {"batch_size": 50, "test_dialogs": 100, "heldout": 200, "imitation": 100}
-    sizes.update({k: getattr(args, k) for k in sizes if getattr(args, k) is not None})
-    config = CommandExperiment(batches=args.batches, batch_size=sizes["batch_size"], test_dialogs=sizes["test_dialogs"],
-                               heldout_commands=sizes["heldout"], imitation_dialogs=sizes["imitation"],
-                               seed=args.seed, agents=tuple(args.agents), test_users=args.test_users)
-    total = len(config.agents) * (config.batches * config.batch_size + 2 * config.test_dialogs)
+    if args.bus and args.seeds > 1:
+        print("opal experiment commands --bus: one seed per deployment (add --seeds 1)", file=sys.stderr)
+        return 2
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    configs = [protocol_config(args.protocol, args.quick, seed, batches=args.batches, batch_size=args.batch_size,
+                               test_dialogs=args.test_dialogs, heldout=args.heldout, imitation=args.imitation,
+                               agents=args.agents, users=args.users, asr_noise=args.asr_noise,
+                               test_users=args.test_users) for seed in seeds]
+    config = configs[0]
     gave_up, progress = None, None
-    with progress_bar(total=total + (config.imitation_dialogs if args.bus else 0), desc="dialogs", unit="dialog",
-              file=sys.stderr) as bar:
-        if args.bus:
+    if args.bus:
+        total = len(config.agents) * config.batches * config.batch_size + test_dialog_count(config)
+        with progress_bar(total=total + config.imitation_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
             try:
                 results, progress = run_on_bus(args, world, config, lambda: bar.update(1))
             except GaveUp as exc:  # a service stopped answering: keep and report the agents that finished
                 gave_up, results, progress = exc, exc.results, exc.ledger.progress()
-        else:
-            results = run_experiment(world, config, lambda: bar.update(1))
-    rows = summary_rows(results) if "initial_recall" in results else []  # none before the setup was over
-    setup = results.get("setup")
+        summaries = [seed_summary(results)] if "initial_recall" in results else []
+    else:
+        office = str(args.office) if args.office else None
+        with progress_bar(total=len(seeds), desc="seeds", unit="seed", file=sys.stderr) as bar:
+            summaries = run_seeds(seed_job, [(office, dataclasses.asdict(c)) for c in configs], args.jobs,
+                                  lambda: bar.update(1))
     console = Console(width=130)
-    if setup is not None:
-        console.print(f"office: {len(world.people)} people, {len(world.places)} places, {len(world.items)} items; "
-                      f"{setup['train_goals']} training goals, {setup['test_goals']} unseen test goals; "
-                      f"{setup['seed_pairs']} seed pairs; KTD-Q agrees with the static policy on "
-                      f"{setup['imitation_agreement']:.0%} of its turns (static success "
-                      f"{setup['static_success']:.2f})")
-
-    def p(value) -> str:
-        return "-" if value is None else f"{value:.2g}"
-    tables = [
-        (f"Table 3.2 analogue: {config.test_dialogs} test dialogs (training {config.batches} x {config.batch_size})",
-         ("success", "avg length of successes", "gave up"),
-         lambda r: (f"{r['success_rate']:.3f}", p(r["avg_success_length"]), f"{r['gave_up']:.3f}")),
-        (f"Table 3.3 analogue: parser recall on {config.heldout_commands} held-out commands (p: paired t-test "
-         + "against the initial parser)",
-         ("Recall@1", "p", "Recall@10", "p"),
-         lambda r: (f"{r['recall_at_1']:.3f}", p(r["recall_at_1_p"]), f"{r['recall_at_10']:.3f}", p(r["recall_at_10_p"]))),
-        ("Table 3.4 analogue: the belief from the top-10 beam vs the top parse only (paired t-test)",
-         ("success, beam of 10", "success, top parse", "p"),
-         lambda r: (f"{r['success_rate']:.3f}", f"{r['top1_success_rate']:.3f}", p(r["top1_success_p"]))),
-    ]
-    for title, columns, cells in tables if rows else []:  # no agent finished: no tables
-        table = Table(title=title)
-        table.add_column("agent")
-        for column in columns:
-            table.add_column(column, justify="right")
-        for row in rows:
-            table.add_row(row["agent"], *cells(row))
-        console.print(table)
+    if args.bus:
+        document = results_document(config, results, True, progress, gave_up)
+    else:  # the first seed's as before, and every seed's
+        first = summaries[0]
+        document = {"experiment": "commands", "complete": True, "bus": False, "config": dataclasses.asdict(config),
+                    "setup": first["setup"], "rows": first["rows"], "test_dialogs": first["test_dialogs"],
+                    "per_seed": [{"seed": seed, **{k: s[k] for k in ("setup", "rows", "test_dialogs")}}
+                                 for seed, s in zip(seeds, summaries)]}
+    document["protocol"] = args.protocol
+    if summaries:
+        cells, tests = comparisons(summaries), significance(summaries)
+        document.update({"comparison": [dataclasses.asdict(c) for c in cells], "tests": tests})
+        for seed, summary in zip(seeds, summaries):
+            setup = summary["setup"]
+            console.print(f"seed {seed}: {setup['train_goals']} training goals, {setup['test_goals']} unseen test goals; "
+                          f"{setup['seed_pairs']} seed pairs; KTD-Q agrees with the static policy on "
+                          f"{setup['imitation_agreement']:.0%} of its turns (static success "
+                          f"{setup['static_success']:.2f})")
+        title = (f"Chapter 3, {args.protocol} protocol: {len(summaries)} seed(s), {config.batches} x {config.batch_size} "
+                 f"training dialogs per agent, {config.test_dialogs} test dialogs, {config.users} users")
+        report = report_directory(args, args.run_dir or Path("runs"), "commands")
+        written = write_report(report, title, cells, curves(summaries), test_lines(tests))
+        console.print(comparison_markdown(cells), markup=False)
+        for line in test_lines(tests):
+            console.print(f"- {line}", markup=False)
+        console.print(f"report: {', '.join(map(str, written))}", markup=False)
     if gave_up is not None:
-        console.print(f"INCOMPLETE: gave up ({gave_up}); the tables have the agents that finished. Finished:")
+        console.print(f"INCOMPLETE: gave up ({gave_up}); the results have the agents that finished. Finished:")
         for line in gave_up.ledger.summary(lambda part: f"  {part['agent']}"):
             console.print(line)
-    document = results_document(config, results, bool(args.bus), progress, gave_up)
-    from services.simulator.experiments.partial import write_results
     return write_results("commands", document, args.run_dir, bool(args.bus), args.json, gave_up)
