@@ -49,12 +49,23 @@ def shared_lexicon(world: OfficeWorld, encoder) -> Lexicon:
 INITIAL_WEIGHTS = {"unknown": -1.0, "similar": 2.0, "meaning": 4.0, "skip": -0.5, "phrase": 0.5, "verbless": -0.25}
 
 
-@dataclass(frozen=True)
 class Item:
-    category: Category
-    meaning: Term | None
-    leaves: tuple[Entry, ...]
-    score: float
+    """A chart item: a category, its meaning and score, and the lexical entries it spans (a
+    leaf's entry, or the two items it combines: the parser's hot path builds millions, so
+    `leaves` is walked only when asked for, by learning)."""
+
+    __slots__ = ("category", "meaning", "score", "_parts")
+
+    def __init__(self, category: Category, meaning: Term | None, parts: tuple, score: float):
+        self.category, self.meaning, self._parts, self.score = category, meaning, parts, score
+
+    @property
+    def leaves(self) -> tuple[Entry, ...]:
+        """The entries, left to right."""
+        if len(self._parts) == 1:
+            return self._parts
+        left, right = self._parts
+        return left.leaves + right.leaves
 
     @property
     def logical_form(self) -> str:
@@ -169,7 +180,7 @@ class SemanticParser:
         return list(best_per_meaning.values())
 
     def _combine(self, left: Item, right: Item) -> Item | None:
-        leaves, score = left.leaves + right.leaves, left.score + right.score
+        leaves, score = (left, right), left.score + right.score
         if right.category is SKIP:
             return Item(left.category, left.meaning, leaves, score)
         if left.category is SKIP:

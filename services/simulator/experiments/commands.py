@@ -248,6 +248,7 @@ class CommandExperiment:
     test_users: str = "paraphrase"  # | "heldout": test dialogs and held-out commands from templates kept out of training
     users: str = "generator"  # | "people": people's language, with words only test users say (PeopleParaphraser)
     asr_noise: float = 0.0  # recognition-like noise: the rate of dropped or misheard words
+    switched_off: tuple[str, ...] | None = None  # agents also tested with the beam switched off (None: every agent)
 
 
 def heldout_commands(domain: CommandDomain, test_goals: list[Goal], config: CommandExperiment) -> list[tuple[str, Goal]]:
@@ -287,7 +288,7 @@ def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: N
                 learn(agent, schedule, domain, start.parser, seed_pairs, dialogs,
                       new if schedule["when"] == "batch" else dialogs)
         tested = {}
-        for beam_size in dict.fromkeys((beam, 1)):  # and the beam switched off at test (Table 3.4's other row)
+        for beam_size in dict.fromkeys((beam, *switched_off_beam(config, name))):  # Table 3.4's other row
             runs = []
             for n, goal in enumerate(test_draws):
                 runs.append(run_dialog(domain, agent, goal, f"{config.seed}/test/{n}", explore=False, beam_size=beam_size,
@@ -301,9 +302,14 @@ def run_experiment(world: OfficeWorld, config: CommandExperiment, tick=lambda: N
     return results
 
 
+def switched_off_beam(config: CommandExperiment, agent: str) -> tuple[int, ...]:
+    """(1,) if the agent is also tested with the beam switched off (the top parse only)."""
+    return (1,) if config.switched_off is None or agent in config.switched_off else ()
+
+
 def test_dialog_count(config: CommandExperiment) -> int:
-    """Test dialogs over all agents: each with its own beam, and with the beam switched off."""
-    return sum(config.test_dialogs * len({agent_beam(a), 1}) for a in config.agents)
+    """Test dialogs over all agents: each with its own beam, and some with the beam switched off."""
+    return sum(config.test_dialogs * len({agent_beam(a), *switched_off_beam(config, a)}) for a in config.agents)
 
 
 def summary_rows(results: dict) -> list[dict]:
@@ -314,7 +320,7 @@ def summary_rows(results: dict) -> list[dict]:
     initial = results["initial_recall"]
     for name, measured in results["agents"].items():
         beam_size = measured.get("beam", DEFAULT_BEAM)
-        beam, top1 = measured["test"][beam_size], measured["test"][1]
+        beam, top1 = measured["test"][beam_size], measured["test"].get(1, [])
         successes = np.array([d.success for d in beam], dtype=float)
         lengths = [d.length for d in beam if d.success]
         top1_lengths = [d.length for d in top1 if d.success]
@@ -327,9 +333,9 @@ def summary_rows(results: dict) -> list[dict]:
             "recall_at_10": float(measured["recall"][10].mean()),
             "recall_at_1_p": paired_p(measured["recall"][1], initial[1]),
             "recall_at_10_p": paired_p(measured["recall"][10], initial[10]),
-            "top1_success_rate": float(np.mean([d.success for d in top1])),
+            "top1_success_rate": float(np.mean([d.success for d in top1])) if top1 else None,
             "top1_avg_success_length": float(np.mean(top1_lengths)) if top1_lengths else None,
-            "top1_success_p": paired_p(successes, np.array([d.success for d in top1], dtype=float)),
+            "top1_success_p": paired_p(successes, np.array([d.success for d in top1], dtype=float)) if top1 else None,
             "gave_up": float(np.mean([d.gave_up for d in beam])),
             "train_success_per_batch": measured["train_success"],
             "train_length_per_batch": measured.get("train_length"),
@@ -406,9 +412,9 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> tup
 CURRENT_AGENTS = ("initial", "parser", "dialog", "full", "batchwise")
 PROTOCOLS = {
     "thesis": {"batches": 4, "batch_size": 12, "test_dialogs": 100, "heldout": 200, "imitation": 100,
-               "users": "people", "asr_noise": 0.0, "agents": tuple(AGENTS)},
+               "users": "people", "asr_noise": 0.0, "agents": tuple(AGENTS), "switched_off": ("batchwise",)},
     "current": {"batches": 4, "batch_size": 50, "test_dialogs": 100, "heldout": 200, "imitation": 100,
-                "users": "generator", "asr_noise": 0.0, "agents": CURRENT_AGENTS},
+                "users": "generator", "asr_noise": 0.0, "agents": CURRENT_AGENTS, "switched_off": None},
 }
 QUICK = {"thesis": {"batch_size": 6, "test_dialogs": 30, "heldout": 60, "imitation": 30},
          "current": {"batch_size": 10, "test_dialogs": 30, "heldout": 60, "imitation": 30}}
@@ -422,7 +428,7 @@ def protocol_config(protocol: str, quick: bool = False, seed: int = 0, **overrid
                              test_dialogs=settings["test_dialogs"], heldout_commands=settings["heldout"],
                              imitation_dialogs=settings["imitation"], seed=seed, agents=tuple(settings["agents"]),
                              test_users=overrides.get("test_users") or "paraphrase", users=settings["users"],
-                             asr_noise=settings["asr_noise"])
+                             asr_noise=settings["asr_noise"], switched_off=settings["switched_off"])
 
 
 def seed_summary(results: dict) -> dict:
@@ -433,8 +439,8 @@ def seed_summary(results: dict) -> dict:
         beam = measured.get("beam", DEFAULT_BEAM)
         outcomes[name] = {"success": [float(d.success) for d in measured["test"][beam]],
                           "success_lengths": [d.length for d in measured["test"][beam] if d.success],
-                          "top1_success": [float(d.success) for d in measured["test"][1]],
-                          "top1_success_lengths": [d.length for d in measured["test"][1] if d.success],
+                          "top1_success": [float(d.success) for d in measured["test"].get(1, [])],
+                          "top1_success_lengths": [d.length for d in measured["test"].get(1, []) if d.success],
                           "recall_at_1": measured["recall"][1].tolist(), "recall_at_10": measured["recall"][10].tolist()}
     outcomes["initial-parser"] = {"recall_at_1": results["initial_recall"][1].tolist(),
                                   "recall_at_10": results["initial_recall"][10].tolist()}

@@ -15,7 +15,7 @@ from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import parser_model
 from services.simulator.experiments.commands import (AGENTS, CommandDialog, CommandDomain, CommandExperiment,
                                                       agent_beam, dialog_state, draw_goals, heldout_commands,
-                                                      play_dialog, recall, split_goals)
+                                                      play_dialog, recall, split_goals, switched_off_beam)
 from services.simulator.experiments.partial import Ledger
 from services.trainer.model_store import command_policy_model
 
@@ -141,7 +141,7 @@ def _run_agents(client, store, domain, config, run_id, concurrency, tick, timeou
                                                               parser=schedule["parser"],
                                                               policy="learn" if schedule["policy"] else ""))
         tested = {}
-        for beam_size in dict.fromkeys((beam, 1)):
+        for beam_size in dict.fromkeys((beam, *switched_off_beam(config, name))):
             sessions = [f"{agent.agent}-test{beam_size}-d{n:04d}" for n in range(len(test_draws))]
             _, tested[beam_size] = batch(agent, {"agent": name, "beam_size": beam_size}, "testing", 0, test_draws,
                                          [f"{config.seed}/test/{n}" for n in range(len(test_draws))], sessions,
