@@ -200,11 +200,16 @@ def test_cli_parse_json_and_experiment(tmp_path):
     assert beam[0]["action"] == "bring" and beam[0]["args"] == {"item": "coffee", "recipient": "robert"}
     assert set(beam[0]) >= {"logical_form", "score", "action", "args"}
     results = tmp_path / "results.json"
-    subprocess.run([sys.executable, "-m", "services.cli", "experiment", "commands", "--quick", "--batches", "1",
-                    "--batch-size", "3", "--test-dialogs", "3", "--heldout", "5", "--agents", "initial", "dialog",
-                    "--json", str(results)], capture_output=True, text=True, check=True)
-    rows = json.loads(results.read_text())["rows"]
-    assert [r["agent"] for r in rows] == ["initial", "dialog"]
+    subprocess.run([sys.executable, "-m", "services.cli", "experiment", "commands", "--protocol", "current",
+                    "--seeds", "1", "--quick", "--batches", "1", "--batch-size", "3", "--test-dialogs", "3",
+                    "--heldout", "5", "--agents", "initial", "dialog", "--json", str(results),
+                    "--report", str(tmp_path / "report")], capture_output=True, text=True, check=True)
+    document = json.loads(results.read_text())
+    rows = document["rows"]
+    assert [r["agent"] for r in rows] == ["initial", "dialog"] and document["protocol"] == "current"
+    cells = {(c["table"], c["row"], c["metric"]) for c in document["comparison"]}
+    assert ("3.2", "Dialog", "% successful dialogs") in cells and ("3.3", "None", "Recall@1") in cells
+    assert (tmp_path / "report" / "table.md").exists() and (tmp_path / "report" / "success.png").exists()
     for row in rows:
         assert set(row) >= {"agent", "success_rate", "avg_success_length", "recall_at_1", "recall_at_10"}
 

@@ -17,7 +17,7 @@ from schemas.messages import ModelVersion
 from services.trainer.command_learning import CommandDialogLog
 from tests.conftest import free_port, run_with_stalled_trainer
 
-COMMON = ["--batches", "2", "--batch-size", "6", "--test-dialogs", "5", "--heldout", "12", "--imitation", "10",
+COMMON = ["--protocol", "current", "--seeds", "1", "--batches", "2", "--batch-size", "6", "--test-dialogs", "5", "--heldout", "12", "--imitation", "10",
           "--agents", "initial", "dialog", "full", "batchwise"]
 
 

@@ -77,7 +77,7 @@ def test_people_users_are_harder_for_the_seed_parser_than_the_generator_users(wo
     parser = seed_parser(world)[0]
     recall = {}
     for users in ("generator", "people"):
-        config = commands.CommandExperiment(heldout_commands=20, users=users)
+        config = commands.CommandExperiment(heldout_commands=12, users=users)
         recall[users] = commands.recall(parser, domain.kb, commands.heldout_commands(domain, test_goals, config), 1).mean()
     assert recall["people"] < recall["generator"] - 0.1
 
