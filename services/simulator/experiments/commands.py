@@ -607,7 +607,7 @@ def run_cli(args) -> int:
         first = summaries[0]
         document = {"experiment": "commands", "complete": True, "bus": False, "config": dataclasses.asdict(config),
                     "setup": first["setup"], "rows": first["rows"], "test_dialogs": first["test_dialogs"],
-                    "per_seed": [{"seed": seed, **{k: s[k] for k in ("setup", "rows", "test_dialogs")}}
+                    "per_seed": [{"seed": seed, **{k: s[k] for k in ("setup", "rows", "test_dialogs", "outcomes")}}
                                  for seed, s in zip(seeds, summaries)]}
     document["protocol"] = args.protocol
     if summaries:
