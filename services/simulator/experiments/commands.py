@@ -619,8 +619,7 @@ def run_cli(args) -> int:
                           f"{setup['seed_pairs']} seed pairs; KTD-Q agrees with the static policy on "
                           f"{setup['imitation_agreement']:.0%} of its turns (static success "
                           f"{setup['static_success']:.2f})")
-        title = (f"Chapter 3, {args.protocol} protocol: {len(summaries)} seed(s), {config.batches} x {config.batch_size} "
-                 f"training dialogs per agent, {config.test_dialogs} test dialogs, {config.users} users")
+        title = f"Chapter 3 ({args.protocol} protocol, {config.batches} x {config.batch_size} dialogs per agent)"
         report = report_directory(args, args.run_dir or Path("runs"), "commands")
         written = write_report(report, title, cells, curves(summaries), test_lines(tests))
         console.print(comparison_markdown(cells), markup=False)
