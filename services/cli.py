@@ -12,7 +12,6 @@ from pathlib import Path
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.service import Settings, namespace
 from services.runtime.supervisor import REQUIRED_SERVICES, SERVICES
-from services.simulator.experiments.reproduce import add_protocol_arguments
 
 SERVICE_CLASSES = {
     "recorder": "services.recorder.service:RecorderService",
@@ -676,6 +675,7 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from services.simulator.experiments.protocol_options import add_protocol_arguments
     parser = argparse.ArgumentParser(prog="opal", description="opal: a dialog system that learns while it works.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -823,7 +823,6 @@ def build_parser() -> argparse.ArgumentParser:
                                    "turns what a guess would have earned there")
     hierarchical.add_argument("--ablations", action="store_true",
                               help="chapter 6 thesis protocol: also run the learned conditions without clarifications")
-    from services.simulator.experiments.reproduce import add_protocol_arguments
     add_protocol_arguments(hierarchical, seeds_default=5)
     _add_bus_arguments(hierarchical, "run the dialogs through the services (nlu, grounding, selection, policy, "
                                      "trainer, recorder) over Zenoh, in a fresh namespace unless --ns")
@@ -858,7 +857,6 @@ def build_parser() -> argparse.ArgumentParser:
         description="Chapter 3 (sections 3.6-3.7): training in batches, then test dialogs on unseen (action, "
                     "arguments) combinations; prints the Table 3.2-3.4 analogues.")
     Settings.add_arguments(commands)  # --office, --seed (the goal split and every draw), and for --bus the deployment
-    from services.simulator.experiments.reproduce import add_protocol_arguments
     add_protocol_arguments(commands, seeds_default=5)
     commands.add_argument("--batches", type=int, default=None, help="training batches (default: 4)")
     commands.add_argument("--batch-size", type=int, default=None,
@@ -955,7 +953,6 @@ def build_parser() -> argparse.ArgumentParser:
                               "surveys.csv and sessions.json")
     study_export.set_defaults(func=cmd_study_export)
 
-    from services.simulator.experiments.reproduce import add_protocol_arguments
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
     Settings.add_deployment_arguments(demo, default=None, help="key namespace of the deployment it starts "
                                                                "(default: a fresh one, demo-<time>)")

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from services.simulator.experiments.reproduce import (Comparison, add_protocol_arguments, mean_ci95, paired_p,
+from services.simulator.experiments.protocol_options import add_protocol_arguments
+from services.simulator.experiments.reproduce import (Comparison, mean_ci95, paired_p,
                                                       run_seeds, welch_p, write_report)
 
 

@@ -1,4 +1,4 @@
-"""What every chapter's reproduction shares: the protocol and seed options, seeds run side by
+"""What every chapter's reproduction shares (the options are in protocol_options.py): seeds run side by
 side in processes, intervals and the thesis' tests, and the report (thesis | ours, with plots).
 
 An experiment's results JSON carries `protocol` and `comparison`, a list of `Comparison` cells;
@@ -14,22 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-PROTOCOLS = ("thesis", "current")
-
-
-def add_protocol_arguments(parser, seeds_default: int = 5) -> None:
-    """--protocol, --seeds, --jobs and --report for an experiment's subcommand."""
-    parser.add_argument("--protocol", choices=PROTOCOLS, default="thesis",
-                        help="thesis: the thesis' protocol (batches, lengths, resets, candidates, calibration); "
-                             "current: opal's shorter settings before the reproduction, for comparison "
-                             "(default: thesis; flags given explicitly override either)")
-    parser.add_argument("--seeds", type=int, default=seeds_default,
-                        help=f"seeds from --seed on, each a full run (default: {seeds_default})")
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="seeds (and conditions) run in this many processes (default: 1)")
-    parser.add_argument("--report", type=Path, default=None,
-                        help="directory for table.md and the plots (default: <run dir>/reports/<experiment>-<protocol>)")
+from scipy import stats
 
 
 def report_directory(args, run_dir, experiment: str) -> Path:
@@ -63,7 +48,6 @@ def run_seeds(job: Callable, items: Sequence, jobs: int = 1, progress: Callable[
 
 def mean_ci95(values: Sequence[float]) -> dict:
     """The mean over seeds (or dialogs) with Student's t 95 % interval; one value has no interval."""
-    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     values = [float(v) for v in values]
     mean = float(np.mean(values)) if values else math.nan
     if len(values) < 2:
@@ -82,7 +66,6 @@ def _p(result) -> float | None:
 
 def welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:
     """Welch's two-sided t-test (chapters 5-7); None when it is undefined (fewer than 2 each, both constant)."""
-    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     if len(a) < 2 or len(b) < 2 or (np.var(a) == 0 and np.var(b) == 0):
         return None
     return _p(stats.ttest_ind(a, b, equal_var=False))
@@ -90,7 +73,6 @@ def welch_p(a: Sequence[float], b: Sequence[float]) -> float | None:
 
 def paired_p(a: Sequence[float], b: Sequence[float]) -> float | None:
     """The paired t-test (chapter 3: the same test dialogs for both agents); None when undefined."""
-    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     if len(a) != len(b):
         raise ValueError(f"paired samples differ in length: {len(a)} vs {len(b)}")
     if len(a) < 2 or np.var(np.subtract(a, b)) == 0:
@@ -135,7 +117,6 @@ def comparison_markdown(comparisons: Sequence[Comparison]) -> str:
 
 def plot_curve(per_condition: dict[str, list[list[float]]], ylabel: str, title: str, path: Path) -> Path:
     """One line per condition: the mean over seeds of each batch's value, with its 95 % band."""
-    from scipy import stats  # here, not at import: `opal`'s parser imports this module
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
