@@ -371,6 +371,8 @@ def run_condition(world, features, contexts, policy, config: PolicyExperiment, s
             if phase != "testing" and hasattr(policy, "update"):
                 policy.update([credited(d, knowledge.bank, config.query_credit) for d in dialogs])
         results[phase] = outcomes
+        if isinstance(getattr(policy, "learner", None), ReinforcePolicy):  # what the policy learned, by feature
+            results.setdefault("weights", {})[phase] = dict(zip(FEATURE_NAMES, policy.learner.theta.tolist()))
     return results
 
 
@@ -791,7 +793,9 @@ def run_cli(args) -> int:
                         test_returns=per_batch(phases, "testing", config.batch_size, config.rewards)["return"],
                         learned_dialog_length={c: phase_lengths(seeds_, config.batch_size)
                                                for c, seeds_ in phases.items() if c != "static"},
-                        welch_p_vs_static=p_values)
+                        welch_p_vs_static=p_values,
+                        policy_weights={c: [seed.get("weights", {}) for seed in seeds_] for c, seeds_ in phases.items()
+                                        if c != "static"})
         directory = report_directory(args, settings.run_dir, "oal-policy")
         document["report"] = [str(path) for path in write_report(
             directory, f"Chapter 5 ({args.protocol} protocol, {settings.world}, seeds {seeds[0]}-{seeds[-1]})",
