@@ -65,7 +65,7 @@ class PolicyExperiment:
     query_credit: float = 0.0  # > 0: credit queries with the F1 their labels add at the batch's retrain
     reset_before_training: bool = False  # the training phase starts without classifiers (l.866)
     average_gradient: bool = False  # REINFORCE steps along the batch's mean gradient, not its sum
-    learning_rate: float = LEARNING_RATE  # REINFORCE's and the actor's step size
+    learning_rate: float = LEARNING_RATE  # REINFORCE's step size (the other learners keep theirs)
     phase_streams: bool = False  # each phase's dialogs drawn from (seed, phase), so static runs the test phase only
     val_objects: float = 0.0  # > 0: a policy-val side of at most this fraction of the objects, for choosing
     report_final_batch: bool = False  # the table reports the final test batch (l.871-873), not all of them
@@ -380,7 +380,8 @@ def policy_for(condition: str, config: PolicyExperiment, learner: str = "reinfor
     """The acting policy of a condition: "static", "learned", or "-<group or feature>" (ablated)."""
     if condition == "static":
         return StaticPolicy(config.static_queries)
-    return LearnedPolicy(None if condition == "learned" else condition.lstrip("-"), learner, config.learning_rate,
+    rate = config.learning_rate if learner == "reinforce" else LEARNING_RATE  # the protocols set REINFORCE's
+    return LearnedPolicy(None if condition == "learned" else condition.lstrip("-"), learner, rate,
                          config.average_gradient)
 
 
