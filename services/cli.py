@@ -757,6 +757,10 @@ def build_parser() -> argparse.ArgumentParser:
     policy.add_argument("--select", action="store_true",
                         help="choose the learning rate and rewards: run the learned policy with each of a grid "
                              "and test it on policy_val dialogs (never policy-test); prints and writes the grid")
+    policy.add_argument("--grid-rates", default=None, metavar="A,B,...",
+                        help="--select: the learning rates to try (default: 0.01,0.03,0.1,0.3,1)")
+    policy.add_argument("--grid-rewards", default=None, metavar="C,W,Q;C,W,Q",
+                        help="--select: the rewards to try, ';'-separated (default: 200,-100,-1;100,-100,-1;200,-100,-5)")
     policy.add_argument("--query-credit", type=float, default=0.0, metavar="BETA",
                         help="add BETA x (the F1 gain of its predicate at the batch's retrain) to each query's "
                              "reward (default: 0, as in the thesis)")

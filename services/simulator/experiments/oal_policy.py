@@ -632,7 +632,7 @@ def welch_lines(rows: dict[str, list[list]]) -> tuple[dict[str, float | None], l
     return p_values, lines
 
 
-SELECT_LEARNING_RATES = (0.3, 1.0, 3.0)
+SELECT_LEARNING_RATES = (0.01, 0.03, 0.1, 0.3, 1.0)
 SELECT_REWARDS = ("200,-100,-1", "100,-100,-1", "200,-100,-5")
 
 
@@ -725,7 +725,9 @@ def run_cli(args) -> int:
     else:
         learner = args.learner if args.learner != "static" else "reinforce"
         if args.select:
-            grid = [f"grid:{rate}:{rewards}" for rate in SELECT_LEARNING_RATES for rewards in SELECT_REWARDS]
+            rates = [float(r) for r in args.grid_rates.split(",")] if args.grid_rates else SELECT_LEARNING_RATES
+            rewards_grid = args.grid_rewards.split(";") if args.grid_rewards else SELECT_REWARDS
+            grid = [f"grid:{rate}:{rewards}" for rate in rates for rewards in rewards_grid]
             conditions, job = grid, ConditionJob(settings, config, learner, test_side="policy-val")
         else:
             conditions = ["static"] if args.learner == "static" else \
