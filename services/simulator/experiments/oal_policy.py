@@ -75,10 +75,10 @@ class PolicyExperiment:
         return [("initialisation", self.init_batches), ("training", self.train_batches), ("testing", self.test_batches)]
 
 
-# The thesis' protocol (sections 5.5-5.6) and today's defaults. The thesis' learning rate and
-# rewards were chosen on policy_val dialogs (`--select`, docs/chapter5.md); the grid's figures
-# are in docs/chapter5.md and each results JSON records the values used.
-THESIS_LEARNING_RATE = 1.0
+# The thesis' protocol (sections 5.5-5.6) and today's defaults. REINFORCE's step size was chosen
+# on policy_val dialogs (`--select --grid-rates 0.03,0.1`, 30 dialogs a batch, seeds 0-1:
+# val success 0.52 against 0.32; docs/chapter5.md); the rewards are the thesis' best (l.758).
+THESIS_LEARNING_RATE = 0.03
 PROTOCOLS = {
     "current": PolicyExperiment(),
     "thesis": PolicyExperiment(
