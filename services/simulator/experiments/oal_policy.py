@@ -65,7 +65,7 @@ class PolicyExperiment:
     query_credit: float = 0.0  # > 0: credit queries with the F1 their labels add at the batch's retrain
     reset_before_training: bool = False  # the training phase starts without classifiers (l.866)
     average_gradient: bool = False  # REINFORCE steps along the batch's mean gradient, not its sum
-    learning_rate: float = LEARNING_RATE  # REINFORCE's and the actor's step size
+    learning_rate: float = LEARNING_RATE  # REINFORCE's step size (the other learners keep theirs)
     phase_streams: bool = False  # each phase's dialogs drawn from (seed, phase), so static runs the test phase only
     val_objects: float = 0.0  # > 0: a policy-val side of at most this fraction of the objects, for choosing
     report_final_batch: bool = False  # the table reports the final test batch (l.871-873), not all of them
@@ -75,10 +75,10 @@ class PolicyExperiment:
         return [("initialisation", self.init_batches), ("training", self.train_batches), ("testing", self.test_batches)]
 
 
-# The thesis' protocol (sections 5.5-5.6) and today's defaults. The thesis' learning rate and
-# rewards were chosen on policy_val dialogs (`--select`, docs/chapter5.md); the grid's figures
-# are in docs/chapter5.md and each results JSON records the values used.
-THESIS_LEARNING_RATE = 1.0
+# The thesis' protocol (sections 5.5-5.6) and today's defaults. REINFORCE's step size was chosen
+# on policy_val dialogs (`--select --grid-rates 0.03,0.1`, 30 dialogs a batch, seeds 0-1:
+# val success 0.52 against 0.32; docs/chapter5.md); the rewards are the thesis' best (l.758).
+THESIS_LEARNING_RATE = 0.03
 PROTOCOLS = {
     "current": PolicyExperiment(),
     "thesis": PolicyExperiment(
@@ -371,6 +371,8 @@ def run_condition(world, features, contexts, policy, config: PolicyExperiment, s
             if phase != "testing" and hasattr(policy, "update"):
                 policy.update([credited(d, knowledge.bank, config.query_credit) for d in dialogs])
         results[phase] = outcomes
+        if isinstance(getattr(policy, "learner", None), ReinforcePolicy):  # what the policy learned, by feature
+            results.setdefault("weights", {})[phase] = dict(zip(FEATURE_NAMES, policy.learner.theta.tolist()))
     return results
 
 
@@ -378,7 +380,8 @@ def policy_for(condition: str, config: PolicyExperiment, learner: str = "reinfor
     """The acting policy of a condition: "static", "learned", or "-<group or feature>" (ablated)."""
     if condition == "static":
         return StaticPolicy(config.static_queries)
-    return LearnedPolicy(None if condition == "learned" else condition.lstrip("-"), learner, config.learning_rate,
+    rate = config.learning_rate if learner == "reinforce" else LEARNING_RATE  # the protocols set REINFORCE's
+    return LearnedPolicy(None if condition == "learned" else condition.lstrip("-"), learner, rate,
                          config.average_gradient)
 
 
@@ -629,7 +632,7 @@ def welch_lines(rows: dict[str, list[list]]) -> tuple[dict[str, float | None], l
     return p_values, lines
 
 
-SELECT_LEARNING_RATES = (0.3, 1.0, 3.0)
+SELECT_LEARNING_RATES = (0.01, 0.03, 0.1, 0.3, 1.0)
 SELECT_REWARDS = ("200,-100,-1", "100,-100,-1", "200,-100,-5")
 
 
@@ -722,7 +725,9 @@ def run_cli(args) -> int:
     else:
         learner = args.learner if args.learner != "static" else "reinforce"
         if args.select:
-            grid = [f"grid:{rate}:{rewards}" for rate in SELECT_LEARNING_RATES for rewards in SELECT_REWARDS]
+            rates = [float(r) for r in args.grid_rates.split(",")] if args.grid_rates else SELECT_LEARNING_RATES
+            rewards_grid = args.grid_rewards.split(";") if args.grid_rewards else SELECT_REWARDS
+            grid = [f"grid:{rate}:{rewards}" for rate in rates for rewards in rewards_grid]
             conditions, job = grid, ConditionJob(settings, config, learner, test_side="policy-val")
         else:
             conditions = ["static"] if args.learner == "static" else \
@@ -791,7 +796,9 @@ def run_cli(args) -> int:
                         test_returns=per_batch(phases, "testing", config.batch_size, config.rewards)["return"],
                         learned_dialog_length={c: phase_lengths(seeds_, config.batch_size)
                                                for c, seeds_ in phases.items() if c != "static"},
-                        welch_p_vs_static=p_values)
+                        welch_p_vs_static=p_values,
+                        policy_weights={c: [seed.get("weights", {}) for seed in seeds_] for c, seeds_ in phases.items()
+                                        if c != "static"})
         directory = report_directory(args, settings.run_dir, "oal-policy")
         document["report"] = [str(path) for path in write_report(
             directory, f"Chapter 5 ({args.protocol} protocol, {settings.world}, seeds {seeds[0]}-{seeds[-1]})",
