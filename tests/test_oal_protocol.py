@@ -228,3 +228,22 @@ def test_choosing_on_policy_val_never_draws_a_policy_test_dialog(world, monkeypa
     assert sum(row["chosen"] for row in selection) == 1
     chosen = next(row for row in selection if row["chosen"])
     assert chosen["val_success"]["mean"] == max(row["val_success"]["mean"] for row in selection)
+
+
+def test_the_command_writes_table_5_1_cells_over_seeds_and_the_report(tmp_path, capsys):
+    from services.cli import main
+    results = tmp_path / "oal.json"
+    assert main(["experiment", "oal-policy", "--seeds", "2", "--conditions", "learned,static", "--n-objects", "300",
+                 "--extractor", "handcrafted", "--cache-dir", str(tmp_path / "cache"), "--batch-size", "2",
+                 "--batches", "1", "1", "2", "--run-dir", str(tmp_path / "run"), "--json", str(results)]) == 0
+    document = json.loads(results.read_text())
+    assert document["protocol"] == "thesis"
+    cells = {(c["table"], c["row"], c["metric"]): c for c in document["comparison"]}
+    assert cells[("5.1", "learned", "success")]["thesis"] == 0.44
+    assert cells[("5.1", "static", "success")]["thesis"] == 0.29
+    static_length = cells[("5.1", "static", "dialog length")]["ours"]
+    assert static_length["n"] == 2 and static_length["values"] == [16.0, 16.0]  # 15 queries, then the guess
+    report = tmp_path / "run" / "reports" / "oal-policy-thesis"
+    assert "| 5.1 | learned | success | 0.44 |" in (report / "table.md").read_text()
+    assert (report / "success.png").exists() and (report / "dialog_length.png").exists()
+    assert f"report: {report / 'table.md'}" in capsys.readouterr().out

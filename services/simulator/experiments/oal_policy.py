@@ -805,6 +805,7 @@ def run_cli(args) -> int:
             cells, curves, tests)]
         for line in tests:
             print(line)
+        print(f"report: {', '.join(document['report'])}")
     if args.bus:
         document["progress"] = progress
     if gave_up is not None:
