@@ -181,7 +181,12 @@ class ClassifierBank:
 
     def predict(self, predicate: str, X: np.ndarray) -> np.ndarray:
         """d(p, o) in {-1, 1}."""
-        return np.where(self.decision_function(predicate, X) >= 0, 1, -1)
+        return self.decision_of(self.decision_function(predicate, X))
+
+    @staticmethod
+    def decision_of(margins: np.ndarray) -> np.ndarray:
+        """d(p, o) from margins already computed."""
+        return np.where(margins >= 0, 1, -1)
 
     def kappa(self, predicate: str) -> float:
         model = self.models.get(predicate)

@@ -43,27 +43,28 @@ def ground(understanding: Understanding, bank: ClassifierBank, features: np.ndar
     best = np.flatnonzero(scores == scores.max())
     guess = state.test_objects[int(turn_rng(state.seed, state.turn, "guess").choice(best))]
     trained = [p for p in state.description if bank.kappa(p) > 0]
-    votes = sum((bank.predict(p, test) for p in trained), np.zeros(len(test)))
+    margins = {p: bank.decision_function(p, test) for p in trained}  # once: votes, agreement and p_best/p_sec
+    decisions = {p: bank.decision_of(m) for p, m in margins.items()}
+    votes = sum((decisions[p] for p in trained), np.zeros(len(test)))
     most_confident = sorted(trained, key=bank.kappa, reverse=True)[:2]
-    top_two_agree = len(most_confident) == 2 and len({int(np.argmax(bank.decision_function(p, test)))
-                                                      for p in most_confident}) == 1
-    best_decisions, second_decisions = ([float(d) for d in bank.predict(p, test)] if p else []
+    top_two_agree = len(most_confident) == 2 and len({int(np.argmax(margins[p])) for p in most_confident}) == 1
+    best_decisions, second_decisions = ([float(d) for d in decisions[p]] if p else []
                                         for p in (most_confident + [None, None])[:2])  # p_best, p_sec
     heard = bank.predicates + [p for p in state.description if p not in bank]
+    train, train_key = features[state.train_objects], tuple(state.train_objects)
     neighbours = None
     infos = []
     for predicate in heard:
         model = bank.models.get(predicate)
         usage = bank.usage.get(predicate, Usage())
-        depends = (model, usage, bank.dialogs, tuple(state.train_objects))
+        depends = (model, usage, bank.dialogs, train_key)
         if known is not None and predicate in known and known[predicate][0] is model \
                 and known[predicate][1:-1] == depends[1:]:
             infos.append(known[predicate][-1])
             continue
         if neighbours is None and index is not None:
             neighbours = index.neighbours(state.train_objects, NEIGHBOURS)
-        infos.append(describe_predicate(predicate, model, usage, bank, features[state.train_objects],
-                                        state.train_objects, neighbours))
+        infos.append(describe_predicate(predicate, model, usage, bank, train, state.train_objects, neighbours))
         if known is not None:
             known[predicate] = (*depends, infos[-1])
     density = index.density(state.train_objects) if index is not None else np.zeros(len(state.train_objects))
