@@ -72,13 +72,13 @@ def main() -> int:
     at_once = success_rate(world, user, knowledge, 0, pools, config, args.seed, args.dialogs, undo=True)
     asking = success_rate(world, user, knowledge, config.static_queries, pools, config, args.seed, args.dialogs,
                           undo=True)
-    rewards = config.rewards
+    rewards, asked = config.rewards, config.static_queries
     within = asking - at_once
     result = {"warmup_dialogs": args.warmup, "dialogs_per_arm": args.dialogs, "seed": args.seed,
               "success_without_classifiers": cold, "success_guessing_at_once": at_once,
-              "success_asking_15": asking, "within_dialog_gain_of_15_queries": within,
+              f"success_asking_{asked}": asking, f"within_dialog_gain_of_{asked}_queries": within,
               "later_gain_of_the_warmup_labels": at_once - cold,
-              "return_gain_of_15_queries": within * (rewards.correct - rewards.wrong) + 15 * rewards.query}
+              f"return_gain_of_{asked}_queries": within * (rewards.correct - rewards.wrong) + asked * rewards.query}
     print(json.dumps(result, indent=2))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))

@@ -41,6 +41,7 @@ from services.selection.neighbours import ObjectIndex
 from services.simulator.experiments.oal_rounds import DialogPlan
 from services.simulator.experiments.oal_rounds import run_dialog as run_bus_dialog
 from services.simulator.experiments.partial import GaveUp, Ledger, partial_fields, write_results
+from services.simulator.experiments.reproduce import welch_p
 from services.simulator.users import SimulatedUser
 from services.trainer.model_store import policy_model
 
@@ -421,9 +422,7 @@ def table_rows(by_seed: dict[str, list[list[tuple[bool, int]]]]) -> list[dict]:
     for condition, seeds in by_seed.items():
         pooled = [outcome for outcomes in seeds for outcome in outcomes]
         successes = [float(s) for s, _ in pooled]
-        p = None
-        if condition != "static" and static and (np.var(successes) > 0 or np.var(static) > 0):
-            p = float(stats.ttest_ind(successes, static, equal_var=False).pvalue)
+        p = welch_p(successes, static) if condition != "static" and static else None
         rows.append({"policy": condition, **summarise(pooled), "p_vs_static": p,
                      "success_by_seed": [float(np.mean([s for s, _ in outcomes])) for outcomes in seeds]})
     return rows
@@ -616,19 +615,17 @@ def comparisons(rows: dict[str, list[list]]) -> list:
     return cells
 
 
-def welch_lines(rows: dict[str, list[list]]) -> tuple[dict[str, float | None], list[str]]:
-    """Welch's t-test of each condition's success against static over the reported dialogs of all seeds."""
-    from services.simulator.experiments.reproduce import welch_p
-    static = [float(s) for outcomes in rows.get("static", []) for s, _ in outcomes]
+def welch_lines(rows: list[dict]) -> tuple[dict[str, float | None], list[str]]:
+    """`table_rows`' Welch tests of each condition's success against static (over the reported
+    dialogs of all seeds), and a line saying each."""
+    static = next((row for row in rows if row["policy"] == "static"), None)
     p_values, lines = {}, []
-    for condition, seeds in rows.items():
-        if condition == "static" or not static:
+    for row in rows:
+        if static is None or row is static:
             continue
-        successes = [float(s) for outcomes in seeds for s, _ in outcomes]
-        p_values[condition] = welch_p(successes, static)
-        p = p_values[condition]
-        lines.append(f"Welch's t-test, success of {condition} vs static over the reported dialogs "
-                     f"({len(successes)} vs {len(static)}): p = {'undefined' if p is None else f'{p:.4g}'}")
+        p = p_values[row["policy"]] = row["p_vs_static"]
+        lines.append(f"Welch's t-test, success of {row['policy']} vs static over the reported dialogs "
+                     f"({row['dialogs']} vs {static['dialogs']}): p = {'undefined' if p is None else f'{p:.4g}'}")
     return p_values, lines
 
 
@@ -745,7 +742,8 @@ def run_cli(args) -> int:
         else:
             for (condition, _), result in zip(items, results):
                 phases.setdefault(condition, []).append(result)
-            rows = table_rows(reported(phases, config))
+            reported_rows = reported(phases, config)
+            rows = table_rows(reported_rows)
     wall_s = time.monotonic() - started
     if selection is not None:
         table = Table(title=f"Choosing the learning rate and rewards on policy_val (final val batch), {settings.world}")
@@ -787,13 +785,13 @@ def run_cli(args) -> int:
     if selection is not None:
         document["selection"] = selection
     if phases:
-        reported_rows = reported(phases, config)
-        p_values, tests = welch_lines(reported_rows)
+        p_values, tests = welch_lines(rows)
         cells = comparisons(reported_rows)
-        curves = per_batch(phases, "testing", config.batch_size)
+        curves = per_batch(phases, "testing", config.batch_size, config.rewards)
+        test_returns = curves.pop("return")  # in the JSON, not among the plots
         document.update(comparison=[dataclasses.asdict(c) for c in cells], curves=curves,
                         training_curves=per_batch(phases, "training", config.batch_size, config.rewards),
-                        test_returns=per_batch(phases, "testing", config.batch_size, config.rewards)["return"],
+                        test_returns=test_returns,
                         learned_dialog_length={c: phase_lengths(seeds_, config.batch_size)
                                                for c, seeds_ in phases.items() if c != "static"},
                         welch_p_vs_static=p_values,
