@@ -494,19 +494,15 @@ class SeedRuns:
     labels: np.ndarray
     sensitive: tuple[int, ...]
     configs: dict  # noise (bool) -> HierarchicalExperiment (its seed is the run's)
+    pools: dict  # seed -> its split's pools (section 6.5.1)
+    pretrained: dict  # seed -> its pretrained classifier (`pretrain_seed`), shared by the seed's conditions
 
 
-_PRETRAINED: dict[tuple, Pretrained] = {}  # per process: one pretraining per seed and classifier
-
-
-def pretrained_for(shared: SeedRuns, config: HierarchicalExperiment, pools) -> Pretrained:
-    key = (config.seed, config.classifier, config.calibration, config.attributes_per_split, config.max_prevalence,
-           config.split_fractions, shared.sensitive, id(shared.labels))
-    if key not in _PRETRAINED:
-        _PRETRAINED.clear()  # keep one: the seeds of a process come one after another
-        _PRETRAINED[key] = pretrain(shared.features, shared.labels, pools, config.classifier,
-                                    calibration=config.calibration)
-    return _PRETRAINED[key]
+def pretrain_seed(shared: SeedRuns, seed: int) -> Pretrained:
+    """A seed's pretraining phase (section 6.5.2); answer noise does not change it."""
+    config = shared.configs[False]
+    return pretrain(shared.features, shared.labels, shared.pools[seed], config.classifier,
+                    calibration=config.calibration)
 
 
 def split_report(labels: np.ndarray, attributes: dict, pools: dict, names: list[str], active_images: int) -> dict:
@@ -525,15 +521,14 @@ def split_report(labels: np.ndarray, attributes: dict, pools: dict, names: list[
 
 
 def run_seed_condition(shared: SeedRuns, item: tuple[int, Condition, bool]) -> dict:
-    """One seed of one condition: the seed's split (section 6.5.1), pretraining (once per seed in a
-    process), the phases with the reward choice (`run_condition_choosing_rewards`)."""
+    """One seed of one condition: on the seed's split and pretrained classifier, the phases with
+    the reward choice (`run_condition_choosing_rewards`)."""
     import time
     from dataclasses import replace
     started, cpu = time.monotonic(), time.process_time()
     seed, condition, noise = item
     config = replace(shared.configs[noise], seed=seed)
-    _, pools = config.split(shared.labels, list(shared.sensitive))
-    pretrained = pretrained_for(shared, config, pools)
+    pools, pretrained = shared.pools[seed], shared.pretrained[seed]
     results, choice = run_condition_choosing_rewards(shared.world, shared.features, shared.labels, pools, pretrained,
                                                      config, condition)
     learning = {phase: [batch_row(condition, batch) for batch in results[phase]]
@@ -698,7 +693,11 @@ def run_cli(args) -> int:
         total_ran = total if gave_up is None else sum(len(b.ended) for b in gave_up.ledger.batches)
     else:
         items = [(seed, c, noise) for seed in seeds for c, noise in runs]
-        job = partial(run_seed_condition, SeedRuns(world, features, labels, tuple(sensitive), configs))
+        shared = SeedRuns(world, features, labels, tuple(sensitive), configs,
+                          {seed: splits[seed]["pools"] for seed in seeds}, {})
+        with progress_bar(total=len(seeds), desc="pretraining (seeds)", unit="seed", file=sys.stderr) as bar:
+            pretrained = run_seeds(partial(pretrain_seed, shared), seeds, args.jobs, lambda: bar.update(1))
+        job = partial(run_seed_condition, replace(shared, pretrained=dict(zip(seeds, pretrained))))
         with progress_bar(total=len(items), desc="runs (seed x condition)", unit="run", file=sys.stderr) as bar:
             seed_results = run_seeds(job, items, args.jobs, lambda: bar.update(1))
         for result in seed_results:
