@@ -35,7 +35,6 @@ def logsumexp(a: np.ndarray, axis: int | None = None) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     axes = tuple(range(a.ndim)) if axis is None else axis
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        fallback = np.log(np.sum(np.exp(a), axis=axes, keepdims=True))
         a_max = np.max(a, axis=axes, keepdims=True)
         maxima = a == a_max
         count = np.sum(maxima.astype(a.dtype), axis=axes, keepdims=True, dtype=a.dtype)
@@ -43,7 +42,10 @@ def logsumexp(a: np.ndarray, axis: int | None = None) -> np.ndarray:
         total = np.sum(shifted, axis=axes, keepdims=True, dtype=shifted.dtype)
         total = np.where(total == 0, total, total / count)
         out = np.log1p(total) + np.log(count) + a_max
-    out = np.squeeze(np.where(np.isfinite(out), out, fallback), axis=axes)
+        finite = np.isfinite(out)
+        if not finite.all():  # scipy's fallback for infinite and nan maxima
+            out = np.where(finite, out, np.log(np.sum(np.exp(a), axis=axes, keepdims=True)))
+    out = np.squeeze(out, axis=axes)
     return out[()] if out.ndim == 0 else out
 
 

@@ -124,8 +124,8 @@ class QActorCritic:
     def update(self, rows: np.ndarray, chosen: int, reward: float, next_rows: np.ndarray | None) -> float:
         """One transition; returns the advantage A(s, a)."""
         following = self.value(next_rows)
-        advantage = reward + self.gamma * following - self.value(rows)
         pi = self.probabilities(rows)
+        advantage = reward + self.gamma * following - float(pi @ self.critic.values(rows))  # V(s) = sum pi Q
         self.theta += self.actor_rate * advantage * (rows[chosen] - pi @ rows)  # grad log pi(a | s)
         self.critic.fit(rows[chosen], reward + self.gamma * following)
         return advantage

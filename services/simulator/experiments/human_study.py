@@ -196,7 +196,7 @@ def run_cli(args) -> int:
 
     protocol = PROTOCOLS[args.protocol]
     settings = Settings.from_args(args)
-    requested = Condition(args.decision, args.clarification, args.al)
+    requested = Condition(args.decision or "static", args.clarification or "static", args.al or "static")
     config = experiment_config(protocol, args.batches, args.batch_size or (20 if args.quick else 100),
                                epochs=10 if args.quick else 30)
     spec = HumanStudySpec(settings.world, settings.n_objects, settings.extractor, str(Path(settings.cache_dir).resolve()),
