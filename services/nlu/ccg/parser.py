@@ -38,6 +38,8 @@ DEFAULT_ENCODER = object()  # the process-wide MiniLM encoder
 def default_encoder():
     from services.grounding.text_encoder import TextEncoder
     return TextEncoder()
+
+
 @cache
 def shared_lexicon(world: OfficeWorld, encoder) -> Lexicon:
     """One lexicon per building and encoder: it depends on nothing else, and its candidate
@@ -160,14 +162,13 @@ class SemanticParser:
                 for split in range(start + 1, end):
                     for left_category, lefts in chart[(start, split)].items():
                         for right_category, rights in chart[(split, end)].items():
-                            if not (left_category is SKIP or right_category is SKIP  # skips are SKIP itself
-                                    or combine(left_category, right_category)):
+                            skips = left_category is SKIP or right_category is SKIP  # skips are SKIP itself
+                            rule = None if skips else combine(left_category, right_category)
+                            if not (skips or rule):
                                 continue
-                            for left in lefts:
+                            for left in lefts:  # a cell's items are grouped by category: one rule for all
                                 for right in rights:
-                                    combined = self._combine(left, right)
-                                    if combined is not None:
-                                        _keep(best, combined)
+                                    _keep(best, self._combine(left, right, rule))
                 cell = sorted(best.values(), key=lambda item: -item.score)
                 grouped: dict[Category, list[Item]] = {}
                 for item in cell if length == 1 else cell[:self.cell_size]:
@@ -179,15 +180,14 @@ class SemanticParser:
             best_per_meaning.setdefault(item.logical_form, item)
         return list(best_per_meaning.values())
 
-    def _combine(self, left: Item, right: Item) -> Item | None:
+    def _combine(self, left: Item, right: Item, rule: tuple[Category, str] | None) -> Item:
+        """The item of two adjacent ones: a skip keeps the other; otherwise `rule`, their
+        categories' combination (`combine`)."""
         leaves, score = (left, right), left.score + right.score
         if right.category is SKIP:
             return Item(left.category, left.meaning, leaves, score)
         if left.category is SKIP:
             return Item(right.category, right.meaning, leaves, score)
-        rule = combine(left.category, right.category)
-        if rule is None:
-            return None
         result, function = rule
         func, arg = (left.meaning, right.meaning) if function == "left" else (right.meaning, left.meaning)
         key = (func.text, arg.text)

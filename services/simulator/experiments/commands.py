@@ -27,7 +27,7 @@ from services.grounding.command_grounding import ground_command
 from services.grounding.command_wire import act_of
 from services.grounding.his_belief import Act, GoalSpace
 from services.grounding.knowledge_base import KnowledgeBase
-from services.nlu.ccg.parser import SemanticParser
+from services.nlu.ccg.parser import SemanticParser, shared_lexicon
 from services.nlu.ccg.training import retrain
 from services.nlu.command_parser import seed_parser, understand_command
 from services.policy.command_decide import decide_command
@@ -87,7 +87,7 @@ class CommandDomain:
         as another word the users or the seed lexicon know."""
         if config.asr_noise <= 0:
             return None
-        lexicon = SemanticParser(self.world, encoder=None).lexicon.seed_words
+        lexicon = shared_lexicon(self.world, None).seed_words
         return RecognitionNoise(config.asr_noise, generator_words(self.world) | people_words("train") | lexicon)
 
 
