@@ -654,18 +654,27 @@ def _add_edge_arguments(parser: argparse.ArgumentParser) -> None:
     Settings.add_office_argument(elsewhere)
 
 
+def _rewards(text: str) -> tuple[float, float, float]:
+    """"200,-100,-1" -> (200, -100, -1): a correct guess, a wrong one, a question."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected correct,wrong,per-question")
+    return values
+
+
 def _reward_grid(text: str) -> tuple[tuple[float, float, float], ...]:
-    """"20,-20,-1;20,-20,-0.5" -> ((20, -20, -1), (20, -20, -0.5)): chapter 6's rewards to choose from."""
-    grid = []
-    for triple in filter(None, text.split(";")):
-        try:
-            values = tuple(float(v) for v in triple.split(","))
-        except ValueError:
-            values = ()
-        if len(values) != 3:
-            raise argparse.ArgumentTypeError(f"{triple!r}: expected correct,wrong,per-question")
-        grid.append(values)
-    return tuple(grid)
+    """"20,-20,-1;20,-20,-0.5" -> ((20, -20, -1), (20, -20, -0.5)): rewards to choose from."""
+    return tuple(_rewards(triple) for triple in filter(None, text.split(";")))
+
+
+def _numbers(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated numbers") from None
 
 
 def _positive_int(text: str) -> int:
@@ -766,14 +775,14 @@ def build_parser() -> argparse.ArgumentParser:
                              "(thesis: on, l.757; current: off)")
     policy.add_argument("--learning-rate", type=float, default=None,
                         help="REINFORCE's step size (thesis: chosen on policy_val, see docs/chapter5.md)")
-    policy.add_argument("--rewards", default=None, metavar="CORRECT,WRONG,QUERY",
+    policy.add_argument("--rewards", type=_rewards, default=None, metavar="CORRECT,WRONG,QUERY",
                         help="rewards of a correct guess, a wrong one and a query (default: 200,-100,-1, l.758)")
     policy.add_argument("--select", action="store_true",
                         help="choose the learning rate and rewards: run the learned policy with each of a grid "
                              "and test it on policy_val dialogs (never policy-test); prints and writes the grid")
-    policy.add_argument("--grid-rates", default=None, metavar="A,B,...",
+    policy.add_argument("--grid-rates", type=_numbers, default=None, metavar="A,B,...",
                         help="--select: the learning rates to try (default: 0.01,0.03,0.1,0.3,1)")
-    policy.add_argument("--grid-rewards", default=None, metavar="C,W,Q;C,W,Q",
+    policy.add_argument("--grid-rewards", type=_reward_grid, default=None, metavar="C,W,Q;C,W,Q",
                         help="--select: the rewards to try, ';'-separated (default: 200,-100,-1;100,-100,-1;200,-100,-5)")
     policy.add_argument("--query-credit", type=float, default=0.0, metavar="BETA",
                         help="add BETA x (the F1 gain of its predicate at the batch's retrain) to each query's "

@@ -217,7 +217,7 @@ def test_choosing_on_policy_val_never_draws_a_policy_test_dialog(world, monkeypa
         return {**split, "policy-test": {pool: np.zeros(0, dtype=int) for pool in split["policy-test"]}}
     monkeypatch.setattr(oal_policy, "split_by_predicates", without_test)
     monkeypatch.setattr(oal_policy, "SELECT_LEARNING_RATES", (0.5, 2.0))
-    monkeypatch.setattr(oal_policy, "SELECT_REWARDS", ("200,-100,-1",))
+    monkeypatch.setattr(oal_policy, "SELECT_REWARDS", ((200, -100, -1),))
     from services.cli import main
     results = tmp_path / "select.json"
     assert main(["experiment", "oal-policy", "--select", "--seeds", "1", "--n-objects", "300",
@@ -247,3 +247,17 @@ def test_the_command_writes_table_5_1_cells_over_seeds_and_the_report(tmp_path, 
     assert "| 5.1 | learned | success | 0.44 |" in (report / "table.md").read_text()
     assert (report / "success.png").exists() and (report / "dialog_length.png").exists()
     assert f"report: {report / 'table.md'}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flags, message", [(["--rewards", "200,-100"], "expected correct,wrong,per-question"),
+                                            (["--grid-rewards", "200,-100,-1;5"], "expected correct,wrong,per-question"),
+                                            (["--grid-rates", "0.1,x"], "expected comma-separated numbers")])
+def test_malformed_rewards_and_rates_are_refused_by_the_parser(flags, message, capsys):
+    from services.cli import build_parser
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["experiment", "oal-policy", *flags])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+    parsed = build_parser().parse_args(["experiment", "oal-policy", "--rewards", "200,-100,-1",
+                                        "--grid-rewards", "1,2,3;4,5,6", "--grid-rates", "0.1,1"])
+    assert (parsed.rewards, parsed.grid_rewards, parsed.grid_rates) == ((200, -100, -1), ((1, 2, 3), (4, 5, 6)),
+                                                                      (0.1, 1))

@@ -630,7 +630,7 @@ def welch_lines(rows: list[dict]) -> tuple[dict[str, float | None], list[str]]:
 
 
 SELECT_LEARNING_RATES = (0.01, 0.03, 0.1, 0.3, 1.0)
-SELECT_REWARDS = ("200,-100,-1", "100,-100,-1", "200,-100,-5")
+SELECT_REWARDS = ((200, -100, -1), (100, -100, -1), (200, -100, -5))
 
 
 def selection_rows(grid: list[str], results: list[dict], seeds: list[int], size: int) -> list[dict]:
@@ -659,7 +659,7 @@ def config_from_args(args) -> PolicyExperiment:
         config = dataclasses.replace(config, batch_size=20, **shorter)
     overrides = {"batch_size": args.batch_size, "static_queries": args.static_queries,
                  "retrain_in_dialog": args.retrain_in_dialog, "learning_rate": args.learning_rate,
-                 "rewards": parse_rewards(args.rewards) if args.rewards else None}
+                 "rewards": Rewards(*args.rewards) if args.rewards else None}
     if args.batches:
         overrides.update(init_batches=args.batches[0], train_batches=args.batches[1], test_batches=args.batches[2])
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
@@ -722,9 +722,9 @@ def run_cli(args) -> int:
     else:
         learner = args.learner if args.learner != "static" else "reinforce"
         if args.select:
-            rates = [float(r) for r in args.grid_rates.split(",")] if args.grid_rates else SELECT_LEARNING_RATES
-            rewards_grid = args.grid_rewards.split(";") if args.grid_rewards else SELECT_REWARDS
-            grid = [f"grid:{rate}:{rewards}" for rate in rates for rewards in rewards_grid]
+            rates = args.grid_rates or SELECT_LEARNING_RATES
+            grid = [f"grid:{rate}:{','.join(map(str, rewards))}" for rate in rates
+                    for rewards in args.grid_rewards or SELECT_REWARDS]
             conditions, job = grid, ConditionJob(settings, config, learner, test_side="policy-val")
         else:
             conditions = ["static"] if args.learner == "static" else \
