@@ -99,3 +99,13 @@ def test_the_sign_of_the_advantage_r_plus_v_next_minus_v_moves_the_actor():
         following = learner.value(arms[1:])  # V(s'): over the actions available next
         assert learner.update(arms, 2, -following + value + sign, arms[1:]) == pytest.approx(sign)
         assert np.sign(learner.probabilities(arms)[2] - 1 / 3) == sign
+
+
+def test_a3c_samples_pi_in_training_and_takes_its_most_likely_action_when_greedy():
+    from services.policy.actor_critic import QActorCritic
+    learner = QActorCritic(3, seed=0)
+    learner.theta = np.array([0.0, 0.4, 0.2])  # pi = (0.26, 0.39, 0.32)
+    rows, rng = np.eye(3), np.random.default_rng(0)
+    sampled = {learner.act(rows, rng) for _ in range(200)}
+    assert sampled == {0, 1, 2}
+    assert {learner.act(rows, rng, greedy=True) for _ in range(20)} == {1}

@@ -26,7 +26,9 @@ def test_a_level_learns_from_its_carried_out_turns_with_the_rewards_until_its_ne
 
 def test_a_frozen_level_records_nothing_and_a3c_learns_from_the_semi_mdp_transitions():
     frozen = LevelLearner("a3c", dim=2, training=False)
-    frozen.choose(np.ones((2, 2)), 0, np.random.default_rng(0))
+    frozen.learner.theta = np.array([0.1, 0.0])
+    rows = np.array([[0.0, 1.0], [1.0, 0.0]])  # pi = (0.48, 0.52): tested, a frozen A3C level takes row 1 every time
+    assert {frozen.choose(rows, 0, np.random.default_rng(seed)) for seed in range(20)} == {1}
     frozen.executed()
     frozen.end_dialog([20.0])
     assert frozen.update() == 0

@@ -88,7 +88,7 @@ def test_neural_q_saves_a_state_dict(tmp_path):
     assert np.allclose(other.values(actions(0)), learner.values(actions(0)))
 
 
-def test_neural_q_is_torchs_network_and_sgd_step_computed_in_numpy():
+def test_neural_q_is_torchs_network_and_huber_sgd_step_computed_in_numpy():
     import torch
     from torch import nn
     from services.policy.neural_q import NeuralQ
@@ -100,10 +100,25 @@ def test_neural_q_is_torchs_network_and_sgd_step_computed_in_numpy():
     for row, y in zip(rows, (1.0, -2.0, 0.5, 3.0, -1.0)):
         expected = reference(torch.as_tensor(rows)).squeeze(-1).detach().numpy()
         assert learner.values(rows) == pytest.approx(expected, abs=1e-5)
-        loss = (reference(torch.as_tensor(row)).squeeze() - y) ** 2
+        # (Q - y)^2 with the error clipped to [-1, 1] in the gradient: twice torch's Huber loss (delta 1)
+        loss = 2 * nn.functional.huber_loss(reference(torch.as_tensor(row)).squeeze(), torch.tensor(y), delta=1.0)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
         learner.fit(row, y)
     for ours, theirs in zip(learner.parameters(), reference.parameters(), strict=True):
         assert ours == pytest.approx(theirs.detach().numpy(), abs=1e-5)
+
+
+def test_neural_q_steps_are_bounded_so_a_far_target_does_not_overflow():
+    from services.policy.neural_q import NeuralQ
+    learner = NeuralQ(3, hidden=100, learning_rate=0.05, gamma=1.0, seed=0)
+    row = np.array([1.0, 2.0, -1.0], dtype=np.float32)
+    before = float(learner.values(row))
+    learner.fit(row, 1e30)  # a squared-loss step towards this overflows float32
+    assert np.all([np.isfinite(p).all() for p in learner.parameters()])
+    moved = float(learner.values(row)) - before
+    assert 0 < moved < 10
+    for _ in range(2000):  # bootstrapping on itself with gamma = 1: Q(s) <- 1 + Q(s) grows, but stays finite
+        learner.update(row, 1.0, row[None, :])
+    assert np.isfinite(learner.values(row))

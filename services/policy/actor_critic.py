@@ -112,7 +112,10 @@ class QActorCritic:
     def probabilities(self, rows: np.ndarray) -> np.ndarray:
         return _softmax(rows @ self.theta)
 
-    def act(self, rows: np.ndarray, rng: np.random.Generator) -> int:
+    def act(self, rows: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> int:
+        """A sample of pi(. | s) in training; its most likely action when greedy (validation and testing, l.1094)."""
+        if greedy:
+            return int(np.argmax(rows @ self.theta))
         return int(rng.choice(len(rows), p=self.probabilities(rows)))
 
     def value(self, rows: np.ndarray | None) -> float:

@@ -1,7 +1,8 @@
 """Chapter 6's learned hierarchical policy (sections 6.4.4-6.4.5): three policies, each a
-Q-learning network (one hidden layer of 100, epsilon = 0.1 in training, greedy in testing) or
-A3C's linear-softmax actor theta^T phi(s, a) with a critic network like the Q-learner's and the
-advantage r + V(s') - V(s) (alpha = 0.01), gamma = 1, over one row phi(s, a) per available action:
+Q-learning network (one hidden layer of 100, epsilon = 0.1 in training) or A3C's linear-softmax
+actor theta^T phi(s, a) (sampled in training) with a critic network like the Q-learner's and the
+advantage r + V(s') - V(s) (alpha = 0.01), gamma = 1; both act greedily in validation and testing
+(l.1094), over one row phi(s, a) per available action:
   pi_C   a row per attribute not yet clarified: the clarification features (6.4.6)
   pi_AL  a row per query of the reduced active-learning space (6.4.7)
   pi_D   the decision features (6.4.8) in the block of guess, a*_C or a*_AL
@@ -59,10 +60,8 @@ class LevelLearner:
         """The chosen row (rows: the available actions' phi(s, a)); held until `executed`."""
         if imitate is not None:
             chosen = imitate
-        elif self.kind == "q":
+        else:  # greedy in the policy validation and testing phases (l.1094), for Q and A3C alike
             chosen = self.learner.act(rows, rng, greedy=not self.training)
-        else:
-            chosen = self.learner.act(rows, rng)
         self.pending = Step(turn, rows, chosen)
         return chosen
 

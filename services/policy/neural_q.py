@@ -2,7 +2,9 @@
 
   Q(s, a) = w2^T ReLU(W1 f(s, a) + b1) + b2          one hidden layer (100 units)
   y       = r + gamma * max_b Q(s', b)                (r at a terminal transition)
-  minimise (y - Q(s, a))^2 by one SGD step per transition, y held fixed (semi-gradient)
+  minimise (y - Q(s, a))^2 by one SGD step per transition, y held fixed (semi-gradient), the
+  error clipped to [-1, 1] in the gradient (DQN's Huber loss, Mnih et al. 2015): with gamma = 1
+  a bootstrapped target can run away, and an unclipped step then overflows float32
 Actions epsilon-greedily (epsilon = 0.1 in training, 0 - greedy - in testing). A transition
 is (f(s, a), r, F(s')) with F(s') the rows of the actions available in s' (None if terminal),
 as for the linear learners.
@@ -52,12 +54,12 @@ class NeuralQ:
 
     def fit(self, features: np.ndarray, y: float) -> float:
         """One SGD step of Q(s, a) (features: its row) towards y; returns y - Q(s, a) before it.
-        The gradient of (Q - y)^2 by backpropagation through the one hidden layer."""
+        The gradient of (Q - y)^2, the error clipped to [-1, 1], by backpropagation through the one hidden layer."""
         x = np.asarray(features, dtype=np.float32)
         pre = self.w1 @ x + self.b1
         hidden = np.maximum(pre, 0.0)
         q = float(hidden @ self.w2[0] + self.b2[0])
-        d_q = np.float32(2.0 * (q - y))
+        d_q = np.float32(2.0 * np.clip(q - y, -1.0, 1.0))
         d_pre = d_q * self.w2[0] * (pre > 0)  # before w2 changes
         step = self.learning_rate
         self.w2 -= step * d_q * hidden[None, :]
