@@ -10,7 +10,11 @@ both on the same dialogs:
            undone after it), after `--warmup` static dialogs built them;
   later    success of guessing at once after the warm-up dialogs minus that without classifiers.
 
-    python bench/oal_query_value.py [--warmup 300] [--dialogs 200] [--seed 0] [--json PATH]
+`--on-topic` asks, instead of the static policy's random beam queries, only queries about the
+description's own predicates (any other only when the beam has none): an upper reference for what
+a query policy could gain within its dialog.
+
+    python bench/oal_query_value.py [--warmup 300] [--dialogs 200] [--seed 0] [--on-topic] [--json PATH]
 """
 from __future__ import annotations
 
@@ -34,7 +38,17 @@ from services.simulator.users import SimulatedUser  # noqa: E402
 from services.worlds.context import feature_contexts, world_and_features  # noqa: E402
 
 
-def success_rate(world, user, knowledge: Knowledge, queries: int, pools, config, seed: int, dialogs: int,
+class OnTopicPolicy(StaticPolicy):
+    """`queries` questions drawn from the beam's on-topic ones (from all when it has none), then the guess."""
+
+    def choose(self, candidates, features, asked, rng) -> int:
+        if asked >= self.queries or not candidates.queries:
+            return 0
+        on_topic = [i + 1 for i, q in enumerate(candidates.queries) if q.on_topic]
+        return int(rng.choice(on_topic or range(1, len(candidates.queries) + 1)))
+
+
+def success_rate(world, user, knowledge: Knowledge, policy: StaticPolicy, pools, config, seed: int, dialogs: int,
                  undo: bool) -> float:
     """Dialogs i = 0..dialogs-1 drawn from (seed, i) alone, so each arm sees the same dialogs;
     with `undo` each starts from the knowledge as it was (only its own answers help it)."""
@@ -42,7 +56,7 @@ def success_rate(world, user, knowledge: Knowledge, queries: int, pools, config,
     for i in range(dialogs):
         saved = (copy.deepcopy(knowledge.labels), list(knowledge.heard), dict(knowledge.bank.models),
                  dict(knowledge.usage), knowledge.dialogs) if undo else None
-        wins += run_dialog(world, user, knowledge, StaticPolicy(queries), pools, config,
+        wins += run_dialog(world, user, knowledge, policy, pools, config,
                            np.random.default_rng((seed, 1, i))).success
         if saved:
             knowledge.labels, knowledge.heard, knowledge.bank.models, knowledge.usage, knowledge.dialogs = saved
@@ -54,6 +68,7 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=300, help="static dialogs that build the classifiers")
     parser.add_argument("--dialogs", type=int, default=200, help="dialogs per arm")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--on-topic", action="store_true", help="ask only about the description's predicates")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     settings = Settings()
@@ -63,18 +78,19 @@ def main() -> int:
     user = SimulatedUser(world)
     knowledge = Knowledge(features, feature_contexts(settings), ObjectIndex(features))
     knowledge.retrain(args.seed)
-    cold = success_rate(world, user, knowledge, 0, pools, config, args.seed, args.dialogs, undo=True)
+    cold = success_rate(world, user, knowledge, StaticPolicy(0), pools, config, args.seed, args.dialogs, undo=True)
     rng = np.random.default_rng((args.seed, 0))
     for _ in range(args.warmup):  # the static policy's dialogs, as in the initialisation phase
         knowledge.learn(run_dialog(world, user, knowledge, StaticPolicy(config.static_queries), pools, config,
                                    rng).labels)
     knowledge.retrain(args.seed)
-    at_once = success_rate(world, user, knowledge, 0, pools, config, args.seed, args.dialogs, undo=True)
-    asking = success_rate(world, user, knowledge, config.static_queries, pools, config, args.seed, args.dialogs,
-                          undo=True)
+    at_once = success_rate(world, user, knowledge, StaticPolicy(0), pools, config, args.seed, args.dialogs, undo=True)
+    asking_policy = (OnTopicPolicy if args.on_topic else StaticPolicy)(config.static_queries)
+    asking = success_rate(world, user, knowledge, asking_policy, pools, config, args.seed, args.dialogs, undo=True)
     rewards, asked = config.rewards, config.static_queries
     within = asking - at_once
     result = {"warmup_dialogs": args.warmup, "dialogs_per_arm": args.dialogs, "seed": args.seed,
+              "queries": "on-topic" if args.on_topic else "static (random beam queries)",
               "success_without_classifiers": cold, "success_guessing_at_once": at_once,
               f"success_asking_{asked}": asking, f"within_dialog_gain_of_{asked}_queries": within,
               "later_gain_of_the_warmup_labels": at_once - cold,

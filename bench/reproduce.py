@@ -6,13 +6,15 @@ directory under --out), then joins their `comparison` cells on (table, row, metr
                             [--protocols thesis,current] [--quick] [--rerun] [--json]
 
 A run whose results JSON is already in --out (complete) is not run again unless --rerun, so an
-interrupted reproduction resumes where it stopped. --quick passes each experiment's --quick
+interrupted reproduction resumes where it stopped; a chapter run again starts from an empty run
+directory (an unfinished run's models and labels are removed). --quick passes each experiment's --quick
 (for a look, not for figures). Writes <out>/reproduce.md; --json prints the joined table.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -44,6 +46,8 @@ def run_one(chapter: str, protocol: str, args) -> tuple[Path, float | None]:
                "--report", str(out / "report"), "--run-dir", str(out / "run"), *(["--quick"] if args.quick else [])]
     print(f"chapter {chapter}, {protocol} protocol: {' '.join(command[2:])}", file=sys.stderr, flush=True)
     started = time.monotonic()
+    if (out / "run").exists():  # an unfinished run's models and labels: the rerun starts from nothing
+        shutil.rmtree(out / "run")
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "log.txt", "w") as log:
         code = subprocess.run(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode

@@ -69,3 +69,17 @@ def test_over_seeds_gives_table_4_1_cells_with_intervals_and_the_tests():
     assert tests["round 3: inquisitive vs baseline success, Welch p over seeds"] < 0.05
     assert tests["round 3: inquisitive vs baseline success, paired p over seeds"] is None  # the differences are constant
     assert tests["round 1: inquisitive vs baseline success, paired p over seeds"] < 0.05
+
+
+@pytest.mark.parametrize("in_process", [True, False])
+def test_the_demo_refuses_a_run_dir_where_an_earlier_run_left_labels(tmp_path, capsys, in_process):
+    """A rerun into the same --run-dir would have the trainer start from the earlier run's labels."""
+    from services.cli import main
+    earlier = tmp_path / "seeds" / "1" if in_process else tmp_path
+    earlier.mkdir(parents=True, exist_ok=True)
+    (earlier / "labels.sqlite").write_bytes(b"")
+    argv = ["demo", "--run-dir", str(tmp_path), "--seed", "0", "--seeds", "2"] + (["--in-process"] if in_process else [])
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert f"{earlier / 'labels.sqlite'} is an earlier run's" in error and "--run-dir" in error
+    assert not (tmp_path / "results.json").exists()

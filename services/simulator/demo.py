@@ -38,13 +38,28 @@ def rounds_config(args) -> RoundsConfig:
     return protocol_config(args.protocol, **changes)
 
 
+def seed_directory(run_dir: Path, seed: int) -> Path:
+    """Where an in-process seed's services keep their models, labels and log."""
+    return Path(run_dir) / "seeds" / str(seed)
+
+
+def refuse_learned_state(directories: list[Path]) -> None:
+    """The demo's agents start from nothing: a directory where a trainer left labels or models would
+    have its services start from them (and the table would measure an earlier run's learning too)."""
+    found = [path for directory in directories for path in (directory / "labels.sqlite", directory / "models")
+             if path.exists()]
+    if found:
+        raise RuntimeError(f"{found[0]} is an earlier run's (labels or models the trainer would start from); "
+                           f"remove {found[0].parent} or give another --run-dir")
+
+
 def in_process_seed(settings: Settings, config: RoundsConfig, seed: int) -> dict:
     """One seed on an in-memory bus, every service in this process, in a run dir of its own."""
     from services.runtime.bus import InMemoryBus
     from services.runtime.launch import start_in_process
     from services.simulator.client import DialogClient
     from services.worlds.context import world_and_features
-    settings = dataclasses.replace(settings, run_dir=settings.run_dir / "seeds" / str(seed))
+    settings = dataclasses.replace(settings, run_dir=seed_directory(settings.run_dir, seed))
     world, _ = world_and_features(settings, progress=False)
     bus = InMemoryBus()
     services = start_in_process(bus, settings)
@@ -100,6 +115,7 @@ def run_demo(args) -> int:
     if args.in_process:
         if args.attach:
             raise RuntimeError("--in-process starts its own services; leave out --attach")
+        refuse_learned_state([seed_directory(results_dir, seed) for seed in seeds])
         args.run_dir, args.train_schedule = results_dir, "barrier"
         settings = dataclasses.replace(_settings(args), ns="demo")
         world_and_features(settings)  # computed once here, read from the cache by every seed's process
@@ -122,6 +138,7 @@ def run_demo(args) -> int:
             if running_supervisor(args.ns):
                 raise RuntimeError(f"ns {args.ns} is already running; `--attach {args.ns}` runs the demo on its "
                                    f"services, or leave out --ns for a fresh one")
+            refuse_learned_state([Path(results_dir)])
             args.run_dir = results_dir
             args.train_schedule = "barrier"  # experiments retrain after each batch and wait for it
             settings = _settings(args)
