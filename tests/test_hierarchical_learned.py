@@ -80,3 +80,22 @@ def test_the_hierarchy_model_round_trips_through_its_npz_artifact(tmp_path):
     rows = np.random.default_rng(1).random((4, loaded.policy.decision.dim))
     assert np.array_equal(loaded.policy.decision.learner.values(rows), policy.decision.learner.values(rows))
     assert loaded.history.success()[1] == 1.0 and loaded.known.sum() == 5
+
+
+@pytest.mark.parametrize("kind", ["q", "a3c"])
+def test_a_levels_critic_bounds_its_targets_by_the_returns_of_the_batches_seen(kind):
+    level = LevelLearner(kind, dim=2)
+    for turns, rewards in (([0, 1], [-1.0, -1.0, 20.0]), ([0], [-20.0])):
+        for turn in turns:
+            level.choose(np.eye(2), turn, np.random.default_rng(turn))
+            level.executed()
+        level.end_dialog(rewards)
+    level.update()
+    network = level.learner if kind == "q" else level.learner.critic
+    # returns from each step on: 18 and 19 (first dialog), -20 (second), scaled
+    assert network.bounds == pytest.approx((-20 * REWARD_SCALE, 19 * REWARD_SCALE))
+    level.choose(np.eye(2), 0, np.random.default_rng(0))
+    level.executed()
+    level.end_dialog([30.0])
+    level.update()
+    assert network.bounds == pytest.approx((-20 * REWARD_SCALE, 30 * REWARD_SCALE))

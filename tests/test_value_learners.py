@@ -121,4 +121,9 @@ def test_neural_q_steps_are_bounded_so_a_far_target_does_not_overflow():
     assert 0 < moved < 10
     for _ in range(2000):  # bootstrapping on itself with gamma = 1: Q(s) <- 1 + Q(s) grows, but stays finite
         learner.update(row, 1.0, row[None, :])
-    assert np.isfinite(learner.values(row))
+    assert np.isfinite(learner.values(row)) and learner.values(row) > 100
+    learner.bounds = (-2.0, 3.0)  # the returns seen: a bootstrapped target stays within them
+    assert learner.target(1.0, row[None, :]) == 3.0 and learner.target(-5.0, None) == -5.0
+    for _ in range(3000):
+        learner.update(row, 1.0, row[None, :])
+    assert learner.values(row) == pytest.approx(3.0, abs=0.1)

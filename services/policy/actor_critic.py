@@ -98,7 +98,8 @@ class QActorCritic:
                V(s) = sum_a pi(a | s) Q(s, a)                                            (l.1106)
       A(s, a) = r + gamma * V(s') - V(s)                  (r - V(s) at the end)          (l.1104)
       theta  <- theta + alpha * A(s, a) * grad log pi(a | s),  alpha = 0.01       (l.1102, 1108)
-      critic: one SGD step of Q(s, a) towards r + gamma * V(s') ("updated similar to Q-learning",
+      critic: one SGD step of Q(s, a) towards r + gamma * V(s'), within the critic's `bounds` (NeuralQ)
+              ("updated similar to Q-learning",
               l.1100; V(s') rather than max Q(s', .), so that Q and V are those of the actor's policy).
     Transitions are (F(s), a, r, F(s')), F the rows of the actions available (None at the end)."""
 
@@ -130,5 +131,5 @@ class QActorCritic:
         pi = self.probabilities(rows)
         advantage = reward + self.gamma * following - float(pi @ self.critic.values(rows))  # V(s) = sum pi Q
         self.theta += self.actor_rate * advantage * (rows[chosen] - pi @ rows)  # grad log pi(a | s)
-        self.critic.fit(rows[chosen], reward + self.gamma * following)
+        self.critic.fit(rows[chosen], reward if next_rows is None else self.critic.bounded(reward + self.gamma * following))
         return advantage

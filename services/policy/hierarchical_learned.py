@@ -77,9 +77,20 @@ class LevelLearner:
             self.batch.append((self.dialog, list(rewards)))
         self.dialog, self.pending = [], None
 
+    def widen_bounds(self) -> None:
+        """The critic's target bounds (`NeuralQ.bounds`) take in the batch's returns from each step on."""
+        returns = [sum(rewards[step.turn:]) * REWARD_SCALE for steps, rewards in self.batch for step in steps]
+        returns += [step.guess_reward * REWARD_SCALE for steps, _ in self.batch for step in steps
+                    if step.guess_reward is not None]
+        network = self.learner if self.kind == "q" else self.learner.critic
+        low, high = network.bounds or (min(returns), max(returns))
+        network.bounds = (min(low, *returns), max(high, *returns))
+
     def update(self) -> int:
         """Learn from the batch's episodes; returns the number of transitions."""
         transitions = 0
+        if self.batch:
+            self.widen_bounds()
         for steps, rewards in self.batch:
             for k, step in enumerate(steps):
                 following = steps[k + 1] if k + 1 < len(steps) else None

@@ -3,8 +3,10 @@
   Q(s, a) = w2^T ReLU(W1 f(s, a) + b1) + b2          one hidden layer (100 units)
   y       = r + gamma * max_b Q(s', b)                (r at a terminal transition)
   minimise (y - Q(s, a))^2 by one SGD step per transition, y held fixed (semi-gradient), the
-  error clipped to [-1, 1] in the gradient (DQN's Huber loss, Mnih et al. 2015): with gamma = 1
-  a bootstrapped target can run away, and an unclipped step then overflows float32
+  error clipped to [-1, 1] in the gradient (DQN's Huber loss, Mnih et al. 2015), and with
+  `bounds` (the range of the returns seen) y clipped to it: with gamma = 1 a bootstrapped target
+  can otherwise run away until float32 overflows (it did in chapter 6's 5-seed runs). No return
+  lies outside that range, so the clip leaves a correct Q's targets unchanged.
 Actions epsilon-greedily (epsilon = 0.1 in training, 0 - greedy - in testing). A transition
 is (f(s, a), r, F(s')) with F(s') the rows of the actions available in s' (None if terminal),
 as for the linear learners.
@@ -32,6 +34,7 @@ class NeuralQ:
         self.learning_rate = np.float32(learning_rate)
         self.gamma = gamma
         self.epsilon = epsilon
+        self.bounds: tuple[float, float] | None = None
 
     def values(self, features: np.ndarray) -> np.ndarray:
         """Q of each row of `features` (or of one row)."""
@@ -46,7 +49,11 @@ class NeuralQ:
     def target(self, reward: float, next_features: np.ndarray | None) -> float:
         if next_features is None or len(next_features) == 0:
             return reward
-        return reward + self.gamma * float(self.values(next_features).max())
+        return self.bounded(reward + self.gamma * float(self.values(next_features).max()))
+
+    def bounded(self, y: float) -> float:
+        """A bootstrapped target, within `bounds` when they are set."""
+        return y if self.bounds is None else min(max(y, self.bounds[0]), self.bounds[1])
 
     def update(self, features: np.ndarray, reward: float, next_features: np.ndarray | None) -> float:
         """One transition; returns the TD error y - Q(s, a) before the step."""
