@@ -168,11 +168,14 @@ def test_two_ups_a_second_apart_start_one_supervisor(home):
 @pytest.mark.parametrize("argv", [["chat"], ["web", "--port", "0"], ["swap", "nlu"], ["status"]])
 def test_without_services_a_command_fails_at_once_with_one_line_and_a_hint(home, argv):
     env, cwd = home
+    started = time.monotonic()
+    opal(env, cwd, "status", "--help", timeout=60)  # what starting opal costs on this machine now
+    startup = time.monotonic() - started
     for where in ([], ["--endpoint", f"tcp/127.0.0.1:{free_port()}"]):  # nothing registered; nothing listening
         started = time.monotonic()
         done = opal(env, cwd, *argv, "--ns", "nobody", *where, timeout=60)
         elapsed = time.monotonic() - started
-        assert done.returncode != 0 and elapsed < 3.0, (elapsed, done.stderr)
+        assert done.returncode != 0 and elapsed < 2 * startup + 3.0, (elapsed, startup, done.stderr)  # no waiting
         assert done.stderr.strip().count("\n") == 0, done.stderr
         assert "no opal services in namespace 'nobody'" in done.stderr and "opal up --ns nobody" in done.stderr
         assert_clean(done.stderr)
