@@ -78,7 +78,7 @@ def test_the_demo_refuses_a_run_dir_where_an_earlier_run_left_labels(tmp_path, c
     earlier = tmp_path / "seeds" / "1" if in_process else tmp_path
     earlier.mkdir(parents=True, exist_ok=True)
     (earlier / "labels.sqlite").write_bytes(b"")
-    argv = ["demo", "--run-dir", str(tmp_path), "--seed", "0", "--seeds", "2"] + (["--in-process"] if in_process else [])
+    argv = ["demo", "--run-dir", str(tmp_path), "--seed", "0", "--seeds", "2", *(["--in-process"] if in_process else [])]
     assert main(argv) == 2
     error = capsys.readouterr().err
     assert f"{earlier / 'labels.sqlite'} is an earlier run's" in error and "--run-dir" in error

@@ -131,5 +131,6 @@ class QActorCritic:
         pi = self.probabilities(rows)
         advantage = reward + self.gamma * following - float(pi @ self.critic.values(rows))  # V(s) = sum pi Q
         self.theta += self.actor_rate * advantage * (rows[chosen] - pi @ rows)  # grad log pi(a | s)
-        self.critic.fit(rows[chosen], reward if next_rows is None else self.critic.bounded(reward + self.gamma * following))
+        target = reward if next_rows is None else self.critic.bounded(reward + self.gamma * following)
+        self.critic.fit(rows[chosen], target)
         return advantage
