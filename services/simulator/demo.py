@@ -207,7 +207,7 @@ def run_demo(args) -> int:
         Path(target).write_text(json.dumps(document, indent=2))
     report = write_report(report_directory(args, results_dir, "oal-rounds"),
                           f"Chapter 4, Table 4.1: opportunistic active learning ({args.protocol} protocol, "
-                          f"{len(per_seed)} seeds, x: round)", comparisons, curves, test_lines(tests))
+                          f"{len(per_seed)} seeds)", comparisons, curves, test_lines(tests), xlabel="round")
     print(f"results: {', '.join(map(str, targets))}; report: {', '.join(map(str, report))}")
     if gave_up is not None:
         print(f"opal demo: gave up ({gave_up}); {results_dir / 'results.json'} has the dialogs that finished, "

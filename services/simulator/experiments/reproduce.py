@@ -115,11 +115,15 @@ def comparison_markdown(comparisons: Sequence[Comparison]) -> str:
                            for c in comparisons])
 
 
-def plot_curve(per_condition: dict[str, list[list[float]]], ylabel: str, title: str, path: Path) -> Path:
+def plot_curve(per_condition: dict[str, list[list[float]]], ylabel: str, title: str, path: Path,
+               xlabel: str = "batch") -> Path:
     """One line per condition: the mean over seeds of each batch's value, with its 95 % band."""
+    import textwrap
+
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     figure, axes = plt.subplots(figsize=(6.4, 4))
     for condition, seeds in per_condition.items():
@@ -133,7 +137,9 @@ def plot_curve(per_condition: dict[str, list[list[float]]], ylabel: str, title: 
         if len(seeds) > 1:
             half = stats.t.ppf(0.975, len(seeds) - 1) * values.std(axis=0, ddof=1) / math.sqrt(len(seeds))
             axes.fill_between(x, mean - half, mean + half, alpha=0.2)
-    axes.set(xlabel="batch", ylabel=ylabel, title=title)
+    axes.set(xlabel=xlabel, ylabel=ylabel)
+    axes.set_title(textwrap.fill(title, 60), fontsize=10)  # long titles wrap instead of running off the figure
+    axes.xaxis.set_major_locator(MaxNLocator(integer=True))
     axes.legend(fontsize=7)
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -143,7 +149,8 @@ def plot_curve(per_condition: dict[str, list[list[float]]], ylabel: str, title: 
 
 
 def write_report(directory, title: str, comparisons: Sequence[Comparison],
-                 curves: dict[str, dict[str, list[list[float]]]], tests: Sequence[str] = ()) -> list[Path]:
+                 curves: dict[str, dict[str, list[list[float]]]], tests: Sequence[str] = (),
+                 xlabel: str = "batch") -> list[Path]:
     """table.md (thesis beside ours, then the tests' lines) and a PNG per curve
     (curves: metric -> condition -> per seed, the value of each batch). Returns the paths written."""
     directory = Path(directory)
@@ -156,5 +163,6 @@ def write_report(directory, title: str, comparisons: Sequence[Comparison],
     written = [table]
     for metric, per_condition in curves.items():
         name = "".join(c if c.isalnum() else "_" for c in metric.lower()).strip("_")
-        written.append(plot_curve(per_condition, metric, f"{title}: {metric} per batch", directory / f"{name}.png"))
+        written.append(plot_curve(per_condition, metric, f"{title}: {metric} per {xlabel}", directory / f"{name}.png",
+                                  xlabel))
     return written
