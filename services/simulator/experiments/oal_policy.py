@@ -822,9 +822,11 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
     from services.runtime.launch import stop_supervisor, wait_live
     from services.simulator.client import DialogClient
 
-    phases_dialogs = (sum(args.batches) * len(seeds) + args.batches[2] * len(seeds)) * config.batch_size
+    batches = (config.init_batches, config.train_batches, config.test_batches)
+    # learned runs every phase, static only the test batches
+    phases_dialogs = (sum(batches) + config.test_batches) * len(seeds) * config.batch_size
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir}): learned and static x "
-          f"{len(seeds)} seed(s), batches {args.batches} of {config.batch_size} dialogs", file=sys.stderr)
+          f"{len(seeds)} seed(s), batches {batches} of {config.batch_size} dialogs", file=sys.stderr)
     bring_up(settings, args.timeout)
     try:
         with _bus(settings) as bus:
