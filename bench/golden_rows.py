@@ -65,7 +65,8 @@ def free_port() -> int:
 
 def run_case(name: str, argv: list[str], workdir: Path) -> dict:
     out = workdir / f"{name}.json"
-    command = [str(ROOT / ".venv" / "bin" / "opal"), *argv, *COMMON, "--run-dir", str(workdir / name),
+    # `-m` from ROOT: this checkout's code, whichever checkout the venv was installed from
+    command = [sys.executable, "-m", "services.cli", *argv, *COMMON, "--run-dir", str(workdir / name),
                "--json", str(out), "--ns", f"golden-{name}", "--endpoint", f"tcp/127.0.0.1:{free_port()}"]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
