@@ -166,7 +166,7 @@ def test_the_embedding_backend_is_trained_by_the_trainer_and_grounds_unheard_wor
         bus.publish(TrainBarrier(agent="baseline", batch="b1", sessions=["s1"]).key("t"),
                     encode(TrainBarrier(agent="baseline", batch="b1", sessions=["s1"])))
         wait_until(lambda: grounding.models.get("baseline.classifiers") == 1, 60, message="grounding on v1")
-        bank = grounding.banks["baseline"]
+        bank = grounding.stages["objects"].banks["baseline"]
         assert isinstance(bank, EmbeddingBank) and bank.models["red"].has_classifier
         state = dataclasses.replace(dialog.state, session="s2", turn=0, asked=[], description=["red", "crimson"],
                                     test_objects=list(range(20)))

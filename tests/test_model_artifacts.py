@@ -351,7 +351,7 @@ def test_a_forged_version_in_the_shared_store_moves_neither_the_trainers_numberi
         publish(bus, answered_dialog("s1"))
         publish(bus, TrainBarrier(agent="baseline", batch="b1", sessions=["s1"]))
         wait_until(lambda: grounding.models.get(name) == 1, message="grounding on v1")
-        forged = ClassifierBank({}, grounding.features.shape[1])
+        forged = ClassifierBank({}, grounding.stages["objects"].features.shape[1])
         forger = ModelStore(tmp_path / "forger")
         data = forger.path(name, forger.save(name, forged)[0]).read_bytes()
         bus.declare_queryable(f"opal/t/artifacts/{name}/{10**6}", lambda key, payload: data)

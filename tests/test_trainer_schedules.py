@@ -113,7 +113,7 @@ def test_grounding_on_another_host_fetches_the_model_over_the_bus(tmp_path, bus)
         publish(bus, elsewhere)
         wait_until(lambda: grounding.models.get("baseline.classifiers") == 2, message="grounding on v2")
         fetched = tmp_path / "grounding-host" / "models" / "baseline.classifiers" / "2" / "model.npz"
-        assert fetched.is_file() and grounding.banks["baseline"].content_hash() == elsewhere.content_hash
+        assert fetched.is_file() and grounding.stages["objects"].banks["baseline"].content_hash() == elsewhere.content_hash
         # a version whose bytes do not match its announced hash is refused; the one in use stays
         trainer.store.save("baseline.classifiers", trainer.banks["baseline"])
         publish(bus, dataclasses.replace(elsewhere, version=3, content_hash="0" * 64))

@@ -1,0 +1,233 @@
+"""Hierarchy: a person describes an image among many; opal's hierarchical policy chooses, each turn,
+between a clarification about the target (pi_C), an active-learning query about a training image
+(pi_AL) and the guess (pi_D). Chapters 6 and 7; the agent's model "<agent>.hierarchy" holds the
+attribute-net, the description history and the learned levels.
+
+nlu: UserTurn -> Understanding (W_d by string matching, section 6.4.2; or the pending query's answer)
+grounding: -> AttributeGrounding (the active sets on the first turn, the belief and the guess)
+selection: -> HierarchyCandidates (what each level may do this turn, section 6.4.9)
+policy: -> SystemAct (pi_C, pi_AL and pi_D of the agent's model)
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from schemas.messages import (AttributeGrounding, HierarchyCandidates, HierarchyLabel, HierarchyQuery, ModelVersion,
+                              SystemAct, Understanding, UserTurn)
+from services.grounding.attribute_belief import active_sets, description_attributes, log_belief
+from services.grounding.attribute_belief import guess as best_image
+from services.nlu.answers import cannot_tell, parse_example, parse_yes_no
+from services.policy.hierarchical_learned import LEARNERS, choose_turn
+from services.policy.hierarchical_static import Action, StaticHierarchySettings
+from services.runtime.seeding import turn_rng
+from services.selection.hierarchical_candidates import Neighbourhood, TurnCandidates, TurnInputs, turn_candidates
+from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
+from services.trainer.model_store import ModelStore
+from services.worlds.context import policy_pool_cache, world_and_features
+
+
+def understand_attributes(turn: UserTurn, attributes: list[str], synonyms: dict[str, list[str]],
+                          train_images: list[int]) -> Understanding:
+    """Chapter 6: W_d of the description by string matching (section 6.4.2), or the answer to
+    the pending clarification (confirmed / denied), label query or example query (labels).
+    `train_images`: the ids of the dialog's active training images."""
+    state = turn.state
+    h = state.hierarchy
+    pending = h.pending
+    if pending is None:
+        described = [attributes.index(a) for a in description_attributes(turn.text, synonyms)]
+        return Understanding(state=dataclasses.replace(state, hierarchy=dataclasses.replace(
+            h, described=described, description_text=turn.text)), intent="describe",
+            predicates=[attributes[w] for w in described])
+    answered = {"asked": [*h.asked, pending], "pending": None}
+    if pending.kind == "example":
+        choice = parse_example(turn.text, train_images)
+        if choice is None:
+            return Understanding(state=state, intent="unclear")
+        found = [HierarchyLabel(choice, pending.attribute, True)] if choice != "none" else \
+            [HierarchyLabel(image, pending.attribute, False) for image in train_images]
+        answered["labels"] = [*h.labels, *found]
+    elif not cannot_tell(turn.text):  # "can't tell" answers (not asked again) but confirms, denies, labels nothing
+        value = parse_yes_no(turn.text)
+        if value is None:
+            return Understanding(state=state, intent="unclear")
+        if pending.kind == "clarify":
+            side = "confirmed" if value else "denied"
+            answered[side] = [*getattr(h, side), pending.attribute]
+        else:
+            answered["labels"] = [*h.labels, HierarchyLabel(train_images[pending.image], pending.attribute, value)]
+    return Understanding(state=dataclasses.replace(state, hierarchy=dataclasses.replace(h, **answered)),
+                         intent="answer")
+
+
+def ground_attributes(understanding: Understanding, model: HierarchyModel, features: np.ndarray,
+                      pools: dict[str, dict[str, np.ndarray]], model_versions: dict[str, int]) -> AttributeGrounding:
+    """Chapter 6 (sections 6.4.2-6.4.3): on the first turn, retrieval's active test set and a
+    random active training set; then the belief over the active test images and the guess."""
+    state = understanding.state
+    h = state.hierarchy
+    if not h.test_images:
+        test, positions = active_sets(model.net, features, pools[h.split], h.described, h.active_images,
+                                      h.dialog_seed)
+        h = dataclasses.replace(h, test_images=[int(i) for i in test], train_positions=[int(p) for p in positions])
+    log_b = log_belief(model.net.predict_proba(features[h.test_images]), h.described, h.confirmed, h.denied)
+    return AttributeGrounding(state=dataclasses.replace(state, hierarchy=h), log_belief=log_b.tolist(),
+                              guess=int(h.test_images[best_image(log_b)]), model_versions=model_versions)
+
+
+def as_query(action: Action | None) -> HierarchyQuery | None:
+    return None if action is None else HierarchyQuery(action.kind, action.attribute,
+                                                      -1 if action.image is None else action.image)
+
+
+def as_action(query: HierarchyQuery | None) -> Action | None:
+    return None if query is None else Action(query.kind, query.attribute, None if query.image < 0 else query.image)
+
+
+def asked_of(queries: list[HierarchyQuery]) -> set[tuple]:
+    return {(q.kind, q.attribute, q.image) if q.kind == "label" else (q.kind, q.attribute) for q in queries}
+
+
+def select_hierarchy(grounding: AttributeGrounding, model: HierarchyModel, features: np.ndarray,
+                     pools: dict[str, dict[str, np.ndarray]], neighbourhood: Neighbourhood) -> HierarchyCandidates:
+    """Chapter 6: what the hierarchical policy may do this turn (section 6.4.9's J, the static
+    and oracle choices, the learned levels' candidates and rows)."""
+    state = grounding.state
+    h = state.hierarchy
+    train = pools[h.split]["classifier-train"][h.train_positions]
+    p_test = model.net.predict_proba(features[h.test_images])
+    inputs = TurnInputs(np.array(grounding.log_belief), p_test, model.net.predict_proba(features[train]), model.f1,
+                        h.described, h.confirmed, h.denied, asked_of(h.asked), model.history.usage(),
+                        model.history.success(), neighbourhood.density, neighbourhood.neighbours, model.known,
+                        np.array(h.train_positions))
+    imitate = state.phase == "initialisation"
+    oracle = None
+    if imitate and h.oracle_target in h.test_images:
+        oracle = (h.test_images.index(h.oracle_target), np.array(h.oracle_truth))
+    condition = model.condition
+    offered = turn_candidates(inputs, StaticHierarchySettings(), condition.clarification != "none", imitate,
+                              condition.clarification in LEARNERS, condition.al in LEARNERS,
+                              turn_rng(h.dialog_seed, state.turn, "active-learning"), oracle)
+    return HierarchyCandidates(
+        state=state, guess=grounding.guess, summary=offered.summary.tolist(), gains=offered.gains.tolist(),
+        f1=[float(v) for v in offered.f1], description_f1=offered.description_f1,
+        static_clarification=offered.static_clarification, static_active=as_query(offered.static_active),
+        static_active_margin=offered.static_active_margin, clarifications=offered.clarifications.tolist(),
+        clarification_rows=offered.clarification_rows.tolist(), actions=[as_query(a) for a in offered.actions],
+        action_rows=offered.action_rows.tolist(), action_margins=offered.action_margins,
+        model_versions=grounding.model_versions)
+
+
+HIERARCHY_ACTS = {"clarify": "clarification", "label": "label_query", "example": "example_query"}
+
+
+HIERARCHY_QUESTIONS = {"clarify": "Does the property '{}' apply to the image you want?",
+                       "label": "Does the property '{}' apply to this image?",
+                       "example": "Which of these images has the property '{}'?"}
+
+
+def decide_hierarchy(candidates: HierarchyCandidates, model: HierarchyModel, attributes: list[str]) -> SystemAct:
+    """Chapter 6: pi_C, pi_AL and pi_D of the agent's model choose (learned levels explore in
+    the initialisation and training phases, not in testing). The act's text names the
+    attribute by its word (`attributes`: the world's), so that logs read as the dialog went."""
+    state = candidates.state
+    h = state.hierarchy
+    policy = model.policy
+    policy.imitate = state.phase == "initialisation"
+    for level in policy.learners:
+        level.training = state.phase != "testing"
+        level.pending = None
+    offered = TurnCandidates(
+        np.array(candidates.summary), np.array(candidates.gains), candidates.static_clarification,
+        as_action(candidates.static_active), candidates.static_active_margin,
+        np.array(candidates.clarifications, dtype=int), np.array(candidates.clarification_rows),
+        [as_action(q) for q in candidates.actions], np.array(candidates.action_rows), list(candidates.action_margins),
+        np.array(candidates.f1), candidates.description_f1)
+    clarifications = sum(q.kind == "clarify" for q in h.asked)
+    _, action = choose_turn(policy, offered, clarifications, state.turn, h.max_turns, h.dialog_seed)
+    choices = {name: level.pending.chosen for name, level in
+               (("clarification", policy.clarification), ("active", policy.active), ("decision", policy.decision))
+               if level is not None and level.pending is not None}
+    decision_rows = policy.decision.pending.rows.tolist() if "decision" in choices else []
+    if action is None:
+        return SystemAct(state=state, act="guess", text=f"Is it image {candidates.guess}?", guess=candidates.guess,
+                         model_versions=candidates.model_versions, choices=choices, decision_rows=decision_rows)
+    asked = dataclasses.replace(h, pending=as_query(action))
+    return SystemAct(state=dataclasses.replace(state, hierarchy=asked), act=HIERARCHY_ACTS[action.kind],
+                     text=HIERARCHY_QUESTIONS[action.kind].format(attributes[action.attribute]),
+                     model_versions=candidates.model_versions,
+                     choices=choices, decision_rows=decision_rows)
+
+
+def pools_of(settings, h) -> dict[str, dict[str, np.ndarray]]:
+    """The policy split's pools of the dialog (computed at the first chapter 6 dialog, then cached)."""
+    return policy_pool_cache(settings).pools(h.split_seed, h.split_fractions, h.sensitive)
+
+
+class Understand:
+    inputs = (("dialog/*/user", UserTurn),)
+
+    def __init__(self, service):
+        self.settings = service.settings
+
+    def __call__(self, turn: UserTurn) -> Understanding:
+        world, _ = world_and_features(self.settings)  # cached: loaded at the first chapter 6 dialog
+        h = turn.state.hierarchy
+        train_pool = pools_of(self.settings, h)[h.split]["classifier-train"]
+        return understand_attributes(turn, world.attributes, world.synonyms,
+                                     [int(i) for i in train_pool[h.train_positions]])
+
+    def take(self, announced: ModelVersion) -> bool:
+        return False
+
+
+class ModelStage:
+    """A stage that acts with the agent's "<agent>.hierarchy" model."""
+
+    def __init__(self, service):
+        self.settings = service.settings
+        self.hierarchies = HierarchyModels(service, ModelStore(service.settings.run_dir / "models"))
+
+    def take(self, announced: ModelVersion) -> bool:
+        return self.hierarchies.take(announced)
+
+
+class Ground(ModelStage):
+    inputs = (("dialog/*/nlu", Understanding),)
+
+    def __call__(self, understanding: Understanding) -> AttributeGrounding:
+        model, versions = self.hierarchies.of(understanding.state.agent)
+        _, features = world_and_features(self.settings)
+        return ground_attributes(understanding, model, features, pools_of(self.settings, understanding.state.hierarchy), versions)
+
+
+class Select(ModelStage):
+    inputs = (("dialog/*/attributes", AttributeGrounding),)
+
+    def __init__(self, service):
+        super().__init__(service)
+        self.neighbourhoods: dict[tuple, Neighbourhood] = {}
+
+    def __call__(self, grounding: AttributeGrounding) -> HierarchyCandidates:
+        model, _ = self.hierarchies.of(grounding.state.agent)
+        _, features = world_and_features(self.settings)
+        h = grounding.state.hierarchy
+        pools = pools_of(self.settings, h)
+        place = (h.split_seed, tuple(h.split_fractions), tuple(h.sensitive), h.split)
+        if place not in self.neighbourhoods:
+            self.neighbourhoods[place] = Neighbourhood(features, pools[h.split]["classifier-train"])
+        return select_hierarchy(grounding, model, features, pools, self.neighbourhoods[place])
+
+
+class Decide(ModelStage):
+    inputs = (("dialog/*/hierarchy", HierarchyCandidates),)
+
+    def __call__(self, candidates: HierarchyCandidates) -> SystemAct:
+        model, _ = self.hierarchies.of(candidates.state.agent)
+        world, _ = world_and_features(self.settings)
+        return decide_hierarchy(candidates, model, world.attributes)
+
+
+STAGES = {"nlu": Understand, "grounding": Ground, "selection": Select, "policy": Decide}
