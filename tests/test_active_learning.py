@@ -11,7 +11,7 @@ from scipy.stats import chisquare
 from schemas.messages import CandidateQuery, Candidates, DialogState, Grounding, PredicateInfo, Query
 from services.policy.static import MAX_REQUESTS, AGENTS, StaticAgent, agent_for, choose_query, decide
 from services.selection.active_learning import example_queries, label_queries, label_query_distribution
-from services.skills.objects import select
+from services.skills.objects.stages import select
 
 INF = np.inf
 

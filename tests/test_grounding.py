@@ -7,7 +7,7 @@ import pytest
 
 from schemas.messages import DialogState, Understanding
 from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage, fit_labels
-from services.skills.objects import ground
+from services.skills.objects.stages import ground
 from services.selection.neighbours import NEIGHBOURS, ObjectIndex
 
 

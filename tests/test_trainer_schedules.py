@@ -427,13 +427,13 @@ def test_a_restarted_trainer_resumes_its_chapter_6_agents_from_their_checkpoints
     try:
         publish(bus, reset("initialisation", seed=1))
         wait_until(lambda: versions, timeout=60, message="the reset's version")
-        learned = {name: array.copy() for name, array in agent_arrays(trainer.hierarchy_agents["h"]).items()}
+        learned = {name: array.copy() for name, array in agent_arrays(trainer.learners["hierarchy"].agents["h"]).items()}
     finally:
         trainer.stop()
     assert (run.run_dir / "hierarchy" / "h.hierarchy.npz").is_file()
     restarted = started(TrainerService(bus, run))
     try:
-        resumed = agent_arrays(restarted.hierarchy_agents["h"])
+        resumed = agent_arrays(restarted.learners["hierarchy"].agents["h"])
         assert resumed.keys() == learned.keys()
         assert all(np.array_equal(resumed[name], learned[name]) for name in learned)
         assert restarted.models == {"h.hierarchy": 1}
@@ -442,7 +442,7 @@ def test_a_restarted_trainer_resumes_its_chapter_6_agents_from_their_checkpoints
         assert versions[1] == versions[0]
         publish(bus, reset("testing", seed=2))  # a fresh agent would take seed 2's levels
         wait_until(lambda: len(versions) == 3, timeout=60, message="the testing reset's version")
-        testing = restarted.hierarchy_agents["h"]
+        testing = restarted.learners["hierarchy"].agents["h"]
         assert versions[2].version == 2 and not testing.policy.decision.training
         np.testing.assert_array_equal(testing.policy.decision.parameters()[0], learned["level.decision.0"])
     finally:

@@ -1,13 +1,13 @@
 """Dialog kinds ("skills") behind one registry.
 
-Each skill is one module holding everything a kind of dialog needs:
+Each skill is one package holding everything a kind of dialog needs:
 
-- `services/skills/objects.py`: describe an object; chapters 4 and 5.
-- `services/skills/commands.py`: command dialogs; chapter 3.
-- `services/skills/hierarchy.py`: hierarchical clarification and active learning; chapters 6 and 7.
+- `services/skills/objects/`: describe an object; chapters 4 and 5.
+- `services/skills/commands/`: command dialogs; chapter 3.
+- `services/skills/hierarchy/`: hierarchical clarification and active learning; chapters 6 and 7.
 
-A skill module has its pure stage functions (understand, ground, select, decide) and `STAGES`, one
-stage class per stage service. A stage class is built with the service that runs it, and answers
+A skill's `stages` module has its pure stage functions (understand, ground, select, decide) and
+`STAGES`, one stage class per stage service; its `trainer` module the trainer's hooks. A stage class is built with the service that runs it, and answers
 the messages it `inputs` with the next stage's message. It `take`s the model announcements it acts
 with. A stage service is a router (services/skills/router.py): it calls the stage of the dialog's
 skill, `kind_of(state)`, so no service asks which chapter a dialog is.
@@ -17,10 +17,9 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-from schemas.messages import DialogState
+from schemas.messages import DialogState, TrainBarrier
 
-SKILL_MODULES = {"objects": "services.skills.objects", "commands": "services.skills.commands",
-                 "hierarchy": "services.skills.hierarchy"}
+KINDS = ("objects", "commands", "hierarchy")
 STAGE_NAMES = ("nlu", "grounding", "selection", "policy")
 
 
@@ -33,8 +32,15 @@ def kind_of(state: DialogState) -> str:
     return "objects"
 
 
-def skill(kind: str) -> ModuleType:
-    """The skill's module, imported at its first use: a deployment loads only the skills it serves."""
-    if kind not in SKILL_MODULES:
-        raise KeyError(f"no skill {kind!r} (skills: {', '.join(SKILL_MODULES)})")
-    return importlib.import_module(SKILL_MODULES[kind])
+def barrier_kind(barrier: TrainBarrier) -> str:
+    """A TrainBarrier's kind: chapter 6's name the agent's hierarchy model ("<agent>.hierarchy") as
+    their policy; chapter 4's name none, chapter 5's the learned policy model."""
+    return "hierarchy" if barrier.policy.endswith(".hierarchy") else "objects"
+
+
+def skill_module(kind: str, part: str) -> ModuleType:
+    """A part ("stages" or "trainer") of a skill, imported at its first use: a stage service loads
+    no trainer, and no stage service loads another stage's models."""
+    if kind not in KINDS:
+        raise KeyError(f"no skill {kind!r} (skills: {', '.join(KINDS)})")
+    return importlib.import_module(f"services.skills.{kind}.{part}")

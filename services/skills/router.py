@@ -6,14 +6,14 @@ from typing import Any
 
 from schemas.messages import ModelVersion
 from services.runtime.service import Service
-from services.skills import SKILL_MODULES, kind_of, skill
+from services.skills import KINDS, kind_of, skill_module
 
 
 class StageService(Service):
     """Subclasses set `name` to a stage of services.skills.STAGE_NAMES."""
 
     def setup(self) -> None:
-        self.stages = {kind: skill(kind).STAGES[self.name](self) for kind in SKILL_MODULES}
+        self.stages = {kind: skill_module(kind, "stages").STAGES[self.name](self) for kind in KINDS}
         routes = {(kind, message_type): stage for kind, stage in self.stages.items()
                   for _, message_type in stage.inputs}
         self.routes = routes

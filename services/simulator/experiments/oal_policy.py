@@ -27,7 +27,7 @@ from scipy import stats
 
 from schemas.messages import Candidates, DialogState, Outcome, Query, Understanding
 from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage, fit_labels
-from services.skills.objects import ground
+from services.skills.objects.stages import ground
 from services.nlu.predicates import extract_predicates
 from services.policy.actor_critic import ActorCritic
 from services.policy.ktdq import KTDQ

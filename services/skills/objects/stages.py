@@ -1,6 +1,4 @@
-"""Objects: a person describes an object among the test objects; opal guesses it, asking label and
-example questions along the way. Chapter 4 (an agent of services/policy/static.py: baseline or
-inquisitive) and chapter 5 (the dialog names a static or learned policy, `state.policy`).
+"""The stages of the objects skill:
 
 nlu: UserTurn -> Understanding (the description's predicates, or the answer to the pending query)
 grounding: -> Grounding (section 5.4.1's scores and guess; what selection needs of each predicate)

@@ -1,7 +1,4 @@
-"""Hierarchy: a person describes an image among many; opal's hierarchical policy chooses, each turn,
-between a clarification about the target (pi_C), an active-learning query about a training image
-(pi_AL) and the guess (pi_D). Chapters 6 and 7; the agent's model "<agent>.hierarchy" holds the
-attribute-net, the description history and the learned levels.
+"""The stages of the hierarchy skill:
 
 nlu: UserTurn -> Understanding (W_d by string matching, section 6.4.2; or the pending query's answer)
 grounding: -> AttributeGrounding (the active sets on the first turn, the belief and the guess)

@@ -1,6 +1,4 @@
-"""Commands: a person asks opal to do something in the building; opal parses the command into a
-goal, grounds it in the knowledge base, keeps the HIS belief over goals, and confirms, requests
-or executes. Chapter 3.
+"""The stages of the commands skill:
 
 nlu: UserTurn -> Understanding (the beam of parses, with the agent's parser "<agent>.parser")
 grounding: -> CommandGrounding (the beam grounded in the knowledge base, the belief updated)
