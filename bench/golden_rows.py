@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -67,8 +68,10 @@ def run_case(name: str, argv: list[str], workdir: Path) -> dict:
     out = workdir / f"{name}.json"
     # `-m` from ROOT: this checkout's code, whichever checkout the venv was installed from
     command = [sys.executable, "-m", "services.cli", *argv, *COMMON, "--run-dir", str(workdir / name),
-               "--json", str(out), "--ns", f"golden-{name}", "--endpoint", f"tcp/127.0.0.1:{free_port()}"]
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+               "--json", str(out), "--ns", f"golden{os.getpid()}-{name}", "--endpoint", f"tcp/127.0.0.1:{free_port()}"]
+    # its own namespace and OPAL_HOME: two checks at once (two checkouts) never meet
+    env = {**os.environ, "OPAL_HOME": str(workdir / "home")}
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env=env)
     if done.returncode != 0:
         raise SystemExit(f"{name}: `{' '.join(command)}` failed ({done.returncode}):\n{done.stderr[-3000:]}")
     return stable(json.loads(out.read_text()))

@@ -12,6 +12,7 @@ from services.runtime.seeding import turn_rng
 from services.simulator.command_users import (CommandUser, PeopleParaphraser, RecognitionNoise, generator_words,
                                               people_words)
 from services.simulator.experiments import commands
+from services.skills.commands import command_dialog_state
 from services.worlds.office import OfficeWorld
 
 
@@ -114,7 +115,7 @@ def test_noise_changes_what_the_system_hears_not_what_the_user_says(world):
         def listening(turn, take=take, texts=heard[name]):
             texts.append(turn.text)
             return take(turn)
-        commands.play_dialog(domain, listening, commands.dialog_state("s", "a", "noise/1", True, False, 10),
+        commands.play_dialog(domain, listening, command_dialog_state("s", "a", "noise/1", True, False, 10),
                              world.goals()[5], noise=hearing)
     said, noisy = heard["clean"][0].split(), heard["noisy"][0].split()  # the same opening, heard otherwise
     assert noisy != said and set(noisy) - set(said) <= set(noise.vocabulary)

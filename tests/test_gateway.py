@@ -18,7 +18,7 @@ from services.gateway.service import PrintableLog, WebSettings
 from services.gateway.sessions import MAX_SESSIONS, MAX_TEXT, SURVEY, BadInput, SessionStore, choice, clean_text, \
     image_choice, likert, printable
 from services.gateway.web import admin_figure, create_app, host_name, plot_admin
-from services.simulator.experiments.commands import dialog_state as command_state
+from services.skills.commands import command_dialog_state as command_state
 from services.runtime.bus import InMemoryBus
 from services.runtime.service import Settings
 from services.simulator.client import DialogClient

@@ -1,13 +1,6 @@
-"""What a web session says and shows, per setup (no HTTP here; the bus through a DialogClient).
-
-- human-study (chapter 7): instructions and consent first; the person sees a target image and
-  describes it; the chapter 6 dialog asks one question per page (clarification with example
-  images of the attribute, label query on one image, example query on a grid of the active
-  training set), the target always in view, then guesses; the survey page says whether the
-  guess was right, and submitting it gives a completion code.
-- objects (chapter 4): the person sees the test objects, describes the highlighted one, answers
-  label and example queries about the objects shown, and says whether the guess was right.
-- commands (chapter 3): the person gives a command and answers the robot.
+"""What a web session says and shows (no HTTP here; the bus through a DialogClient). What is
+particular to a setup is its skill's (services/skills/<kind>/web.py): human-study (chapter 7's
+study, the hierarchy skill), objects (chapter 4) and commands (chapter 3).
 
 Form answers become the utterances a simulated user would type ("yes", "this one: 12",
 "none of these", "I can't tell"), so every human answer travels, is recorded and is learned
@@ -20,86 +13,54 @@ says so and the gateway sends it again in the background (`deliver`).
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import logging
 import secrets
 
 import numpy as np
 
 from schemas.codec import encode
-from schemas.messages import DialogState, HierarchyReset, HierarchyState, Outcome, StudyAnswer, SurveyResponse, \
-    TrainBarrier
+from schemas.messages import DialogState, Outcome, StudyAnswer, SurveyResponse
 from services.gateway.sessions import CANNOT_TELL, WebSession
-from services.policy.static import agent_for
 from services.simulator.client import DialogFailed, DialogTimeout
-from services.simulator.experiments.commands import dialog_state as command_state
-from services.trainer.hierarchy_model import hierarchy_model
 
 log = logging.getLogger("gateway")
-HUMAN_STUDY = {"split_fractions": [0.03, 0.03, 0.03], "active_images": 100, "max_turns": 20}
-EXAMPLES_SHOWN = 4  # example images of an attribute on a clarification page
-TEST_OBJECTS, TRAIN_OBJECTS = 4, 8  # objects setup
+SETUP_SKILLS = {"human-study": "hierarchy", "objects": "objects", "commands": "commands"}
 
 
-def object_dialog_state(world, session: str, agent: str, rng: np.random.Generator, test_size: int = TEST_OBJECTS,
-                        train_size: int = TRAIN_OBJECTS) -> DialogState:
-    """A chapter 4 dialog's first state: test objects the target is among, training objects the
-    system may ask about, and the dialog's seed, all drawn from `rng`."""
-    objects = rng.choice(world.n_objects, test_size + train_size, replace=False)
-    test, train = [int(o) for o in objects[:test_size]], [int(o) for o in objects[test_size:]]
-    return DialogState(session=session, agent=agent, round=0, training=True, test_objects=test, train_objects=train,
-                       seed=int(rng.integers(2**31)))
+def web_skill(setup: str):
+    """The WebSkill class of a setup's skill."""
+    return importlib.import_module(f"services.skills.{SETUP_SKILLS[setup]}.web").WebSkill
 
 
 class WebDialogs:
     def __init__(self, client, settings, setup: str, agent: str, world, reply_timeout: float = 30.0,
                  pretrain_epochs: int = 30, user: str = ""):
-        from services.worlds.context import policy_pool_cache
         self.client, self.settings, self.setup, self.agent, self.world = client, settings, setup, agent, world
         self.reply_timeout = reply_timeout
         self.user = user  # commands: whom "me" names
         self.pretrain_epochs = pretrain_epochs
-        self.ready = setup != "human-study"  # human-study waits for the trainer's reset of the agent
-        if setup == "objects":
-            self.budget = agent_for(agent).budget  # raises for a name that is not a chapter 4 agent
-        if setup == "human-study":
-            cache = policy_pool_cache(settings)
-            self.labels = cache.labels
-            self.pools = cache.pools(settings.seed, HUMAN_STUDY["split_fractions"], [])["test"]
+        self.skill = web_skill(setup)(self)
+
+    @property
+    def ready(self) -> bool:
+        """Whether dialogs can start (human-study waits for the trainer's reset of the agent)."""
+        return self.skill.ready
 
     def prepare(self) -> None:
-        """Human-study: the trainer pretrains and resets the agent (static levels, frozen)."""
-        if self.setup != "human-study":
-            return
-        reset = HierarchyReset(agent=self.agent, request=f"{self.agent}/reset/web", phase="testing",
-                               levels=["static", "static", "static"], seed=self.settings.seed,
-                               split_seed=self.settings.seed, split_fractions=HUMAN_STUDY["split_fractions"],
-                               pretrain_epochs=self.pretrain_epochs, rewards=[25.0, -25.0, -1.0])
-        self.client.await_versions(reset, reset.request, {hierarchy_model(self.agent): ["grounding", "selection",
-                                                                                        "policy"]}, timeout=600.0)
-        self.ready = True
+        self.skill.prepare()
 
     # -- sessions -------------------------------------------------------------------------
     def first_state(self, bus_session: str) -> tuple[DialogState, int]:
         """The dialog's first state and its target (-1 for commands)."""
         rng = np.random.default_rng(secrets.randbits(64))  # one per dialog: requests run on several threads
-        if self.setup == "commands":
-            return command_state(bus_session, self.agent, bus_session, False, explore=False, beam_size=10,
-                                 speaker=self.user), -1
-        if self.setup == "objects":
-            state = object_dialog_state(self.world, bus_session, self.agent, rng)
-            return state, int(rng.choice(state.test_objects))
-        target = int(rng.choice(self.pools["classifier-test"]))
-        hierarchy = HierarchyState(dialog_seed=bus_session, split="test", split_seed=self.settings.seed,
-                                   split_fractions=HUMAN_STUDY["split_fractions"], max_turns=HUMAN_STUDY["max_turns"],
-                                   active_images=HUMAN_STUDY["active_images"], one_attribute=True)
-        return DialogState(session=bus_session, agent=self.agent, round=0, training=False, test_objects=[],
-                           train_objects=[], phase="testing", hierarchy=hierarchy), target
+        return self.skill.first_state(bus_session, rng)
 
     def start(self, store) -> WebSession:
         """A new dialog; its bus name is not the cookie's id, so logs never carry the cookie.
         Human-study dialogs begin with the instructions and consent page."""
         state, target = self.first_state(f"web-{secrets.token_hex(6)}")
-        return store.new(self.setup, state, target, consented=self.setup != "human-study")
+        return store.new(self.setup, state, target, consented=not self.skill.consent_first)
 
     def answer(self, session: WebSession, page: dict, answer: str, text: str, keep=lambda session: None) -> None:
         """The person's answer to `page` (as shown: "yes", "can't tell", an image id, the text
@@ -148,13 +109,6 @@ class WebDialogs:
         session.transcript.append(("robot", act.text))
 
     # -- what the page shows ----------------------------------------------------------------
-    def attribute(self, index: int) -> str:
-        return self.world.attributes[index]
-
-    def train_images(self, session: WebSession) -> list[int]:
-        h = session.state.hierarchy
-        return [int(i) for i in self.pools["classifier-train"][h.train_positions]]
-
     def page(self, session: WebSession) -> dict:
         """The page: its kind (which answers it takes), the act it answers (for the log), its
         text, the ids of the images it shows, and, on question pages, the target to keep in view
@@ -174,73 +128,12 @@ class WebDialogs:
         if session.pending is not None:
             return {"kind": "waiting", "act": "", "text": "The system is not answering right now. Your answer is "
                     "kept: try again in a moment.", "images": []}
-        if self.setup == "commands":
-            return self._command_page(act)
-        if self.setup == "objects":
-            return self._object_page(session, act)
-        return self._study_page(session, act)
-
-    def _command_page(self, act) -> dict:
-        if act is None:
-            return {"kind": "describe", "act": "command", "text": "What should the robot do? (e.g. bring Dave a "
-                    "coffee)", "images": []}
-        if act.command is not None and act.command.kind == "execute":
-            return {"kind": "confirm-action", "act": "execute", "text": act.text + " Did I get it right?",
-                    "images": []}
-        return {"kind": "reply", "act": act.act, "text": act.text, "images": []}
-
-    def _object_page(self, session: WebSession, act) -> dict:
-        """Chapter 4: the question names the object it shows, in the person's own word."""
-        state, target = session.state, session.target
-        describe = {"kind": "describe", "act": "description", "images": state.test_objects, "target": target}
-        if act is None:
-            return {**describe, "text": "Describe the highlighted object so that the system can find it among the "
-                    "others."}
-        if act.act == "guess":
-            return {"kind": "guess", "act": "guess", "text": "Is this the object you described?",
-                    "images": [act.guess], "target": target}
-        if act.query is None:
-            return {**describe, "text": act.text}
-        word = state.words.get(act.query.predicate, act.query.predicate)
-        progress = f"Question {len(state.asked) + 1} of at most {self.budget(state.training)}"
-        question = {"act": act.act, "property": word, "target": target, "progress": progress,
-                    "note": "This question helps the system learn the word: it is about the objects here, not yours."}
-        if act.act == "label_query":
-            return {**question, "kind": "yes-no", "can_tell": True, "images": [act.query.object_id],
-                    "text": f"Would you use the word '{word}' to describe the object below?"}
-        return {**question, "kind": "pick", "images": state.train_objects,
-                "text": f"Click an object that you would describe as '{word}', or 'none of these'."}
-
-    def _study_page(self, session: WebSession, act) -> dict:
-        target = session.target
-        if act is None:
-            return {"kind": "describe", "act": "description", "text": "Describe this image with one property, in a "
-                    "few words.", "images": [target]}
-        if act.act == "guess":
-            return {"kind": "guess", "act": "guess", "text": "Is this the image you were looking for?",
-                    "images": [act.guess], "target": target}
-        h = act.state.hierarchy
-        name = self.attribute(h.pending.attribute)
-        question = {"act": act.act, "property": name, "target": target,
-                    "progress": f"Question {len(h.asked) + 1} of at most {h.max_turns}"}
-        if act.act == "clarification":
-            having = [int(i) for i in self.pools["classifier-train"] if self.labels[i, h.pending.attribute]]
-            examples = [int(i) for i in np.random.default_rng(h.pending.attribute).permutation(having)[:EXAMPLES_SHOWN]]
-            return {**question, "kind": "yes-no", "can_tell": True, "images": examples,
-                    "text": f"Does the property '{name}' apply to your image?",
-                    "note": f"Other images that have '{name}', as examples:"}
-        learning = "This question helps the system learn the word: it is about the images here, not yours."
-        if act.act == "label_query":
-            image = self.train_images(session)[h.pending.image]
-            return {**question, "kind": "yes-no", "can_tell": True, "images": [image], "note": learning,
-                    "text": f"Does the property '{name}' apply to the image below?"}
-        return {**question, "kind": "pick", "images": self.train_images(session), "note": learning,
-                "text": f"Click an image that has the property '{name}', or 'none of these'."}
+        return self.skill.page(session, act)
 
     def result(self, session: WebSession) -> dict:
         """After the guess: whether it was the target (which the gateway knows), for the page."""
         guess = session.act.guess if session.act is not None else None
-        if self.setup == "commands" or guess is None:
+        if session.target < 0 or guess is None:  # commands: no target
             return {}
         right = guess == session.target
         return {"result": "right" if right else "wrong", "images": [] if right else [session.target, guess]}
@@ -260,13 +153,12 @@ class WebDialogs:
         """The person said whether the guess (or the action) was right: report the outcome; the
         trainer stores its labels, and a human-study dialog is learned from at once. A guess is
         right when it is the target the gateway showed (a slip of the person's finger is in the
-        StudyAnswer, not in the reward); an action, when the person says so. `keep(session)` is
-        called once the outcome is in the session, before waiting for the trainer."""
+        StudyAnswer, not in the reward); an action (commands: no target), when the person says so.
+        `keep(session)` is called once the outcome is in the session, before waiting for the trainer."""
         act, state = session.act, session.act.state
         guess = act.guess if act.guess is not None else -1
-        right = said_right if self.setup == "commands" else guess == session.target
-        session.unreported = Outcome(state=state, target=session.target if self.setup != "commands" else -1,
-                                     guess=guess, success=right)
+        right = guess == session.target if session.target >= 0 else said_right
+        session.unreported = Outcome(state=state, target=session.target, guess=guess, success=right)
         session.outcome = right
         session.transcript.append(("you", "yes" if said_right else "no"))
         keep(session)
@@ -287,10 +179,7 @@ class WebDialogs:
                         outcome.state.session)
             return False
         session.unreported = None
-        if self.setup == "human-study":
-            barrier = TrainBarrier(agent=self.agent, batch=f"{outcome.state.session}/learn",
-                                   sessions=[outcome.state.session], policy=hierarchy_model(self.agent))
-            self.client.bus.publish(barrier.key(self.client.ns), encode(barrier))
+        self.skill.delivered(outcome)
         return True
 
     def survey(self, session: WebSession, answers: dict[str, int], comment: str) -> None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from schemas.codec import encode
 from schemas.messages import SessionAbandoned
-from services.gateway.dialogs import WebDialogs
+from services.gateway.dialogs import WebDialogs, web_skill
 from services.gateway.limits import MAX_CONNECTIONS, MAX_SESSIONS
 from services.gateway.server import http_server
 from services.gateway.sessions import SessionStore, printable
@@ -111,12 +111,7 @@ class GatewayService(Service):
         self.web = web
 
     def setup(self) -> None:
-        if self.web.setup == "commands":
-            from services.worlds.context import office_world
-            world = office_world(self.settings)
-        else:
-            from services.worlds.context import world_and_features
-            world, _ = world_and_features(self.settings)
+        world = web_skill(self.web.setup).load_world(self.settings)  # the building, or the objects' world
         self.client = DialogClient(self.bus, self.ns)
         path = self.settings.run_dir / SESSIONS_FILE
         try:

@@ -18,11 +18,11 @@ from collections.abc import Callable
 import numpy as np
 
 from schemas.messages import Outcome
-from services.gateway.dialogs import object_dialog_state
 from services.nlu.answers import parse_example, parse_yes_no
 from services.nlu.ccg.lexicon import person_named
 from services.simulator.client import DialogFailed, DialogTimeout
-from services.simulator.experiments.commands import dialog_state
+from services.skills.commands import command_dialog_state
+from services.skills.objects import object_dialog_state
 
 QUIT = {"quit", "exit", "bye"}
 THINKING_S = 2.0  # a reply slower than this is announced, so the person knows the robot is at work
@@ -101,7 +101,7 @@ def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], w
         except Left:
             return finished
         session = f"chat-{agent}-{stamp}-{finished}"
-        state = dialog_state(session, agent, session, policy == "static", explore=False, beam_size=10,
+        state = command_dialog_state(session, agent, session, policy == "static", explore=False, beam_size=10,
                              speaker=speaker)
         client.open(session)
         try:

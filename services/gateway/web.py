@@ -132,9 +132,9 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
 
     def page_response(session: WebSession, error: str | None = None, status: int = 200) -> HTMLResponse:
         html = render("page", page=dialogs.page(session), csrf=session.csrf, error=error, max_text=MAX_TEXT,
-                      survey=SURVEY, likert=LIKERT, chat=view == "chat" or dialogs.setup == "commands",
-                      transcript=session.transcript, title=dialogs.setup,
-                      noun="object" if dialogs.setup == "objects" else "image", unreported=session.unreported)
+                      survey=SURVEY, likert=LIKERT, chat=view == "chat" or dialogs.skill.chat,
+                      transcript=session.transcript, title=dialogs.setup, noun=dialogs.skill.noun,
+                      unreported=session.unreported)
         return HTMLResponse(html, status_code=status)
 
     def home(session: WebSession) -> RedirectResponse:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from schemas.messages import CommandState, DialogState, SystemAct, UserTurn
+from schemas.messages import DialogState, SystemAct, UserTurn
 from services.grounding.command_grounding import ground_command
 from services.grounding.command_wire import act_of
 from services.grounding.his_belief import Act, GoalSpace
@@ -32,11 +32,11 @@ from services.nlu.ccg.training import retrain
 from services.nlu.command_parser import seed_parser, understand_command
 from services.policy.command_decide import decide_command
 from services.policy.command_ktdq import CommandPolicy, Step, episode
-from services.policy.command_summary import MAX_TURNS
 from services.runtime.seeding import turn_rng
 from services.selection.command_candidates import command_candidates
 from services.simulator.command_users import (CommandUser, HeldoutParaphraser, Paraphraser, PeopleParaphraser,
                                               RecognitionNoise, generator_words, people_words)
+from services.skills.commands import command_dialog_state
 from services.worlds.office import Goal, OfficeWorld
 
 # which models an agent updates, and when ("batch": after every batch, "end": once after all), and
@@ -130,15 +130,6 @@ class CommandDialog:
         return len(self.state.commands.steps)
 
 
-def dialog_state(session: str, agent: str, seed: str, static: bool, explore: bool, beam_size: int,
-                 speaker: str = "") -> DialogState:
-    """A command dialog's first state; `speaker` is whom "me" names (a person id, "" unknown)."""
-    commands = CommandState(dialog_seed=seed, policy="static" if static else "learned", explore=explore,
-                            beam_size=beam_size, max_turns=MAX_TURNS, speaker=speaker)
-    return DialogState(session=session, agent=agent, round=0, training=explore, test_objects=[], train_objects=[],
-                       commands=commands)
-
-
 def in_process_turn(domain: CommandDomain, agent: CommandAgent) -> Callable[[UserTurn], SystemAct]:
     """The services' pure functions, composed without the bus."""
     def take(turn: UserTurn) -> SystemAct:
@@ -174,7 +165,7 @@ def play_dialog(domain: CommandDomain, take_turn: Callable[[UserTurn], SystemAct
 def run_dialog(domain: CommandDomain, agent: CommandAgent, goal: Goal, seed: str, explore: bool,
                beam_size: int = 10, opening: str | None = None, speaker: str = "",
                users: Paraphraser | None = None, noise: RecognitionNoise | None = None) -> CommandDialog:
-    state = dialog_state(seed, "in-process", seed, agent.static, explore, beam_size, speaker)
+    state = command_dialog_state(seed, "in-process", seed, agent.static, explore, beam_size, speaker)
     return play_dialog(domain, in_process_turn(domain, agent), state, goal, opening, users, noise)
 
 

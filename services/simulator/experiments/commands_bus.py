@@ -14,9 +14,10 @@ from schemas.messages import CommandBarrier, CommandReset, DialogState, ModelVer
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import parser_model
 from services.simulator.experiments.commands import (AGENTS, CommandDialog, CommandDomain, CommandExperiment,
-                                                      agent_beam, dialog_state, draw_goals, heldout_commands,
+                                                      agent_beam, draw_goals, heldout_commands,
                                                       play_dialog, recall, split_goals, switched_off_beam)
 from services.simulator.experiments.partial import Ledger
+from services.skills.commands import command_dialog_state
 from services.trainer.model_store import command_policy_model
 
 MODEL_SERVICES = {"parser": ["nlu"], "policy": ["policy"]}
@@ -56,7 +57,7 @@ class BusAgent:
         def take(turn: UserTurn) -> SystemAct:
             client.say(turn.state, turn.text)
             return client.wait_act(session, self.timeout)
-        state: DialogState = dialog_state(session, self.agent, seed, static, explore, beam_size)
+        state: DialogState = command_dialog_state(session, self.agent, seed, static, explore, beam_size)
         client.open(session)
         try:
             dialog = play_dialog(self.domain, take, state, goal, users=users, noise=noise)

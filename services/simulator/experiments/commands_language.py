@@ -26,8 +26,9 @@ from services.grounding.command_wire import act_of
 from services.nlu.ccg.parser import SemanticParser
 from services.nlu.command_parser import seed_parser
 from services.policy.command_ktdq import CommandPolicy
-from services.simulator.experiments.commands import (CommandAgent, CommandDomain, CommandExperiment, dialog_state,
+from services.simulator.experiments.commands import (CommandAgent, CommandDomain, CommandExperiment,
                                                       in_process_turn, recall, run_dialog, run_experiment)
+from services.skills.commands import command_dialog_state
 from services.worlds.office import Goal, OfficeWorld
 
 
@@ -64,7 +65,7 @@ def parser_recall(parser: SemanticParser, domain: CommandDomain, commands: list[
 
 def first_turn(domain: CommandDomain, agent: CommandAgent, command: Command) -> bool:
     """The agent's first act after the opening sentence executes the goal or confirms all of it."""
-    state = dialog_state("first-turn", "first-turn", command.text, agent.static, False, 10, command.speaker or "")
+    state = command_dialog_state("first-turn", "first-turn", command.text, agent.static, False, 10, command.speaker or "")
     act = act_of(in_process_turn(domain, agent)(UserTurn(state=state, text=command.text)).command)
     return act.kind in ("execute", "confirm") and act.goal == command.goal
 

@@ -5,4 +5,5 @@ attribute-net, the description history and the learned levels.
 
 stages.py: the stage functions and the stage classes the stage services route to.
 trainer.py: the trainer's hooks (answers, outcomes, barriers, resets, the models it announces).
+web.py: its pages for `opal web` (chapter 7's human study).
 """
