@@ -62,7 +62,7 @@ def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
         message = item.message
         if isinstance(message, (Candidates, SystemAct, Outcome)):
             dialog_messages.append(message)
-        if isinstance(message, Outcome) and message.state.commands is not None:
+        if isinstance(message, Outcome) and kind_of(message.state) == "commands":
             command_dialogs[message.state.agent][message.state.session] = message
             continue
         if isinstance(message, CommandReset):
