@@ -31,6 +31,7 @@ from replay.play import ReplayError, classified, log_metadata_records
 from schemas.messages import Candidates, CommandReset, Label, Outcome, SystemAct, Understanding
 from services.progress import progress_bar
 from services.runtime.service import Settings
+from services.skills import kind_of
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer, labels_from_dialog
 from services.trainer.model_store import ModelStore, classifiers_model
