@@ -140,6 +140,23 @@ class DialogState:
     commands: Optional[CommandState] = None  # chapter 3 dialogs
     # chapter 4, thesis protocol: label queries only about (predicate, object) pairs the agent has no label for yet
     unlabeled_only: bool = False
+    # the dialog's skill (services/skills): "objects" (chapters 4-5), "commands" (3), "hierarchy" (6-7)
+    kind: str = "objects"
+
+    def __post_init__(self):
+        # logs recorded before `kind` existed said it by the sub-state alone
+        if self.kind == "objects":
+            self.kind = "commands" if self.commands is not None else "hierarchy" if self.hierarchy is not None \
+                else "objects"
+
+    def problem(self) -> str | None:
+        """A kind without its sub-state, or a sub-state of another kind, is no dialog."""
+        has = {"objects": self.commands is None and self.hierarchy is None,
+               "commands": self.commands is not None and self.hierarchy is None,
+               "hierarchy": self.hierarchy is not None and self.commands is None}
+        if self.kind not in has:
+            return f"unknown dialog kind {self.kind[:40]!r} (kinds: {', '.join(has)})"
+        return None if has[self.kind] else f"a {self.kind} dialog's state has the wrong sub-state"
 
 
 @dataclass

@@ -315,3 +315,22 @@ def test_a_replay_mark_keeps_the_message_and_old_envelopes_decode_unmarked():
     checked_in_validator("Label").validate(msgpack.unpackb(mark_replayed(plain)))
     with pytest.raises(DecodeError, match="replay"):
         decode(msgpack.packb({**msgpack.unpackb(plain), "replay": "yes"}))
+
+
+def test_a_state_says_its_kind_and_a_kind_without_its_sub_state_is_refused():
+    states = {m.state.kind for m in instances() if hasattr(m, "state")}
+    assert states == {"objects", "commands", "hierarchy"}
+    body = turn_body()
+    body["state"]["kind"] = "commands"  # an objects dialog's state calling itself a command dialog
+    assert "wrong sub-state" in rejected(packed(body)).problem
+    body["state"]["kind"] = "chess"
+    assert "unknown dialog kind" in rejected(packed(body)).problem
+    del body["state"]["kind"]  # a log from before `kind`: an objects state
+    assert decode(packed(body)).state.kind == "objects"
+
+
+def test_a_state_logged_before_kind_existed_takes_its_sub_states_kind():
+    command_state = next(m.state for m in instances() if hasattr(m, "state") and m.state.commands is not None)
+    body = body_of(UserTurn(state=command_state, text="bring me coffee"))
+    del body["state"]["kind"]
+    assert decode(packed(body)).state.kind == "commands"

@@ -24,12 +24,8 @@ STAGE_NAMES = ("nlu", "grounding", "selection", "policy")
 
 
 def kind_of(state: DialogState) -> str:
-    """The dialog's kind: a command dialog carries its CommandState, a chapter 6 one its HierarchyState."""
-    if state.commands is not None:
-        return "commands"
-    if state.hierarchy is not None:
-        return "hierarchy"
-    return "objects"
+    """The dialog's kind, which its state says."""
+    return state.kind
 
 
 def barrier_kind(barrier: TrainBarrier) -> str:

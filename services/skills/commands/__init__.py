@@ -17,4 +17,4 @@ def command_dialog_state(session: str, agent: str, seed: str, static: bool, expl
     commands = CommandState(dialog_seed=seed, policy="static" if static else "learned", explore=explore,
                             beam_size=beam_size, max_turns=MAX_TURNS, speaker=speaker)
     return DialogState(session=session, agent=agent, round=0, training=explore, test_objects=[], train_objects=[],
-                       commands=commands)
+                       commands=commands, kind="commands")

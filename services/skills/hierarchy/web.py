@@ -50,7 +50,7 @@ class WebSkill:
                                    split_fractions=HUMAN_STUDY["split_fractions"], max_turns=HUMAN_STUDY["max_turns"],
                                    active_images=HUMAN_STUDY["active_images"], one_attribute=True)
         return DialogState(session=bus_session, agent=self.dialogs.agent, round=0, training=False, test_objects=[],
-                           train_objects=[], phase="testing", hierarchy=hierarchy), target
+                           train_objects=[], phase="testing", hierarchy=hierarchy, kind="hierarchy"), target
 
     def train_images(self, session) -> list[int]:
         h = session.state.hierarchy
