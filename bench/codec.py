@@ -180,7 +180,7 @@ def other_messages() -> list:
         Handoff(service="grounding", old_instance="host-1-4242", new_instance="host-2-4343",
                 at_ns=1_797_000_000_000_000_000),
         BusError(service="nlu", instance="host-1-4242", source_key="opal/default/dialog/bench-7f3a2c/user",
-                 error="rejected: UserTurn.state.round: expected a 64-bit int, got True", count=3),
+                 error="rejected: UserTurn.state.round: Expected `int`, got `bool`", count=3),
         SurveyResponse(session="web-1a2b", agent="web", answers={"understood": 3, "again": 4, "natural": 2},
                        comment="it asked good questions", completion_code="9F3A77C1", success=True),
         StudyAnswer(session="web-1a2b", agent="web", turn=2, act="label_query", question="Does 'striped' apply?",

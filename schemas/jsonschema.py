@@ -7,6 +7,7 @@ they drift from the code. The recorder stores them as MCAP schema records.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import types
@@ -14,10 +15,11 @@ import typing
 from pathlib import Path
 from typing import Any, Union
 
-from schemas.codec import MAX_LIST_LEN, MAX_STR_LEN, _hints
+from schemas.codec import MAX_LIST_LEN, MAX_STR_LEN
 from schemas.messages import MESSAGES
 
 SCHEMA_DIR = Path(__file__).with_name("json")
+_hints = functools.cache(typing.get_type_hints)
 
 
 def _type_schema(tp: Any, defs: dict) -> dict:

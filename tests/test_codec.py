@@ -4,12 +4,15 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import random
 
 import jsonschema
 import msgpack
+import numpy as np
 import pytest
 
-from schemas.codec import MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, decode_envelope, encode, mark_replayed
+from schemas.codec import (MAX_LIST_LEN, MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeError, decode, decode_envelope, encode,
+                           mark_replayed)
 from schemas.jsonschema import SCHEMA_DIR, message_schema, write_all
 from schemas.messages import (
     MESSAGES, AttributeGrounding, BusError, CandidateQuery, Candidates, CommandAct, CommandBarrier, CommandCandidates,
@@ -124,6 +127,20 @@ def test_round_trip_keeps_nested_types_and_optionals():
     assert decode(encode(UserTurn(make_state(pending=None), "hi"))).state.pending is None
 
 
+@pytest.mark.parametrize("message", instances(), ids=lambda m: type(m).KIND)
+def test_the_wire_format_is_msgpack_of_the_dataclass_fields(message):
+    envelope = {"type": message.KIND, "v": message.VERSION, "ts": 5, "body": dataclasses.asdict(message), "src": "a/b"}
+    assert encode(message, sent_ns=5, source="a/b") == msgpack.packb(envelope, use_bin_type=True)
+
+
+def test_encodes_numpy_scalars_that_are_python_floats_and_strings_as_msgpack_did():
+    info = PredicateInfo(np.str_("red"), 3, 5, np.float64(0.625), True, [np.float64(0.5)])
+    grounding = dataclasses.replace(instances()[3], predicates=[info])
+    assert decode(encode(grounding)) == grounding
+    with pytest.raises(TypeError):
+        encode(dataclasses.replace(grounding, guess=np.int64(3)))  # msgpack refused it too
+
+
 # -- rejections ---------------------------------------------------------------
 
 def packed(body, kind="UserTurn", v=1, ts=1) -> bytes:
@@ -200,6 +217,79 @@ def test_rejects_nan_and_bool_in_deep_number_fields():
     body = body_of(instances()[3])
     body["model_versions"]["inquisitive-c1.classifiers"] = False
     assert rejected(packed(body, kind="Grounding")).field == "Grounding.model_versions.inquisitive-c1.classifiers"
+
+
+def test_infinities_pass_and_nan_is_refused_after_them():
+    body = body_of(instances()[3])
+    body["scores"][0], body["votes"] = float("inf"), [float("-inf")]
+    assert decode(packed(body, kind="Grounding")).scores[0] == float("inf")
+    body["predicates"][0]["train_confidence"][3] = float("nan")
+    assert rejected(packed(body, kind="Grounding")).field == "Grounding.predicates[0].train_confidence[3]"
+    body = body_of(instances()[3])
+    body["scores"][1] = float("nan")
+    single = msgpack.packb({"type": "Grounding", "v": 1, "ts": 1, "body": body}, use_single_float=True)
+    assert rejected(single).field == "Grounding.scores[1]"  # a 32-bit NaN too
+
+
+def test_ints_are_64_bit():
+    handoff = instances()[13]
+    for at_ns in (-2**63, 2**63 - 1):
+        assert decode(encode(dataclasses.replace(handoff, at_ns=at_ns))).at_ns == at_ns
+    assert rejected(packed({**body_of(handoff), "at_ns": 2**63}, kind="Handoff")).field == "Handoff.at_ns"
+
+
+def test_list_and_map_length_limits_name_the_field():
+    body = turn_body()
+    body["state"]["test_objects"] = [1] * MAX_LIST_LEN
+    assert len(decode(packed(body)).state.test_objects) == MAX_LIST_LEN
+    body["state"]["test_objects"].append(1)
+    assert rejected(packed(body)).field == "UserTurn.state.test_objects"
+    body = turn_body()
+    body["state"]["words"] = {str(i): "w" for i in range(MAX_LIST_LEN + 1)}
+    assert rejected(packed(body)).field == "UserTurn.state.words"
+    body = turn_body()
+    body["state"]["words"] = {"a" * (MAX_STR_LEN + 1): "w"}
+    assert rejected(packed(body)).field == "UserTurn.state.words.<key>"
+
+
+def test_rejects_nesting_deeper_than_the_decoder_goes():
+    assert rejected(b"\x91" * 100_000 + b"\x00").field == "$"
+    body = turn_body()
+    body["mood"] = None
+    deep = packed(body).replace(msgpack.packb("mood") + b"\xc0", msgpack.packb("mood") + b"\x91" * 100_000 + b"\x00")
+    assert rejected(deep).field == "$"
+
+
+@pytest.mark.parametrize("message", instances(), ids=lambda m: type(m).KIND)
+def test_mangled_bytes_decode_or_raise_a_decode_error_and_nothing_else(message):
+    rng = random.Random(message.KIND)
+    data = encode(message, sent_ns=5, source="a/b")
+    for _ in range(200):
+        mangled = bytearray(data)
+        at = rng.randrange(len(mangled))
+        if rng.random() < 0.6:
+            mangled[at] = rng.randrange(256)
+        elif rng.random() < 0.5:
+            del mangled[at:at + rng.randint(1, 8)]
+        else:
+            mangled[at:at] = rng.randbytes(rng.randint(1, 8))
+        try:
+            decode(bytes(mangled))
+        except DecodeError:
+            pass
+
+
+def test_a_repeated_key_is_refused_with_a_decode_error():
+    def entry(key, value) -> bytes:
+        return msgpack.packb(key) + msgpack.packb(value)
+    envelope = entry("v", 1) + entry("ts", 1) + msgpack.packb("body")
+    bad_turn = msgpack.packb({"state": 5, "text": "x"})
+    assert rejected(b"\x85" + entry("type", "UserTurn") + envelope + bad_turn + entry("type", "Label")).field == "type"
+    state_twice = b"\x82" + entry("state", {"session": 3}) + entry("state", [1])
+    assert rejected(b"\x84" + entry("type", "UserTurn") + envelope + state_twice).field == "UserTurn.state.session"
+    versions_twice = b"\x82" + entry("model_versions", {"a": True}) + entry("model_versions", [1])
+    assert rejected(b"\x84" + entry("type", "Grounding") + envelope + versions_twice).field.startswith(
+        "Grounding.model_versions")
 
 
 def test_rejects_missing_required_field_but_defaults_optional_ones():
@@ -334,3 +424,13 @@ def test_a_state_logged_before_kind_existed_takes_its_sub_states_kind():
     body = body_of(UserTurn(state=command_state, text="bring me coffee"))
     del body["state"]["kind"]
     assert decode(packed(body)).state.kind == "commands"
+
+
+def test_a_replay_mark_leaves_every_other_byte_as_it_was():
+    body = body_of(instances()[3])
+    other_encoder = msgpack.packb({"type": "Grounding", "v": 1, "ts": 5, "body": body}, use_single_float=True)
+    for data in (encode(instances()[3], sent_ns=5), other_encoder):  # 32-bit floats stay 32-bit
+        assert mark_replayed(data) == bytes([data[0] + 1]) + data[1:] + msgpack.packb("replay") + msgpack.packb(True)
+    for bad in (b"\xc1", msgpack.packb([1, 2])):
+        with pytest.raises(DecodeError):
+            mark_replayed(bad)
