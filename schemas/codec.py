@@ -19,7 +19,8 @@ validator this replaced took 1,000 µs to decode it):
     on messages, 19 of them in the stage services;
   - `msgspec.convert` after a plain unpack, 38 µs, drops unknown fields too;
   - wire Structs, then `msgspec.convert` to the dataclasses (this codec), 44 µs: every check, and no
-    change outside schemas/: the messages stay dataclasses, and the limits live here.
+    change outside schemas/: the messages stay dataclasses, the limits live here, and
+    schemas/jsonschema.py writes the JSON Schemas from the same wire Structs.
 Floats: NaN is refused, infinities are not. msgspec can bound floats by finite limits only, so the first
 decode bounds them, and a message it refuses is decoded again with unbounded floats: that gives the real
 error, or the message, allowed if what the bounds refused was an infinity and refused if a NaN.
