@@ -9,8 +9,8 @@ dataclass type hints), required fields, unknown fields, size limits and each mes
 
 How (issue 17): msgspec's compiled msgpack decoder does the checking. From each message dataclass the
 codec derives a "wire" `msgspec.Struct` (the same fields and defaults, `forbid_unknown_fields`, the limits
-below as `msgspec.Meta` constraints, the class' `problem()` run as `__post_init__`), decodes the envelope
-into a union of them tagged by "type", and converts the body to the dataclasses with `msgspec.convert`.
+below as `msgspec.Meta` constraints, the class' own `__post_init__` then its `problem()` run as the
+Struct's `__post_init__`), decodes the envelope into a union of them tagged by "type", and converts the body to the dataclasses with `msgspec.convert`.
 Why this one, measured with bench/codec.py's UserTurn (1,000 candidates; the recursive pure-Python
 validator this replaced took 1,000 µs to decode it):
   - msgspec decoding straight into the dataclasses, 29 µs, silently drops unknown fields (msgspec has
@@ -140,6 +140,8 @@ def _wire_type(tp: Any, finite: bool) -> Any:
 
 
 def _check_problem(self) -> None:
+    if self.normalise is not None:  # the dataclass' own __post_init__ (old logs' defaults) comes first
+        self.normalise()
     problem = self.problem()
     if problem:
         raise ValueError(problem)  # msgspec reports it as a ValidationError at this object's path
@@ -158,7 +160,8 @@ def wire_struct(cls: type, finite: bool = True) -> type[msgspec.Struct]:
             fields.append((f.name, tp, msgspec.field(default_factory=f.default_factory)))
         else:
             fields.append((f.name, tp))
-    namespace = {"problem": cls.problem, "__post_init__": _check_problem} if hasattr(cls, "problem") else None
+    namespace = {"problem": cls.problem, "normalise": getattr(cls, "__post_init__", None),
+                 "__post_init__": _check_problem} if hasattr(cls, "problem") else None
     return msgspec.defstruct(cls.__name__, fields, namespace=namespace, module=__name__, forbid_unknown_fields=True)
 
 
