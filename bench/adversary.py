@@ -47,10 +47,11 @@ sys.path.insert(0, str(REPO / "bench"))
 from schemas.codec import DecodeError, decode, encode  # noqa: E402
 from schemas.messages import (BusError, Grounding, Handoff, Label, ModelVersion, Outcome,  # noqa: E402
                               artifact_key)
-from services.runtime.launch import free_port, pid_alive, running_supervisor, start_supervisor, stop_supervisor, \
+from services.runtime.launch import free_port, running_supervisor, start_supervisor, stop_supervisor, \
     wait_live  # noqa: E402
 from services.runtime.service import Settings  # noqa: E402
-from services.runtime.supervisor import SERVICES  # noqa: E402
+from services.runtime.registry import SERVICES  # noqa: E402
+from services.runtime.supervisor import pid_alive  # noqa: E402
 
 MARK = "opaladv"  # in every namespace of this bench: what the final sweep looks for
 TMP_PREFIX = "opal-adversary-"

@@ -56,7 +56,7 @@ from services.runtime.launch import (free_port, live_services, running_superviso
                                      stop_supervisor, wait_live)
 from services.runtime.acl import IDENTITIES, allowed  # noqa: E402
 from services.runtime.service import Settings  # noqa: E402
-from services.runtime.supervisor import SERVICES  # noqa: E402
+from services.runtime.registry import SERVICES  # noqa: E402
 from services.trainer.labels import labels_from_dialog  # noqa: E402
 
 AGENT = "inquisitive-rel"

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import os
 import shlex
@@ -11,26 +10,11 @@ from pathlib import Path
 
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.service import Settings, namespace
-from services.runtime.supervisor import REQUIRED_SERVICES, SERVICES
-
-SERVICE_CLASSES = {
-    "recorder": "services.recorder.service:RecorderService",
-    "recorder-backup": "services.recorder.service:RecorderBackupService",
-    "nlu": "services.nlu.service:NluService",
-    "grounding": "services.grounding.service:GroundingService",
-    "selection": "services.selection.service:SelectionService",
-    "policy": "services.policy.service:PolicyService",
-    "trainer": "services.trainer.service:TrainerService",
-}
+from services.runtime.registry import REQUIRED_SERVICES, SERVICE_CLASSES, SERVICES, service_class
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
 # services.simulator.experiments.commands.AGENTS, named here so that `opal --help` imports no science stack
 COMMAND_AGENTS = ("initial", "parser", "dialog", "full", "batchwise", "batchwise-top1")
-
-
-def service_class(name: str):
-    module, cls = SERVICE_CLASSES[name].split(":")
-    return getattr(importlib.import_module(module), cls)
 
 
 class NoServices(RuntimeError):
@@ -144,7 +128,8 @@ def _supervised_bus(settings: Settings, supervisor_pid: int, timeout: float):
     (another supervisor holds the namespace or the run dir)."""
     import time
 
-    from services.runtime.launch import last_line, pid_alive
+    from services.runtime.launch import last_line
+    from services.runtime.supervisor import pid_alive
     from services.runtime.zenoh_bus import BusUnreachable
     deadline = time.monotonic() + timeout
     while True:
@@ -249,7 +234,8 @@ def cmd_down(args) -> int:
 
 def cmd_ls(args) -> int:
     """The deployments of this machine's $OPAL_HOME whose supervisor is alive."""
-    from services.runtime.launch import pid_alive, running_deployments
+    from services.runtime.launch import running_deployments
+    from services.runtime.supervisor import pid_alive
     rows = [{"ns": state["ns"], "endpoint": state.get("endpoint"), "run_dir": state["run_dir"], "pid": state["pid"],
              "services": sorted(name for name, child in state["children"].items()
                                 if name != "router" and child["pid"] and pid_alive(child["pid"]))}

@@ -62,7 +62,7 @@ class RecordingBus(Bus):
 @pytest.fixture(scope="module")
 def declared(tmp_path_factory):
     """identity -> [(action, key expression)] each service declares when it starts (all chapters' routes)."""
-    from services.cli import SERVICES, service_class
+    from services.runtime.registry import SERVICES, service_class
     root = tmp_path_factory.mktemp("acl")
     settings = Settings(ns="t", run_dir=root / "run", cache_dir=root / "cache", n_objects=200, extractor="handcrafted")
     shared = InMemoryBus()

@@ -19,7 +19,7 @@ from replay.reader import iter_records
 from services.runtime.acl import IDENTITIES, allowed
 from services.runtime.launch import live_services, running_supervisor, stop_supervisor
 from services.runtime.service import Settings
-from services.runtime.supervisor import SERVICES
+from services.runtime.registry import SERVICES
 from services.simulator.client import DialogClient
 from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
 from services.simulator.users import SimulatedUser

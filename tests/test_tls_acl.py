@@ -18,7 +18,7 @@ from types import SimpleNamespace
 import pytest
 
 from services.runtime.certs import IDENTITIES, make_certs, write_client_config
-from services.runtime.supervisor import SERVICES
+from services.runtime.registry import SERVICES
 from tests.conftest import free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]

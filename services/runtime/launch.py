@@ -17,10 +17,10 @@ from pathlib import Path
 
 from services.runtime import credentials
 from services.runtime.bus import Bus
+from services.runtime.registry import REQUIRED_SERVICES, SERVICES, service_class
 from services.runtime.service import Settings
-from services.runtime.supervisor import (GRACE_S, REQUIRED_SERVICES, SERVICES, endpoint_in_use,  # noqa: F401
-                                         is_loopback, locked, opal_home, pid_alive, registries_lock, registry_path,
-                                         write_registry)
+from services.runtime.supervisor import (GRACE_S, endpoint_in_use, is_loopback, locked, opal_home, pid_alive,
+                                         registries_lock, registry_path, write_registry)
 
 FIRST_PORT = 7447  # Zenoh's usual port: the first deployment of a machine gets it
 
@@ -240,7 +240,6 @@ def stop_supervisor(ns: str, timeout: float = 30.0) -> list[str]:
 
 def start_in_process(bus: Bus, settings: Settings, services: tuple[str, ...] = SERVICES) -> list:
     """Every service in this process on one bus (the in-memory path of tests and benchmarks)."""
-    from services.cli import service_class
     started = []
     for name in services:
         service = service_class(name)(bus, settings, instance=f"{name}-inproc")

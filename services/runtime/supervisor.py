@@ -25,12 +25,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.runtime.registry import SERVICES
 from services.runtime.service import Settings
 
-SERVICES = ("recorder", "recorder-backup", "nlu", "grounding", "selection", "policy", "trainer")  # `opal up` runs
-# what the edges (demo, experiments, chat, web) wait for: the backup only covers the recorder's restarts,
-# and a deployment without it (other hosts' `--services`) still serves dialogs
-REQUIRED_SERVICES = tuple(name for name in SERVICES if name != "recorder-backup")
 MAX_BACKOFF_S = 30.0
 HEALTHY_AFTER_S = 30.0  # a run this long resets the backoff
 GRACE_S = 10.0

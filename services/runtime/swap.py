@@ -21,8 +21,8 @@ import msgpack
 from schemas.codec import encode
 from schemas.messages import Handoff
 from services.runtime.bus import Bus
-from services.runtime.launch import live_services, pid_alive, running_supervisor
-from services.runtime.supervisor import control_dir
+from services.runtime.launch import live_services, running_supervisor
+from services.runtime.supervisor import control_dir, pid_alive
 
 
 class SwapError(RuntimeError):
