@@ -49,7 +49,7 @@ from schemas.messages import (BusError, Grounding, Handoff, Label, ModelVersion,
                               artifact_key)
 from services.runtime.launch import free_port, running_supervisor, start_supervisor, stop_supervisor, \
     wait_live  # noqa: E402
-from services.runtime.service import Settings  # noqa: E402
+from services.runtime.settings import Settings  # noqa: E402
 from services.runtime.registry import SERVICES  # noqa: E402
 from services.runtime.supervisor import pid_alive  # noqa: E402
 

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.throughput_report import report, throughput  # noqa: E402
 from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
-from services.runtime.service import Settings  # noqa: E402
+from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.commands import (CommandDomain, CommandExperiment, run_experiment,  # noqa: E402
                                                       summary_rows)
 from services.worlds.office import OfficeWorld  # noqa: E402

@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from services.grounding.attribute_net import AttributeNetSettings  # noqa: E402
 from services.policy.hierarchical_learned import Condition  # noqa: E402
 from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
-from services.runtime.service import Settings  # noqa: E402
+from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalExperiment,  # noqa: E402
                                                          run_condition)
 from services.simulator.experiments.hierarchical_bus import run_condition_on_bus  # noqa: E402

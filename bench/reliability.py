@@ -55,7 +55,7 @@ from schemas.messages import (BusError, Candidates, DialogState, Grounding, Hand
 from services.runtime.launch import (free_port, live_services, running_supervisor, start_supervisor,  # noqa: E402
                                      stop_supervisor, wait_live)
 from services.runtime.acl import IDENTITIES, allowed  # noqa: E402
-from services.runtime.service import Settings  # noqa: E402
+from services.runtime.settings import Settings  # noqa: E402
 from services.runtime.registry import SERVICES  # noqa: E402
 from services.trainer.labels import labels_from_dialog  # noqa: E402
 

@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.messages import DialogState  # noqa: E402
 from services.runtime.launch import free_port  # noqa: E402
-from services.runtime.service import Settings  # noqa: E402
+from services.runtime.settings import Settings  # noqa: E402
 
 AGENT = "inquisitive-bench"
 DESCRIPTION = "the big red striped mug that rattles"

@@ -30,7 +30,7 @@ from pathlib import Path
 from replay.play import ReplayError, classified, log_metadata_records
 from schemas.messages import Candidates, CommandReset, Label, Outcome, SystemAct, Understanding
 from services.progress import progress_bar
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.skills import kind_of
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer, labels_from_dialog

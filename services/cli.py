@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
-from services.runtime.service import Settings, namespace
+from services.runtime.settings import DEPLOYMENT, Settings, namespace
 from services.runtime.registry import REQUIRED_SERVICES, SERVICE_CLASSES, SERVICES, service_class
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
@@ -634,10 +634,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _add_edge_arguments(parser: argparse.ArgumentParser) -> None:
     """`opal chat` and `opal web`: which deployment, and its world for services on other hosts."""
-    Settings.add_deployment_arguments(parser)
-    elsewhere = parser.add_argument_group("world", WORLD_ELSEWHERE)
-    Settings.add_world_arguments(elsewhere)
-    Settings.add_office_argument(elsewhere)
+    Settings.add_arguments(parser, DEPLOYMENT)
+    Settings.add_arguments(parser.add_argument_group("world", WORLD_ELSEWHERE), ("world", "office"))
 
 
 def _rewards(text: str) -> tuple[float, float, float]:
@@ -682,12 +680,12 @@ def build_parser() -> argparse.ArgumentParser:
     up.set_defaults(func=cmd_up)
 
     st = sub.add_parser("status", help="list live services (from liveliness) with their health")
-    Settings.add_deployment_arguments(st)
+    Settings.add_arguments(st, DEPLOYMENT)
     st.add_argument("--json", action="store_true", help="machine-readable output")
     st.set_defaults(func=cmd_status)
 
     down = sub.add_parser("down", help="stop the services of a namespace cleanly")
-    Settings.add_ns_argument(down)
+    Settings.add_arguments(down, ("ns",))
     down.add_argument("--timeout", type=float, default=30.0,
                       help="seconds the supervisor gets to stop its services before it is killed (default: 30)")
     down.set_defaults(func=cmd_down)
@@ -715,7 +713,8 @@ def build_parser() -> argparse.ArgumentParser:
                                         "In production, zenohd (the Rust router) can take its place.")
     router.add_argument("--config", default=None, help="zenoh json5 config, or a folder with router.json5")
     router.add_argument("--endpoint", default=None, help="listen endpoint replacing the config's")
-    Settings.add_ns_argument(router, help="the namespace the router's access-control list admits (default: default)")
+    Settings.add_arguments(router, ("ns",),
+                           ns={"help": "the namespace the router's access-control list admits (default: default)"})
     router.add_argument("--run-dir", type=Path, default=None,
                         help="turn user/password authentication on with this run dir's credentials.json "
                              "(generated if missing; copy it into the run dir of every host's services)")
@@ -723,7 +722,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     swap = sub.add_parser("swap", help="replace one service's instance live (make-before-break)")
     swap.add_argument("service", choices=sorted(SERVICE_CLASSES))
-    Settings.add_deployment_arguments(swap)
+    Settings.add_arguments(swap, DEPLOYMENT)
     swap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the new instance")
     swap.add_argument("--margin-s", type=float, default=1.0, help="how far ahead the handoff time is set")
     swap.add_argument("--new-args", default="",
@@ -885,9 +884,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parse = sub.add_parser("parse", help="chapter 3: parse a command and show the beam with its groundings")
     parse.add_argument("text")
-    Settings.add_ns_argument(parse)
-    Settings.add_run_dir_argument(parse)  # the model store
-    Settings.add_office_argument(parse)
+    Settings.add_arguments(parse, ("ns", "run_dir", "office"))  # the run dir: the model store
     parse.add_argument("--agent", default="commands", help="whose trained parser (default: commands)")
     parse.add_argument("--beam", type=int, default=10, help="parses in the beam (default: 10)")
     parse.add_argument("--user", default=None, help='who is speaking, a person of the building ("me", "my")')
@@ -953,14 +950,14 @@ def build_parser() -> argparse.ArgumentParser:
     study_export.set_defaults(func=cmd_study_export)
 
     demo = sub.add_parser("demo", help="run the chapter 4 experiment over Zenoh and print the Table 4.1 analogue")
-    Settings.add_deployment_arguments(demo, default=None, help="key namespace of the deployment it starts "
-                                                               "(default: a fresh one, demo-<time>)")
+    Settings.add_arguments(demo, DEPLOYMENT, ns={"default": None, "help": "key namespace of the deployment it "
+                                                                          "starts (default: a fresh one, demo-<time>)"})
     demo.add_argument("--attach", metavar="NS", default=None,
                       help="run on the services already running in NS (their world, run dir and log) "
                            "instead of starting a deployment of its own")
-    Settings.add_run_dir_argument(demo, help="its MCAP log, models, labels and results.json (default: "
-                                             "runs/<time>; with --attach only results.json)")
-    Settings.add_world_arguments(demo)
+    Settings.add_arguments(demo, ("run_dir", "world"), run_dir={"help": "its MCAP log, models, labels and "
+                                                                        "results.json (default: runs/<time>; with "
+                                                                        "--attach only results.json)"})
     demo.add_argument("--quick", action="store_true", help="a small version (fewer dialogs)")
     demo.add_argument("--json", type=Path, default=None, help="also write results.json here")
     add_protocol_arguments(demo, seeds_default=1)

@@ -33,7 +33,7 @@ def opal_up(root, ns: str, n_objects: int, timeout: float = 200.0, **changes):
     import subprocess
     import sys
 
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     settings = Settings(ns=f"{ns}{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=root / "run",
                         cache_dir=root / "cache", n_objects=n_objects, extractor="handcrafted", **changes)
     up = subprocess.run([sys.executable, "-m", "services.cli", "up", *settings.to_argv(), "--timeout", str(timeout)],

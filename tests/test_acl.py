@@ -15,7 +15,7 @@ import pytest
 from schemas.messages import MESSAGES
 from services.runtime.acl import IDENTITIES, TABLE, allowed, table_text, zenoh_acl
 from services.runtime.bus import Bus, InMemoryBus
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 
 
 class RecordingBus(Bus):

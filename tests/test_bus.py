@@ -10,7 +10,8 @@ import pytest
 from schemas.codec import decode, encode, mark_replayed
 from schemas.messages import BusError, Label
 from services.runtime.bus import InMemoryBus, key_matches
-from services.runtime.service import Service, Settings
+from services.runtime.service import Service
+from services.runtime.settings import Settings
 
 
 def wait_for(condition, timeout=5.0) -> bool:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.nlu.predicates import extract_predicates, stem
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.simulator.users import SimulatedUser
 from services.worlds import EmojiWorld, TabletopWorld, load_features
 from services.worlds import features as features_module

@@ -20,7 +20,7 @@ from services.gateway.sessions import MAX_SESSIONS, MAX_TEXT, SURVEY, BadInput, 
 from services.gateway.web import admin_figure, create_app, host_name, plot_admin
 from services.skills.commands import command_dialog_state as command_state
 from services.runtime.bus import InMemoryBus
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.simulator.client import DialogClient
 
 

@@ -27,7 +27,7 @@ def test_images_go_to_the_first_split_whose_attribute_they_have_and_pools_are_60
 
 def test_pretraining_on_the_tabletop_world_learns_its_visual_attributes(tmp_path):
     from services.grounding.attribute_net import AttributeNetSettings
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.trainer.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix
     from services.worlds.context import world_and_features
@@ -48,7 +48,7 @@ def test_pretraining_on_the_tabletop_world_learns_its_visual_attributes(tmp_path
 @pytest.fixture(scope="module")
 def pretrained_world(tmp_path_factory):
     from services.grounding.attribute_net import AttributeNetSettings
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.trainer.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix
     from services.worlds.context import world_and_features

@@ -98,7 +98,7 @@ def test_the_protocols_pin_their_settings():
 def thesis_world(tmp_path_factory):
     from dataclasses import replace
     from services.grounding.attribute_net import AttributeNetSettings
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.simulator.experiments.hierarchical import THESIS_CHAPTER6
     from services.trainer.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix

@@ -29,7 +29,7 @@ def test_the_thesis_protocol_pins_chapter_7s_settings_and_current_keeps_todays()
 @pytest.fixture(scope="module")
 def small_world(tmp_path_factory):
     from services.grounding.attribute_net import AttributeNetSettings
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.trainer.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix, policy_pools
     from services.worlds.context import world_and_features

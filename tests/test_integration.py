@@ -18,7 +18,7 @@ from schemas.messages import DIALOG_STAGES, BusError, Label, ModelVersion
 from replay.reader import iter_records
 from services.runtime.acl import IDENTITIES, allowed
 from services.runtime.launch import live_services, running_supervisor, stop_supervisor
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.runtime.registry import SERVICES
 from services.simulator.client import DialogClient
 from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog

@@ -25,7 +25,8 @@ from services.policy.hierarchical_learned import Condition
 from services.policy.hierarchical_static import StaticHierarchySettings
 from services.policy.reinforce import ReinforcePolicy
 from services.runtime.bus import InMemoryBus
-from services.runtime.service import Service, Settings
+from services.runtime.service import Service
+from services.runtime.settings import Settings
 from services.selection.hierarchical_candidates import DescriptionHistory
 from services.trainer.hierarchy_model import HierarchyModel
 from services.trainer.model_store import AnnouncedModels, ModelStore

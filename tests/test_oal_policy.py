@@ -6,7 +6,7 @@ import pytest
 
 from services.policy.oal import StaticPolicy
 from services.policy.reinforce import FEATURE_NAMES
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.selection.neighbours import ObjectIndex
 from services.simulator.experiments.oal_policy import (Knowledge, LearnedPolicy, PolicyExperiment, conditions_for,
                                                        credited, run_batch_asynchronously, run_dialog,

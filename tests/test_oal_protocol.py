@@ -12,7 +12,7 @@ import pytest
 from schemas.messages import DialogState, Grounding
 from services.policy.oal import StaticPolicy
 from services.policy.reinforce import FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.selection.features import GUESS_FEATURES, guess_features
 from services.selection.neighbours import ObjectIndex
 from services.simulator.experiments import oal_policy

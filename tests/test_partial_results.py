@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from schemas.messages import DialogState, ModelVersion, Outcome, SystemAct
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.simulator.client import DialogTimeout, NotCommitted
 from services.simulator.experiments.partial import Abandoned, GaveUp, Ledger, partial_fields
 

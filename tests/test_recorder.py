@@ -164,7 +164,7 @@ def test_a_full_disk_pauses_recording_with_one_error_and_recording_resumes_in_a_
     from services.recorder import mcap_log
     from services.recorder.service import RecorderService
     from services.runtime.bus import InMemoryBus
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from tests.conftest import wait_until
     bus = InMemoryBus()
     errors = []
@@ -258,7 +258,7 @@ def test_the_recorder_service_reports_low_space_once_and_resumes(tmp_path, monke
     from services.recorder import mcap_log
     from services.recorder.service import RecorderService
     from services.runtime.bus import InMemoryBus
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from tests.conftest import wait_until
     disk = FreeSpace(100 * 2**20)
     monkeypatch.setattr(mcap_log.os, "statvfs", disk)
@@ -404,7 +404,7 @@ def test_a_killed_recorder_loses_no_message_with_its_backup_running(tmp_path, op
 
     from schemas.codec import decode
     from services.runtime.launch import live_services, stop_supervisor
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from tests.conftest import free_port, wait_until
     settings = Settings(ns=f"rbk{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=tmp_path / "run",
                         cache_dir=tmp_path / "cache", n_objects=50, extractor="handcrafted")

@@ -31,7 +31,7 @@ from schemas.messages import (BusError, CandidateQuery, Candidates, DialogState,
 from services.cli import main
 from services.recorder.mcap_log import INVALID_TOPIC, McapLog
 from services.runtime.bus import key_matches
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.selection.features import QUERY_FEATURES
 from services.trainer.label_store import LabelStore
 from services.trainer.labels import labels_from_answer

@@ -7,7 +7,8 @@ import time
 from schemas.codec import decode, decode_envelope, encode
 from schemas.messages import DialogState, Handoff, Outcome
 from services.runtime.bus import InMemoryBus
-from services.runtime.service import Service, Settings
+from services.runtime.service import Service
+from services.runtime.settings import Settings
 from tests.conftest import wait_until
 
 

@@ -262,7 +262,7 @@ def test_opal_up_with_a_tls_folder_runs_dialogs(tls):
     from services.simulator.client import DialogClient
     from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
     from services.simulator.users import SimulatedUser
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.worlds.context import world_and_features
 
     status = subprocess.run([*tls.cli, "status", "--ns", tls.ns, "--config", str(tls.deployment), "--json"],

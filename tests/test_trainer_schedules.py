@@ -12,7 +12,7 @@ from schemas.messages import BusError, DialogState, ModelVersion, Outcome, Query
 from services.grounding.classifiers import ClassifierBank
 from services.grounding.service import GroundingService
 from services.runtime.bus import InMemoryBus
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.simulator.client import DialogClient, DialogTimeout
 from services.simulator.experiments.oal_rounds import RoundsConfig, protocol_config, run_experiment
 from services.trainer.model_store import agent_of

@@ -289,7 +289,7 @@ def test_efficientnet_features(tmp_path, capsys):
 
 
 def test_the_efficientnet_pca_is_cached_beside_the_features_and_loads_the_same(tmp_path, monkeypatch):
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.worlds import context
     settings = Settings(n_objects=16, seed=3, cache_dir=tmp_path)
     monkeypatch.setattr(context, "_LOADED", {})

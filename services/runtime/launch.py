@@ -18,7 +18,7 @@ from pathlib import Path
 from services.runtime import credentials
 from services.runtime.bus import Bus
 from services.runtime.registry import REQUIRED_SERVICES, SERVICES, service_class
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.runtime.supervisor import (GRACE_S, endpoint_in_use, is_loopback, locked, opal_home, pid_alive,
                                          registries_lock, registry_path, write_registry)
 

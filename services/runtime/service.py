@@ -12,15 +12,12 @@ import logging
 import math
 import os
 import queue
-import re
 import signal
 import socket
 import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -28,6 +25,7 @@ import msgpack
 from schemas.codec import DecodeError, decode_envelope, encode
 from schemas.messages import BusError, Handoff, ModelVersion
 from services.runtime.bus import Bus
+from services.runtime.settings import Settings
 
 log = logging.getLogger("opal")
 
@@ -35,140 +33,6 @@ Handler = Callable[[Any, str], None]
 RAW = object()  # route marker: the handler gets the undecoded bytes (the recorder keeps even bad input)
 CALL = object()  # inbox marker: work handed to the worker (`call_soon`)
 REPEAT_QUIET_S = 5.0  # a handler failing alike on one key (a full disk fails every Label) is reported once per this
-
-
-NAMESPACE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
-
-
-def namespace(text: str) -> str:
-    """--ns (and $OPAL_NS): one Zenoh key chunk that is also a file name (the registry, runs/<ns>);
-    anything else is refused by argparse in one line, before a folder is made or a router refuses it."""
-    if not NAMESPACE.fullmatch(text):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a namespace: use letters, digits, '.', '_' and '-' "
-                                         f"(at most 64, starting with a letter or digit)")
-    return text
-
-
-@dataclass
-class Settings:
-    """What every service of one deployment must agree on."""
-
-    ns: str = "default"
-    config: str | None = None  # zenoh json5 file; None = deploy/local.json5
-    endpoint: str | None = None  # overrides the file's endpoints
-    run_dir: Path = field(default_factory=lambda: Path("runs/default"))  # models, labels, logs
-    cache_dir: Path = field(default_factory=lambda: Path("runs/cache"))  # image features
-    world: str = "tabletop"
-    n_objects: int = 3000
-    seed: int = 0
-    extractor: str = "efficientnet"
-    log_max_mb: float = 512.0  # the recorder starts a new MCAP file after this size ...
-    log_max_s: float = 3600.0  # ... or this duration
-    min_free_mb: float = 64.0  # the recorder pauses while its disk has less free space than this
-    train_schedule: str = "continuous"  # or "barrier": retrain only when an experiment says a batch is over
-    train_min_labels: int = 5  # continuous: retrain once this many new labels arrived ...
-    train_interval_s: float = 2.0  # ... and at most this often
-    confidence: str = "kappa"  # C(p): Cohen's kappa (chapter 4) or F1 (chapter 5) of cross-validated decisions
-    grounding_backend: str = "classifier"  # chapter 4/5 dialogs: per-predicate SVMs, or chapter 8's joint embedding
-    office: Path | None = None  # chapter 3's building (command dialogs); None = the Figure 3.1 office
-
-    # Option groups: each subcommand includes the ones it uses, so its --help lists only those.
-    @staticmethod
-    def add_ns_argument(parser: argparse.ArgumentParser, default: str | None = os.environ.get("OPAL_NS", "default"),
-                        help: str = "key namespace (default: default)") -> None:
-        parser.add_argument("--ns", default=default, type=namespace, help=help)
-
-    @classmethod
-    def add_deployment_arguments(cls, parser: argparse.ArgumentParser, **ns) -> None:
-        """Which deployment: its namespace (ns: add_ns_argument's default and help) and how to reach its router."""
-        cls.add_ns_argument(parser, **ns)
-        parser.add_argument("--config", default=None, help="zenoh json5 config (default: deploy/local.json5)")
-        parser.add_argument("--endpoint", default=None, help="zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
-
-    @staticmethod
-    def add_run_dir_argument(parser: argparse.ArgumentParser,
-                             help: str = "models, labels and MCAP logs (default: runs/<ns>)") -> None:
-        parser.add_argument("--run-dir", type=Path, default=None, help=help)
-
-    @staticmethod
-    def add_world_arguments(parser: argparse.ArgumentParser) -> None:
-        """The objects' world and its cached image features."""
-        parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"), help="feature cache (default: runs/cache)")
-        parser.add_argument("--world", default="tabletop", choices=["tabletop", "emoji"], help="world (default: tabletop)")
-        parser.add_argument("--n-objects", type=int, default=3000, help="objects in the world (default: 3000)")
-        parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
-        parser.add_argument("--extractor", default="efficientnet", choices=["efficientnet", "handcrafted"],
-                            help="image features (default: efficientnet)")
-
-    @staticmethod
-    def add_office_argument(parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--office", type=Path, default=None,
-                            help="command dialogs: the building, a JSON file of people, rooms and items "
-                                 "(default: the office of Figure 3.1)")
-
-    @staticmethod
-    def add_trainer_arguments(parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--train-schedule", default="continuous", choices=["continuous", "barrier"],
-                            help="trainer: retrain as labels arrive, or only at experiment barriers (default: continuous)")
-        parser.add_argument("--train-min-labels", type=int, default=5,
-                            help="continuous schedule: new labels that trigger a retrain (default: 5)")
-        parser.add_argument("--train-interval-s", type=float, default=2.0,
-                            help="continuous schedule: at most one retrain per agent this often (default: 2)")
-        parser.add_argument("--grounding-backend", default="classifier", choices=["classifier", "embedding"],
-                            help="how grounding and the trainer ground chapter 4/5 dialogs' words: one classifier per "
-                                 "predicate, or one joint embedding (chapter 8; chapter 6 dialogs always use the "
-                                 "attribute-net) (default: classifier)")
-        parser.add_argument("--confidence", default="kappa", choices=["kappa", "f1"],
-                            help="trainer: C(p) as kappa (chapter 4) or F1 (chapter 5) of cross-validation (default: kappa)")
-
-    @staticmethod
-    def add_recorder_arguments(parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("--log-max-mb", type=float, default=512.0, help="split MCAP logs at this size (default: 512)")
-        parser.add_argument("--log-max-s", type=float, default=3600.0,
-                            help="split MCAP logs after this many seconds (default: 3600)")
-        parser.add_argument("--min-free-mb", type=float, default=64.0,
-                            help="the recorder finishes its file and pauses while the run dir's disk has less "
-                                 "free space than this, and resumes in a new file when there is (default: 64)")
-
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        """Every group: what a service, the supervisor and the experiments take."""
-        cls.add_deployment_arguments(parser)
-        cls.add_run_dir_argument(parser)
-        cls.add_world_arguments(parser)
-        cls.add_office_argument(parser)
-        cls.add_trainer_arguments(parser)
-        cls.add_recorder_arguments(parser)
-
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> "Settings":
-        """Settings from parsed options; a group the command did not include keeps its defaults."""
-        given = {f.name: getattr(args, f.name) for f in fields(cls) if getattr(args, f.name, None) is not None}
-        settings = cls(**given)
-        if getattr(args, "run_dir", None) is None:
-            settings.run_dir = Path("runs") / settings.ns
-        return settings
-
-    @classmethod
-    def from_argv(cls, argv: list[str]) -> "Settings":
-        parser = argparse.ArgumentParser()
-        cls.add_arguments(parser)
-        return cls.from_args(parser.parse_args(argv))
-
-    def edge_argv(self) -> list[str]:
-        """The options of the commands at the edge (`opal chat`, `opal web`): deployment, world, building."""
-        argv = ["--ns", self.ns, "--cache-dir", str(self.cache_dir), "--world", self.world,
-                "--n-objects", str(self.n_objects), "--seed", str(self.seed), "--extractor", self.extractor]
-        for option, value in (("--config", self.config), ("--endpoint", self.endpoint), ("--office", self.office)):
-            argv += [option, str(value)] if value else []
-        return argv
-
-    def to_argv(self) -> list[str]:
-        """Every option: what the supervisor and the services run with."""
-        return [*self.edge_argv(), "--run-dir", str(self.run_dir), "--log-max-mb", str(self.log_max_mb),
-                "--log-max-s", str(self.log_max_s), "--min-free-mb", str(self.min_free_mb), "--train-schedule", self.train_schedule,
-                "--train-min-labels", str(self.train_min_labels), "--train-interval-s", str(self.train_interval_s),
-                "--confidence", self.confidence, "--grounding-backend", self.grounding_backend]
 
 
 class Service:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from services.runtime.registry import SERVICES
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 
 MAX_BACKOFF_S = 30.0
 HEALTHY_AFTER_S = 30.0  # a run this long resets the backoff

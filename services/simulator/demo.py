@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from services.progress import progress_bar
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.simulator.experiments.oal_rounds import (Incomplete, RoundsConfig, protocol_config, run_experiment,
                                                        summarize, welch_last_round)
 from services.simulator.experiments.reproduce import (Comparison, format_cell, mean_ci95, paired_p,

@@ -220,7 +220,7 @@ def run_cli(args) -> int:
 
     from services.grounding.text_encoder import TextEncoder
     from services.progress import progress_bar
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.worlds.context import world_and_features
 
     settings = Settings.from_args(args)

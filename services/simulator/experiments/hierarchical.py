@@ -612,7 +612,7 @@ def run_cli(args) -> int:
     from rich.table import Table
 
     from services.progress import progress_bar
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.simulator.experiments.partial import GaveUp, partial_fields
     from services.simulator.experiments.reproduce import comparison_markdown, report_directory, run_seeds, write_report
     from services.worlds.attribute_splits import silent_attributes

@@ -94,7 +94,7 @@ def run_seed(spec: HumanStudySpec, seed: int) -> dict:
     """One seed: its world, pretraining, then each policy without and with noise. Returns, per
     run "<policy>" / "<policy>, noise", every phase's batch summaries, the final test batch's
     successes and lengths per dialog, and the run's wall time."""
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.simulator.experiments.hierarchical import attribute_indices, parse_pairs, run_condition
     from services.simulator.noisy_answers import AnswerNoise
     from services.trainer.attribute_updates import pretrain
@@ -190,7 +190,7 @@ def run_cli(args) -> int:
     from rich.table import Table
 
     from services.progress import progress_bar
-    from services.runtime.service import Settings
+    from services.runtime.settings import Settings
     from services.simulator.experiments.partial import write_results
     from services.simulator.experiments.reproduce import format_cell, report_directory, run_seeds, write_report
 

@@ -34,7 +34,7 @@ from services.policy.ktdq import KTDQ
 from services.policy.oal import LEARNING_RATE, DialogLimits, StaticPolicy
 from services.policy.q_learning import QLearning
 from services.policy.reinforce import DIM, FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step, action_features
-from services.runtime.service import Settings
+from services.runtime.settings import Settings
 from services.selection.beam import BeamSettings, select_beam
 from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
 from services.selection.neighbours import ObjectIndex
