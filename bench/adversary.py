@@ -205,7 +205,7 @@ class Deployment:
 
     def dialogs(self):
         """(client, user, plans) for simulated dialogs."""
-        from services.simulator.client import DialogClient
+        from services.runtime.client import DialogClient
         from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs
         from services.simulator.users import SimulatedUser
         if not hasattr(self, "_dialogs"):

@@ -56,7 +56,7 @@ def main() -> int:
             in_process_s = time.perf_counter() - started
             in_process_dialogs = len(config.agents) * per_agent + config.imitation_dialogs
             from services.runtime.zenoh_bus import ZenohBus
-            from services.simulator.client import DialogClient
+            from services.runtime.client import DialogClient
             from services.simulator.experiments.commands_bus import run_on_services
             from services.trainer.model_store import ModelStore
             bus_runs = []

@@ -75,7 +75,7 @@ def main() -> int:
             local = run_condition(world, features, labels, pools, pretrained, config, condition)["testing"]
             in_process_s = time.perf_counter() - started
             from services.runtime.zenoh_bus import ZenohBus
-            from services.simulator.client import DialogClient
+            from services.runtime.client import DialogClient
             with ZenohBus(endpoint=settings.endpoint) as bus:
                 wait_live(bus, settings.ns, timeout=180, supervisor_pid=pid)
                 client = DialogClient(bus, settings.ns)

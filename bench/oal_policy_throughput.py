@@ -59,7 +59,7 @@ def main() -> int:
             in_process_s = time.perf_counter() - started
             in_process_dialogs = 2 * sum(args.batches) * args.batch_size
             from services.runtime.zenoh_bus import ZenohBus
-            from services.simulator.client import DialogClient
+            from services.runtime.client import DialogClient
             bus_runs = []
             with ZenohBus(endpoint=settings.endpoint) as bus:
                 wait_live(bus, settings.ns, timeout=180, supervisor_pid=pid)

@@ -597,7 +597,7 @@ def main() -> None:
     recorder_phase_result = None
     try:
         from services.runtime.zenoh_bus import ZenohBus
-        from services.simulator.client import DialogClient
+        from services.runtime.client import DialogClient
         from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs
         from services.simulator.users import SimulatedUser
         buses: dict[str, ZenohBus] = {}

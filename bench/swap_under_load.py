@@ -27,7 +27,7 @@ from schemas.codec import decode_envelope  # noqa: E402
 from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.runtime.registry import SERVICES  # noqa: E402
-from services.simulator.client import DialogClient, DialogTimeout  # noqa: E402
+from services.runtime.client import DialogClient, DialogTimeout  # noqa: E402
 from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs  # noqa: E402
 from services.simulator.users import SimulatedUser  # noqa: E402
 

@@ -59,7 +59,7 @@ def seed_models(settings: Settings) -> None:
 
 
 def measure_turns(bus, settings: Settings, turns: int, candidates: int, warmup: int = 20) -> list[float]:
-    from services.simulator.client import DialogClient
+    from services.runtime.client import DialogClient
     client = DialogClient(bus, settings.ns)
     rng = np.random.default_rng(1)
     samples = []

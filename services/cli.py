@@ -419,7 +419,7 @@ def cmd_chat(args) -> int:
     with _reach(settings) as bus:
         _wait_services(bus, settings, args.timeout)  # before the imports: no services is said at once
         from services.gateway.terminal import chat_commands, chat_objects
-        from services.simulator.client import DialogClient, DialogTimeout
+        from services.runtime.client import DialogClient, DialogTimeout
         if args.domain == "commands":  # after the services answered: without them the chat fails at once
             world, speaker = _office_and_user(settings, args.user, "chat")
             if world is None:

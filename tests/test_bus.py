@@ -204,7 +204,7 @@ def test_a_client_waits_for_a_stalled_trainer_saying_so_and_gives_up_with_the_ou
     import threading
 
     from schemas.messages import Committed, DialogState, Outcome
-    from services.simulator import client as client_module
+    from services.runtime import client as client_module
     monkeypatch.setattr(client_module, "NOTICE_S", 0.2)
     bus = InMemoryBus()
     waits = []

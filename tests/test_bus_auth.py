@@ -82,12 +82,12 @@ def test_the_credentials_are_private_and_the_router_refuses_whoever_lacks_them(d
 def test_dialogs_of_every_chapter_run_under_the_acl(deployment):
     from replay.reader import iter_records, log_files
     from schemas.codec import decode_envelope
-    from services.simulator.client import DialogClient
+    from services.runtime.client import DialogClient
     from services.simulator.experiments.commands import CommandDomain, CommandExperiment
     from services.simulator.experiments.commands_bus import run_on_services
     from services.simulator.experiments.hierarchical import DialogSettings, HierarchicalExperiment
     from services.simulator.experiments.hierarchical_bus import run_condition_on_bus
-    from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
+    from services.simulator.experiments.oal_rounds import RoundsConfig, classifier_barrier, plan_dialogs, run_dialog
     from services.simulator.users import SimulatedUser
     from services.grounding.attribute_net import AttributeNetSettings
     from services.policy.hierarchical_learned import Condition
@@ -106,7 +106,8 @@ def test_dialogs_of_every_chapter_run_under_the_acl(deployment):
             outcomes = [run_dialog(client, user, "inquisitive-auth", plan, f"obj{plan.index}", training=True,
                                    turn_timeout=5.0, retries=5) for plan in plans]
             assert len(outcomes) == 2 and all(o.state.asked for o in outcomes)
-            announced = client.barrier("inquisitive-auth", "inquisitive-auth/1", [o.state.session for o in outcomes])
+            announced = classifier_barrier(client, "inquisitive-auth", "inquisitive-auth/1",
+                                           [o.state.session for o in outcomes])
             assert announced.version >= 1
             # chapter 3: command dialogs, the trainer's parsers and policy
             commands = run_on_services(client, ModelStore(deployment.run_dir / "models"), CommandDomain(OfficeWorld.load(None)),
@@ -197,8 +198,8 @@ def test_a_forged_handoff_costs_nlu_one_error_and_no_dialog(deployment):
     from schemas.codec import decode
     from services.cli import service_state
     from services.runtime.launch import live_services
-    from services.simulator.client import DialogClient
-    from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
+    from services.runtime.client import DialogClient
+    from services.simulator.experiments.oal_rounds import RoundsConfig, classifier_barrier, plan_dialogs, run_dialog
     from services.simulator.users import SimulatedUser
     from services.worlds.context import world_and_features
 

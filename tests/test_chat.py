@@ -16,7 +16,7 @@ from schemas.codec import decode
 from schemas.messages import ModelVersion
 from services.gateway.terminal import chat_commands, chat_objects
 from services.runtime.launch import stop_supervisor
-from services.simulator.client import DialogClient
+from services.runtime.client import DialogClient
 from services.trainer.command_learning import CommandDialogLog
 from services.worlds.context import world_and_features
 from services.worlds.office import OfficeWorld
@@ -211,7 +211,7 @@ def test_a_yes_to_an_example_query_asks_which_one_before_anything_is_sent():
 
 def test_a_service_error_ends_the_object_chat_with_the_error_as_it_is():
     from schemas.messages import BusError
-    from services.simulator.client import DialogFailed
+    from services.runtime.client import DialogFailed
 
     class World:
         attributes, n_objects = ["red"], 4
@@ -264,7 +264,7 @@ def test_an_answer_the_chat_cannot_read_is_asked_again_never_guessed():
 def test_an_empty_line_sends_nothing_and_a_slow_reply_says_the_robot_is_thinking():
     from schemas.messages import CommandAct, SystemAct
     from services.gateway import terminal
-    from services.simulator.client import DialogTimeout
+    from services.runtime.client import DialogTimeout
 
     class SlowClient(ScriptedClient):
         def wait_act(self, session, timeout):

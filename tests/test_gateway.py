@@ -21,7 +21,7 @@ from services.gateway.web import admin_figure, create_app, host_name, plot_admin
 from services.skills.commands import command_dialog_state as command_state
 from services.runtime.bus import InMemoryBus
 from services.runtime.settings import Settings
-from services.simulator.client import DialogClient
+from services.runtime.client import DialogClient
 
 
 def test_text_is_trimmed_and_limited():

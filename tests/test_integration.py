@@ -20,7 +20,7 @@ from services.runtime.acl import IDENTITIES, allowed
 from services.runtime.launch import live_services, running_supervisor, stop_supervisor
 from services.runtime.settings import Settings
 from services.runtime.registry import SERVICES
-from services.simulator.client import DialogClient
+from services.runtime.client import DialogClient
 from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
 from services.simulator.users import SimulatedUser
 from services.worlds.context import world_and_features

@@ -10,7 +10,7 @@ import pytest
 
 from schemas.messages import DialogState, ModelVersion, Outcome, SystemAct
 from services.runtime.settings import Settings
-from services.simulator.client import DialogTimeout, NotCommitted
+from services.runtime.client import DialogTimeout, NotCommitted
 from services.simulator.experiments.partial import Abandoned, GaveUp, Ledger, partial_fields
 
 
@@ -133,11 +133,11 @@ class GuessingClient:
         if self.stall(outcome.state.session):
             raise NotCommitted(f"no trainer committed the labels of {outcome.state.session} within 1s", outcome)
 
-    def barrier(self, agent, batch, sessions, timeout=None, policy=""):
+    def await_versions(self, request, batch, expected, timeout=None):
         if self.stall(batch):
             raise DialogTimeout(f"no model version for barrier {batch} within 1s")
         self.barriers.append(batch)
-        return ModelVersion(name=f"{agent}.classifiers", version=1, content_hash="", path="", barrier=batch)
+        return {name: ModelVersion(name=name, version=1, content_hash="", path="", barrier=batch) for name in expected}
 
 
 @pytest.fixture(scope="module")

@@ -259,7 +259,7 @@ def test_acl_health_liveliness_and_artifacts(tls):
 # -- the whole system over TLS + ACL ------------------------------------------------------------
 
 def test_opal_up_with_a_tls_folder_runs_dialogs(tls):
-    from services.simulator.client import DialogClient
+    from services.runtime.client import DialogClient
     from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
     from services.simulator.users import SimulatedUser
     from services.runtime.settings import Settings

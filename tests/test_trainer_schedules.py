@@ -13,7 +13,7 @@ from services.grounding.classifiers import ClassifierBank
 from services.grounding.service import GroundingService
 from services.runtime.bus import InMemoryBus
 from services.runtime.settings import Settings
-from services.simulator.client import DialogClient, DialogTimeout
+from services.runtime.client import DialogClient, DialogTimeout
 from services.simulator.experiments.oal_rounds import RoundsConfig, protocol_config, run_experiment
 from services.trainer.model_store import agent_of
 from services.trainer.service import TrainerService

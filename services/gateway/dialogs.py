@@ -22,7 +22,7 @@ import numpy as np
 from schemas.codec import encode
 from schemas.messages import DialogState, Outcome, StudyAnswer, SurveyResponse
 from services.gateway.sessions import CANNOT_TELL, WebSession
-from services.simulator.client import DialogFailed, DialogTimeout
+from services.runtime.client import DialogFailed, DialogTimeout
 
 log = logging.getLogger("gateway")
 SETUP_SKILLS = {"human-study": "hierarchy", "objects": "objects", "commands": "commands"}

@@ -21,7 +21,7 @@ from services.gateway.server import http_server
 from services.gateway.sessions import SessionStore, printable
 from services.gateway.web import LOOPBACK_NAMES, create_app
 from services.runtime.service import Service
-from services.simulator.client import DialogClient
+from services.runtime.client import DialogClient
 
 
 log = logging.getLogger("gateway")

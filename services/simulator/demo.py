@@ -57,7 +57,7 @@ def in_process_seed(settings: Settings, config: RoundsConfig, seed: int) -> dict
     """One seed on an in-memory bus, every service in this process, in a run dir of its own."""
     from services.runtime.bus import InMemoryBus
     from services.runtime.launch import start_in_process
-    from services.simulator.client import DialogClient
+    from services.runtime.client import DialogClient
     from services.worlds.context import world_and_features
     settings = dataclasses.replace(settings, run_dir=seed_directory(settings.run_dir, seed))
     world, _ = world_and_features(settings, progress=False)
@@ -148,7 +148,7 @@ def run_demo(args) -> int:
             world, _ = world_and_features(settings)
             with _bus(settings) as bus:
                 wait_live(bus, settings.ns, timeout=args.timeout)
-                from services.simulator.client import DialogClient
+                from services.runtime.client import DialogClient
                 client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
                 bars = {kind: progress_bar(total=len(seeds) * config.rounds * config.dialogs_per_round,
                                            desc=f"{kind:12s}", unit="dialog", position=i, file=sys.stderr)

@@ -365,7 +365,7 @@ def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> tup
 
     from services.cli import _bus, _settings, bring_up
     from services.runtime.launch import stop_supervisor, wait_live
-    from services.simulator.client import DialogClient
+    from services.runtime.client import DialogClient
     from services.simulator.experiments.commands_bus import run_on_services
     from services.simulator.experiments.partial import GaveUp, Ledger
     from services.trainer.model_store import ModelStore

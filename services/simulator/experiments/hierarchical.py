@@ -408,7 +408,7 @@ def run_on_services(args, settings, world, labels, pools, configs, runs, sensiti
 
     from services.cli import _bus, bring_up
     from services.runtime.launch import stop_supervisor, wait_live
-    from services.simulator.client import DialogClient
+    from services.runtime.client import DialogClient
     from services.simulator.experiments.hierarchical_bus import condition_labels, run_condition_on_bus
     from services.simulator.experiments.partial import Ledger
 

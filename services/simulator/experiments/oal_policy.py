@@ -38,7 +38,7 @@ from services.runtime.settings import Settings
 from services.selection.beam import BeamSettings, select_beam
 from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
 from services.selection.neighbours import ObjectIndex
-from services.simulator.experiments.oal_rounds import DialogPlan
+from services.simulator.experiments.oal_rounds import DialogPlan, classifier_barrier
 from services.simulator.experiments.oal_rounds import run_dialog as run_bus_dialog
 from services.simulator.experiments.partial import GaveUp, Ledger, partial_fields, write_results
 from services.simulator.experiments.reproduce import welch_p
@@ -476,8 +476,8 @@ def run_condition_on_bus(client, world, split, config: PolicyExperiment, conditi
                 on_dialog()
                 return dialog_outcome(outcome)
             outcomes += ledger.run(batch, one, concurrency, lambda i, outcome: dialog_outcome(outcome))
-            ledger.barrier(batch, lambda: client.barrier(name, f"{name}-{phase}-b{number:03d}", sessions,
-                                                         policy=policy if learns else ""))
+            ledger.barrier(batch, lambda: classifier_barrier(client, name, f"{name}-{phase}-b{number:03d}", sessions,
+                                                             policy=policy if learns else ""))
         results[phase] = outcomes
     return results
 
@@ -820,7 +820,7 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
     from services.cli import _bus, bring_up
     from services.progress import progress_bar
     from services.runtime.launch import stop_supervisor, wait_live
-    from services.simulator.client import DialogClient
+    from services.runtime.client import DialogClient
 
     batches = (config.init_batches, config.train_batches, config.test_batches)
     # learned runs every phase, static only the test batches

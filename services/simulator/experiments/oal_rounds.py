@@ -18,12 +18,24 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from schemas.messages import DialogState, Outcome
-from services.simulator.client import DialogClient, DialogTimeout, NotCommitted
+from schemas.messages import DialogState, ModelVersion, Outcome, TrainBarrier
+from services.runtime.client import DialogClient, DialogTimeout, NotCommitted
 from services.simulator.users import SimulatedUser
 from services.trainer.labels import labels_from_dialog
+from services.trainer.model_store import classifiers_model
 
 MAX_TURNS = 30
+
+
+def classifier_barrier(client: DialogClient, agent: str, batch: str, sessions: list[str], timeout: float | None = None,
+                       policy: str = "", refit: bool = True) -> ModelVersion:
+    """Barrier schedule: ask the trainer to retrain the agent's classifiers on the finished batch (and,
+    with `policy`, to update that learned policy from its episodes; without `refit`, only to record its
+    labels) and wait until the new versions are announced and every live grounding (and policy)
+    instance uses them. Returns the classifiers' version."""
+    request = TrainBarrier(agent=agent, batch=batch, sessions=sessions, policy=policy, refit=refit)
+    expected = {classifiers_model(agent): ["grounding"], **({policy: ["policy"]} if policy else {})}
+    return client.await_versions(request, batch, expected, timeout)[classifiers_model(agent)]
 
 
 class Incomplete(RuntimeError):
@@ -184,8 +196,8 @@ def run_experiment(client: DialogClient, world, agents: dict[str, str], config: 
                     results[kind].extend(batch)  # in plan order: the experiment is deterministic
                     if config.barrier:
                         round_ends = positions[-1] % config.dialogs_per_round == config.dialogs_per_round - 1
-                        client.barrier(name, f"{run_id}-{kind}-b{number:04d}", [o.state.session for o in batch],
-                                       refit=config.retrain == "dialog" or round_ends)
+                        classifier_barrier(client, name, f"{run_id}-{kind}-b{number:04d}",
+                                           [o.state.session for o in batch], refit=config.retrain == "dialog" or round_ends)
         except BaseException as exc:
             failures.append(exc)
     threads = [threading.Thread(target=run_agent, args=item, daemon=True) for item in agents.items()]

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.simulator.client import NotCommitted
+from services.runtime.client import NotCommitted
 
 
 class Abandoned(Exception):

@@ -11,9 +11,8 @@ from collections.abc import Callable
 import msgpack
 
 from schemas.codec import DecodeError, decode_envelope, encode
-from schemas.messages import BusError, Committed, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, UserTurn
+from schemas.messages import BusError, Committed, DialogState, ModelVersion, Outcome, SystemAct, UserTurn
 from services.runtime.bus import Bus
-from services.trainer.model_store import classifiers_model
 
 
 class DialogTimeout(TimeoutError):
@@ -174,16 +173,6 @@ class DialogClient:
                 publish()
                 sent = now
             self._changed.wait(timeout=max(0.0, min(sent + resend_s, deadline, now + NOTICE_S) - now))
-
-    def barrier(self, agent: str, batch: str, sessions: list[str], timeout: float | None = None,
-                policy: str = "", refit: bool = True) -> ModelVersion:
-        """Barrier schedule: ask the trainer to retrain on the finished batch (and, with `policy`,
-        to update that learned policy from its episodes; without `refit`, only to record its
-        labels) and wait until the new versions are announced and every live grounding (and
-        policy) instance uses them. Returns the classifiers' version."""
-        request = TrainBarrier(agent=agent, batch=batch, sessions=sessions, policy=policy, refit=refit)
-        expected = {classifiers_model(agent): ["grounding"], **({policy: ["policy"]} if policy else {})}
-        return self.await_versions(request, batch, expected, timeout)[classifiers_model(agent)]
 
     def await_versions(self, request, batch: str, expected: dict[str, list[str]], timeout: float | None = None
                        ) -> dict[str, ModelVersion]:
