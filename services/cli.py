@@ -9,139 +9,19 @@ import sys
 from pathlib import Path
 
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
+from services.runtime.registry import SERVICE_CLASSES, SERVICES, service_class
 from services.runtime.settings import DEPLOYMENT, Settings, namespace
-from services.runtime.registry import REQUIRED_SERVICES, SERVICE_CLASSES, SERVICES, service_class
+
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
 # services.simulator.experiments.commands.AGENTS, named here so that `opal --help` imports no science stack
 COMMAND_AGENTS = ("initial", "parser", "dialog", "full", "batchwise", "batchwise-top1")
 
 
-class NoServices(RuntimeError):
-    """Nothing serves the namespace: the one line a command prints instead of waiting."""
-
-    def __init__(self, ns: str, detail: str = ""):
-        super().__init__(f"no opal services in namespace '{ns}'{detail} — {self._hint(ns)}")
-
-    @staticmethod
-    def _hint(ns: str) -> str:
-        """What to do: start ns, or, when this host runs it or others, say so (a person who ran `opal up
-        --ns mine` and then a command without --ns is told which namespaces there are)."""
-        from services.runtime.launch import running_deployments
-        try:
-            running = {state["ns"]: state for state in running_deployments()}
-        except (OSError, ValueError, KeyError):
-            running = {}
-        if ns in running:  # its router refused or did not answer this command
-            return f"yet its supervisor runs (pid {running[ns]['pid']}, {running[ns].get('endpoint')}): see `opal ls`"
-        hint = f"start them with `opal up --ns {ns}`"
-        if running:
-            hint += f"; running here: {', '.join(sorted(running))} (choose one with --ns)"
-        return hint
-
-
-def _settings(args) -> Settings:
-    """Settings from the options. Without --config and --endpoint the endpoint stays None: a new
-    deployment then gets a free loopback port of its own (start_supervisor)."""
-    from services.runtime.config import local_hub_endpoint
-    settings = Settings.from_args(args)
-    if settings.config is not None or settings.endpoint is not None:
-        # single host: the loopback hub the supervisor starts; several hosts: the config's router
-        settings.endpoint = local_hub_endpoint(settings.config, settings.endpoint) or settings.endpoint
-    return settings
-
-
-def _deployment_settings(args) -> Settings:
-    """The settings of the deployment running ns on this host (from its registry: endpoint, world, run
-    dir); a --config or --endpoint of the command replaces the registry's way to its router. Without a
-    registry, only a command naming a router (services on other hosts) has anywhere to go."""
-    from services.runtime.launch import running_supervisor
-    running = running_supervisor(args.ns)
-    if running is None and args.config is None and args.endpoint is None:
-        raise NoServices(args.ns)
-    settings = Settings.from_argv(running["settings"]) if running else _settings(args)
-    if running and (args.config or args.endpoint):
-        settings.config = args.config or settings.config
-        settings.endpoint = _settings(args).endpoint
-    return settings
-
-
-def _bus(settings: Settings, connect_timeout: float = 30.0, identity: str = "simulator"):
-    from services.runtime.zenoh_bus import ZenohBus
-    return ZenohBus(settings.config, "client", settings.endpoint, connect_timeout, identity=identity)
-
-
-def _reach(settings: Settings, identity: str = "simulator"):
-    """A bus to the deployment's router, or NoServices at once (a running router answers in milliseconds)."""
-    from services.runtime.zenoh_bus import BusUnreachable
-    try:
-        return _bus(settings, 1.0, identity)
-    except BusUnreachable as exc:
-        raise NoServices(settings.ns, f" ({exc})") from None
-
-
-def _wait_services(bus, settings: Settings, timeout: float, services: tuple[str, ...] = REQUIRED_SERVICES) -> None:
-    """Wait for a deployment that is warming up; fail at once when none runs (no live service, no supervisor)."""
-    from services.runtime.launch import live_services, running_supervisor, wait_live
-    if not live_services(bus, settings.ns) and running_supervisor(settings.ns) is None:
-        raise NoServices(settings.ns)
-    wait_live(bus, settings.ns, services, timeout=timeout)
-
-
 def cmd_run(args) -> int:
     from services.runtime.service import run_service
     run_service(service_class(args.service), args.rest)
     return 0
-
-
-def _cache_features(settings: Settings) -> None:
-    from services.worlds.context import world_and_features
-    print(f"world {settings.world}: {settings.n_objects} objects, seed {settings.seed}, "
-          f"{settings.extractor} features (cached in {settings.cache_dir})", file=sys.stderr)
-    world_and_features(settings, progress=True)
-
-
-def bring_up(settings: Settings, timeout: float, services: tuple[str, ...] = SERVICES) -> tuple[int, dict]:
-    """Start a supervised deployment (features cached first, so services start warm), on an endpoint of
-    its own unless the settings name a config or endpoint. If its services do not come up, or Ctrl-C
-    comes first, what was started is stopped again."""
-    from services.progress import progress_bar
-    from services.runtime.launch import start_supervisor, stop_supervisor, wait_live
-    from services.runtime.supervisor import check_run_dir
-    check_run_dir(settings.run_dir)  # one line (RunDirUnusable), not a traceback of a service
-    _cache_features(settings)
-    pid = start_supervisor(settings, services)
-    try:
-        with _supervised_bus(settings, pid, timeout) as bus, \
-                progress_bar(total=len(services), desc="services live", unit="services") as bar:
-            live = wait_live(bus, settings.ns, services, timeout=timeout, supervisor_pid=pid,
-                             on_live=lambda count: bar.update(count - bar.n),
-                             supervisor_log=settings.run_dir / "supervisor.log")
-    except BaseException:
-        stop_supervisor(settings.ns)
-        raise
-    return pid, live
-
-
-def _supervised_bus(settings: Settings, supervisor_pid: int, timeout: float):
-    """A bus to the router a new supervisor is starting; the supervisor's own last word if it exits first
-    (another supervisor holds the namespace or the run dir)."""
-    import time
-
-    from services.runtime.launch import last_line
-    from services.runtime.supervisor import pid_alive
-    from services.runtime.zenoh_bus import BusUnreachable
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return _bus(settings, 1.0)
-        except BusUnreachable:
-            if not pid_alive(supervisor_pid):
-                said = last_line(settings.run_dir / "supervisor.log")
-                raise RuntimeError(said.removeprefix("opal-supervisor: ") if said.startswith("opal-supervisor: ")
-                                   else "the supervisor exited; see its log") from None
-            if time.monotonic() > deadline:
-                raise
 
 
 def _add_bus_arguments(parser: argparse.ArgumentParser, bus_help: str) -> None:
@@ -164,34 +44,21 @@ def _service_list(text: str) -> tuple[str, ...]:
 
 
 def cmd_up(args) -> int:
+    from services.runtime.deployment import edge_settings, start
     from services.runtime.launch import running_supervisor, starting_lock
-    settings = _settings(args)
+    from services.worlds.context import cache_features
+    settings = edge_settings(args)
     with starting_lock(settings.ns):
         running = running_supervisor(settings.ns)
         if running:
             print(f"ns {settings.ns} is already up (supervisor pid {running['pid']}, {running.get('endpoint')})")
             return 0
-        pid, live = bring_up(settings, args.timeout, args.services)
+        pid, bus, live = start(settings, args.timeout, args.services, warm=cache_features)
+        bus.close()  # the deployment runs on without this command
     print(f"ns {settings.ns} up: supervisor pid {pid}; endpoint {settings.endpoint}; run dir {settings.run_dir}")
     for name, instances in sorted(live.items()):
         print(f"  {name:15s} {', '.join(instances)}")
     return 0
-
-
-def status(settings: Settings, timeout: float = 2.0) -> list[dict]:
-    import msgpack
-
-    from services.runtime.launch import live_services
-    rows = []
-    with _reach(settings) as bus:
-        for name, instances in sorted(live_services(bus, settings.ns).items()):
-            for instance in instances:
-                replies = bus.query(f"opal/{settings.ns}/health/{name}/{instance}", timeout=timeout)
-                health = msgpack.unpackb(replies[0][1]) if replies else {}
-                rows.append({"service": name, "instance": instance, "pid": health.get("pid"),
-                             "uptime_s": health.get("uptime_s"), "models": health.get("models", {}),
-                             **{k: v for k, v in health.items() if k not in ("service", "instance", "pid", "uptime_s", "models")}})
-    return rows
 
 
 def service_state(row: dict) -> str:
@@ -207,8 +74,11 @@ def service_state(row: dict) -> str:
 
 
 def cmd_status(args) -> int:
+    from services.runtime.deployment import NoServices, health, reach, registry_settings
     try:
-        rows, missing = status(_deployment_settings(args)), None
+        settings = registry_settings(args)
+        with reach(settings) as bus:
+            rows, missing = health(bus, settings.ns), None
     except NoServices as exc:
         rows, missing = [], exc
     if not rows:
@@ -288,11 +158,12 @@ def cmd_router(args) -> int:
 
 
 def cmd_swap(args) -> int:
+    from services.runtime.deployment import reach, registry_settings, wait_services
     from services.runtime.swap import SwapError, swap
-    settings = _deployment_settings(args)
+    settings = registry_settings(args)
     try:
-        with _reach(settings, identity="swap") as bus:  # the only identity allowed to publish Handoffs
-            _wait_services(bus, settings, args.timeout, (args.service,))
+        with reach(settings, identity="swap") as bus:  # the only identity allowed to publish Handoffs
+            wait_services(bus, settings, args.timeout, (args.service,))
             result = swap(bus, settings.ns, args.service, timeout=args.timeout, margin_s=args.margin_s,
                           args=tuple(shlex.split(args.new_args)))
     except SwapError as exc:
@@ -361,7 +232,8 @@ def cmd_parse(args) -> int:
     """The beam of the current parser (the trainer's latest for --agent, else the seed one)."""
     from services.grounding.knowledge_base import KnowledgeBase
     from services.nlu.command_parser import beam_json, current_parser
-    settings = _settings(args)
+    from services.runtime.deployment import edge_settings
+    settings = edge_settings(args)
     world, speaker = _office_and_user(settings, args.user, "parse")
     if world is None:
         return 2
@@ -404,7 +276,8 @@ def _office_and_user(settings, user: str | None, command: str):
 
 def cmd_chat(args) -> int:
     """A terminal chat over the running services (start them with `opal up`)."""
-    settings = _deployment_settings(args)
+    from services.runtime.deployment import reach, registry_settings, wait_services
+    settings = registry_settings(args)
     agent = args.agent or ("commands" if args.domain == "commands" else "inquisitive-chat")
 
     def read(prompt: str) -> str:
@@ -416,8 +289,8 @@ def cmd_chat(args) -> int:
 
     def write(text: str) -> None:
         print(text, flush=True)
-    with _reach(settings) as bus:
-        _wait_services(bus, settings, args.timeout)  # before the imports: no services is said at once
+    with reach(settings) as bus:
+        wait_services(bus, settings, args.timeout)  # before the imports: no services is said at once
         from services.gateway.terminal import chat_commands, chat_objects
         from services.runtime.client import DialogClient, DialogTimeout
         if args.domain == "commands":  # after the services answered: without them the chat fails at once
@@ -449,15 +322,16 @@ def cmd_web(args) -> int:
     import threading
     import time
 
-    settings = _deployment_settings(args)
+    from services.runtime.deployment import reach, registry_settings, wait_services
+    settings = registry_settings(args)
     speaker = ""
     if args.user is not None:  # before the bus: a refused --user leaves no session open
         world, speaker = _office_and_user(settings, args.user, "web")
         if world is None:
             return 2
-    bus = _reach(settings, identity="gateway")
+    bus = reach(settings, identity="gateway")
     try:  # before the imports and before serving pages that could only say the services are away
-        _wait_services(bus, settings, args.reply_timeout)
+        wait_services(bus, settings, args.reply_timeout)
     except BaseException:
         bus.close()
         raise

@@ -16,11 +16,14 @@ from rich.console import Console
 from rich.table import Table
 
 from services.progress import progress_bar
+from services.runtime.deployment import NoServices, deployment, edge_settings, health, refuse_learned_state
+from services.runtime.launch import running_supervisor
 from services.runtime.settings import Settings
 from services.simulator.experiments.oal_rounds import (Incomplete, RoundsConfig, protocol_config, run_experiment,
                                                        summarize, welch_last_round)
 from services.simulator.experiments.reproduce import (Comparison, format_cell, mean_ci95, paired_p,
                                                       report_directory, run_seeds, welch_p, write_report)
+from services.worlds.context import cache_features, world_and_features
 
 AGENTS = ("baseline", "inquisitive")
 THESIS = {"baseline": (0.175, 0.225, 0.175), "inquisitive": (0.35, 0.325, 0.325)}  # Table 4.1, rounds 1-3
@@ -43,22 +46,11 @@ def seed_directory(run_dir: Path, seed: int) -> Path:
     return Path(run_dir) / "seeds" / str(seed)
 
 
-def refuse_learned_state(directories: list[Path]) -> None:
-    """The demo's agents start from nothing: a directory where a trainer left labels or models would
-    have its services start from them (and the table would measure an earlier run's learning too)."""
-    found = [path for directory in directories for path in (directory / "labels.sqlite", directory / "models")
-             if path.exists()]
-    if found:
-        raise RuntimeError(f"{found[0]} is an earlier run's (labels or models the trainer would start from); "
-                           f"remove {found[0].parent} or give another --run-dir")
-
-
 def in_process_seed(settings: Settings, config: RoundsConfig, seed: int) -> dict:
     """One seed on an in-memory bus, every service in this process, in a run dir of its own."""
     from services.runtime.bus import InMemoryBus
-    from services.runtime.launch import start_in_process
     from services.runtime.client import DialogClient
-    from services.worlds.context import world_and_features
+    from services.runtime.launch import start_in_process
     settings = dataclasses.replace(settings, run_dir=seed_directory(settings.run_dir, seed))
     world, _ = world_and_features(settings, progress=False)
     bus = InMemoryBus()
@@ -100,91 +92,25 @@ def over_seeds(per_seed: list[dict], rounds: int) -> tuple[list[Comparison], dic
 
 
 def run_demo(args) -> int:
-    from services.cli import NoServices, _bus, _settings, bring_up, status
-    from services.runtime.launch import running_supervisor, stop_supervisor, wait_live
-    from services.worlds.context import world_and_features
-
     stamp = time.strftime("%Y%m%d-%H%M%S")
     results_dir = args.run_dir or Path("runs") / stamp
     config = rounds_config(args)
     seeds = list(range(args.seed, args.seed + args.seeds))  # the dialogs' seeds; the world is --seed's
     started, started_ns = time.time(), time.time_ns()
-    gave_up: Incomplete | None = None
-    per_seed: list[dict] = []
-    log_file = messages = None
+    log_file = messages = gave_up = None
     if args.in_process:
-        if args.attach:
-            raise RuntimeError("--in-process starts its own services; leave out --attach")
-        refuse_learned_state([seed_directory(results_dir, seed) for seed in seeds])
-        args.run_dir, args.train_schedule = results_dir, "barrier"
-        settings = dataclasses.replace(_settings(args), ns="demo")
-        world_and_features(settings)  # computed once here, read from the cache by every seed's process
-        print(f"in process, {len(seeds)} seeds, {args.jobs} at once; models, labels, logs and results in "
-              f"{results_dir}", file=sys.stderr)
-        bar = progress_bar(total=len(seeds), desc="seeds", unit="seed", file=sys.stderr)
-        per_seed = run_seeds(functools.partial(in_process_seed, settings, config), seeds, args.jobs,
-                             lambda: bar.update(1))
-        bar.close()
+        settings, per_seed = in_process(args, results_dir, config, seeds)
     else:
-        if args.attach:  # asked for: that deployment's services, world and features; its run dir keeps the log
-            running = running_supervisor(args.attach)
-            if running is None:
-                raise NoServices(args.attach)
-            settings = Settings.from_argv(running["settings"])
-            print(f"using the services running in ns {settings.ns} (run dir {settings.run_dir}; results in "
-                  f"{results_dir})", file=sys.stderr)
-        else:  # a deployment of its own: nothing learned before leaks into the experiment
-            args.ns = args.ns or f"demo-{stamp}"
-            if running_supervisor(args.ns):
-                raise RuntimeError(f"ns {args.ns} is already running; `--attach {args.ns}` runs the demo on its "
-                                   f"services, or leave out --ns for a fresh one")
-            refuse_learned_state([Path(results_dir)])
-            args.run_dir = results_dir
-            args.train_schedule = "barrier"  # experiments retrain after each batch and wait for it
-            settings = _settings(args)
-            print(f"ns {settings.ns}; log, models, labels and results in {results_dir}", file=sys.stderr)
-            bring_up(settings, args.timeout)
-        try:
-            world, _ = world_and_features(settings)
-            with _bus(settings) as bus:
-                wait_live(bus, settings.ns, timeout=args.timeout)
-                from services.runtime.client import DialogClient
-                client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
-                bars = {kind: progress_bar(total=len(seeds) * config.rounds * config.dialogs_per_round,
-                                           desc=f"{kind:12s}", unit="dialog", position=i, file=sys.stderr)
-                        for i, kind in enumerate(AGENTS)}
-                for seed in seeds:  # one after another; each seed's agents are new (models are scoped by name)
-                    run_id = stamp if len(seeds) == 1 else f"{stamp}-s{seed}"
-                    agents = {kind: f"{kind}-{run_id}" for kind in AGENTS}
-                    try:
-                        results = run_experiment(client, world, agents, dataclasses.replace(config, seed=seed),
-                                                 run_id=run_id, on_dialog=lambda kind, r: bars[kind].update(1))
-                    except Incomplete as exc:  # the services stopped answering: keep and report what finished
-                        results, gave_up = exc.results, exc
-                    per_seed.append({"seed": seed, "rows": summarize(results, config.rounds),
-                                     "p_value_last_round": welch_last_round(results, config.rounds, *AGENTS)})
-                    if gave_up is not None:
-                        break
-                for bar in bars.values():
-                    bar.close()
-                client.shutdown()
-            time.sleep(1.0)  # let the recorder take the last outcomes
-            recorder = [row for row in status(settings) if row["service"] == "recorder"]
-            log_file = recorder[0].get("log_file") if recorder else None
-        finally:
-            if not args.attach:
-                print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
-                stop_supervisor(settings.ns)
-        if log_file:
-            from replay.reader import log_info
-            messages = log_info([Path(log_file).parent], since_ns=started_ns)["messages"]
+        settings, per_seed, gave_up, log_file = over_the_bus(args, results_dir, config, seeds, stamp)
+    if log_file:
+        from replay.reader import log_info
+        messages = log_info([Path(log_file).parent], since_ns=started_ns)["messages"]
     wall_s = time.time() - started
     comparisons, curves, tests = over_seeds(per_seed, config.rounds)
     # one seed: Welch's t-test over the last round's dialogs (no spread over seeds to test)
     p_value = per_seed[0].get("p_value_last_round", math.nan) if len(per_seed) == 1 else math.nan
     print_table(settings, config, args.protocol, per_seed, comparisons, tests, p_value, wall_s, log_file, messages,
                 gave_up)
-
     document = {"experiment": "oal-rounds", "protocol": args.protocol, "complete": gave_up is None,
                 "seeds": [seed["seed"] for seed in per_seed],
                 "rows": [{"seed": seed["seed"], **row} for seed in per_seed for row in seed["rows"]],
@@ -200,6 +126,84 @@ def run_demo(args) -> int:
     if gave_up is not None:
         document["gave_up"] = str(gave_up)
         document["unstored_label_sessions"] = sorted(gave_up.unstored)  # ended, but no trainer stored their labels
+    write_results(args, results_dir, document, comparisons, curves, tests, len(per_seed))
+    if gave_up is not None:
+        print(f"opal demo: gave up ({gave_up}); {results_dir / 'results.json'} has the dialogs that finished, "
+              f"marked incomplete", file=sys.stderr)
+        return 1
+    return 0
+
+
+def in_process(args, results_dir: Path, config: RoundsConfig, seeds: list[int]) -> tuple[Settings, list[dict]]:
+    """Each seed on an in-memory bus with every service in its process, --jobs at once."""
+    if args.attach:
+        raise RuntimeError("--in-process starts its own services; leave out --attach")
+    refuse_learned_state([seed_directory(results_dir, seed) for seed in seeds])
+    settings = dataclasses.replace(edge_settings(args), ns="demo", run_dir=results_dir, train_schedule="barrier")
+    world_and_features(settings)  # computed once here, read from the cache by every seed's process
+    print(f"in process, {len(seeds)} seeds, {args.jobs} at once; models, labels, logs and results in "
+          f"{results_dir}", file=sys.stderr)
+    bar = progress_bar(total=len(seeds), desc="seeds", unit="seed", file=sys.stderr)
+    per_seed = run_seeds(functools.partial(in_process_seed, settings, config), seeds, args.jobs, lambda: bar.update(1))
+    bar.close()
+    return settings, per_seed
+
+
+def over_the_bus(args, results_dir: Path, config: RoundsConfig, seeds: list[int], stamp: str
+                 ) -> tuple[Settings, list[dict], Incomplete | None, str | None]:
+    """The seeds one after another over a deployment of its own (or, with --attach, that
+    deployment's services, world and features; its run dir keeps the log): the settings, each
+    seed's rows, why it gave up (None: it did not) and the recorder's log file."""
+    if args.attach:
+        running = running_supervisor(args.attach)
+        if running is None:
+            raise NoServices(args.attach)
+        settings = Settings.from_argv(running["settings"])
+        print(f"using the services running in ns {settings.ns} (run dir {settings.run_dir}; results in "
+              f"{results_dir})", file=sys.stderr)
+    else:  # a deployment of its own: nothing learned before leaks into the experiment
+        ns = args.ns or f"demo-{stamp}"
+        if running_supervisor(ns):
+            raise RuntimeError(f"ns {ns} is already running; `--attach {ns}` runs the demo on its services, or "
+                               f"leave out --ns for a fresh one")
+        # experiments retrain after each batch and wait for it
+        settings = dataclasses.replace(edge_settings(args), ns=ns, run_dir=results_dir, train_schedule="barrier")
+        print(f"ns {settings.ns}; log, models, labels and results in {results_dir}", file=sys.stderr)
+    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout, warm=cache_features,
+                    attach=bool(args.attach)) as running:
+        world, _ = world_and_features(settings)
+        per_seed, gave_up = seeds_on_bus(running.client, world, config, seeds, stamp)
+        time.sleep(1.0)  # let the recorder take the last outcomes
+        recorder = [row for row in health(running.bus, settings.ns) if row["service"] == "recorder"]
+    return settings, per_seed, gave_up, recorder[0].get("log_file") if recorder else None
+
+
+def seeds_on_bus(client, world, config: RoundsConfig, seeds: list[int], stamp: str
+                 ) -> tuple[list[dict], Incomplete | None]:
+    """One seed after another; each seed's agents are new (models are scoped by name). Stops at the
+    first seed that gave up (the services stopped answering), keeping what finished."""
+    bars = {kind: progress_bar(total=len(seeds) * config.rounds * config.dialogs_per_round, desc=f"{kind:12s}",
+                               unit="dialog", position=i, file=sys.stderr) for i, kind in enumerate(AGENTS)}
+    per_seed, gave_up = [], None
+    for seed in seeds:
+        run_id = stamp if len(seeds) == 1 else f"{stamp}-s{seed}"
+        agents = {kind: f"{kind}-{run_id}" for kind in AGENTS}
+        try:
+            results = run_experiment(client, world, agents, dataclasses.replace(config, seed=seed), run_id=run_id,
+                                     on_dialog=lambda kind, r: bars[kind].update(1))
+        except Incomplete as exc:  # keep and report what finished
+            results, gave_up = exc.results, exc
+        per_seed.append({"seed": seed, "rows": summarize(results, config.rounds),
+                         "p_value_last_round": welch_last_round(results, config.rounds, *AGENTS)})
+        if gave_up is not None:
+            break
+    for bar in bars.values():
+        bar.close()
+    return per_seed, gave_up
+
+
+def write_results(args, results_dir: Path, document: dict, comparisons, curves, tests, seeds: int) -> None:
+    """results.json (in the results dir, and --json) and the report."""
     results_dir.mkdir(parents=True, exist_ok=True)
     targets = [results_dir / "results.json"] + ([args.json] if args.json else [])
     for target in targets:
@@ -207,13 +211,8 @@ def run_demo(args) -> int:
         Path(target).write_text(json.dumps(document, indent=2))
     report = write_report(report_directory(args, results_dir, "oal-rounds"),
                           f"Chapter 4, Table 4.1: opportunistic active learning ({args.protocol} protocol, "
-                          f"{len(per_seed)} seeds)", comparisons, curves, test_lines(tests), xlabel="round")
+                          f"{seeds} seeds)", comparisons, curves, test_lines(tests), xlabel="round")
     print(f"results: {', '.join(map(str, targets))}; report: {', '.join(map(str, report))}")
-    if gave_up is not None:
-        print(f"opal demo: gave up ({gave_up}); {results_dir / 'results.json'} has the dialogs that finished, "
-              f"marked incomplete", file=sys.stderr)
-        return 1
-    return 0
 
 
 def test_lines(tests: dict[str, float | None]) -> list[str]:

@@ -11,6 +11,7 @@ Both reductions are unsupervised, over all objects of the world.
 from __future__ import annotations
 
 import functools
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +80,14 @@ def world_and_features(settings, progress: bool = False) -> tuple[TabletopWorld 
     world, features, _ = _load(settings.world, settings.n_objects, settings.seed, settings.extractor,
                                str(Path(settings.cache_dir).resolve()), progress)
     return world, features
+
+
+def cache_features(settings) -> None:
+    """Compute the world's features into the cache, saying so, before a deployment starts: its
+    services then read them from the cache instead of each computing them while warming up."""
+    print(f"world {settings.world}: {settings.n_objects} objects, seed {settings.seed}, "
+          f"{settings.extractor} features (cached in {settings.cache_dir})", file=sys.stderr)
+    world_and_features(settings, progress=True)
 
 
 @functools.cache

@@ -355,43 +355,28 @@ def results_document(config: CommandExperiment, results: dict, bus: bool, progre
     return document
 
 
-def run_on_bus(args, world: OfficeWorld, config: CommandExperiment, tick) -> tuple[dict, list[dict]]:
+def run_on_bus(args, settings, world: OfficeWorld, config: CommandExperiment, tick) -> tuple[dict, list[dict]]:
     """Bring up the services in a fresh namespace, run every agent through them, stop them. Returns
     the results and the progress of every batch; GaveUp when a service stopped answering (its
     `results`: the parts that were over)."""
     import sys
     import time
-    from pathlib import Path
 
-    from services.cli import _bus, _settings, bring_up
-    from services.runtime.launch import stop_supervisor, wait_live
-    from services.runtime.client import DialogClient
+    from services.runtime.deployment import deployment
     from services.simulator.experiments.commands_bus import run_on_services
     from services.simulator.experiments.partial import GaveUp, Ledger
     from services.trainer.model_store import ModelStore
+    from services.worlds.context import cache_features
 
-    if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
-        args.ns = f"commands-{time.strftime('%Y%m%d-%H%M%S')}"
-    args.run_dir = args.run_dir or Path("runs") / args.ns
-    args.train_schedule = "barrier"  # the trainer learns when a batch is over, as in-process
-    settings = _settings(args)
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
-    bring_up(settings, args.timeout)
     ledger, results = Ledger(), {}
-    try:
-        with _bus(settings) as bus:
-            wait_live(bus, settings.ns, timeout=args.timeout)
-            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
-            try:
-                run_on_services(client, ModelStore(settings.run_dir / "models"), CommandDomain(world), config,
-                                f"c{time.strftime('%H%M%S')}", args.concurrency, tick, args.timeout, ledger, results)
-            except GaveUp as exc:
-                raise GaveUp(exc.cause, exc.ledger, results) from exc.cause
-            finally:
-                client.shutdown()
-    finally:
-        print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
-        stop_supervisor(settings.ns)
+    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout,
+                    warm=cache_features) as running:
+        try:
+            run_on_services(running.client, ModelStore(settings.run_dir / "models"), CommandDomain(world), config,
+                            f"c{time.strftime('%H%M%S')}", args.concurrency, tick, args.timeout, ledger, results)
+        except GaveUp as exc:
+            raise GaveUp(exc.cause, exc.ledger, results) from exc.cause
     return results, ledger.progress()
 
 
@@ -577,12 +562,15 @@ def run_cli(args) -> int:
                                agents=args.agents, users=args.users, asr_noise=args.asr_noise,
                                test_users=args.test_users) for seed in seeds]
     config = configs[0]
-    gave_up, progress = None, None
+    gave_up, progress, run_dir = None, None, args.run_dir
     if args.bus:
+        from services.runtime.deployment import experiment_settings
+        settings = experiment_settings(args, "commands")
+        run_dir = settings.run_dir
         total = len(config.agents) * config.batches * config.batch_size + test_dialog_count(config)
         with progress_bar(total=total + config.imitation_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
             try:
-                results, progress = run_on_bus(args, world, config, lambda: bar.update(1))
+                results, progress = run_on_bus(args, settings, world, config, lambda: bar.update(1))
             except GaveUp as exc:  # a service stopped answering: keep and report the agents that finished
                 gave_up, results, progress = exc, exc.results, exc.ledger.progress()
         summaries = [seed_summary(results)] if "initial_recall" in results else []
@@ -611,7 +599,7 @@ def run_cli(args) -> int:
                           f"{setup['imitation_agreement']:.0%} of its turns (static success "
                           f"{setup['static_success']:.2f})")
         title = f"Chapter 3 ({args.protocol} protocol, {config.batches} x {config.batch_size} dialogs per agent)"
-        report = report_directory(args, args.run_dir or Path("runs"), "commands")
+        report = report_directory(args, run_dir or Path("runs"), "commands")
         written = write_report(report, title, cells, curves(summaries), test_lines(tests))
         console.print(comparison_markdown(cells), markup=False)
         for line in test_lines(tests):
@@ -621,4 +609,4 @@ def run_cli(args) -> int:
         console.print(f"INCOMPLETE: gave up ({gave_up}); the results have the agents that finished. Finished:")
         for line in gave_up.ledger.summary(lambda part: f"  {part['agent']}"):
             console.print(line)
-    return write_results("commands", document, args.run_dir, bool(args.bus), args.json, gave_up)
+    return write_results("commands", document, run_dir, bool(args.bus), args.json, gave_up)

@@ -406,30 +406,20 @@ def run_on_services(args, settings, world, labels, pools, configs, runs, sensiti
     import sys
     import time
 
-    from services.cli import _bus, bring_up
-    from services.runtime.launch import stop_supervisor, wait_live
-    from services.runtime.client import DialogClient
+    from services.runtime.deployment import deployment
     from services.simulator.experiments.hierarchical_bus import condition_labels, run_condition_on_bus
     from services.simulator.experiments.partial import Ledger
+    from services.worlds.context import cache_features
 
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
     stamp = time.strftime("%H%M%S")
-    bring_up(settings, args.timeout)
-    try:
-        with _bus(settings) as bus:
-            wait_live(bus, settings.ns, timeout=args.timeout)
-            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
-            ledger = Ledger()
-            try:
-                done = ledger.join([lambda c=c, noise=noise: run_condition_on_bus(
-                    client, world, labels, pools, configs[noise], c, f"h{stamp}{'n' if noise else ''}", sensitive,
-                    args.concurrency, on_dialog, ledger=ledger, recorded_as=condition_labels(c, noise))
-                    for c, noise in runs])
-            finally:
-                client.shutdown()
-    finally:
-        print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
-        stop_supervisor(settings.ns)
+    ledger = Ledger()
+    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout,
+                    warm=cache_features) as running:
+        done = ledger.join([lambda c=c, noise=noise: run_condition_on_bus(
+            running.client, world, labels, pools, configs[noise], c, f"h{stamp}{'n' if noise else ''}", sensitive,
+            args.concurrency, on_dialog, ledger=ledger, recorded_as=condition_labels(c, noise))
+            for c, noise in runs])
     return {run: result["testing"] for run, result in zip(runs, done)}, ledger.progress()
 
 
@@ -606,7 +596,6 @@ def run_cli(args) -> int:
     import time
     from dataclasses import replace
     from functools import partial
-    from pathlib import Path
 
     from rich.console import Console
     from rich.table import Table
@@ -630,12 +619,8 @@ def run_cli(args) -> int:
             raise SystemExit("error: chapter 6's thesis protocol runs in-process; with --bus use --protocol current")
         if args.counterfactual_guess:
             raise SystemExit("error: --counterfactual-guess runs in-process only")
-        from services.cli import _settings
-        if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
-            args.ns = f"hierarchical-{time.strftime('%Y%m%d-%H%M%S')}"
-        args.run_dir = args.run_dir or Path("runs") / args.ns
-        args.train_schedule = "barrier"
-        settings = _settings(args)
+        from services.runtime.deployment import experiment_settings
+        settings = experiment_settings(args, "hierarchical")
     else:
         settings = Settings.from_args(args)
     world, features = world_and_features(settings, progress=True)

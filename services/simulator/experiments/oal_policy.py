@@ -668,7 +668,6 @@ def config_from_args(args) -> PolicyExperiment:
 def run_cli(args) -> int:
     import sys
     import time
-    from pathlib import Path
 
     from rich.console import Console
     from rich.table import Table
@@ -697,12 +696,8 @@ def run_cli(args) -> int:
                       "--query-credit, --static-queries, --select, --learning-rate and --rewards run in-process")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     if args.bus:
-        from services.cli import _settings
-        if args.ns == "default":  # a fresh namespace: nothing learned before leaks into the experiment
-            args.ns = f"oal-policy-{stamp}"
-        args.run_dir = args.run_dir or Path("runs") / args.ns
-        args.train_schedule, args.confidence = "barrier", "f1"  # batches, and C(p) as F1 (section 5.4.1)
-        settings = _settings(args)
+        from services.runtime.deployment import experiment_settings
+        settings = experiment_settings(args, "oal-policy", confidence="f1")  # C(p) as F1 (section 5.4.1)
     else:
         settings = Settings.from_args(args)
     world, features = world_and_features(settings, progress=True)  # once here: the jobs read the cache
@@ -817,29 +812,19 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
     Returns the rows and the progress of every batch; GaveUp when a service stopped answering."""
     import sys
 
-    from services.cli import _bus, bring_up
     from services.progress import progress_bar
-    from services.runtime.launch import stop_supervisor, wait_live
-    from services.runtime.client import DialogClient
+    from services.runtime.deployment import deployment
+    from services.worlds.context import cache_features
 
     batches = (config.init_batches, config.train_batches, config.test_batches)
     # learned runs every phase, static only the test batches
     phases_dialogs = (sum(batches) + config.test_batches) * len(seeds) * config.batch_size
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir}): learned and static x "
           f"{len(seeds)} seed(s), batches {batches} of {config.batch_size} dialogs", file=sys.stderr)
-    bring_up(settings, args.timeout)
-    try:
-        with _bus(settings) as bus:
-            wait_live(bus, settings.ns, timeout=args.timeout)
-            client = DialogClient(bus, settings.ns, trainer_timeout=args.trainer_timeout)
-            ledger = Ledger()
-            try:
-                with progress_bar(total=phases_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
-                    rows = run_experiment_on_bus(client, world, config, seeds, stamp, args.concurrency,
-                                                 on_dialog=lambda: bar.update(1), ledger=ledger)
-            finally:
-                client.shutdown()
-    finally:
-        print(f"stopping ns {settings.ns}", file=sys.stderr, flush=True)
-        stop_supervisor(settings.ns)
+    ledger = Ledger()
+    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout,
+                    warm=cache_features) as running, \
+            progress_bar(total=phases_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
+        rows = run_experiment_on_bus(running.client, world, config, seeds, stamp, args.concurrency,
+                                     on_dialog=lambda: bar.update(1), ledger=ledger)
     return rows, ledger.progress()
