@@ -57,7 +57,7 @@ def main() -> int:
             in_process_dialogs = len(config.agents) * per_agent + config.imitation_dialogs
             from services.runtime.zenoh_bus import ZenohBus
             from services.runtime.client import DialogClient
-            from services.simulator.experiments.commands_bus import run_on_services
+            from services.simulator.experiments.commands import run_on_services
             from services.trainer.model_store import ModelStore
             bus_runs = []
             with ZenohBus(endpoint=settings.endpoint) as bus:

@@ -32,8 +32,7 @@ from services.policy.hierarchical_learned import Condition  # noqa: E402
 from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalExperiment,  # noqa: E402
-                                                         run_condition)
-from services.simulator.experiments.hierarchical_bus import run_condition_on_bus  # noqa: E402
+                                                         run_condition, run_condition_on_bus)
 from services.trainer.attribute_updates import pretrain  # noqa: E402
 from services.worlds.attribute_splits import attribute_matrix, policy_pools  # noqa: E402
 from services.worlds.context import world_and_features  # noqa: E402

@@ -214,7 +214,10 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_experiment_hierarchical(args) -> int:
-    from services.simulator.experiments.hierarchical import run_cli
+    if args.setup == "human-study" and not args.bus:  # chapter 7: its protocols over seeds
+        from services.simulator.experiments.human_study import run_cli
+    else:
+        from services.simulator.experiments.hierarchical import run_cli
     return run_cli(args)
 
 

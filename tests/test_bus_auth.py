@@ -83,10 +83,9 @@ def test_dialogs_of_every_chapter_run_under_the_acl(deployment):
     from replay.reader import iter_records, log_files
     from schemas.codec import decode_envelope
     from services.runtime.client import DialogClient
-    from services.simulator.experiments.commands import CommandDomain, CommandExperiment
-    from services.simulator.experiments.commands_bus import run_on_services
-    from services.simulator.experiments.hierarchical import DialogSettings, HierarchicalExperiment
-    from services.simulator.experiments.hierarchical_bus import run_condition_on_bus
+    from services.simulator.experiments.commands import CommandDomain, CommandExperiment, run_on_services
+    from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalExperiment,
+                                                             run_condition_on_bus)
     from services.simulator.experiments.oal_rounds import RoundsConfig, classifier_barrier, plan_dialogs, run_dialog
     from services.simulator.users import SimulatedUser
     from services.grounding.attribute_net import AttributeNetSettings

@@ -195,17 +195,17 @@ def test_oal_policy_keeps_the_outcome_of_a_dialog_whose_labels_were_not_stored(o
 # -- chapter 6: `opal experiment hierarchical --bus` -----------------------------------------
 def test_hierarchical_gives_up_with_the_conditions_whose_test_batches_all_finished(monkeypatch):
     from services.policy.hierarchical_learned import Condition
-    from services.simulator.experiments import hierarchical_bus
+    from services.simulator.experiments import hierarchical
     from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalDialog,
-                                                             HierarchicalExperiment, finished_testing, result_rows)
-    from services.simulator.experiments.hierarchical_bus import condition_labels, run_condition_on_bus
+                                                             HierarchicalExperiment, condition_labels,
+                                                             finished_testing, result_rows, run_condition_on_bus)
 
     def dialog(client, world, labels, pools, config, agent, phase, split, seed, session, sensitive):
         number, i = map(int, seed.split("/")[2:])
         return HierarchicalDialog(success=i % 2 == 0, turns=2 + i, reward=0.0, target_retrieved=True,
                                   clarifications=1, label_queries=0, example_queries=1, labels=[], described=[0],
                                   target=100 * number + i)
-    monkeypatch.setattr(hierarchical_bus, "run_dialog_on_bus", dialog)
+    monkeypatch.setattr(hierarchical, "run_dialog_on_bus", dialog)
 
     static_tested = threading.Event()
 
@@ -291,12 +291,11 @@ class CommandServices:
 
 
 def test_commands_gives_up_with_the_agents_that_finished_and_the_batches_of_the_one_that_did_not(monkeypatch):
-    from services.simulator.experiments import commands_bus
+    from services.simulator.experiments import commands
     from services.simulator.experiments.commands import (CommandDomain, CommandExperiment, OfficeWorld,
-                                                         results_document)
-    from services.simulator.experiments.commands_bus import run_on_services
+                                                         results_document, run_on_services)
     # parser recall on held-out commands is not what is tested here, and parsing them takes seconds
-    monkeypatch.setattr(commands_bus, "recall", lambda parser, kb, commands, k: np.ones(len(commands)))
+    monkeypatch.setattr(commands, "recall", lambda parser, kb, commands, k: np.ones(len(commands)))
     domain = CommandDomain(OfficeWorld.load())
     config = CommandExperiment(batches=2, batch_size=3, test_dialogs=1, heldout_commands=2, imitation_dialogs=1,
                                agents=("initial", "dialog"))
@@ -320,8 +319,7 @@ def test_commands_gives_up_with_the_agents_that_finished_and_the_batches_of_the_
 
 def test_commands_that_give_up_before_the_setup_say_nothing_finished():
     from services.simulator.experiments.commands import (CommandDomain, CommandExperiment, OfficeWorld,
-                                                         results_document)
-    from services.simulator.experiments.commands_bus import run_on_services
+                                                         results_document, run_on_services)
     domain = CommandDomain(OfficeWorld.load())
     config = CommandExperiment(batches=1, batch_size=2, test_dialogs=1, heldout_commands=2, imitation_dialogs=2,
                                agents=("initial",))

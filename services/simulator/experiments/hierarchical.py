@@ -8,25 +8,29 @@ Then each condition (static or learned pi_D, pi_C, pi_AL) runs section 6.5.2's p
 (`run_condition`): initialisation (static policies with oracle clarifications act, the
 learned levels learn), training and testing, in batches of dialogs (`run_phase`,
 `run_dialog`); a learned condition may choose its rewards on policy_val first
-(`run_condition_choosing_rewards`). `run_cli` runs the (seed, condition) pairs
+(`run_condition_choosing_rewards`); through the services a condition runs the same phases
+(`run_condition_on_bus`, `--bus`). `run_cli` runs the (seed, condition) pairs
 (`run_seed_condition`, through reproduce.run_seeds), with the protocol's settings
 (`protocol_config`: THESIS_CHAPTER6 or today's), the grid, chapter 7's setup, the Welch tests,
 Table 6.1's comparison and the plots.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from schemas.messages import DialogState, HierarchyReset, HierarchyState, Outcome, TrainBarrier
 from services.grounding.attribute_belief import active_sets, description_attributes, guess, log_belief
 from services.grounding.attribute_net import AttributeNet, AttributeNetSettings
 from services.policy.hierarchical_learned import POLICY_KINDS, Condition, HierarchicalPolicy, choose_turn
 from services.policy.hierarchical_static import StaticHierarchySettings
 from services.runtime.seeding import turn_rng
 from services.selection.hierarchical_candidates import DescriptionHistory, Neighbourhood, TurnInputs, turn_candidates
+from services.simulator.experiments.partial import Ledger
 from services.simulator.noisy_answers import AnswerNoise
 from services.trainer.attribute_updates import AttributeKnowledge, Pretrained, pretrain, update_classifier
+from services.trainer.hierarchy_model import hierarchy_model
 from services.worlds.attribute_splits import attribute_matrix, policy_split
 
 
@@ -283,7 +287,6 @@ def run_condition_choosing_rewards(world, features, labels, pools, pretrained: P
     choice (None without a grid)."""
     if not condition.learned or not config.reward_grid:
         return run_condition(world, features, labels, pools, pretrained, config, condition, on_dialog), None
-    from dataclasses import replace
     tried = {}
     for rewards in config.reward_grid:
         correct, wrong, query = rewards
@@ -327,6 +330,139 @@ def not_worse_than_best(finals: dict[Condition, list[HierarchicalDialog]]) -> di
             p = ttest_ind(rates[best], successes, equal_var=False, alternative="greater").pvalue
             p_values[condition] = 1.0 if np.isnan(p) else float(p)  # nan: both constant and equal
     return p_values
+
+
+# -- over the services (`opal experiment hierarchical --bus`) ----------------------------
+# The simulated user here plays each dialog over Zenoh. The dialog goes through the services:
+# - nlu finds W_d and the answers;
+# - grounding retrieves the active sets and computes the belief with the agent's attribute-net;
+# - selection computes J and the candidates;
+# - policy chooses with the agent's levels;
+# - the trainer pretrains and resets the agent at each phase's start (HierarchyReset), and after
+#   each batch (TrainBarrier) learns the classifier, the history and the levels from the
+#   logged dialogs, then announces "<agent>.hierarchy".
+#
+# Every draw comes from the same (dialog seed, turn, purpose) as in-process, and every update
+# happens in the same order, so a condition gives the in-process experiment's dialogs.
+
+HIERARCHY_SERVICES = ["grounding", "selection", "policy"]  # every one acts with "<agent>.hierarchy"
+
+
+def description_text(world, target: int, one_attribute: bool, user: np.random.Generator) -> str:
+    """The user's description; with one_attribute, the name of one of its attributes (chapter 7)."""
+    text = world.describe(target, user)
+    described = description_attributes(text, world.synonyms)
+    if one_attribute and described:
+        return described[int(user.integers(len(described)))]
+    return text
+
+
+def answer_text(query, world_labels: np.ndarray, target: int, train_images: np.ndarray, noise,
+                rng: np.random.Generator) -> str:
+    """The simulated user's answer to a clarification, label or example query."""
+    if query.kind == "clarify":
+        return "yes" if noise.answer(world_labels[target], query.attribute, rng) else "no"
+    if query.kind == "label":
+        return "yes" if noise.answer(world_labels[int(train_images[query.image])], query.attribute, rng) else "no"
+    having = train_images[world_labels[train_images, query.attribute] == 1]
+    return f"this one: {int(rng.choice(having))}" if len(having) else "none of these"
+
+
+def run_dialog_on_bus(client, world, labels: np.ndarray, pools: dict, config: HierarchicalExperiment, agent: str,
+                      phase: str, split: str, seed: str, session: str, sensitive: list[int],
+                      timeout: float = 120.0) -> HierarchicalDialog:
+    settings = config.dialog
+    user = turn_rng(seed, "user")
+    target = int(user.choice(pools[split]["classifier-test"]))
+    text = description_text(world, target, settings.one_attribute, user)
+    imitating = phase == "initialisation"
+    state = DialogState(session=session, agent=agent, round=0, training=phase != "testing", test_objects=[],
+                        train_objects=[], phase=phase, hierarchy=HierarchyState(
+                            dialog_seed=seed, split=split, split_seed=config.seed,
+                            split_fractions=list(config.split_fractions), sensitive=list(sensitive),
+                            max_turns=settings.max_turns, active_images=settings.active_images,
+                            one_attribute=settings.one_attribute, oracle_target=target if imitating else -1,
+                            oracle_truth=[int(v) for v in labels[target]] if imitating else []))
+    client.open(session)
+    try:
+        client.say(state, text)
+        while True:
+            act = client.wait_act(session, timeout)
+            h = act.state.hierarchy
+            if act.act == "guess":
+                outcome = Outcome(state=act.state, target=target, guess=act.guess, success=act.guess == target)
+                client.report(outcome)
+                return finished_dialog(outcome, settings)
+            train_images = pools[split]["classifier-train"][h.train_positions]
+            answer = answer_text(h.pending, labels, target, train_images, config.noise,
+                                 turn_rng(seed, act.state.turn, "answer"))
+            client.say(replace(act.state, turn=act.state.turn + 1), answer)
+    finally:
+        client.close(session)
+
+
+def finished_dialog(outcome: Outcome, settings: DialogSettings) -> HierarchicalDialog:
+    """The dialog as the in-process experiment records it, from its outcome."""
+    h = outcome.state.hierarchy
+    kinds = [q.kind for q in h.asked]
+    turns = outcome.state.turn + 1
+    reward = (settings.correct if outcome.success else settings.wrong) + settings.query * (turns - 1)
+    return HierarchicalDialog(outcome.success, turns, reward, outcome.target in h.test_images, kinds.count("clarify"),
+                              kinds.count("label"), kinds.count("example"),
+                              [(lab.image, lab.attribute, lab.value) for lab in h.labels], list(h.described),
+                              outcome.target)
+
+
+def run_condition_on_bus(client, world, labels: np.ndarray, pools: dict, config: HierarchicalExperiment,
+                         condition: Condition, run_id: str, sensitive: list[int], concurrency: int = 8,
+                         on_dialog=lambda: None, timeout: float | None = None, ledger: Ledger | None = None,
+                         recorded_as: dict | None = None) -> dict[str, list[list[HierarchicalDialog]]]:
+    """The phases of `run_condition` through the services: the trainer resets the agent at the
+    start of initialisation (learned conditions) and of testing, and learns after every batch.
+    `timeout`: how long the trainer is waited for (default: the client's trainer_timeout). Every
+    batch is recorded in `ledger` (labelled with `recorded_as`, default: the condition) as it goes."""
+    ledger = ledger or Ledger()
+    recorded_as = recorded_as or condition_labels(condition)
+    agent = f"{run_id}-{condition.decision}-{condition.clarification}-{condition.al}"
+    model = hierarchy_model(agent)
+    settings = config.dialog
+    phases = [("initialisation", "train", config.init_batches), ("training", "train", config.train_batches),
+              ("testing", "test", config.test_batches)]
+    results = {}
+    for phase, split, batches in phases:
+        if phase != "testing" and not condition.learned:
+            continue
+        if phase != "training":
+            reset = HierarchyReset(agent=agent, request=f"{agent}/reset/{phase}", phase=phase,
+                                   levels=[condition.decision, condition.clarification, condition.al],
+                                   seed=config.seed, split_seed=config.seed,
+                                   split_fractions=list(config.split_fractions), sensitive=list(sensitive),
+                                   pretrain_epochs=config.classifier.epochs,
+                                   rewards=[settings.correct, settings.wrong, settings.query])
+            ledger.wait(lambda: client.await_versions(reset, reset.request, {model: HIERARCHY_SERVICES}, timeout))
+        done = []
+        for number in range(batches):
+            batch = ledger.batch(recorded_as, phase, number, config.batch_size)
+            sessions = [f"{agent}-{phase[:4]}{number}-d{i:03d}" for i in range(config.batch_size)]
+
+            def one(i: int) -> HierarchicalDialog:
+                dialog = run_dialog_on_bus(client, world, labels, pools, config, agent, phase, split,
+                                           f"{config.seed}/{phase}/{number}/{i}", sessions[i], sensitive)
+                on_dialog()
+                return dialog
+            done.append(ledger.run(batch, one, concurrency, lambda i, outcome: finished_dialog(outcome, settings)))
+            batch_id = f"{config.seed}/{phase}/{number}"
+            ledger.barrier(batch, lambda: client.await_versions(
+                TrainBarrier(agent=agent, batch=batch_id, sessions=sessions, policy=model), batch_id,
+                {model: HIERARCHY_SERVICES}, timeout))
+        results[phase] = done
+    return results
+
+
+def condition_labels(condition: Condition, noise: bool = False) -> dict:
+    """How results.json names a condition's batches."""
+    return {"decision": condition.decision, "clarification": condition.clarification, "al": condition.al,
+            "noise": noise}
 
 
 # -- the command --------------------------------------------------------------------------
@@ -407,8 +543,6 @@ def run_on_services(args, settings, world, labels, pools, configs, runs, sensiti
     import time
 
     from services.runtime.deployment import deployment
-    from services.simulator.experiments.hierarchical_bus import condition_labels, run_condition_on_bus
-    from services.simulator.experiments.partial import Ledger
     from services.worlds.context import cache_features
 
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
@@ -425,7 +559,6 @@ def run_on_services(args, settings, world, labels, pools, configs, runs, sensiti
 
 def finished_testing(ledger, runs) -> dict:
     """Each run's testing batches whose every dialog ended, from the ledger of an experiment that gave up."""
-    from services.simulator.experiments.hierarchical_bus import condition_labels
     return {(c, noise): [b.results() for b in ledger.finished("testing", **condition_labels(c, noise))]
             for c, noise in runs}
 
@@ -514,7 +647,6 @@ def run_seed_condition(shared: SeedRuns, item: tuple[int, Condition, bool]) -> d
     """One seed of one condition: on the seed's split and pretrained classifier, the phases with
     the reward choice (`run_condition_choosing_rewards`)."""
     import time
-    from dataclasses import replace
     started, cpu = time.monotonic(), time.process_time()
     seed, condition, noise = item
     config = replace(shared.configs[noise], seed=seed)
@@ -568,7 +700,6 @@ def table_6_1_comparison(by_run: dict[tuple[Condition, bool], dict[int, list[lis
 def protocol_config(args, human: bool) -> HierarchicalExperiment:
     """The experiment's settings: chapter 6's thesis protocol (THESIS_CHAPTER6) or today's
     (`--protocol current`, and chapter 7's setup), each overridden by the flags given."""
-    from dataclasses import replace
     if args.protocol == "thesis" and not human:
         config = THESIS_CHAPTER6
         dialog = replace(config.dialog, active_images=args.active_images or (100 if args.quick else 1000),
@@ -594,7 +725,6 @@ def protocol_config(args, human: bool) -> HierarchicalExperiment:
 def run_cli(args) -> int:
     import sys
     import time
-    from dataclasses import replace
     from functools import partial
 
     from rich.console import Console
@@ -608,9 +738,6 @@ def run_cli(args) -> int:
     from services.worlds.context import world_and_features
 
     human = args.setup == "human-study"
-    if args.setup == "human-study" and not args.bus:  # chapter 7: its protocols over seeds (human_study.py)
-        from services.simulator.experiments.human_study import run_cli as run_human_study
-        return run_human_study(args)
     if args.setup == "human-study" and args.protocol == "thesis":
         raise SystemExit("error: --setup human-study --protocol thesis runs in-process only (its random candidates "
                          "are drawn with the target); over the services use --protocol current")
