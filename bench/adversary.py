@@ -47,8 +47,8 @@ sys.path.insert(0, str(REPO / "bench"))
 from schemas.codec import DecodeError, decode, encode  # noqa: E402
 from schemas.messages import (BusError, Grounding, Handoff, Label, ModelVersion, Outcome,  # noqa: E402
                               artifact_key)
-from services.runtime.launch import free_port, running_supervisor, start_supervisor, stop_supervisor, \
-    wait_live  # noqa: E402
+from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.launch import free_port, running_supervisor, stop_supervisor  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.runtime.registry import SERVICES  # noqa: E402
 from services.runtime.supervisor import pid_alive  # noqa: E402
@@ -157,7 +157,10 @@ def has_traceback(text: str | bytes) -> bool:
 # -- a deployment of one scenario ------------------------------------------------------
 
 class Deployment:
-    """One namespace started as `opal up` starts it, with its run dir under the scenario's folder."""
+    """One namespace started as `opal up` starts it (runtime.deployment's harness), with its run dir
+    under the scenario's folder; or one a command under test started, adopted to be stopped all the
+    same (`supervisor` set from its registry). `stop` never raises and may be called again: one
+    scenario's failure must not disturb the next."""
 
     def __init__(self, root: Path, ns: str, args, run_dir: Path | None = None, **settings):
         self.root, self.ns, self.args = root, ns, args
@@ -167,14 +170,15 @@ class Deployment:
         self.run_dir = self.settings.run_dir
         self.supervisor: int | None = None
         self.buses: list = []
+        self.running = contextlib.ExitStack()
 
     def start(self, services: tuple[str, ...] = SERVICES) -> "Deployment":
         from services.worlds.context import world_and_features
         self.world, _ = world_and_features(self.settings)
         progress(f"  up ns {self.ns} at {self.settings.endpoint}, run dir {self.run_dir}")
-        self.supervisor = start_supervisor(self.settings, services)
-        self.bus = self.join()
-        wait_live(self.bus, self.ns, services, timeout=240, supervisor_pid=self.supervisor)
+        with OUTSIDER_LOCK:  # its bus joins as the simulator, with the credentials no probe has hidden
+            running = self.running.enter_context(deployment(self.settings, services, timeout=240))
+        self.supervisor, self.bus, self.client = running.supervisor, running.bus, running.client
         return self
 
     def join(self, identity: str | None = "simulator"):
@@ -205,11 +209,10 @@ class Deployment:
 
     def dialogs(self):
         """(client, user, plans) for simulated dialogs."""
-        from services.runtime.client import DialogClient
         from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs
         from services.simulator.users import SimulatedUser
         if not hasattr(self, "_dialogs"):
-            self._dialogs = (DialogClient(self.bus, self.ns), SimulatedUser(self.world),
+            self._dialogs = (self.client, SimulatedUser(self.world),
                              plan_dialogs(self.world, RoundsConfig(rounds=1, dialogs_per_round=200)))
         return self._dialogs
 
@@ -232,13 +235,12 @@ class Deployment:
                 "outcomes": list(load.outcomes)}
 
     def stop(self) -> None:
-        if hasattr(self, "_dialogs"):
-            with contextlib.suppress(Exception):
-                self._dialogs[0].shutdown()
         for bus in reversed(self.buses):
             with contextlib.suppress(Exception):
                 bus.close()
-        if self.supervisor is not None:
+        with contextlib.suppress(Exception):
+            self.running.close()  # the harness: its client, its bus, its processes
+        if self.supervisor is not None:  # an adopted deployment (or what the harness left of its own)
             with contextlib.suppress(Exception):
                 stop_supervisor(self.ns)
 

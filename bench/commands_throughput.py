@@ -24,10 +24,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.throughput_report import report, throughput  # noqa: E402
-from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
+from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.commands import (CommandDomain, CommandExperiment, run_experiment,  # noqa: E402
-                                                      summary_rows)
+                                                      run_on_services, summary_rows)
+from services.trainer.model_store import ModelStore  # noqa: E402
 from services.worlds.office import OfficeWorld  # noqa: E402
 
 
@@ -49,31 +51,23 @@ def main() -> int:
         settings = Settings(ns=f"cmdbench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
                             run_dir=Path(tmp) / "run", cache_dir=Path(tmp) / "cache", n_objects=240,
                             extractor="handcrafted", train_schedule="barrier")
-        pid = start_supervisor(settings)  # before this process opens zenoh
-        try:
+        local = {}
+
+        def in_process():  # while the services warm up
             started = time.perf_counter()
-            local = run_experiment(world, config)
-            in_process_s = time.perf_counter() - started
-            in_process_dialogs = len(config.agents) * per_agent + config.imitation_dialogs
-            from services.runtime.zenoh_bus import ZenohBus
-            from services.runtime.client import DialogClient
-            from services.simulator.experiments.commands import run_on_services
-            from services.trainer.model_store import ModelStore
-            bus_runs = []
-            with ZenohBus(endpoint=settings.endpoint) as bus:
-                wait_live(bus, settings.ns, timeout=180, supervisor_pid=pid)
-                client = DialogClient(bus, settings.ns)
-                for concurrency in args.concurrency:
-                    started = time.perf_counter()
-                    results = run_on_services(client, ModelStore(settings.run_dir / "models"), CommandDomain(world),
-                                              config, f"b{concurrency}", concurrency)
-                    bus_runs.append({"concurrency": concurrency, "seconds": time.perf_counter() - started,
-                                     "dialogs": in_process_dialogs,
-                                     "same_rows": summary_rows(results) == summary_rows(local)})
-                client.shutdown()
-        finally:
-            stop_supervisor(settings.ns)
-    report(throughput(in_process_dialogs, in_process_s, bus_runs), args.json,
+            local["results"] = run_experiment(world, config)
+            local["seconds"] = time.perf_counter() - started
+        in_process_dialogs = len(config.agents) * per_agent + config.imitation_dialogs
+        bus_runs = []
+        with deployment(settings, meanwhile=in_process) as running:
+            for concurrency in args.concurrency:
+                started = time.perf_counter()
+                results = run_on_services(running.client, ModelStore(settings.run_dir / "models"),
+                                          CommandDomain(world), config, f"b{concurrency}", concurrency)
+                bus_runs.append({"concurrency": concurrency, "seconds": time.perf_counter() - started,
+                                 "dialogs": in_process_dialogs,
+                                 "same_rows": summary_rows(results) == summary_rows(local["results"])})
+    report(throughput(in_process_dialogs, local["seconds"], bus_runs), args.json,
            lambda run: f"; same rows: {run['same_rows']}")
     return 0
 

@@ -29,7 +29,8 @@ import numpy as np  # noqa: E402
 
 from services.grounding.attribute_net import AttributeNetSettings  # noqa: E402
 from services.policy.hierarchical_learned import Condition  # noqa: E402
-from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
+from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalExperiment,  # noqa: E402
                                                          run_condition, run_condition_on_bus)
@@ -67,24 +68,19 @@ def main() -> int:
         world, features = world_and_features(settings, progress=True)
         labels = attribute_matrix(world)
         pools = policy_pools(labels, config.seed, config.split_fractions, [])
-        pid = start_supervisor(settings)  # before this process opens zenoh
-        try:
+        measured = {}
+
+        def in_process():  # while the services warm up
             started = time.perf_counter()
             pretrained = pretrain(features, labels, pools, config.classifier)
-            local = run_condition(world, features, labels, pools, pretrained, config, condition)["testing"]
-            in_process_s = time.perf_counter() - started
-            from services.runtime.zenoh_bus import ZenohBus
-            from services.runtime.client import DialogClient
-            with ZenohBus(endpoint=settings.endpoint) as bus:
-                wait_live(bus, settings.ns, timeout=180, supervisor_pid=pid)
-                client = DialogClient(bus, settings.ns)
-                started = time.perf_counter()
-                remote = run_condition_on_bus(client, world, labels, pools, config, condition, "bench", [],
-                                              args.concurrency)["testing"]
-                bus_s = time.perf_counter() - started
-                client.shutdown()
-        finally:
-            stop_supervisor(settings.ns)
+            measured["local"] = run_condition(world, features, labels, pools, pretrained, config, condition)["testing"]
+            measured["in_process_s"] = time.perf_counter() - started
+        with deployment(settings, meanwhile=in_process) as running:
+            started = time.perf_counter()
+            remote = run_condition_on_bus(running.client, world, labels, pools, config, condition, "bench", [],
+                                          args.concurrency)["testing"]
+            bus_s = time.perf_counter() - started
+    local, in_process_s = measured["local"], measured["in_process_s"]
     dialogs = config.dialogs(condition)
     result = {"condition": args.levels, "dialogs": dialogs, "in_process_s": in_process_s, "bus_s": bus_s,
               "bus_over_in_process": bus_s / in_process_s, "same_test_batches": outcomes(local) == outcomes(remote),

@@ -24,7 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.throughput_report import report, throughput  # noqa: E402
-from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
+from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.oal_policy import (PolicyExperiment, run_experiment,  # noqa: E402
                                                        run_experiment_on_bus)
@@ -52,27 +53,21 @@ def main() -> int:
                             n_objects=args.n_objects, train_schedule="barrier", confidence="f1")
         world, features = world_and_features(settings, progress=True)
         contexts = feature_contexts(settings)
-        pid = start_supervisor(settings)  # before this process opens zenoh
-        try:
+        in_process_s = {}
+
+        def in_process():  # while the services warm up
             started = time.perf_counter()
             run_experiment(world, features, contexts, config, ["learned", "static"], [0])
-            in_process_s = time.perf_counter() - started
-            in_process_dialogs = 2 * sum(args.batches) * args.batch_size
-            from services.runtime.zenoh_bus import ZenohBus
-            from services.runtime.client import DialogClient
-            bus_runs = []
-            with ZenohBus(endpoint=settings.endpoint) as bus:
-                wait_live(bus, settings.ns, timeout=180, supervisor_pid=pid)
-                client = DialogClient(bus, settings.ns)
-                for concurrency in args.concurrency:
-                    started = time.perf_counter()
-                    run_experiment_on_bus(client, world, config, [0], f"c{concurrency}", concurrency)
-                    bus_runs.append({"concurrency": concurrency, "seconds": time.perf_counter() - started,
-                                     "dialogs": (sum(args.batches) + args.batches[2]) * args.batch_size})
-                client.shutdown()
-        finally:
-            stop_supervisor(settings.ns)
-    result = {**throughput(in_process_dialogs, in_process_s, bus_runs), "world": args.world,
+            in_process_s["phases"] = time.perf_counter() - started
+        in_process_dialogs = 2 * sum(args.batches) * args.batch_size
+        bus_runs = []
+        with deployment(settings, meanwhile=in_process) as running:
+            for concurrency in args.concurrency:
+                started = time.perf_counter()
+                run_experiment_on_bus(running.client, world, config, [0], f"c{concurrency}", concurrency)
+                bus_runs.append({"concurrency": concurrency, "seconds": time.perf_counter() - started,
+                                 "dialogs": (sum(args.batches) + args.batches[2]) * args.batch_size})
+    result = {**throughput(in_process_dialogs, in_process_s["phases"], bus_runs), "world": args.world,
               "batch_size": args.batch_size, "batches": args.batches}
     report(result, args.json)
     return 0

@@ -52,11 +52,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from schemas.codec import DecodeError, decode, encode  # noqa: E402
 from schemas.messages import (BusError, Candidates, DialogState, Grounding, Handoff, Label,  # noqa: E402
                               ModelVersion, Outcome, Query, SystemAct, TrainBarrier, Understanding, UserTurn)
-from services.runtime.launch import (free_port, live_services, running_supervisor, start_supervisor,  # noqa: E402
-                                     stop_supervisor, wait_live)
 from services.runtime.acl import IDENTITIES, allowed  # noqa: E402
-from services.runtime.settings import Settings  # noqa: E402
+from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.launch import free_port, live_services, running_supervisor, wait_live  # noqa: E402
 from services.runtime.registry import SERVICES  # noqa: E402
+from services.runtime.settings import Settings  # noqa: E402
 from services.trainer.labels import labels_from_dialog  # noqa: E402
 
 AGENT = "inquisitive-rel"
@@ -592,31 +592,26 @@ def main() -> None:
     progress(f"run dir {settings.run_dir}, ns {settings.ns}, endpoint {settings.endpoint}")
     from services.worlds.context import world_and_features
     world, _ = world_and_features(settings, progress=True)
-    supervisor = start_supervisor(settings, services)  # before this process opens any zenoh session
     summary: dict = {}
     recorder_phase_result = None
+    progress("waiting for every service to be live")
     try:
         from services.runtime.zenoh_bus import ZenohBus
-        from services.runtime.client import DialogClient
         from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs
         from services.simulator.users import SimulatedUser
-        buses: dict[str, ZenohBus] = {}
+        with deployment(settings, services) as running, contextlib.ExitStack() as opened:
+            supervisor, bus, client = running.supervisor, running.bus, running.client
+            buses = {"simulator": bus}
 
-        def bus_as(identity: str) -> ZenohBus:  # the deployment's credentials of that identity
-            if identity not in buses:
-                buses[identity] = ZenohBus(endpoint=settings.endpoint, identity=identity)
-            return buses[identity]
-        with contextlib.ExitStack() as opened:
-            opened.callback(lambda: [b.close() for b in buses.values()])
-            bus = bus_as("simulator")
-            progress("waiting for every service to be live")
-            wait_live(bus, settings.ns, services, timeout=180, supervisor_pid=supervisor)
+            def bus_as(identity: str) -> ZenohBus:  # the deployment's credentials of that identity
+                if identity not in buses:
+                    buses[identity] = opened.enter_context(ZenohBus(endpoint=settings.endpoint, identity=identity))
+                return buses[identity]
             if args.only_recorder:
                 time.sleep(1.0)
                 recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0,
                                                        tail_s=2.0)
                 raise _PhaseTwoOnly
-            client = DialogClient(bus, settings.ns)
             user = SimulatedUser(world)
             plans = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=200))
 
@@ -664,15 +659,8 @@ def main() -> None:
             time.sleep(1.0)
             summary["malformed"] = malformed_phase(bus, settings.ns, args.malformed, client, user, plans, args, bus_as)
             summary["restarts"] = {s: c.get("restarts", 0) for s, c in registry_children(settings.ns).items()}
-            client.shutdown()
     except _PhaseTwoOnly:
         pass
-    finally:
-        progress("stopping the supervisor")
-        try:
-            stop_supervisor(settings.ns)
-        except Exception as exc:
-            progress(f"stop_supervisor failed: {exc}")
     try:
         if recorder_phase_result is not None:
             progress("counting the probe messages in the MCAP files")

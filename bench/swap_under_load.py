@@ -24,10 +24,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.codec import decode_envelope  # noqa: E402
-from services.runtime.launch import free_port, start_supervisor, stop_supervisor, wait_live  # noqa: E402
+from services.runtime.client import DialogTimeout  # noqa: E402
+from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
-from services.runtime.registry import SERVICES  # noqa: E402
-from services.runtime.client import DialogClient, DialogTimeout  # noqa: E402
+from services.runtime.swap import swap  # noqa: E402
 from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs  # noqa: E402
 from services.simulator.users import SimulatedUser  # noqa: E402
 
@@ -107,39 +108,31 @@ def main() -> None:
                             run_dir=Path(tmp) / "run", cache_dir=args.cache_dir, extractor="handcrafted")
         from services.worlds.context import world_and_features
         world, _ = world_and_features(settings, progress=not args.json)
-        pid = start_supervisor(settings)  # before this process opens zenoh
-        from services.runtime.swap import swap
-        from services.runtime.zenoh_bus import ZenohBus
-        try:
-            with ZenohBus(endpoint=settings.endpoint) as bus:
-                wait_live(bus, settings.ns, SERVICES, timeout=120, supervisor_pid=pid)
-                counter = TurnCounter(bus, settings.ns)
-                client = DialogClient(bus, settings.ns)
-                user = SimulatedUser(world)
-                plans = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=200))
-                stats = {"dialogs": 0, "turns": 0, "failed_turns": 0}
-                lock, stop = threading.Lock(), threading.Event()
-                users = [threading.Thread(target=user_loop, args=(client, user, plans[i::args.dialogs], f"u{i}", stop,
-                                                                  stats, lock, args.turn_timeout))
-                         for i in range(args.dialogs)]
-                for thread in users:
-                    thread.start()
-                time.sleep(1.0)  # under load before the first swap
-                swaps = []
-                for service in args.services.split(","):
-                    swaps.append(swap(bus, settings.ns, service))
-                    time.sleep(1.0)
-                stop.set()
-                for thread in users:
-                    thread.join(timeout=60)
-                time.sleep(0.5)
-                client.shutdown()
-                duplicated = sum(1 for count in counter.seen.values() if count > 1)
-                summary = {"dialogs": stats["dialogs"], "turns": stats["turns"], "failed_turns": stats["failed_turns"],
-                           "duplicated_turns": duplicated, "swaps": len(swaps),
-                           "handled_by": dict(sorted(counter.publishers.items()))}
-        finally:
-            stop_supervisor(settings.ns)
+        with deployment(settings, timeout=120) as running:  # stopping it also stops the swapped-out instances
+            bus, client = running.bus, running.client
+            counter = TurnCounter(bus, settings.ns)
+            user = SimulatedUser(world)
+            plans = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=200))
+            stats = {"dialogs": 0, "turns": 0, "failed_turns": 0}
+            lock, stop = threading.Lock(), threading.Event()
+            users = [threading.Thread(target=user_loop, args=(client, user, plans[i::args.dialogs], f"u{i}", stop,
+                                                              stats, lock, args.turn_timeout))
+                     for i in range(args.dialogs)]
+            for thread in users:
+                thread.start()
+            time.sleep(1.0)  # under load before the first swap
+            swaps = []
+            for service in args.services.split(","):
+                swaps.append(swap(bus, settings.ns, service))
+                time.sleep(1.0)
+            stop.set()
+            for thread in users:
+                thread.join(timeout=60)
+            time.sleep(0.5)
+            duplicated = sum(1 for count in counter.seen.values() if count > 1)
+            summary = {"dialogs": stats["dialogs"], "turns": stats["turns"], "failed_turns": stats["failed_turns"],
+                       "duplicated_turns": duplicated, "swaps": len(swaps),
+                       "handled_by": dict(sorted(counter.publishers.items()))}
     if args.json:
         print(json.dumps(summary))
         return

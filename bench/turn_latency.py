@@ -58,9 +58,7 @@ def seed_models(settings: Settings) -> None:
     ModelStore(settings.run_dir / "models").save(classifiers_model(AGENT), ClassifierBank(models, features.shape[1], contexts))
 
 
-def measure_turns(bus, settings: Settings, turns: int, candidates: int, warmup: int = 20) -> list[float]:
-    from services.runtime.client import DialogClient
-    client = DialogClient(bus, settings.ns)
+def measure_turns(client, settings: Settings, turns: int, candidates: int, warmup: int = 20) -> list[float]:
     rng = np.random.default_rng(1)
     samples = []
     for i in range(warmup + turns):
@@ -75,36 +73,33 @@ def measure_turns(bus, settings: Settings, turns: int, candidates: int, warmup: 
         client.close(state.session)
         if i >= warmup:
             samples.append(elapsed)
-    client.shutdown()
     return samples
 
 
 def phase_inmem(args, settings: Settings) -> dict:
     from services.runtime.bus import InMemoryBus
+    from services.runtime.client import DialogClient
     from services.runtime.launch import start_in_process
     bus = InMemoryBus()
     services = start_in_process(bus, settings, ("nlu", "grounding", "selection", "policy"))
+    client = DialogClient(bus, settings.ns)
     try:
-        return percentiles(measure_turns(bus, settings, args.turns, args.candidates))
+        return percentiles(measure_turns(client, settings, args.turns, args.candidates))
     finally:
+        client.shutdown()
         for service in services:
             service.stop()
 
 
 def phase_zenoh(args, settings: Settings) -> dict:
-    from services.runtime.launch import start_supervisor, stop_supervisor, wait_live
-    from services.runtime.zenoh_bus import ZenohBus
+    from services.runtime.deployment import deployment
     names = ("nlu", "grounding", "selection", "policy") + (("recorder",) if args.recorder == "on" else ())
-    pid = start_supervisor(settings, names)  # before this process opens zenoh
-    try:
-        with ZenohBus(endpoint=settings.endpoint) as bus:
-            wait_live(bus, settings.ns, names, timeout=120, supervisor_pid=pid)
-            result = percentiles(measure_turns(bus, settings, args.turns, args.candidates))
-            if args.recorder == "on":
-                result["recorder_msgs_per_s"] = recorder_throughput(bus, settings)
-            return result
-    finally:
-        stop_supervisor(settings.ns)
+    # not fresh: the agent's classifiers are seeded in the run dir on purpose (seed_models)
+    with deployment(settings, names, timeout=120, fresh=False) as running:
+        result = percentiles(measure_turns(running.client, settings, args.turns, args.candidates))
+        if args.recorder == "on":
+            result["recorder_msgs_per_s"] = recorder_throughput(running.bus, settings)
+        return result
 
 
 def recorder_throughput(bus, settings: Settings, count: int = 20000) -> float:
