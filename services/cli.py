@@ -14,6 +14,9 @@ from services.runtime.settings import DEPLOYMENT, Settings, namespace
 
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
+# The settings an experiment takes: its world, its run dir, and for --bus the deployment it starts and its
+# recorder; the trainer's schedule (barrier) and C(p) are the experiment's to set, not options.
+EXPERIMENT = (*DEPLOYMENT, "run_dir", "world", "recorder")
 # services.simulator.experiments.commands.AGENTS, named here so that `opal --help` imports no science stack
 COMMAND_AGENTS = ("initial", "parser", "dialog", "full", "batchwise", "batchwise-top1")
 
@@ -544,11 +547,8 @@ def _positive_int(text: str) -> int:
     return int(text)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from services.simulator.experiments.protocol_options import add_protocol_arguments
-    parser = argparse.ArgumentParser(prog="opal", description="opal: a dialog system that learns while it works.")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_deployment_commands(sub) -> None:
+    """up, status, down, ls and run: a deployment's processes."""
     up = sub.add_parser("up", help="start every service as its own process under a supervisor")
     Settings.add_arguments(up)  # every group: the services get them all
     up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for all services to be live")
@@ -578,6 +578,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("rest", nargs=argparse.REMAINDER, help="service options (see opal run SERVICE --help)")
     run.set_defaults(func=cmd_run)
 
+
+def _add_tool_commands(sub) -> None:
+    """log, router, swap and worlds."""
     log = sub.add_parser("log", help="inspect MCAP logs")
     log_sub = log.add_subparsers(dest="log_command", required=True)
     info = log_sub.add_parser("info", help="messages per channel and time range")
@@ -614,14 +617,16 @@ def build_parser() -> argparse.ArgumentParser:
     worlds.add_argument("--json", action="store_true")
     worlds.set_defaults(func=cmd_worlds)
 
-    experiment = sub.add_parser("experiment", help="thesis experiments run in one process")
-    experiment_sub = experiment.add_subparsers(dest="experiment", required=True)
-    policy = experiment_sub.add_parser(
+
+def _add_oal_policy(experiments) -> None:
+    """opal experiment oal-policy (chapter 5)."""
+    from services.simulator.experiments.protocol_options import add_protocol_arguments
+    policy = experiments.add_parser(
         "oal-policy", help="chapter 5: a learned dialog policy for opportunistic active learning vs static",
         description="Chapter 5 (section 5.5): initialisation, training and testing phases; prints the Table 5.1 "
                     "analogue (with --ablate all also every single-feature ablation, Table 5.2).")
     policy.add_argument("--learner", default="reinforce", choices=["reinforce", "q", "ktdq", "actor-critic", "a3c", "static"])
-    Settings.add_arguments(policy)  # the world, and for --bus the deployment
+    Settings.add_arguments(policy, (*EXPERIMENT, "grounding"))  # --bus: chapter 4/5 dialogs' grounding backend
     add_protocol_arguments(policy, seeds_default=5)
     policy.add_argument("--batches", type=int, nargs=3, default=None, metavar=("INIT", "TRAIN", "TEST"),
                         help="batches per phase (thesis: 10 10 10; current: 2 4 2)")
@@ -653,7 +658,11 @@ def build_parser() -> argparse.ArgumentParser:
     policy.add_argument("--json", type=Path, default=None, help="write results.json here")
     policy.set_defaults(func=cmd_experiment)
 
-    hierarchical = experiment_sub.add_parser(
+
+def _add_hierarchical(experiments) -> None:
+    """opal experiment hierarchical (chapters 6-7)."""
+    from services.simulator.experiments.protocol_options import add_protocol_arguments
+    hierarchical = experiments.add_parser(
         "hierarchical", help="chapters 6-7: a hierarchical policy for clarification and active learning",
         description="Chapter 6 (section 6.5): attribute-net pretraining; the decision (pi_D), clarification (pi_C) "
                     "and active-learning (pi_AL) policies each static or learned (q: Q-learning, a3c: actor-critic); "
@@ -661,7 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "tested. Prints the final test batch of the requested policy and of the static one, each with "
                     "and without clarifications; --grid: all 27 combinations (Table 6.1); --setup human-study: "
                     "chapter 7's setup, static vs learned, without and with answer noise (Table 7.1).")
-    Settings.add_arguments(hierarchical)
+    Settings.add_arguments(hierarchical, EXPERIMENT)  # chapter 6 dialogs always ground with the attribute-net
     for level, name in (("decision", "pi_D"), ("clarification", "pi_C"), ("al", "pi_AL")):
         hierarchical.add_argument(f"--{level}", default=None, choices=["static", "q", "a3c"],
                                   help=f"{name}: static (section 6.4.9) or learned (default: static; the chapter 6 "
@@ -708,13 +717,16 @@ def build_parser() -> argparse.ArgumentParser:
     hierarchical.add_argument("--json", type=Path, default=None, help="write results.json here")
     hierarchical.set_defaults(func=cmd_experiment_hierarchical)
 
-    clarify = experiment_sub.add_parser(
+
+def _add_embedding_clarify(experiments) -> None:
+    """opal experiment embedding-clarify (chapter 8)."""
+    clarify = experiments.add_parser(
         "embedding-clarify", help="chapter 8: clarification words from the joint embedding space",
         description="Chapter 8 (section 8.4): trains the joint embedding on the pretrain split, then for dialog "
                     "contexts with 20 random or 20 nearest-neighbour candidates measures whether the clarification "
                     "words of each threshold raise the target's belief, against J(q) (Figure 8.2), with the "
                     "thesis' calibration and an isotonic one.")
-    Settings.add_arguments(clarify)
+    Settings.add_arguments(clarify, ("world",))  # in one process; it writes only --json and --plots
     clarify.set_defaults(world="emoji")
     clarify.add_argument("--contexts", type=int, default=None, help="dialog contexts (default: 1000; --quick: 100)")
     clarify.add_argument("--min-regions", type=int, default=5,
@@ -727,11 +739,15 @@ def build_parser() -> argparse.ArgumentParser:
     clarify.add_argument("--json", type=Path, default=None, help="write results.json here")
     clarify.set_defaults(func=cmd_experiment_embedding_clarify)
 
-    commands = experiment_sub.add_parser(
+
+def _add_commands_experiment(experiments) -> None:
+    """opal experiment commands (chapter 3)."""
+    from services.simulator.experiments.protocol_options import add_protocol_arguments
+    commands = experiments.add_parser(
         "commands", help="chapter 3: command dialogs learning the parser and the dialog policy",
         description="Chapter 3 (sections 3.6-3.7): training in batches, then test dialogs on unseen (action, "
                     "arguments) combinations; prints the Table 3.2-3.4 analogues.")
-    Settings.add_arguments(commands)  # --office, --seed (the goal split and every draw), and for --bus the deployment
+    Settings.add_arguments(commands, (*EXPERIMENT, "office"))  # --seed: the goal split and every draw
     add_protocol_arguments(commands, seeds_default=5)
     commands.add_argument("--batches", type=int, default=None, help="training batches (default: 4)")
     commands.add_argument("--batch-size", type=int, default=None,
@@ -759,6 +775,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_argument("--json", type=Path, default=None, help="write results.json here")
     commands.set_defaults(func=cmd_experiment_commands)
 
+
+def _add_parse_and_chat(sub) -> None:
+    """opal parse and opal chat."""
     parse = sub.add_parser("parse", help="chapter 3: parse a command and show the beam with its groundings")
     parse.add_argument("text")
     Settings.add_arguments(parse, ("ns", "run_dir", "office"))  # the run dir: the model store
@@ -783,6 +802,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "asked once when not given")
     chat.set_defaults(func=cmd_chat)
 
+
+def _add_web(sub) -> None:
+    """opal web."""
     web = sub.add_parser("web", help="the web gateway: people talk to the running services in a browser")
     web.add_argument("--port", type=int, default=8000, help="HTTP port (default: 8000)")
     web.add_argument("--host", default="127.0.0.1", help="HTTP address (default: 127.0.0.1, this machine only)")
@@ -817,6 +839,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="human-study: the attribute-net's pretraining epochs at the agent's reset (default: 30)")
     web.set_defaults(func=cmd_web)
 
+
+def _add_study_and_demo(sub) -> None:
+    """opal study export and opal demo."""
+    from services.simulator.experiments.protocol_options import add_protocol_arguments
     study = sub.add_parser("study", help="the web study's data")
     study_sub = study.add_subparsers(dest="study_command", required=True)
     export_help = "write the web sessions, answers and surveys of MCAP logs as CSV and JSON"
@@ -857,6 +883,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "and writes results.json with the dialogs that finished, marked incomplete (default: 600)")
     demo.set_defaults(func=cmd_demo)
 
+
+def _add_replay(sub) -> None:
+    """opal replay play, train, export and dialogs."""
     from schemas.messages import MESSAGE_TYPES
     from services.recorder.mcap_log import INVALID_TOPIC
     replay = sub.add_parser("replay", help="replay, retrain from, export and read recorded MCAP logs")
@@ -917,6 +946,18 @@ def build_parser() -> argparse.ArgumentParser:
     dialogs.add_argument("--limit", type=int, default=None, metavar="N", help="at most N dialogs")
     dialogs.set_defaults(func=cmd_replay_dialogs)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="opal", description="opal: a dialog system that learns while it works.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_deployment_commands(sub)
+    _add_tool_commands(sub)
+    experiment = sub.add_parser("experiment", help="thesis experiments run in one process")
+    experiments = experiment.add_subparsers(dest="experiment", required=True)
+    for add in (_add_oal_policy, _add_hierarchical, _add_embedding_clarify, _add_commands_experiment):
+        add(experiments)
+    for add in (_add_parse_and_chat, _add_web, _add_study_and_demo, _add_replay):
+        add(sub)
     return parser
 
 

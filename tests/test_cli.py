@@ -243,6 +243,13 @@ def test_each_subcommand_lists_only_the_options_it_uses(home):
     for name in ("status", "chat", "web", "parse"):
         assert "--train-schedule" not in helps[name] and "--log-max-mb" not in helps[name], name
     assert "--world" not in helps["status"] and "--endpoint" not in helps["parse"]
+    experiments = ("oal-policy", "hierarchical", "commands", "embedding-clarify")
+    helps.update({name: opal(env, cwd, "experiment", name, "--help", timeout=60).stdout for name in experiments})
+    for name in experiments:  # an experiment sets its trainer's schedule itself
+        assert "--world" in helps[name] and "--train-schedule" not in helps[name], name
+    assert "--grounding-backend" in helps["oal-policy"] and "--grounding-backend" not in helps["hierarchical"]
+    assert "--office" in helps["commands"] and "--office" not in helps["oal-policy"]
+    assert "--endpoint" not in helps["embedding-clarify"] and "--log-max-mb" not in helps["embedding-clarify"]
 
 
 def test_progress_off_a_terminal_is_one_line_per_phase_and_one_a_minute_in_long_ones(monkeypatch):
