@@ -310,7 +310,7 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 def inverted(data: bytes) -> tuple[bytes, str]:
     """The model with every classifier's decision negated, and its content hash (the algorithm is public)."""
-    from services.artifacts import content_hash
+    from services.models.artifacts import content_hash
     with np.load(io.BytesIO(data), allow_pickle=False) as npz:
         arrays = {name: npz[name] for name in npz.files}
     for name in ("weights", "biases"):
@@ -776,7 +776,7 @@ def double_up(root: Path, ns: str, args) -> dict:
 
 
 def labels_expected(outcomes: list[Outcome]) -> set[str]:
-    from services.trainer.labels import labels_from_dialog
+    from services.skills.objects.labels import labels_from_dialog
     return {label.label_id for o in outcomes for label in labels_from_dialog(o.state)}
 
 

@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 from schemas import codec as new_codec  # noqa: E402
 from schemas.messages import (  # noqa: E402
     MESSAGE_TYPES, AttributeGrounding, BusError, CandidateQuery, Candidates, CommandAct, CommandBarrier,
-    CommandCandidates, CommandGrounding, CommandHypothesis, CommandParse, CommandPartition, CommandReset,
+    CommandCandidates, CommandGrounding, CommandHypothesis, CommandPartition, CommandReset,
     CommandState, CommandStep, CommandTurn, Committed, DialogState, Grounding, Handoff, HierarchyCandidates,
     HierarchyLabel, HierarchyQuery, HierarchyReset, HierarchyState, Label, ModelVersion, Outcome, PredicateInfo,
     Query, SessionAbandoned, StudyAnswer, SurveyResponse, SystemAct, TrainBarrier, Understanding, UserTurn,

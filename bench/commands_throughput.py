@@ -29,7 +29,7 @@ from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.commands import (CommandDomain, CommandExperiment, run_experiment,  # noqa: E402
                                                       run_on_services, summary_rows)
-from services.trainer.model_store import ModelStore  # noqa: E402
+from services.models.store import ModelStore  # noqa: E402
 from services.worlds.office import OfficeWorld  # noqa: E402
 
 

@@ -1,4 +1,4 @@
-"""Flat vs HNSW cosine top-10 of services/selection/vector_index.py, side by side in one run (a benchmark, not a test).
+"""Flat vs HNSW cosine top-10 of services/search/vector_index.py, side by side in one run (a benchmark, not a test).
 
 For each size N, N clustered vectors (Gaussian clusters around random centres: HNSW recall on iid Gaussian data says
 little about embeddings) go into both a flat and an HNSW VectorIndex, which report
@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.selection.vector_index import VectorIndex  # noqa: E402
+from services.search.vector_index import VectorIndex  # noqa: E402
 
 K = 10
 

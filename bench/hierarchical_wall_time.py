@@ -27,14 +27,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from services.grounding.attribute_net import AttributeNetSettings  # noqa: E402
-from services.policy.hierarchical_learned import Condition  # noqa: E402
+from services.skills.hierarchy.attribute_net import AttributeNetSettings  # noqa: E402
+from services.skills.hierarchy.hierarchical_learned import Condition  # noqa: E402
 from services.runtime.deployment import deployment  # noqa: E402
 from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalExperiment,  # noqa: E402
                                                          run_condition, run_condition_on_bus)
-from services.trainer.attribute_updates import pretrain  # noqa: E402
+from services.skills.hierarchy.attribute_updates import pretrain  # noqa: E402
 from services.worlds.attribute_splits import attribute_matrix, policy_pools  # noqa: E402
 from services.worlds.context import world_and_features  # noqa: E402
 

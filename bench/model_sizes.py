@@ -1,4 +1,4 @@
-"""Sizes of the largest real model artifacts, to size the bounds of services/artifacts.py:
+"""Sizes of the largest real model artifacts, to size the bounds of services/models/artifacts.py:
 a 3,000-object world (the default), 500 labelled words, 300 attributes, every level learned.
 Random features and word vectors of the real dimensions (sizes depend on shapes only).
 
@@ -12,15 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
-from services.artifacts import MAX_ARTIFACT_BYTES, MAX_UNCOMPRESSED_BYTES
-from services.grounding.attribute_net import AttributeNet
-from services.grounding.classifiers import ClassifierBank, PredicateModel
-from services.grounding.embedding import EmbeddingSettings
-from services.grounding.embedding_bank import EmbeddingBank
-from services.policy.hierarchical_learned import Condition
-from services.policy.hierarchical_static import StaticHierarchySettings
-from services.selection.hierarchical_candidates import DescriptionHistory
-from services.trainer.hierarchy_model import HierarchyModel
+from services.models.artifacts import MAX_ARTIFACT_BYTES, MAX_UNCOMPRESSED_BYTES
+from services.skills.hierarchy.attribute_net import AttributeNet
+from services.skills.objects.classifiers import ClassifierBank, PredicateModel
+from services.skills.objects.embedding import EmbeddingSettings
+from services.skills.objects.embedding_bank import EmbeddingBank
+from services.skills.hierarchy.hierarchical_learned import Condition
+from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+from services.skills.hierarchy.hierarchical_candidates import DescriptionHistory
+from services.skills.hierarchy.hierarchy_model import HierarchyModel
 from services.worlds.context import CNN_DIMS, HAPTIC_DIMS
 
 OBJECTS, DIM, WORDS, ATTRIBUTES = 3000, CNN_DIMS + HAPTIC_DIMS, 500, 300

@@ -19,8 +19,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from replay.reader import iter_records  # noqa: E402
 from replay.train import log_metadata_records, resolve_settings  # noqa: E402
 from schemas.codec import decode  # noqa: E402
+from services.models.names import agent_of  # noqa: E402
+from services.models.store import ModelStore  # noqa: E402
 from services.simulator.users import SimulatedUser  # noqa: E402
-from services.trainer.model_store import ModelStore, agent_of  # noqa: E402
+from services.skills.objects.classifiers import ClassifierBank  # noqa: E402
 from services.worlds.context import world_and_features  # noqa: E402
 
 
@@ -53,7 +55,7 @@ def analyse(run_dir: Path) -> dict:
     store = ModelStore(run_dir / "models")
     models = {}
     for name in store.names():
-        bank = store.load(name, store.latest(name))
+        bank = store.load(name, store.latest(name), ClassifierBank.load)
         models[name] = {"heard": len(bank.models), "classifiers": sum(m.has_classifier for m in bank.models.values()),
                         "usable": sum(bank.kappa(p) > 0 for p in bank.models)}
     return {"rows": rows, "models": models}

@@ -29,9 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.policy.oal import StaticPolicy  # noqa: E402
+from services.skills.objects.oal import StaticPolicy  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
-from services.selection.neighbours import ObjectIndex  # noqa: E402
+from services.search.neighbours import ObjectIndex  # noqa: E402
 from services.simulator.experiments.oal_policy import (PROTOCOLS, Knowledge, run_dialog,  # noqa: E402
                                                        split_by_predicates)
 from services.simulator.users import SimulatedUser  # noqa: E402

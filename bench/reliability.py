@@ -57,7 +57,7 @@ from services.runtime.deployment import deployment  # noqa: E402
 from services.runtime.launch import free_port, live_services, running_supervisor, wait_live  # noqa: E402
 from services.runtime.registry import SERVICES  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
-from services.trainer.labels import labels_from_dialog  # noqa: E402
+from services.skills.objects.labels import labels_from_dialog  # noqa: E402
 
 AGENT = "inquisitive-rel"
 KILL_ORDER = ("recorder", "nlu", "grounding", "selection", "policy", "trainer")

@@ -43,9 +43,10 @@ def percentiles(samples_ms: list[float]) -> dict:
 
 def seed_models(settings: Settings) -> None:
     """A realistic bank: every attribute word of the world learned from 40 oracle labels."""
-    from services.grounding.classifiers import ClassifierBank, fit_predicate
-    from services.nlu.predicates import stem
-    from services.trainer.model_store import ModelStore, classifiers_model
+    from services.skills.objects.classifiers import ClassifierBank, fit_predicate
+    from services.worlds.predicates import stem
+    from services.models.names import classifiers_model
+    from services.models.store import ModelStore
     from services.worlds.context import feature_contexts, world_and_features
     world, features = world_and_features(settings, progress=True)
     contexts = feature_contexts(settings)

@@ -3,7 +3,7 @@ chapter 3's command dialogs, each agent's parser and KTD-Q policy: `train_comman
 
 Labels come from the log's `Label` messages and, as the trainer derives them, from the
 answers in it: each answering `Understanding` and every answered query in an `Outcome`'s
-state (`services.trainer.labels.labels_from_answer`), so a log whose Label channel is
+state (`services.skills.objects.labels.labels_from_answer`), so a log whose Label channel is
 missing still trains. They are deduplicated by label id (a Label message wins over a
 derived copy) and stored in label order (session, turn, label id), which does not depend
 on the order of the files or of the messages in them. Heard predicates come from
@@ -32,9 +32,10 @@ from schemas.messages import Candidates, CommandReset, Label, Outcome, SystemAct
 from services.progress import progress_bar
 from services.runtime.settings import Settings
 from services.skills import kind_of
-from services.trainer.label_store import LabelStore
-from services.trainer.labels import labels_from_answer, labels_from_dialog
-from services.trainer.model_store import ModelStore, classifiers_model
+from services.skills.objects.label_store import LabelStore
+from services.skills.objects.labels import labels_from_answer, labels_from_dialog
+from services.models.names import classifiers_model
+from services.models.store import ModelStore
 from services.trainer.service import train_bank
 
 SOURCES = ("label", "answer", "outcome")  # priority when two copies share a label id
@@ -207,10 +208,10 @@ def train_command_agents(data: TrainingData, settings: Settings) -> list[tuple[s
     its last reset's goals, else every goal) and the pairs induced from every successful dialog;
     the KTD-Q policy imitating the logged decisions, then one KTD-Q pass over their episodes;
     both in session order. Deterministic."""
-    from services.grounding.knowledge_base import KnowledgeBase
-    from services.nlu.command_parser import parser_model
-    from services.trainer.command_learning import CommandAgentModels
-    from services.trainer.model_store import command_policy_model
+    from services.skills.commands.knowledge_base import KnowledgeBase
+    from services.skills.commands.command_parser import parser_model
+    from services.skills.commands.command_learning import CommandAgentModels
+    from services.models.names import command_policy_model
     from services.worlds.context import office_world
     if not data.command_dialogs:
         return []
@@ -237,8 +238,8 @@ POLICY_BATCH = 100  # episodes per update, as the thesis' batches of dialogs
 def train_policy(data: TrainingData, policy: str, epochs: int, progress: bool) -> tuple[str, object, dict]:
     """Off-policy: the learned policy updated from the logged (e.g. static-policy) dialogs, in
     session order, batches of POLICY_BATCH episodes, `epochs` passes. Deterministic."""
-    from services.policy.episodes import episodes_from_messages
-    from services.policy.reinforce import ReinforcePolicy
+    from services.skills.objects.episodes import episodes_from_messages
+    from services.skills.objects.reinforce import ReinforcePolicy
     if policy != "reinforce":
         raise ReplayError(f"unknown policy learner {policy!r}; available: reinforce")
     try:

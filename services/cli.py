@@ -236,8 +236,8 @@ def cmd_experiment_commands(args) -> int:
 
 def cmd_parse(args) -> int:
     """The beam of the current parser (the trainer's latest for --agent, else the seed one)."""
-    from services.grounding.knowledge_base import KnowledgeBase
-    from services.nlu.command_parser import beam_json, current_parser
+    from services.skills.commands.knowledge_base import KnowledgeBase
+    from services.skills.commands.command_parser import beam_json, current_parser
     from services.runtime.deployment import edge_settings
     settings = edge_settings(args)
     world, speaker = _office_and_user(settings, args.user, "parse")
@@ -262,7 +262,7 @@ def cmd_parse(args) -> int:
 def _office_and_user(settings, user: str | None, command: str):
     """The building and the person `--user` names (None: not given), or (None, None) after
     saying why not."""
-    from services.nlu.ccg.lexicon import person_named
+    from services.skills.commands.ccg.lexicon import person_named
     from services.worlds.context import office_world
     from services.worlds.office import OfficeError
     try:

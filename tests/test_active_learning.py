@@ -1,4 +1,4 @@
-"""services/selection (Eq. 4.1 label queries, example queries, `select`) and services/policy/static.py."""
+"""services/selection (Eq. 4.1 label queries, example queries, `select`) and services/skills/objects/static.py."""
 from __future__ import annotations
 
 import math
@@ -9,8 +9,8 @@ import pytest
 from scipy.stats import chisquare
 
 from schemas.messages import CandidateQuery, Candidates, DialogState, Grounding, PredicateInfo, Query
-from services.policy.static import MAX_REQUESTS, AGENTS, StaticAgent, agent_for, choose_query, decide
-from services.selection.active_learning import example_queries, label_queries, label_query_distribution
+from services.skills.objects.static import MAX_REQUESTS, AGENTS, StaticAgent, agent_for, choose_query, decide
+from services.skills.objects.active_learning import example_queries, label_queries, label_query_distribution
 from services.skills.objects.stages import select
 
 INF = np.inf

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.policy.actor_critic import ActorCritic, a3c
+from services.learners.actor_critic import ActorCritic, a3c
 
 GAMMA = 0.9
 
@@ -56,7 +56,7 @@ def test_a3c_workers_share_one_set_of_parameters():
 
 
 def test_a3c_with_a_critic_network_learns_the_better_path_and_its_value():
-    from services.policy.actor_critic import QActorCritic
+    from services.learners.actor_critic import QActorCritic
     learner = QActorCritic(4, actor_rate=0.1, critic_rate=0.05, gamma=GAMMA, hidden=100)
     assert [p.shape for p in learner.critic.parameters()][:2] == [(100, 4), (100,)]  # like the Q network
     environment, rng = Chain(), np.random.default_rng(0)
@@ -75,7 +75,7 @@ def test_a3c_with_a_critic_network_learns_the_better_path_and_its_value():
 
 
 def test_a3c_on_a_bandit_prefers_the_better_arm_and_its_critic_approaches_the_return():
-    from services.policy.actor_critic import QActorCritic
+    from services.learners.actor_critic import QActorCritic
     learner = QActorCritic(2, actor_rate=0.05, critic_rate=0.05, gamma=1.0)
     arms, rng = np.eye(2), np.random.default_rng(1)
     before = learner.probabilities(arms)[1]
@@ -88,7 +88,7 @@ def test_a3c_on_a_bandit_prefers_the_better_arm_and_its_critic_approaches_the_re
 
 
 def test_the_sign_of_the_advantage_r_plus_v_next_minus_v_moves_the_actor():
-    from services.policy.actor_critic import QActorCritic
+    from services.learners.actor_critic import QActorCritic
     arms = np.eye(3)
     for sign in (1.0, -1.0):
         learner = QActorCritic(3, actor_rate=0.5, seed=2)
@@ -102,7 +102,7 @@ def test_the_sign_of_the_advantage_r_plus_v_next_minus_v_moves_the_actor():
 
 
 def test_a3c_samples_pi_in_training_and_takes_its_most_likely_action_when_greedy():
-    from services.policy.actor_critic import QActorCritic
+    from services.learners.actor_critic import QActorCritic
     learner = QActorCritic(3, seed=0)
     learner.theta = np.array([0.0, 0.4, 0.2])  # pi = (0.26, 0.39, 0.32)
     rows, rng = np.eye(3), np.random.default_rng(0)

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from services.grounding.attribute_belief import (description_attributes, guess, log_belief, retrieval_scores,
+from services.skills.hierarchy.attribute_belief import (description_attributes, guess, log_belief, retrieval_scores,
                                                  retrieve)
-from services.selection.information_gain import entropy, information_gain
+from services.search.information_gain import entropy, information_gain
 
 
 def test_description_attributes_match_names_and_synonyms_as_whole_words():
@@ -82,7 +82,7 @@ def test_a_denied_attribute_the_classifier_is_sure_of_does_not_zero_every_belief
 
 
 def test_chapter_7s_candidates_are_random_images_with_the_target_among_them():
-    from services.grounding.attribute_belief import random_candidates
+    from services.skills.hierarchy.attribute_belief import random_candidates
     pool = np.arange(100, 400)
     seen = np.zeros(400, dtype=int)
     for draw in range(200):

@@ -1,4 +1,4 @@
-"""services/grounding/attribute_net.py: the multilabel attribute classifier of section 6.4.1."""
+"""services/skills/hierarchy/attribute_net.py: the multilabel attribute classifier of section 6.4.1."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import torch
 from sklearn.metrics import f1_score
 
-from services.grounding.attribute_net import (AttributeNet, AttributeNetSettings, attribute_loss, attribute_metrics,
+from services.skills.hierarchy.attribute_net import (AttributeNet, AttributeNetSettings, attribute_loss, attribute_metrics,
                                               best_thresholds)
 
 

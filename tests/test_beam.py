@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.selection.beam import BeamSettings, all_candidates, f1_weight, sample_beam
+from services.skills.objects.beam import BeamSettings, all_candidates, f1_weight, sample_beam
 
 
 def test_weight_rises_to_w_max_at_k_max_and_falls_back_to_w_min():

@@ -8,7 +8,6 @@ The deployment is started before this process opens its first zenoh session (mod
 from __future__ import annotations
 
 import json
-import os
 import queue
 import stat
 import subprocess
@@ -88,9 +87,9 @@ def test_dialogs_of_every_chapter_run_under_the_acl(deployment):
                                                              run_condition_on_bus)
     from services.simulator.experiments.oal_rounds import RoundsConfig, classifier_barrier, plan_dialogs, run_dialog
     from services.simulator.users import SimulatedUser
-    from services.grounding.attribute_net import AttributeNetSettings
-    from services.policy.hierarchical_learned import Condition
-    from services.trainer.model_store import ModelStore
+    from services.skills.hierarchy.attribute_net import AttributeNetSettings
+    from services.skills.hierarchy.hierarchical_learned import Condition
+    from services.models.store import ModelStore
     from services.worlds.attribute_splits import attribute_matrix, policy_pools
     from services.worlds.context import world_and_features
     from services.worlds.office import OfficeWorld
@@ -198,7 +197,7 @@ def test_a_forged_handoff_costs_nlu_one_error_and_no_dialog(deployment):
     from services.cli import service_state
     from services.runtime.launch import live_services
     from services.runtime.client import DialogClient
-    from services.simulator.experiments.oal_rounds import RoundsConfig, classifier_barrier, plan_dialogs, run_dialog
+    from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs, run_dialog
     from services.simulator.users import SimulatedUser
     from services.worlds.context import world_and_features
 

@@ -2,12 +2,12 @@
 candidate entries for unknown words, and grounding in the knowledge base."""
 import pytest
 
-from services.grounding.knowledge_base import KnowledgeBase
-from services.nlu.ccg.categories import category, combine
-from services.nlu.ccg.lexicon import tokenize
-from services.nlu.ccg.logic import Const, Lam, Var, apply, pred, read_term
-from services.nlu.ccg.parser import SemanticParser
-from services.nlu.command_parser import seed_parser
+from services.skills.commands.knowledge_base import KnowledgeBase
+from services.skills.commands.ccg.categories import category, combine
+from services.skills.commands.ccg.lexicon import tokenize
+from services.skills.commands.ccg.logic import Const, Lam, Var, apply, pred, read_term
+from services.skills.commands.ccg.parser import SemanticParser
+from services.skills.commands.command_parser import seed_parser
 from services.worlds.office import Goal, OfficeWorld
 
 ALICE_OFFICE = "navigate(the(λx.office(x) ∧ possess(alice,x) ∧ person(alice)))"

@@ -17,7 +17,7 @@ from schemas.messages import ModelVersion
 from services.gateway.terminal import chat_commands, chat_objects
 from services.runtime.launch import stop_supervisor
 from services.runtime.client import DialogClient
-from services.trainer.command_learning import CommandDialogLog
+from services.skills.commands.command_learning import CommandDialogLog
 from services.worlds.context import world_and_features
 from services.worlds.office import OfficeWorld
 from tests.conftest import opal_up, wait_until

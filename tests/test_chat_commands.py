@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from services.runtime.launch import stop_supervisor
-from services.trainer.command_learning import CommandDialogLog
+from services.skills.commands.command_learning import CommandDialogLog
 from services.worlds.office import Goal
 from tests.conftest import opal_up
 

@@ -1,11 +1,11 @@
-"""services/grounding/classifiers.py: per-predicate SVMs, C(p), kappa(p, o), the guess scores, persistence."""
+"""services/skills/objects/classifiers.py: per-predicate SVMs, C(p), kappa(p, o), the guess scores, persistence."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.grounding import classifiers
-from services.grounding.classifiers import (MIN_PER_CLASS, ClassifierBank, PredicateModel, Usage, fit_labels,
+from services.skills.objects import classifiers
+from services.skills.objects.classifiers import (MIN_PER_CLASS, ClassifierBank, PredicateModel, Usage, fit_labels,
                                             fit_predicate)
 
 
@@ -205,7 +205,7 @@ def test_the_direct_libsvm_fit_and_folds_are_sklearns():
     from sklearn.model_selection import StratifiedKFold
     from sklearn.svm import SVC
 
-    from services.grounding.classifiers import linear_svm, stratified_folds
+    from services.skills.objects.classifiers import linear_svm, stratified_folds
     rng = np.random.default_rng(3)
     for trial in range(6):
         n = int(rng.integers(6, 60))

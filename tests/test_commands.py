@@ -7,13 +7,13 @@ import sys
 import numpy as np
 import pytest
 
-from services.grounding.his_belief import (MISMATCH, TYPE_GIVEN_ACT, Act, GoalSpace, Hypothesis, Partition, initial_belief, joint_belief,
+from services.skills.commands.his_belief import (MISMATCH, TYPE_GIVEN_ACT, Act, GoalSpace, Hypothesis, Partition, initial_belief, joint_belief,
                                            split, update)
-from services.grounding.knowledge_base import Grounded, KnowledgeBase
-from services.nlu.ccg.training import induced_pairs
-from services.nlu.command_parser import seed_parser
-from services.policy.command_ktdq import CommandPolicy, Step
-from services.policy.command_summary import DIM, full_act, static_act, summarise
+from services.skills.commands.knowledge_base import Grounded, KnowledgeBase
+from services.skills.commands.ccg.training import induced_pairs
+from services.skills.commands.command_parser import seed_parser
+from services.skills.commands.command_ktdq import CommandPolicy, Step
+from services.skills.commands.command_summary import DIM, full_act, static_act, summarise
 from services.runtime.seeding import turn_rng
 from services.simulator.command_users import MISSPELLINGS, NO, YES, CommandUser, Paraphraser
 from services.simulator.experiments import commands

@@ -14,7 +14,7 @@ import pytest
 from replay.reader import iter_records
 from schemas.codec import decode
 from schemas.messages import ModelVersion
-from services.trainer.command_learning import CommandDialogLog
+from services.skills.commands.command_learning import CommandDialogLog
 from tests.conftest import free_port, run_with_stalled_trainer
 
 COMMON = ["--protocol", "current", "--seeds", "1", "--batches", "2", "--batch-size", "6", "--test-dialogs", "5", "--heldout", "12", "--imitation", "10",

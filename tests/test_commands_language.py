@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.grounding.knowledge_base import KnowledgeBase
-from services.nlu.ccg.lexicon import Lexicon, person_named
-from services.nlu.ccg.parser import SemanticParser
-from services.nlu.command_parser import seed_parser
+from services.skills.commands.knowledge_base import KnowledgeBase
+from services.skills.commands.ccg.lexicon import Lexicon, person_named
+from services.skills.commands.ccg.parser import SemanticParser
+from services.skills.commands.command_parser import seed_parser
 from services.runtime.seeding import turn_rng
 from services.simulator.command_users import HeldoutParaphraser, Paraphraser
 from services.simulator.experiments import commands

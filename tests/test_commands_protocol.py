@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from services.grounding.his_belief import Act
-from services.nlu.ccg.lexicon import tokenize
-from services.nlu.command_parser import seed_parser
+from services.skills.commands.his_belief import Act
+from services.skills.commands.ccg.lexicon import tokenize
+from services.skills.commands.command_parser import seed_parser
 from services.runtime.seeding import turn_rng
 from services.simulator.command_users import (CommandUser, PeopleParaphraser, RecognitionNoise, generator_words,
                                               people_words)

@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from services.grounding.embedding import EmbeddingSettings, JointEmbedding
-from services.selection.embedding_clarify import (average_positive_distance, candidate_words, context_threshold,
+from services.skills.objects.embedding import EmbeddingSettings, JointEmbedding
+from services.skills.objects.embedding_clarify import (average_positive_distance, candidate_words, context_threshold,
                                                   scored_candidates)
-from services.selection.information_gain import information_gain
+from services.search.information_gain import information_gain
 
 
 def clustered_world(seed: int = 0, images: int = 300, words: int = 12, dim: int = 16):
@@ -68,7 +68,7 @@ def test_clarification_candidates_and_their_gains():
 
 
 def test_the_text_encoder_embeds_phrases_and_caches_them(tmp_path, capfd):
-    from services.grounding.text_encoder import TextEncoder
+    from services.worlds.text_encoder import TextEncoder
     encoder = TextEncoder(tmp_path)
     vectors = encoder.encode(["red mug", "scarlet cup", "blue car"])
     assert "Loading weights" not in capfd.readouterr().err  # no progress bar in `opal parse`'s output
@@ -107,7 +107,7 @@ class FakeEncoder:
 
 
 def test_the_embedding_bank_grounds_chapter_4_words_and_round_trips(tmp_path):
-    from services.grounding.embedding_bank import EmbeddingBank
+    from services.skills.objects.embedding_bank import EmbeddingBank
     X, V, labels = clustered_world(2)
     names = [f"w{j}" for j in range(labels.shape[1])]
     encoder = FakeEncoder({**dict(zip(names, V)), "zero-shot": V[3]})  # an unheard word, like w3
@@ -145,7 +145,7 @@ def test_the_embedding_backend_is_trained_by_the_trainer_and_grounds_unheard_wor
     and grounds a word no label ever named (through MiniLM) as well as the labelled one."""
     from schemas.codec import decode, encode
     from schemas.messages import Grounding, TrainBarrier, Understanding
-    from services.grounding.embedding_bank import EmbeddingBank
+    from services.skills.objects.embedding_bank import EmbeddingBank
     from services.grounding.service import GroundingService
     from services.runtime.bus import InMemoryBus
     from services.trainer.service import TrainerService

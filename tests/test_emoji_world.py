@@ -1,10 +1,9 @@
 import re
-import time
 
 import numpy as np
 import pytest
 
-from services.nlu.predicates import extract_predicates, stem
+from services.worlds.predicates import extract_predicates, stem
 from services.runtime.settings import Settings
 from services.simulator.users import SimulatedUser
 from services.worlds import EmojiWorld, TabletopWorld, load_features

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from schemas.messages import DialogState, Understanding
-from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage, fit_labels
+from services.skills.objects.classifiers import ClassifierBank, PredicateModel, Usage, fit_labels
 from services.skills.objects.stages import ground
-from services.selection.neighbours import NEIGHBOURS, ObjectIndex
+from services.search.neighbours import NEIGHBOURS, ObjectIndex
 
 
 @pytest.fixture(scope="module")

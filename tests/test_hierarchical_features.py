@@ -1,13 +1,13 @@
-"""services/selection/hierarchical_features.py: the features of sections 6.4.6-6.4.8."""
+"""services/skills/hierarchy/hierarchical_features.py: the features of sections 6.4.6-6.4.8."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.selection.hierarchical_features import (AL_FEATURES, CLARIFICATION_FEATURES, DECISION_FEATURES,
+from services.skills.hierarchy.hierarchical_features import (AL_FEATURES, CLARIFICATION_FEATURES, DECISION_FEATURES,
                                                       al_feature_rows, belief_summary, clarification_features,
                                                       decision_features, reduced_al_queries)
-from services.selection.information_gain import information_gain
+from services.search.information_gain import information_gain
 
 
 def test_belief_summary_of_one_belief_and_of_several():

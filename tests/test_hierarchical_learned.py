@@ -1,11 +1,11 @@
-"""services/policy/hierarchical_learned.py: one level of the hierarchy learns as a semi-MDP."""
+"""services/skills/hierarchy/hierarchical_learned.py: one level of the hierarchy learns as a semi-MDP."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.policy.hierarchical_learned import DECISION_DIM, REWARD_SCALE, LevelLearner, decision_rows
-from services.selection.hierarchical_features import belief_summary
+from services.skills.hierarchy.hierarchical_learned import DECISION_DIM, REWARD_SCALE, LevelLearner, decision_rows
+from services.skills.hierarchy.hierarchical_features import belief_summary
 
 
 def test_a_level_learns_from_its_carried_out_turns_with_the_rewards_until_its_next_one():
@@ -59,11 +59,11 @@ def test_decision_rows_put_the_state_in_each_offered_decisions_block():
 
 
 def test_the_hierarchy_model_round_trips_through_its_npz_artifact(tmp_path):
-    from services.grounding.attribute_net import AttributeNet, AttributeNetSettings
-    from services.policy.hierarchical_learned import Condition
-    from services.policy.hierarchical_static import StaticHierarchySettings
-    from services.selection.hierarchical_candidates import DescriptionHistory
-    from services.trainer.hierarchy_model import HierarchyModel
+    from services.skills.hierarchy.attribute_net import AttributeNet, AttributeNetSettings
+    from services.skills.hierarchy.hierarchical_learned import Condition
+    from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+    from services.skills.hierarchy.hierarchical_candidates import DescriptionHistory
+    from services.skills.hierarchy.hierarchy_model import HierarchyModel
     condition = Condition("q", "a3c", "static")
     policy = condition.policy(StaticHierarchySettings(), seed=3)
     policy.clarification.learner.theta += 1.5

@@ -26,9 +26,9 @@ def test_images_go_to_the_first_split_whose_attribute_they_have_and_pools_are_60
 
 
 def test_pretraining_on_the_tabletop_world_learns_its_visual_attributes(tmp_path):
-    from services.grounding.attribute_net import AttributeNetSettings
+    from services.skills.hierarchy.attribute_net import AttributeNetSettings
     from services.runtime.settings import Settings
-    from services.trainer.attribute_updates import pretrain
+    from services.skills.hierarchy.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix
     from services.worlds.context import world_and_features
     world, features = world_and_features(Settings(n_objects=1200, extractor="handcrafted", cache_dir=tmp_path))
@@ -47,9 +47,9 @@ def test_pretraining_on_the_tabletop_world_learns_its_visual_attributes(tmp_path
 
 @pytest.fixture(scope="module")
 def pretrained_world(tmp_path_factory):
-    from services.grounding.attribute_net import AttributeNetSettings
+    from services.skills.hierarchy.attribute_net import AttributeNetSettings
     from services.runtime.settings import Settings
-    from services.trainer.attribute_updates import pretrain
+    from services.skills.hierarchy.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix
     from services.worlds.context import world_and_features
     world, features = world_and_features(Settings(n_objects=1200, extractor="handcrafted",
@@ -63,7 +63,7 @@ def pretrained_world(tmp_path_factory):
 def make_environment(pretrained_world, split: str, active_images: int = 50, **settings):
     import copy
     from services.simulator.experiments.hierarchical import DialogSettings, Environment
-    from services.trainer.attribute_updates import AttributeKnowledge
+    from services.skills.hierarchy.attribute_updates import AttributeKnowledge
     world, features, labels, pools, result = pretrained_world
     return Environment(world, features, labels, pools[split], copy.deepcopy(result.net), result.validation["f1"],
                        AttributeKnowledge.from_pretraining(labels, pools),
@@ -71,8 +71,8 @@ def make_environment(pretrained_world, split: str, active_images: int = 50, **se
 
 
 def test_static_dialogs_follow_the_rules_and_clarifications_help(pretrained_world):
-    from services.policy.hierarchical_static import StaticHierarchySettings
-    from services.policy.hierarchical_learned import HierarchicalPolicy
+    from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+    from services.skills.hierarchy.hierarchical_learned import HierarchicalPolicy
     from services.simulator.experiments.hierarchical import run_dialog
     labels = pretrained_world[2]
     env = make_environment(pretrained_world, "test")
@@ -92,7 +92,7 @@ def test_static_dialogs_follow_the_rules_and_clarifications_help(pretrained_worl
 
 def test_answers_update_the_classifier_and_some_extend_the_validation_set(pretrained_world):
     import copy
-    from services.trainer.attribute_updates import AttributeKnowledge, update_classifier
+    from services.skills.hierarchy.attribute_updates import AttributeKnowledge, update_classifier
     world, features, labels, pools, result = pretrained_world
     net = copy.deepcopy(result.net)
     knowledge = AttributeKnowledge.from_pretraining(labels, pools, validation_fraction=0.5)
@@ -154,14 +154,14 @@ def test_the_grid_runs_all_27_combinations_in_parallel_processes(tmp_path):
 
 
 def learned_policy(kind: str):
-    from services.policy.hierarchical_static import StaticHierarchySettings
-    from services.policy.hierarchical_learned import Condition
+    from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+    from services.skills.hierarchy.hierarchical_learned import Condition
     return Condition(kind, kind, kind).policy(StaticHierarchySettings(), seed=0)
 
 
 @pytest.mark.parametrize("kind", ["q", "a3c"])
 def test_the_learned_policies_imitate_then_learn_then_are_frozen(pretrained_world, kind):
-    from services.policy.hierarchical_learned import HierarchicalPolicy
+    from services.skills.hierarchy.hierarchical_learned import HierarchicalPolicy
     from services.simulator.experiments.hierarchical import HierarchicalExperiment, run_dialog, run_phase
     env = make_environment(pretrained_world, "train")
     policy = learned_policy(kind)
@@ -193,8 +193,8 @@ def test_the_learned_policies_imitate_then_learn_then_are_frozen(pretrained_worl
 
 
 def test_oracle_clarifications_raise_success_over_the_static_ones(pretrained_world):
-    from services.policy.hierarchical_static import StaticHierarchySettings
-    from services.policy.hierarchical_learned import HierarchicalPolicy
+    from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+    from services.skills.hierarchy.hierarchical_learned import HierarchicalPolicy
     from services.simulator.experiments.hierarchical import run_dialog
     env = make_environment(pretrained_world, "test")
     success = {}
@@ -205,8 +205,8 @@ def test_oracle_clarifications_raise_success_over_the_static_ones(pretrained_wor
 
 
 def test_noisy_answers_reach_the_labels_and_chapter_7_describes_one_attribute(pretrained_world):
-    from services.policy.hierarchical_static import StaticHierarchySettings
-    from services.policy.hierarchical_learned import HierarchicalPolicy
+    from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+    from services.skills.hierarchy.hierarchical_learned import HierarchicalPolicy
     from services.simulator.experiments.hierarchical import run_dialog
     from services.simulator.noisy_answers import AnswerNoise
     labels = pretrained_world[2]
@@ -220,7 +220,7 @@ def test_noisy_answers_reach_the_labels_and_chapter_7_describes_one_attribute(pr
 
 
 def test_welch_marks_the_conditions_not_significantly_worse_than_the_best():
-    from services.policy.hierarchical_learned import Condition
+    from services.skills.hierarchy.hierarchical_learned import Condition
     from services.simulator.experiments.hierarchical import HierarchicalDialog, not_worse_than_best
 
     def batch(successes):

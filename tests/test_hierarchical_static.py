@@ -1,10 +1,10 @@
-"""services/policy/hierarchical_static.py: chapter 6's static hierarchical policy and oracle."""
+"""services/skills/hierarchy/hierarchical_static.py: chapter 6's static hierarchical policy and oracle."""
 from __future__ import annotations
 
 import numpy as np
 
-from services.grounding.attribute_belief import log_belief
-from services.policy.hierarchical_static import (Action, StaticHierarchySettings, active_learning_query,
+from services.skills.hierarchy.attribute_belief import log_belief
+from services.skills.hierarchy.hierarchical_static import (Action, StaticHierarchySettings, active_learning_query,
                                                  best_clarification, oracle_clarification, static_decision)
 
 

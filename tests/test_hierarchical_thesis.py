@@ -97,10 +97,10 @@ def test_the_protocols_pin_their_settings():
 @pytest.fixture(scope="module")
 def thesis_world(tmp_path_factory):
     from dataclasses import replace
-    from services.grounding.attribute_net import AttributeNetSettings
+    from services.skills.hierarchy.attribute_net import AttributeNetSettings
     from services.runtime.settings import Settings
     from services.simulator.experiments.hierarchical import THESIS_CHAPTER6
-    from services.trainer.attribute_updates import pretrain
+    from services.skills.hierarchy.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix
     from services.worlds.context import world_and_features
     world, features = world_and_features(Settings(n_objects=1200, extractor="handcrafted",
@@ -115,8 +115,8 @@ def thesis_world(tmp_path_factory):
 
 
 def test_thresholds_and_f1_come_from_policy_pretrains_classifier_test_images(thesis_world):
-    from services.grounding.attribute_net import attribute_metrics
-    from services.trainer.attribute_updates import AttributeKnowledge
+    from services.skills.hierarchy.attribute_net import attribute_metrics
+    from services.skills.hierarchy.attribute_updates import AttributeKnowledge
     world, features, labels, attributes, pools, pretrained, config = thesis_world
     calibration = pools["pretrain"]["classifier-test"]
     assert pretrained.calibration == "pretrain"
@@ -133,7 +133,7 @@ def test_thresholds_and_f1_come_from_policy_pretrains_classifier_test_images(the
 
 
 def test_the_static_policy_asks_until_the_twentieth_turn_and_guesses(thesis_world):
-    from services.policy.hierarchical_learned import HierarchicalPolicy
+    from services.skills.hierarchy.hierarchical_learned import HierarchicalPolicy
     from services.simulator.experiments.hierarchical import environment, run_dialog
     world, features, labels, attributes, pools, pretrained, config = thesis_world
     env = environment(world, features, labels, pools, pretrained, config, "test")
@@ -144,7 +144,7 @@ def test_the_static_policy_asks_until_the_twentieth_turn_and_guesses(thesis_worl
 
 def test_the_rewards_are_chosen_on_policy_val_and_the_choice_is_tested_on_policy_test(thesis_world):
     from dataclasses import replace
-    from services.policy.hierarchical_learned import Condition
+    from services.skills.hierarchy.hierarchical_learned import Condition
     from services.simulator.experiments.hierarchical import reward_label, run_condition_choosing_rewards
     world, features, labels, attributes, pools, pretrained, config = thesis_world
     grid = ((20.0, -20.0, -1.0), (30.0, -5.0, -0.1))
@@ -202,7 +202,7 @@ def test_the_thesis_protocol_runs_in_process_only():
 
 def test_a_counterfactual_guess_teaches_q_learnings_decision_what_guessing_would_have_earned(thesis_world):
     from dataclasses import replace
-    from services.policy.hierarchical_learned import Condition, LevelLearner, Step
+    from services.skills.hierarchy.hierarchical_learned import Condition, LevelLearner, Step
     from services.simulator.experiments.hierarchical import environment, run_dialog
     rows = np.eye(3)
     values = {}

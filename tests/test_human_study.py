@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.policy.hierarchical_learned import Condition
+from services.skills.hierarchy.hierarchical_learned import Condition
 from services.simulator.experiments.human_study import PROTOCOLS, RUNS, compare, experiment_config
 
 
@@ -28,9 +28,9 @@ def test_the_thesis_protocol_pins_chapter_7s_settings_and_current_keeps_todays()
 
 @pytest.fixture(scope="module")
 def small_world(tmp_path_factory):
-    from services.grounding.attribute_net import AttributeNetSettings
+    from services.skills.hierarchy.attribute_net import AttributeNetSettings
     from services.runtime.settings import Settings
-    from services.trainer.attribute_updates import pretrain
+    from services.skills.hierarchy.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix, policy_pools
     from services.worlds.context import world_and_features
     world, features = world_and_features(Settings(n_objects=800, extractor="handcrafted",
@@ -43,7 +43,7 @@ def small_world(tmp_path_factory):
 def environment(small_world, protocol: str):
     import copy
     from services.simulator.experiments.hierarchical import Environment
-    from services.trainer.attribute_updates import AttributeKnowledge
+    from services.skills.hierarchy.attribute_updates import AttributeKnowledge
     world, features, labels, pools, pretrained = small_world
     return Environment(world, features, labels, pools["test"], copy.deepcopy(pretrained.net),
                        pretrained.validation["f1"], AttributeKnowledge.from_pretraining(labels, pools),
@@ -51,8 +51,8 @@ def environment(small_world, protocol: str):
 
 
 def test_under_the_thesis_protocol_the_target_is_always_a_candidate_and_the_candidates_are_random(small_world):
-    from services.grounding.attribute_belief import active_sets
-    from services.policy.hierarchical_learned import HierarchicalPolicy
+    from services.skills.hierarchy.attribute_belief import active_sets
+    from services.skills.hierarchy.hierarchical_learned import HierarchicalPolicy
     from services.simulator.experiments.hierarchical import run_dialog
     world, features, labels, pools, pretrained = small_world
     config = experiment_config(PROTOCOLS["thesis"])

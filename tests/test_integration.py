@@ -221,7 +221,7 @@ def forged(name: str, version: int) -> ModelVersion:
 def test_a_silent_announcer_does_not_stall_dialogs_and_is_one_bus_error(deployment):
     """Its artifact query never replies: grounding fetches off its worker thread, so dialogs go on
     while the fetch waits; after the announcement timeout, one BusError and the model in use stays."""
-    from services.trainer.model_store import ANNOUNCEMENT_TIMEOUT_S
+    from services.models.store import ANNOUNCEMENT_TIMEOUT_S
     bus, ns = deployment["bus"], deployment["settings"].ns
     announcer = deployment["bus_as"]("trainer")  # under the ACL only the trainer's identity announces models
     name, version = "inquisitive-it.classifiers", 10**6
@@ -270,7 +270,7 @@ def memory_kb(pid: int, field: str) -> int:
 
 
 def test_a_zip_bomb_artifact_is_refused_without_growing_memory(deployment):
-    from services.artifacts import MAX_UNCOMPRESSED_BYTES
+    from services.models.artifacts import MAX_UNCOMPRESSED_BYTES
     bus, ns = deployment["bus"], deployment["settings"].ns
     name, version = "inquisitive-it.classifiers", 2 * 10**6
     bomb = zip_bomb(2 * MAX_UNCOMPRESSED_BYTES // 2**20)
@@ -297,7 +297,7 @@ def test_a_zip_bomb_artifact_is_refused_without_growing_memory(deployment):
 def test_a_corrupt_latest_version_on_disk_is_skipped_at_start(deployment):
     """grounding restarts onto a truncated latest model.npz: it quarantines it with one BusError,
     uses the previous version, and stays up (no crash loop)."""
-    from services.trainer.model_store import ModelStore
+    from services.models.store import ModelStore
     bus, settings = deployment["bus"], deployment["settings"]
     ns, store = settings.ns, ModelStore(settings.run_dir / "models")
     trained = "inquisitive-it.classifiers"

@@ -23,19 +23,9 @@ from scipy.sparse.csgraph import connected_components
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("services", "schemas", "replay")
 
-# Issue 17: must shrink to empty. The stage packages still import each other both ways; another
-# change is restructuring them. Each entry (importer, imported) is an import against the dialog
-# chain (worlds < nlu < grounding < selection < policy < trainer) that closes a cycle.
-KNOWN_PACKAGE_CYCLES = {
-    ("services.worlds", "services.nlu"),
-    ("services.nlu", "services.grounding"),
-    ("services.grounding", "services.selection"),
-    ("services.selection", "services.policy"),
-    ("services.nlu", "services.trainer"),
-    ("services.grounding", "services.trainer"),
-    ("services.selection", "services.trainer"),
-    ("services.policy", "services.trainer"),
-}
+# Each entry (importer, imported) is an import that closes a cycle between packages; issue 17 emptied it
+# (each dialog kind's modules moved into its skill, the shared ones into models, learners and search).
+KNOWN_PACKAGE_CYCLES: set[tuple[str, str]] = set()
 
 MAX_FUNCTION_LINES = 80
 # Issue 17: must shrink to empty; a function split below MAX_FUNCTION_LINES leaves the list.

@@ -11,25 +11,26 @@ import zipfile
 import numpy as np
 import pytest
 
-import services.artifacts as artifacts
+import services.models.artifacts as artifacts
 from schemas.codec import decode, encode
 from schemas.messages import MAX_MODEL_VERSION, BusError, ModelVersion
-from services.artifacts import ArtifactError, load_npz, save_npz
-from services.grounding.classifiers import ClassifierBank, PredicateModel
-from services.grounding.embedding import EmbeddingSettings
-from services.grounding.embedding_bank import EmbeddingBank
-from services.grounding.attribute_net import AttributeNet
-from services.nlu.ccg.parser import SemanticParser
-from services.policy.command_ktdq import CommandPolicy
-from services.policy.hierarchical_learned import Condition
-from services.policy.hierarchical_static import StaticHierarchySettings
-from services.policy.reinforce import ReinforcePolicy
+from services.models.artifacts import ArtifactError, load_npz, save_npz
+from services.skills.objects.classifiers import ClassifierBank, PredicateModel
+from services.skills.objects.embedding import EmbeddingSettings
+from services.skills.objects.embedding_bank import EmbeddingBank
+from services.skills.hierarchy.attribute_net import AttributeNet
+from services.skills.commands.ccg.parser import SemanticParser
+from services.skills.commands.command_ktdq import CommandPolicy
+from services.skills.hierarchy.hierarchical_learned import Condition
+from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+from services.skills.objects.reinforce import ReinforcePolicy
 from services.runtime.bus import InMemoryBus
 from services.runtime.service import Service
 from services.runtime.settings import Settings
-from services.selection.hierarchical_candidates import DescriptionHistory
-from services.trainer.hierarchy_model import HierarchyModel
-from services.trainer.model_store import AnnouncedModels, ModelStore
+from services.skills.hierarchy.hierarchical_candidates import DescriptionHistory
+from services.skills.hierarchy.hierarchy_model import HierarchyModel
+from services.models.announced import AnnouncedModels
+from services.models.store import ModelStore
 from tests.conftest import wait_until
 
 
@@ -268,7 +269,7 @@ def test_fetched_bytes_are_bounded_staged_and_the_first_valid_reply_wins(tmp_pat
     assert model.content_hash() == bank().content_hash() and here.versions("a.classifiers") == [3]
     assert here.fetched("a.classifiers", 3) and here.own_versions("a.classifiers") == []
     assert list((tmp_path / "here" / ".incoming").iterdir()) == []
-    monkeypatch.setattr("services.trainer.model_store.MAX_ARTIFACT_BYTES", len(data) - 1)
+    monkeypatch.setattr("services.models.store.MAX_ARTIFACT_BYTES", len(data) - 1)
     with pytest.raises(ArtifactError, match="exceed"):
         here.fetch_verified(announced(4), ServingBus(data), "t", ClassifierBank.load)
     with pytest.raises(TimeoutError, match="no reply"):

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.selection.neighbours import ObjectIndex, unlabeled_among
+from services.search.neighbours import ObjectIndex, unlabeled_among
 
 
 def clusters():

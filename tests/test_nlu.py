@@ -7,12 +7,12 @@ import pytest
 from sklearn.feature_extraction.text import ENGLISH_STOP_WORDS
 
 from schemas.messages import DialogState, HierarchyQuery, HierarchyState, Query, UserTurn
-from services.nlu.answers import cannot_tell, parse_example, parse_yes_no
-from services.nlu.predicates import extract_predicates, predicate_words, stem
+from services.skills.objects.answers import cannot_tell, parse_example, parse_yes_no
+from services.worlds.predicates import extract_predicates, predicate_words, stem
 from services.skills.hierarchy.stages import understand_attributes
 from services.skills.objects.stages import understand
-from services.policy.static import question_text
-from services.trainer.labels import labels_from_answer, labels_from_hierarchy
+from services.skills.objects.static import question_text
+from services.skills.objects.labels import labels_from_answer, labels_from_hierarchy
 
 
 def test_predicates_drop_stop_words_stem_dedupe_and_ignore_case_and_punctuation():

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.policy.oal import StaticPolicy
-from services.policy.reinforce import FEATURE_NAMES
+from services.skills.objects.oal import StaticPolicy
+from services.skills.objects.reinforce import FEATURE_NAMES
 from services.runtime.settings import Settings
-from services.selection.neighbours import ObjectIndex
+from services.search.neighbours import ObjectIndex
 from services.simulator.experiments.oal_policy import (Knowledge, LearnedPolicy, PolicyExperiment, conditions_for,
                                                        credited, run_batch_asynchronously, run_dialog,
                                                        run_experiment, split_by_predicates)

@@ -15,9 +15,9 @@ import pytest
 from replay.reader import iter_records
 from schemas.codec import decode
 from schemas.messages import Candidates, ModelVersion, Outcome, SystemAct
-from services.policy.episodes import episodes_from_messages
-from services.policy.oal import LEARNING_RATE, StaticPolicy, choice_of
-from services.policy.reinforce import ReinforcePolicy, action_features
+from services.skills.objects.episodes import episodes_from_messages
+from services.skills.objects.oal import LEARNING_RATE, StaticPolicy, choice_of
+from services.skills.objects.reinforce import ReinforcePolicy, action_features
 from services.runtime.seeding import turn_rng
 from tests.conftest import free_port, run_with_stalled_trainer
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from schemas.messages import DialogState, Grounding
-from services.policy.oal import StaticPolicy
-from services.policy.reinforce import FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step
+from services.skills.objects.oal import StaticPolicy
+from services.skills.objects.reinforce import FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step
 from services.runtime.settings import Settings
-from services.selection.features import GUESS_FEATURES, guess_features
-from services.selection.neighbours import ObjectIndex
+from services.skills.objects.features import GUESS_FEATURES, guess_features
+from services.search.neighbours import ObjectIndex
 from services.simulator.experiments import oal_policy
 from services.simulator.experiments.oal_policy import (PROTOCOLS, THESIS_TABLE_5_2, Knowledge, PolicyExperiment,
                                                        conditions_for, reported, run_condition, run_dialog,

@@ -194,7 +194,7 @@ def test_oal_policy_keeps_the_outcome_of_a_dialog_whose_labels_were_not_stored(o
 
 # -- chapter 6: `opal experiment hierarchical --bus` -----------------------------------------
 def test_hierarchical_gives_up_with_the_conditions_whose_test_batches_all_finished(monkeypatch):
-    from services.policy.hierarchical_learned import Condition
+    from services.skills.hierarchy.hierarchical_learned import Condition
     from services.simulator.experiments import hierarchical
     from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalDialog,
                                                              HierarchicalExperiment, condition_labels,
@@ -254,8 +254,8 @@ class CommandServices:
     id or a session)."""
 
     def __init__(self, domain, stalls_on: set[str]):
-        from services.nlu.command_parser import seed_parser
-        from services.policy.command_ktdq import CommandPolicy
+        from services.skills.commands.command_parser import seed_parser
+        from services.skills.commands.command_ktdq import CommandPolicy
         from services.simulator.experiments.commands import CommandAgent, in_process_turn, split_goals
         train_goals, _ = split_goals(domain.world, 0)
         self.parser, _ = seed_parser(domain.world, train_goals)

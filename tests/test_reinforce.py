@@ -1,13 +1,13 @@
-"""REINFORCE (services/policy/reinforce.py) and episodes rebuilt from logs (replay/episodes.py)."""
+"""REINFORCE (services/skills/objects/reinforce.py) and episodes rebuilt from logs (replay/episodes.py)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from schemas.messages import CandidateQuery, Candidates, DialogState, Outcome, Query, SystemAct
-from services.policy.episodes import episodes_from_messages
-from services.policy.reinforce import DIM, FEATURE_NAMES, Episode, ReinforcePolicy, Step, action_features
-from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
+from services.skills.objects.episodes import episodes_from_messages
+from services.skills.objects.reinforce import DIM, FEATURE_NAMES, Episode, ReinforcePolicy, Step, action_features
+from services.skills.objects.features import GUESS_FEATURES, QUERY_FEATURES
 
 
 def test_score_is_the_gradient_of_log_pi():

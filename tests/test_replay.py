@@ -32,9 +32,9 @@ from services.cli import main
 from services.recorder.mcap_log import INVALID_TOPIC, McapLog
 from services.runtime.bus import key_matches
 from services.runtime.settings import Settings
-from services.selection.features import QUERY_FEATURES
-from services.trainer.label_store import LabelStore
-from services.trainer.labels import labels_from_answer
+from services.skills.objects.features import QUERY_FEATURES
+from services.skills.objects.label_store import LabelStore
+from services.skills.objects.labels import labels_from_answer
 from services.trainer.service import train_bank
 from tests.conftest import free_port, wait_until
 
@@ -471,8 +471,9 @@ def test_train_matches_a_bank_trained_directly_and_saves_it(logs, capsys, tmp_pa
     assert saved.labels("baseline-t", "red") == {10: True, 11: True, **{o: False for o in range(20, 28)}}
     assert saved.heard("inquisitive-t") == ["ball", "heavi"]
     saved.close()
-    from services.trainer.model_store import ModelStore
-    loaded = ModelStore(tmp_path / "out" / "models").load("baseline-t.classifiers", 1)
+    from services.models.store import ModelStore
+    from services.skills.objects.classifiers import ClassifierBank
+    loaded = ModelStore(tmp_path / "out" / "models").load("baseline-t.classifiers", 1, ClassifierBank.load)
     assert loaded.content_hash() == bank.content_hash()
     # a second run into the same directory would mix labels: refused
     code, _, err = cli(capsys, "replay", "train", logs["full"], "--out", tmp_path / "out")
@@ -688,7 +689,7 @@ def test_train_learns_a_policy_from_the_logged_dialogs_deterministically(logs, c
     first = train_json(capsys, logs["full"], "--policy", "reinforce", "--out", tmp_path / "out")
     assert "policy.reinforce" in first["models"]
     assert train_json(capsys, logs["full"], "--policy", "reinforce") == first
-    from services.policy.reinforce import ReinforcePolicy
+    from services.skills.objects.reinforce import ReinforcePolicy
     saved = ReinforcePolicy.load(tmp_path / "out" / "models" / "policy.reinforce" / "1" / "model.npz")
     assert saved.content_hash() == first["models"]["policy.reinforce"] and saved.theta.any()
 

@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 
 from schemas.messages import DialogState, Label, ModelVersion, Query
-from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage
-from services.trainer.label_store import WAL_LIMIT_BYTES, LabelStore, WritePause, WriteRefused
-from services.trainer.labels import labels_from_answer
-from services.trainer.model_store import KEEP_VERSIONS, ModelStore, agent_of, classifiers_model
+from services.skills.objects.classifiers import ClassifierBank, PredicateModel, Usage
+from services.models.pause import WritePause, WriteRefused
+from services.skills.objects.label_store import WAL_LIMIT_BYTES, LabelStore
+from services.skills.objects.labels import labels_from_answer
+from services.models.names import agent_of, classifiers_model
+from services.models.store import KEEP_VERSIONS, ModelStore
 from services.trainer.service import record_labels, train_bank
 
 STATE = DialogState(session="s9", agent="baseline-a", round=1, training=True, test_objects=[1, 2],
@@ -87,7 +89,7 @@ def test_a_refused_write_stores_nothing_and_says_once_that_storing_paused_and_on
     assert store.count() == 1 and store.heard("a") == ["red"] and store.pause.paused and store.pause.refused == 2
     store.db.execute("PRAGMA max_page_count = 1073741823")  # space freed
     store.pause.clock = lambda: time.monotonic() + WritePause.QUIET_S  # and no write refused since
-    with caplog.at_level("WARNING", logger="services.trainer.label_store"):
+    with caplog.at_level("WARNING", logger="services.skills.objects.label_store"):
         assert store.add(many) == many
         store.add([label(object_id=12)])
     assert store.count() == 2002 and store.pause.paused is None and store.pause.refused == 0
@@ -192,8 +194,8 @@ def test_model_store_versions(tmp_path):
     version, path = store.save(name, second)
     assert version == 2 and path.exists()
     assert store.versions(name) == [1, 2] and store.latest(name) == 2 and store.names() == [name]
-    assert store.load(name, 1).content_hash() == first.content_hash()
-    assert store.load(name, 2).content_hash() == second.content_hash() != first.content_hash()
+    assert store.load(name, 1, ClassifierBank.load).content_hash() == first.content_hash()
+    assert store.load(name, 2, ClassifierBank.load).content_hash() == second.content_hash() != first.content_hash()
 
 
 def test_the_model_store_keeps_the_newest_versions_and_every_pinned_one(tmp_path):
@@ -206,7 +208,7 @@ def test_the_model_store_keeps_the_newest_versions_and_every_pinned_one(tmp_path
         store.save(name, bank)
     newest = list(range(6, 6 + KEEP_VERSIONS))
     assert store.versions(name) == [1, *newest] and store.latest(name) == newest[-1]
-    assert store.load(name, 1).content_hash() == bank.content_hash()
+    assert store.load(name, 1, ClassifierBank.load).content_hash() == bank.content_hash()
     assert not (tmp_path / "models" / name / "2").exists()  # the whole folder, not just model.npz
     store.path(name, newest[-1]).write_bytes(b"torn")  # a corrupt latest: the one before is still there
     found = store.load_latest(name, ClassifierBank.load, lambda error: None)
@@ -232,7 +234,7 @@ def test_a_save_on_a_full_disk_leaves_no_torn_version_and_pauses_once(tmp_path, 
     assert first.value.first and not second.value.first and "No space left" in str(first.value)
     assert store.versions(name) == [1] and not (tmp_path / "models" / name / "2").exists()
     store.pause.clock = lambda: time.monotonic() + WritePause.QUIET_S  # space back, no save refused since
-    with caplog.at_level("WARNING", logger="services.trainer.label_store"):
+    with caplog.at_level("WARNING", logger="services.skills.objects.label_store"):
         assert store.save(name, bank)[0] == 2  # numbered after the last saved one
     assert store.pause.paused is None and [r.getMessage() for r in caplog.records] == [
         "model saves: writes succeed again (2 refused: [Errno 28] No space left on device)"]
@@ -342,7 +344,7 @@ def test_record_labels_keeps_the_classifiers_and_takes_the_new_labels_and_predic
 
 
 def test_an_answer_seen_in_its_understanding_and_in_the_outcome_is_one_label():
-    from services.trainer.labels import labels_from_dialog
+    from services.skills.objects.labels import labels_from_dialog
     first = Query("label", "red", True, object_id=11, label=True)
     second = Query("example", "tall", False, none_of_these=True)
     after_first = dataclasses.replace(STATE, asked=[first], turn=1)
@@ -354,10 +356,10 @@ def test_an_answer_seen_in_its_understanding_and_in_the_outcome_is_one_label():
 
 def small_hierarchy_agent(seed: int = 1):
     """A chapter 6 agent on random features: a small pretrained attribute-net and learned levels."""
-    from services.grounding.attribute_net import AttributeNet, AttributeNetSettings
-    from services.policy.hierarchical_learned import Condition
-    from services.trainer.attribute_updates import Pretrained
-    from services.trainer.hierarchy_learning import HierarchyAgent
+    from services.skills.hierarchy.attribute_net import AttributeNet, AttributeNetSettings
+    from services.skills.hierarchy.hierarchical_learned import Condition
+    from services.skills.hierarchy.attribute_updates import Pretrained
+    from services.skills.hierarchy.hierarchy_learning import HierarchyAgent
     rng = np.random.default_rng(0)
     features = rng.normal(size=(60, 6)).astype(np.float32)
     labels = (rng.random((60, 4)) < 0.4).astype(np.int8)
@@ -372,8 +374,8 @@ def small_hierarchy_agent(seed: int = 1):
 
 def learn_one_batch(agent, features, number: int) -> None:
     """What a barrier does to the agent: answers taught to the net, episodes to the levels."""
-    from services.policy.hierarchical_learned import Step
-    from services.trainer.attribute_updates import update_classifier
+    from services.skills.hierarchy.hierarchical_learned import Step
+    from services.skills.hierarchy.attribute_updates import update_classifier
     rng = np.random.default_rng(number)
     answers = [(int(i), int(rng.integers(4)), bool(rng.random() < 0.5)) for i in rng.integers(40, 60, size=6)]
     changed = agent.knowledge.add(answers, rng)
@@ -386,7 +388,7 @@ def learn_one_batch(agent, features, number: int) -> None:
 
 
 def test_a_checkpointed_chapter_6_agent_continues_as_if_never_stopped(tmp_path):
-    from services.trainer.hierarchy_checkpoint import agent_arrays, load_agents, save_agent
+    from services.skills.hierarchy.hierarchy_checkpoint import agent_arrays, load_agents, save_agent
     agent, features = small_hierarchy_agent()
     learn_one_batch(agent, features, 1)
     save_agent(tmp_path, "h", agent)
@@ -407,7 +409,7 @@ def test_a_checkpointed_chapter_6_agent_continues_as_if_never_stopped(tmp_path):
 
 
 def test_a_torn_checkpoint_is_reported_not_loaded(tmp_path):
-    from services.trainer.hierarchy_checkpoint import checkpoint_path, load_agents
+    from services.skills.hierarchy.hierarchy_checkpoint import checkpoint_path, load_agents
     checkpoint_path(tmp_path, "h").write_bytes(b"PK\x03\x04 torn")
     agents, problems = load_agents(tmp_path)
     assert agents == {} and len(problems) == 1 and "h.hierarchy.npz" in problems[0]

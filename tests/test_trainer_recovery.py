@@ -34,13 +34,13 @@ def trainer_health(bus, ns: str) -> dict | None:
 
 
 def test_a_restarted_trainer_learns_the_batch_whose_turns_it_missed(deployment):
-    from services.grounding.attribute_net import AttributeNetSettings
-    from services.policy.hierarchical_learned import Condition
+    from services.skills.hierarchy.attribute_net import AttributeNetSettings
+    from services.skills.hierarchy.hierarchical_learned import Condition
     from services.runtime.client import DialogClient
     from services.runtime.zenoh_bus import ZenohBus
     from services.simulator.experiments.hierarchical import (HIERARCHY_SERVICES, DialogSettings,
                                                              HierarchicalExperiment, run_dialog_on_bus)
-    from services.trainer.hierarchy_model import hierarchy_model
+    from services.skills.hierarchy.hierarchy_model import hierarchy_model
     from services.worlds.attribute_splits import attribute_matrix, policy_pools
     from services.worlds.context import world_and_features
 

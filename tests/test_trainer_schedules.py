@@ -9,13 +9,13 @@ import pytest
 
 from schemas.codec import decode, encode
 from schemas.messages import BusError, DialogState, ModelVersion, Outcome, Query, TrainBarrier
-from services.grounding.classifiers import ClassifierBank
+from services.skills.objects.classifiers import ClassifierBank
 from services.grounding.service import GroundingService
 from services.runtime.bus import InMemoryBus
 from services.runtime.settings import Settings
 from services.runtime.client import DialogClient, DialogTimeout
 from services.simulator.experiments.oal_rounds import RoundsConfig, protocol_config, run_experiment
-from services.trainer.model_store import agent_of
+from services.models.names import agent_of
 from services.trainer.service import TrainerService
 from services.worlds.context import world_and_features
 from tests.conftest import wait_until
@@ -247,7 +247,7 @@ def test_other_dialogs_commits_do_not_make_the_edge_resend_its_outcome(bus):
 def policy_dialog(session: str, policy: str, complete: bool = True) -> list:
     """A chapter 5 dialog's decisions: one label query, then the guess."""
     from schemas.messages import CandidateQuery, Candidates, SystemAct
-    from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
+    from services.skills.objects.features import GUESS_FEATURES, QUERY_FEATURES
     state = DialogState(session=session, agent="learner", round=0, training=True, test_objects=[10, 11],
                         train_objects=[0, 1], description=["red"], policy=policy, phase="training")
     query = Query("label", "red", True, object_id=0)
@@ -264,7 +264,7 @@ def policy_dialog(session: str, policy: str, complete: bool = True) -> list:
 
 
 def test_a_policy_barrier_updates_the_policy_once_from_complete_episodes(tmp_path, bus):
-    from services.policy.reinforce import ReinforcePolicy
+    from services.skills.objects.reinforce import ReinforcePolicy
     run = settings(tmp_path, "run", train_schedule="barrier")
     trainer = started(TrainerService(bus, run))
     versions = collect(bus, "opal/t/models/learner.policy")
@@ -416,7 +416,7 @@ def test_a_restarted_trainer_resumes_its_chapter_6_agents_from_their_checkpoints
     """The agent is checkpointed at its reset; a trainer restarted afterwards answers the re-sent
     reset with the same version, and the testing phase keeps the levels it had (not fresh ones)."""
     from schemas.messages import HierarchyReset
-    from services.trainer.hierarchy_checkpoint import agent_arrays
+    from services.skills.hierarchy.hierarchy_checkpoint import agent_arrays
     run = dataclasses.replace(settings(tmp_path, "run"), n_objects=800)
 
     def reset(phase: str, seed: int) -> HierarchyReset:

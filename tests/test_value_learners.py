@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.policy.ktdq import KTDQ
-from services.policy.q_learning import QLearning
+from services.learners.ktdq import KTDQ
+from services.learners.q_learning import QLearning
 
 GAMMA = 0.9
 # s0 --a0--> end (+1);  s0 --a1--> s1 (0);  s1 --a0--> end (+2);  s1 --a1--> end (0)
@@ -71,7 +71,7 @@ def test_ktdq_covariance_stays_symmetric_positive_definite_and_tracks_change():
 
 
 def test_neural_q_learning_recovers_the_optimal_q():
-    from services.policy.neural_q import NeuralQ
+    from services.learners.neural_q import NeuralQ
     learner = train(NeuralQ(4, hidden=100, learning_rate=0.05, gamma=GAMMA, seed=0), episodes=1500)
     for (state, action), q in OPTIMAL.items():
         assert learner.values(f(state, action)[None, :])[0] == pytest.approx(q, abs=0.15)
@@ -80,7 +80,7 @@ def test_neural_q_learning_recovers_the_optimal_q():
 
 
 def test_neural_q_saves_a_state_dict(tmp_path):
-    from services.policy.neural_q import NeuralQ
+    from services.learners.neural_q import NeuralQ
     learner = train(NeuralQ(4, seed=1), episodes=50)
     learner.save(tmp_path / "q.pt")
     other = NeuralQ(4, seed=2)
@@ -91,7 +91,7 @@ def test_neural_q_saves_a_state_dict(tmp_path):
 def test_neural_q_is_torchs_network_and_huber_sgd_step_computed_in_numpy():
     import torch
     from torch import nn
-    from services.policy.neural_q import NeuralQ
+    from services.learners.neural_q import NeuralQ
     learner = NeuralQ(6, hidden=100, learning_rate=0.05, seed=3)
     torch.manual_seed(3)
     reference = nn.Sequential(nn.Linear(6, 100), nn.ReLU(), nn.Linear(100, 1))
@@ -111,7 +111,7 @@ def test_neural_q_is_torchs_network_and_huber_sgd_step_computed_in_numpy():
 
 
 def test_neural_q_steps_are_bounded_so_a_far_target_does_not_overflow():
-    from services.policy.neural_q import NeuralQ
+    from services.learners.neural_q import NeuralQ
     learner = NeuralQ(3, hidden=100, learning_rate=0.05, gamma=1.0, seed=0)
     row = np.array([1.0, 2.0, -1.0], dtype=np.float32)
     before = float(learner.values(row))

@@ -5,7 +5,7 @@ import faiss
 import numpy as np
 import pytest
 
-from services.selection.vector_index import HNSW_THRESHOLD, VectorIndex
+from services.search.vector_index import HNSW_THRESHOLD, VectorIndex
 
 
 def clustered(n: int, d: int, clusters: int, seed: int) -> np.ndarray:
@@ -124,7 +124,7 @@ def test_serialized_indexes_whose_sizes_or_graph_disagree_are_refused():
     """Index bytes may come from the bus: faiss would allocate what they declare and follow their ids."""
     import struct
 
-    from services.selection import vector_index
+    from services.search import vector_index
     vectors = clustered(200, 8, 5, 0)
     flat = bytes(VectorIndex(vectors).to_arrays()["index"])
     hnsw = bytes(VectorIndex(vectors, hnsw_threshold=0).to_arrays()["index"])

@@ -18,8 +18,8 @@ from collections.abc import Callable
 import numpy as np
 
 from schemas.messages import Outcome
-from services.nlu.answers import parse_example, parse_yes_no
-from services.nlu.ccg.lexicon import person_named
+from services.skills.objects.answers import parse_example, parse_yes_no
+from services.skills.commands.ccg.lexicon import person_named
 from services.runtime.client import DialogFailed, DialogTimeout
 from services.skills.commands import command_dialog_state
 from services.skills.objects import object_dialog_state

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.grounding.his_belief import Act
+from services.skills.commands.his_belief import Act
 from services.worlds.office import Goal, OfficeWorld
 
 NAVIGATE_VERBS = ("go to", "walk to", "head to", "navigate to", "move to", "run to", "get over to",
@@ -232,7 +232,7 @@ class PeopleParaphraser(Paraphraser):
 
 def generator_words(world: OfficeWorld) -> set[str]:
     """Every word the generator's users (`Paraphraser`) can say, before misspellings."""
-    from services.nlu.ccg.lexicon import tokenize
+    from services.skills.commands.ccg.lexicon import tokenize
     texts = (*NAVIGATE_VERBS, *BRING_TO, *BRING_RECIPIENT_FIRST, *NEEDS, *PREFIXES, *SUFFIXES, *YES, *NO, *OFF_TOPIC,
              *MISSPELLINGS.values(), "the office of 's a", *(n for p in world.people.values() for n in p.names),
              *(n for p in world.places.values() for n in p.names), *(n for i in world.items.values() for n in i.names))
@@ -246,7 +246,7 @@ def people_words(phase: str) -> set[str]:
              + tuple(PEOPLE_ITEMS.values()) + tuple(PEOPLE_ROOMS.values()) + PEOPLE_OFFICES) if phase == "train" else \
         (HELDOUT_NAVIGATE + HELDOUT_BRING + HELDOUT_PREFIXES + HELDOUT_SUFFIXES + HELDOUT_YES + HELDOUT_NO
          + tuple(HELDOUT_ITEMS.values()) + tuple(HELDOUT_ROOMS.values()) + HELDOUT_OFFICES)
-    from services.nlu.ccg.lexicon import tokenize
+    from services.skills.commands.ccg.lexicon import tokenize
     words = {w for text in texts for w in tokenize(text.replace("{", " ").replace("}", " "))}
     return words - {"place", "item", "recipient", "name"}
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.nlu.predicates import stem
+from services.worlds.predicates import stem
 
 
 class SimulatedUser:

@@ -27,15 +27,17 @@ import numpy as np
 from schemas.codec import DecodeError, decode_envelope
 from schemas.messages import Candidates, Committed, Label, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding, \
     valid_model_name
-from services.grounding.classifiers import ClassifierBank, Contexts, PredicateModel, fit_labels
-from services.grounding.embedding_bank import EmbeddingBank, bank_loader
-from services.grounding.text_encoder import TextEncoder
+from services.skills.objects.classifiers import ClassifierBank, Contexts, PredicateModel, fit_labels
+from services.skills.objects.embedding_bank import EmbeddingBank, bank_loader
+from services.worlds.text_encoder import TextEncoder
 from services.recorder.sessions import QUERY, messages_of_reply
 from services.runtime.service import Service
 from services.skills import KINDS, barrier_kind, kind_of, skill_module
-from services.trainer.label_store import LabelStore, WriteRefused
-from services.trainer.labels import labels_from_answer
-from services.trainer.model_store import ModelStore, classifiers_model
+from services.models.pause import WriteRefused
+from services.skills.objects.label_store import LabelStore
+from services.skills.objects.labels import labels_from_answer
+from services.models.names import classifiers_model
+from services.models.store import ModelStore
 from services.worlds.context import feature_contexts, world_and_features
 
 log = logging.getLogger(__name__)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.nlu.predicates import STOP_WORDS, stem, tokenize
+from services.worlds.predicates import STOP_WORDS, stem, tokenize
 from services.worlds.tabletop import seeded_folds
 
 

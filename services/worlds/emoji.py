@@ -31,7 +31,7 @@ import emoji as emoji_lib
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from services.nlu.predicates import extract_predicates, stem, tokenize
+from services.worlds.predicates import extract_predicates, stem, tokenize
 from services.worlds.tabletop import check_world_size, gaussian_noise, seeded_folds, typo
 
 IMAGE_SIZE = 128

@@ -24,22 +24,22 @@ import numpy as np
 from scipy import stats
 
 from schemas.messages import CommandBarrier, CommandReset, DialogState, ModelVersion, Outcome, SystemAct, UserTurn
-from services.grounding.command_grounding import ground_command
-from services.grounding.command_wire import act_of
-from services.grounding.his_belief import Act, GoalSpace
-from services.grounding.knowledge_base import KnowledgeBase
-from services.nlu.ccg.parser import SemanticParser, shared_lexicon
-from services.nlu.ccg.training import retrain
-from services.nlu.command_parser import parser_model, seed_parser, understand_command
-from services.policy.command_decide import decide_command
-from services.policy.command_ktdq import CommandPolicy, Step, episode
+from services.skills.commands.command_grounding import ground_command
+from services.skills.commands.command_wire import act_of
+from services.skills.commands.his_belief import Act, GoalSpace
+from services.skills.commands.knowledge_base import KnowledgeBase
+from services.skills.commands.ccg.parser import SemanticParser, shared_lexicon
+from services.skills.commands.ccg.training import retrain
+from services.skills.commands.command_parser import parser_model, seed_parser, understand_command
+from services.skills.commands.command_decide import decide_command
+from services.skills.commands.command_ktdq import CommandPolicy, Step, episode
 from services.runtime.seeding import turn_rng
-from services.selection.command_candidates import command_candidates
+from services.skills.commands.command_candidates import command_candidates
 from services.simulator.command_users import (CommandUser, HeldoutParaphraser, Paraphraser, PeopleParaphraser,
                                               RecognitionNoise, generator_words, people_words)
 from services.simulator.experiments.partial import Ledger
 from services.skills.commands import command_dialog_state
-from services.trainer.model_store import command_policy_model
+from services.models.names import command_policy_model
 from services.worlds.office import Goal, OfficeWorld
 
 # which models an agent updates, and when ("batch": after every batch, "end": once after all), and
@@ -510,7 +510,7 @@ def run_on_bus(args, settings, world: OfficeWorld, config: CommandExperiment, ti
 
     from services.runtime.deployment import deployment
     from services.simulator.experiments.partial import GaveUp, Ledger
-    from services.trainer.model_store import ModelStore
+    from services.models.store import ModelStore
     from services.worlds.context import cache_features
 
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from schemas.messages import UserTurn
-from services.grounding.command_wire import act_of
-from services.nlu.ccg.parser import SemanticParser
-from services.nlu.command_parser import seed_parser
-from services.policy.command_ktdq import CommandPolicy
+from services.skills.commands.command_wire import act_of
+from services.skills.commands.ccg.parser import SemanticParser
+from services.skills.commands.command_parser import seed_parser
+from services.skills.commands.command_ktdq import CommandPolicy
 from services.simulator.experiments.commands import (CommandAgent, CommandDomain, CommandExperiment,
                                                       in_process_turn, recall, run_dialog, run_experiment)
 from services.skills.commands import command_dialog_state

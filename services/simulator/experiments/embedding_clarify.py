@@ -19,11 +19,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from sklearn.isotonic import IsotonicRegression
 
-from services.grounding.attribute_belief import description_attributes, log_belief
-from services.grounding.embedding import EmbeddingSettings, JointEmbedding
-from services.selection.embedding_clarify import (THRESHOLDS, average_positive_distance, context_threshold,
+from services.skills.hierarchy.attribute_belief import description_attributes, log_belief
+from services.skills.objects.embedding import EmbeddingSettings, JointEmbedding
+from services.skills.objects.embedding_clarify import (THRESHOLDS, average_positive_distance, context_threshold,
                                                   scored_candidates)
-from services.selection.vector_index import VectorIndex
+from services.search.vector_index import VectorIndex
 from services.worlds.attribute_splits import attribute_matrix, split_attributes
 
 SETUPS = ("random", "neighbours")
@@ -146,7 +146,7 @@ def zero_shot(world, features: np.ndarray, encoder, embedding: JointEmbedding, v
     trained on the same labels under the words' first forms, cannot. Retrieval success among
     `candidates` random held-out images (the pretrain split's classifier-test pool), two
     described words per target; None when no word has a second form."""
-    from services.grounding.classifiers import ClassifierBank, fit_labels
+    from services.skills.objects.classifiers import ClassifierBank, fit_labels
     other_forms = [world.synonyms[world.attributes[w]][1:] for w in vocab.words]
     if not any(other_forms):
         return None
@@ -218,7 +218,7 @@ def run_cli(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from services.grounding.text_encoder import TextEncoder
+    from services.worlds.text_encoder import TextEncoder
     from services.progress import progress_bar
     from services.runtime.settings import Settings
     from services.worlds.context import world_and_features

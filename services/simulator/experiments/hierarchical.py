@@ -2,7 +2,7 @@
 learning in attribute-based image retrieval.
 
 The split of section 6.5.1 is services/worlds/attribute_splits.py; pretraining and the
-classifier's updates are services/trainer/attribute_updates.py.
+classifier's updates are services/skills/hierarchy/attribute_updates.py.
 
 Then each condition (static or learned pi_D, pi_C, pi_AL) runs section 6.5.2's phases
 (`run_condition`): initialisation (static policies with oracle clarifications act, the
@@ -21,16 +21,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from schemas.messages import DialogState, HierarchyReset, HierarchyState, Outcome, TrainBarrier
-from services.grounding.attribute_belief import active_sets, description_attributes, guess, log_belief
-from services.grounding.attribute_net import AttributeNet, AttributeNetSettings
-from services.policy.hierarchical_learned import POLICY_KINDS, Condition, HierarchicalPolicy, choose_turn
-from services.policy.hierarchical_static import StaticHierarchySettings
+from services.skills.hierarchy.attribute_belief import active_sets, description_attributes, guess, log_belief
+from services.skills.hierarchy.attribute_net import AttributeNet, AttributeNetSettings
+from services.skills.hierarchy.hierarchical_learned import POLICY_KINDS, Condition, HierarchicalPolicy, choose_turn
+from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
 from services.runtime.seeding import turn_rng
-from services.selection.hierarchical_candidates import DescriptionHistory, Neighbourhood, TurnInputs, turn_candidates
+from services.skills.hierarchy.hierarchical_candidates import DescriptionHistory, Neighbourhood, TurnInputs, turn_candidates
 from services.simulator.experiments.partial import Ledger
 from services.simulator.noisy_answers import AnswerNoise
-from services.trainer.attribute_updates import AttributeKnowledge, Pretrained, pretrain, update_classifier
-from services.trainer.hierarchy_model import hierarchy_model
+from services.skills.hierarchy.attribute_updates import AttributeKnowledge, Pretrained, pretrain, update_classifier
+from services.skills.hierarchy.hierarchy_model import hierarchy_model
 from services.worlds.attribute_splits import attribute_matrix, policy_split
 
 

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.policy.hierarchical_learned import Condition
-from services.policy.hierarchical_static import StaticHierarchySettings
+from services.skills.hierarchy.hierarchical_learned import Condition
+from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
 from services.simulator.experiments.hierarchical import DialogSettings, HierarchicalDialog, HierarchicalExperiment
 
 
@@ -73,7 +73,7 @@ def experiment_config(protocol: HumanStudyProtocol, batches=None, batch_size: in
     dialog = DialogSettings(active_images=active_images, max_turns=protocol.max_turns, correct=correct, wrong=wrong,
                             query=query, one_attribute=True, random_candidates=protocol.random_candidates)
     init, train, test = batches or protocol.batches
-    from services.grounding.attribute_net import AttributeNetSettings
+    from services.skills.hierarchy.attribute_net import AttributeNetSettings
     return HierarchicalExperiment(batch_size=batch_size or 100, init_batches=init, train_batches=train,
                                   test_batches=test, dialog=dialog,
                                   static=StaticHierarchySettings(length=protocol.static_length),
@@ -97,7 +97,7 @@ def run_seed(spec: HumanStudySpec, seed: int) -> dict:
     from services.runtime.settings import Settings
     from services.simulator.experiments.hierarchical import attribute_indices, parse_pairs, run_condition
     from services.simulator.noisy_answers import AnswerNoise
-    from services.trainer.attribute_updates import pretrain
+    from services.skills.hierarchy.attribute_updates import pretrain
     from services.worlds.attribute_splits import attribute_matrix, policy_pools
     from services.worlds.context import world_and_features
 

@@ -3,7 +3,7 @@ which opportunistic question and when to guess.
 
 The MDP (section 5.4.2): a state is the dialog so far (the active objects, the
 description's predicates, the current classifiers); the actions are the guess and the
-candidate queries of a beam (section 5.4.3, `services/selection/beam.py`); rewards +200
+candidate queries of a beam (section 5.4.3, `services/skills/objects/beam.py`); rewards +200
 for a correct guess, -100 for a wrong one, -1 per query (`Rewards`), and after `max_turns`
 the guess is forced. Grounding confidence C(p) is the F1 of cross-validated decisions
 (section 5.4.1). The user is simulated from the world's annotations.
@@ -26,24 +26,24 @@ import numpy as np
 from scipy import stats
 
 from schemas.messages import Candidates, DialogState, Outcome, Query, Understanding
-from services.grounding.classifiers import ClassifierBank, PredicateModel, Usage, fit_labels
+from services.skills.objects.classifiers import ClassifierBank, PredicateModel, Usage, fit_labels
 from services.skills.objects.stages import ground
-from services.nlu.predicates import extract_predicates
-from services.policy.actor_critic import ActorCritic
-from services.policy.ktdq import KTDQ
-from services.policy.oal import LEARNING_RATE, DialogLimits, StaticPolicy
-from services.policy.q_learning import QLearning
-from services.policy.reinforce import DIM, FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step, action_features
+from services.worlds.predicates import extract_predicates
+from services.learners.actor_critic import ActorCritic
+from services.learners.ktdq import KTDQ
+from services.skills.objects.oal import LEARNING_RATE, DialogLimits, StaticPolicy
+from services.learners.q_learning import QLearning
+from services.skills.objects.reinforce import DIM, FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step, action_features
 from services.runtime.settings import Settings
-from services.selection.beam import BeamSettings, select_beam
-from services.selection.features import GUESS_FEATURES, QUERY_FEATURES
-from services.selection.neighbours import ObjectIndex
+from services.skills.objects.beam import BeamSettings, select_beam
+from services.skills.objects.features import GUESS_FEATURES, QUERY_FEATURES
+from services.search.neighbours import ObjectIndex
 from services.simulator.experiments.oal_rounds import DialogPlan, classifier_barrier
 from services.simulator.experiments.oal_rounds import run_dialog as run_bus_dialog
 from services.simulator.experiments.partial import GaveUp, Ledger, partial_fields, write_results
 from services.simulator.experiments.reproduce import welch_p
 from services.simulator.users import SimulatedUser
-from services.trainer.model_store import policy_model
+from services.models.names import policy_model
 
 LEARNERS = ("reinforce", "q", "ktdq", "actor-critic", "a3c")
 

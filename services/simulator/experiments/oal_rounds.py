@@ -21,8 +21,8 @@ from scipy import stats
 from schemas.messages import DialogState, ModelVersion, Outcome, TrainBarrier
 from services.runtime.client import DialogClient, DialogTimeout, NotCommitted
 from services.simulator.users import SimulatedUser
-from services.trainer.labels import labels_from_dialog
-from services.trainer.model_store import classifiers_model
+from services.skills.objects.labels import labels_from_dialog
+from services.models.names import classifiers_model
 
 MAX_TURNS = 30
 

@@ -9,7 +9,7 @@ web.py: its pages for `opal web`.
 from __future__ import annotations
 
 from schemas.messages import CommandState, DialogState
-from services.policy.command_summary import MAX_TURNS
+from services.skills.commands.command_summary import MAX_TURNS
 
 def command_dialog_state(session: str, agent: str, seed: str, static: bool, explore: bool, beam_size: int,
                          speaker: str = "") -> DialogState:

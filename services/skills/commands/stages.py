@@ -10,15 +10,16 @@ from __future__ import annotations
 from functools import cached_property
 
 from schemas.messages import CommandCandidates, CommandGrounding, ModelVersion, SystemAct, Understanding, UserTurn
-from services.grounding.command_grounding import ground_command
-from services.grounding.his_belief import GoalSpace
-from services.grounding.knowledge_base import KnowledgeBase
-from services.nlu.ccg.parser import SemanticParser
-from services.nlu.command_parser import seed_parser, understand_command
-from services.policy.command_decide import decide_command
-from services.policy.command_ktdq import CommandPolicy
-from services.selection.command_candidates import command_candidates
-from services.trainer.model_store import AnnouncedModels, ModelStore
+from services.skills.commands.command_grounding import ground_command
+from services.skills.commands.his_belief import GoalSpace
+from services.skills.commands.knowledge_base import KnowledgeBase
+from services.skills.commands.ccg.parser import SemanticParser
+from services.skills.commands.command_parser import seed_parser, understand_command
+from services.skills.commands.command_decide import decide_command
+from services.skills.commands.command_ktdq import CommandPolicy
+from services.skills.commands.command_candidates import command_candidates
+from services.models.announced import AnnouncedModels
+from services.models.store import ModelStore
 from services.worlds.context import office_world
 
 

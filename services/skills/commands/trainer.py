@@ -1,6 +1,6 @@
 """The commands skill's trainer hooks: an agent's parser and KTD-Q policy, reset on a
 CommandReset, learned at each CommandBarrier from its logged command dialogs (or, deployed, from
-each dialog as it ends; services/trainer/command_learning.py). Every command dialog is in a
+each dialog as it ends; services/skills/commands/command_learning.py). Every command dialog is in a
 durable log; the models resume from the store."""
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import copy
 import time
 
 from schemas.messages import CommandBarrier, CommandReset, Committed, ModelVersion, Outcome, SystemAct
-from services.grounding.knowledge_base import KnowledgeBase
-from services.nlu.ccg.parser import SemanticParser
-from services.nlu.command_parser import parser_model
-from services.policy.command_ktdq import CommandPolicy
-from services.trainer.command_learning import CommandAgentModels, CommandDialogLog, learn_continuously
-from services.trainer.model_store import command_policy_model
+from services.skills.commands.knowledge_base import KnowledgeBase
+from services.skills.commands.ccg.parser import SemanticParser
+from services.skills.commands.command_parser import parser_model
+from services.skills.commands.command_ktdq import CommandPolicy
+from services.skills.commands.command_learning import CommandAgentModels, CommandDialogLog, learn_continuously
+from services.models.names import command_policy_model
 from services.worlds.context import office_world
 
 

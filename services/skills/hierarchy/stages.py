@@ -13,15 +13,15 @@ import numpy as np
 
 from schemas.messages import (AttributeGrounding, HierarchyCandidates, HierarchyLabel, HierarchyQuery, ModelVersion,
                               SystemAct, Understanding, UserTurn)
-from services.grounding.attribute_belief import active_sets, description_attributes, log_belief
-from services.grounding.attribute_belief import guess as best_image
-from services.nlu.answers import cannot_tell, parse_example, parse_yes_no
-from services.policy.hierarchical_learned import LEARNERS, choose_turn
-from services.policy.hierarchical_static import Action, StaticHierarchySettings
+from services.skills.hierarchy.attribute_belief import active_sets, description_attributes, log_belief
+from services.skills.hierarchy.attribute_belief import guess as best_image
+from services.skills.objects.answers import cannot_tell, parse_example, parse_yes_no
+from services.skills.hierarchy.hierarchical_learned import LEARNERS, choose_turn
+from services.skills.hierarchy.hierarchical_static import Action, StaticHierarchySettings
 from services.runtime.seeding import turn_rng
-from services.selection.hierarchical_candidates import Neighbourhood, TurnCandidates, TurnInputs, turn_candidates
-from services.trainer.hierarchy_model import HierarchyModel, HierarchyModels
-from services.trainer.model_store import ModelStore
+from services.skills.hierarchy.hierarchical_candidates import Neighbourhood, TurnCandidates, TurnInputs, turn_candidates
+from services.skills.hierarchy.hierarchy_model import HierarchyModel, HierarchyModels
+from services.models.store import ModelStore
 from services.worlds.context import policy_pool_cache, world_and_features
 
 

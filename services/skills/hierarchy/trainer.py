@@ -1,6 +1,6 @@
 """The hierarchy skill's trainer hooks: an agent's attribute-net, description history and the
 hierarchy's levels, pretrained and reset on a HierarchyReset, updated from each batch's logged
-dialogs (services/trainer/hierarchy_learning.py) at its TrainBarrier. Each agent's state is
+dialogs (services/skills/hierarchy/hierarchy_learning.py) at its TrainBarrier. Each agent's state is
 checkpointed at every reset and barrier, and resumed at start; the turns of a batch not yet
 served are in memory only (a barrier whose turns are missing asks the recorder for them)."""
 from __future__ import annotations
@@ -15,13 +15,13 @@ import numpy as np
 
 from schemas.codec import to_plain
 from schemas.messages import HierarchyCandidates, HierarchyReset, ModelVersion, Outcome, SystemAct, TrainBarrier
-from services.grounding.attribute_net import AttributeNetSettings
-from services.policy.hierarchical_learned import Condition
-from services.trainer.attribute_updates import pretrain
-from services.trainer.hierarchy_checkpoint import load_agents, save_agent
-from services.trainer.hierarchy_learning import HierarchyAgent, LoggedDialog
-from services.trainer.hierarchy_model import hierarchy_model
-from services.trainer.labels import labels_from_hierarchy
+from services.skills.hierarchy.attribute_net import AttributeNetSettings
+from services.skills.hierarchy.hierarchical_learned import Condition
+from services.skills.hierarchy.attribute_updates import pretrain
+from services.skills.hierarchy.hierarchy_checkpoint import load_agents, save_agent
+from services.skills.hierarchy.hierarchy_learning import HierarchyAgent, LoggedDialog
+from services.skills.hierarchy.hierarchy_model import hierarchy_model
+from services.skills.objects.labels import labels_from_hierarchy
 from services.worlds.context import policy_pool_cache
 
 log = logging.getLogger(__name__)

@@ -10,7 +10,7 @@ import numpy as np
 
 from schemas.codec import encode
 from schemas.messages import DialogState, HierarchyReset, HierarchyState, Outcome, TrainBarrier
-from services.trainer.hierarchy_model import hierarchy_model
+from services.skills.hierarchy.hierarchy_model import hierarchy_model
 from services.worlds.context import policy_pool_cache, world_and_features
 
 HUMAN_STUDY = {"split_fractions": [0.03, 0.03, 0.03], "active_images": 100, "max_turns": 20}

@@ -13,21 +13,23 @@ import numpy as np
 
 from schemas.messages import (CandidateQuery, Candidates, DialogState, Grounding, ModelVersion, PredicateInfo,
                               SystemAct, Understanding, UserTurn)
-from services.grounding.classifiers import ClassifierBank, Usage
-from services.grounding.embedding_bank import bank_loader
-from services.grounding.text_encoder import TextEncoder
-from services.nlu.answers import cannot_tell, parse_example, parse_yes_no
-from services.nlu.predicates import predicate_words
-from services.policy.oal import decide_oal
-from services.policy.reinforce import ReinforcePolicy
-from services.policy.static import agent_for, decide
+from services.skills.objects.classifiers import ClassifierBank, Usage
+from services.skills.objects.embedding_bank import bank_loader
+from services.worlds.text_encoder import TextEncoder
+from services.skills.objects.answers import cannot_tell, parse_example, parse_yes_no
+from services.worlds.predicates import predicate_words
+from services.skills.objects.oal import decide_oal
+from services.skills.objects.reinforce import ReinforcePolicy
+from services.skills.objects.static import agent_for, decide
 from services.runtime.seeding import turn_rng
-from services.selection.active_learning import example_queries, label_queries
-from services.selection.beam import select_beam
-from services.selection.features import guess_features, query_features
-from services.selection.neighbours import NEIGHBOURS, ObjectIndex, unlabeled_among
-from services.trainer.labels import labels_from_dialog
-from services.trainer.model_store import AnnouncedModels, ModelStore, agent_of
+from services.skills.objects.active_learning import example_queries, label_queries
+from services.skills.objects.beam import select_beam
+from services.skills.objects.features import guess_features, query_features
+from services.search.neighbours import NEIGHBOURS, ObjectIndex, unlabeled_among
+from services.skills.objects.labels import labels_from_dialog
+from services.models.announced import AnnouncedModels
+from services.models.names import agent_of
+from services.models.store import ModelStore
 from services.worlds.context import feature_contexts, world_and_features
 
 

@@ -2,7 +2,7 @@
 (services/trainer/service.py: stored, then the classifiers refit on its schedule); here, chapter
 5's learned dialog policy: the decisions of the dialogs it learns from are held until their
 outcome and kept with it, and at the batch's TrainBarrier REINFORCE learns from the logged
-episodes (services/policy/reinforce.py) and the new version is announced."""
+episodes (services/skills/objects/reinforce.py) and the new version is announced."""
 from __future__ import annotations
 
 import time
@@ -10,10 +10,10 @@ from collections import OrderedDict
 
 from schemas.codec import decode, encode
 from schemas.messages import Candidates, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier
-from services.policy.episodes import episodes_from_messages
-from services.policy.oal import LEARNING_RATE
-from services.policy.reinforce import ReinforcePolicy
-from services.trainer.labels import labels_from_dialog
+from services.skills.objects.episodes import episodes_from_messages
+from services.skills.objects.oal import LEARNING_RATE
+from services.skills.objects.reinforce import ReinforcePolicy
+from services.skills.objects.labels import labels_from_dialog
 
 
 def learns_policy(state: DialogState) -> bool:

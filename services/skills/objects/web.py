@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from schemas.messages import DialogState, Outcome
-from services.policy.static import agent_for
+from services.skills.objects.static import agent_for
 from services.skills.objects import object_dialog_state
 from services.worlds.context import world_and_features
 
