@@ -143,7 +143,7 @@ def test_query_credit_adds_the_f1_gain_of_the_asked_predicate(world):
 
 
 def test_without_retraining_in_the_dialog_a_query_cannot_change_its_own_guess(world):
-    """Why a return-maximising policy guesses early (README, chapter 5): the classifiers are
+    """Why a return-maximising policy guesses early (docs/chapter5.md): the classifiers are
     refit between batches only, so every guess feature but the turn count is the same at every
     step of a dialog, and each query only costs. Refitting in the dialog changes them."""
     world, features, contexts = world

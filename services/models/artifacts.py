@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from numpy.lib import format as npy
 
-# The largest real models measured (3000 objects, 500 words, 300 attributes; README "Models
-# from the bus"): an embedding bank of 2.0 MB, a hierarchy model of 1.7 MB. The bounds leave
+# The largest real models measured (3000 objects, 500 words, 300 attributes; docs/trainer.md,
+# "Models from the bus"): an embedding bank of 2.0 MB, a hierarchy model of 1.7 MB. The bounds leave
 # room for worlds about 50 times larger, and bound what a bomb can cost.
 MAX_ARTIFACT_BYTES = 128 * 2**20  # an .npz file or an artifact reply, as stored
 MAX_UNCOMPRESSED_BYTES = 256 * 2**20  # every member's arrays together, decompressed
