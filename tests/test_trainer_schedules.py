@@ -294,6 +294,22 @@ def test_a_policy_barrier_updates_the_policy_once_from_complete_episodes(tmp_pat
         restarted.stop()
 
 
+def test_the_trainer_keeps_a_policy_dialogs_decisions_as_the_bytes_it_received(tmp_path, bus):
+    """Issue 17: a decision is kept as it came off the bus (its publisher and time included), not
+    encoded again."""
+    trainer = started(TrainerService(bus, settings(tmp_path, "run", train_schedule="barrier")))
+    committed = collect(bus, "opal/t/trainer/committed/s1")
+    try:
+        sent = [encode(message, sent_ns=1000 + i, source=f"policy/p{i}")
+                for i, message in enumerate(policy_dialog("s1", "learner.policy"))]
+        for data, message in zip(sent, policy_dialog("s1", "learner.policy")):
+            bus.publish(message.key("t"), data)
+        wait_until(lambda: committed, timeout=10)
+        assert sorted(trainer.labels.decisions(["s1"])) == sorted(sent)
+    finally:
+        trainer.stop()
+
+
 def test_a_trainer_started_mid_dialog_gets_the_decisions_it_missed_from_the_recorder(tmp_path, bus):
     """A restarted trainer never heard a dialog's first decisions; at the barrier it asks the
     recorder for them (services/recorder/sessions.py) and learns from the whole episode."""

@@ -52,6 +52,7 @@ class Service:
         self.quieted = 0  # repeats of a failure left unpublished (REPEAT_QUIET_S)
         self._failed_at: dict[tuple[str, str], float] = {}
         self.handled = 0
+        self.payload = b""  # the wire bytes of the message being handled (a handler that keeps it keeps these)
         self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
         self.skipped = 0  # messages left to the other instance during a live swap
         self.replayed = 0  # messages `opal replay play --into-live` marked as replayed: never answered
@@ -239,6 +240,7 @@ class Service:
             self.report_error(key, f"rejected: type: expected {message_type.KIND} on {key}, got {type(message).KIND}")
             return
         self.handled += 1
+        self.payload = payload
         self._guarded(key, lambda: handler(message, key))
 
     def _guarded(self, key: str, work: Callable[[], None]) -> None:

@@ -104,7 +104,7 @@ class TrainerService(Service):
             # labels may have been stored after the last saved version: refit everything once
             self.changed[agent] = set(self.labels.heard(agent))
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
-        self.on("dialog/*/outcome", Outcome, lambda outcome, key: self.learners[kind_of(outcome.state)].on_outcome(outcome))
+        self.on("dialog/*/outcome", Outcome, lambda outcome, key: self.learners[kind_of(outcome.state)].on_outcome(outcome, self.payload))
         self.on("labels", Label, self._on_label)
         self.on("trainer/barrier", TrainBarrier, lambda barrier, key: self._on_barrier(barrier))
         self.on("dialog/*/candidates", Candidates, self._on_decision)
@@ -153,7 +153,7 @@ class TrainerService(Service):
         self._maybe_retrain(label.agent)
 
     def _on_decision(self, message: Candidates | SystemAct, key: str) -> None:
-        self.learners[kind_of(message.state)].on_decision(message)
+        self.learners[kind_of(message.state)].on_decision(message, self.payload)
 
     def commit_outcome(self, outcome: Outcome, labels: list[Label]) -> None:
         """A finished dialog's labels, committed; then Committed, and what the dialog completes."""

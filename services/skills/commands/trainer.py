@@ -79,7 +79,7 @@ class Trainer:
                                           path=str(path.resolve()), barrier=barrier, metrics=metrics))
         return announced
 
-    def on_outcome(self, outcome: Outcome) -> None:
+    def on_outcome(self, outcome: Outcome, payload: bytes) -> None:
         state = outcome.state
         models = self._agent(state.agent)
         new = state.session not in models.dialogs  # an outcome is re-sent until it is acknowledged
@@ -96,7 +96,7 @@ class Trainer:
                 self.service.emit(announced)
         self._serve_barriers()
 
-    def on_decision(self, message: SystemAct) -> None:
+    def on_decision(self, message: SystemAct, payload: bytes) -> None:
         """The policy learns from the logged outcomes, which hold every turn."""
 
     def heard_again(self, message, payload: bytes, waiting: set[str]) -> int:

@@ -138,10 +138,10 @@ class Trainer:
             "dialogs": float(len(dialogs)), "transitions": float(transitions),
             "mean_f1": float(np.mean(agent.f1)), "success": float(np.mean([d.outcome.success for d in dialogs]))})
 
-    def on_decision(self, message: SystemAct) -> None:
+    def on_decision(self, message: SystemAct, payload: bytes) -> None:
         self._keep_turn(message)
 
-    def on_outcome(self, outcome: Outcome) -> None:
+    def on_outcome(self, outcome: Outcome, payload: bytes) -> None:
         state = outcome.state
         self.outcomes[state.session] = outcome
         # what people and simulated users taught, for good

@@ -8,7 +8,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 
-from schemas.codec import decode, encode
+from schemas.codec import decode
 from schemas.messages import Candidates, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier
 from services.skills.objects.episodes import episodes_from_messages
 from services.skills.objects.oal import LEARNING_RATE
@@ -32,7 +32,7 @@ class Trainer:
         self.last_turns: OrderedDict[str, int] = OrderedDict()  # finished ones: the turn of their guess
         self.recovered_batches: set[str] = set()  # policy barriers whose missed decisions were asked for
 
-    def on_decision(self, message: Candidates | SystemAct) -> None:
+    def on_decision(self, message: Candidates | SystemAct, payload: bytes) -> None:
         """Held in memory until the dialog's Outcome, then committed with it in one transaction
         (a commit per turn would fall behind the dialogs); a trainer restarted mid-dialog lacks
         some decisions, and the episode is then left out."""
@@ -40,19 +40,19 @@ class Trainer:
         if not learns_policy(state):
             return
         if state.session in self.last_turns:  # it came after the dialog's outcome
-            self.labels.keep_decisions(state.session, [(state.turn, message.KIND, encode(message))])
+            self.labels.keep_decisions(state.session, [(state.turn, message.KIND, payload)])
         else:
             turns = self.decisions.setdefault(state.session, {})
-            turns[(state.turn, message.KIND)] = encode(message)
+            turns[(state.turn, message.KIND)] = payload  # as it came: never encoded again
             self.decisions.move_to_end(state.session)
             while len(self.decisions) > self.OPEN_DIALOGS:  # dialogs whose outcome never came
                 self.decisions.popitem(last=False)
 
-    def on_outcome(self, outcome: Outcome) -> None:
+    def on_outcome(self, outcome: Outcome, payload: bytes) -> None:
         state = outcome.state
         if learns_policy(state):
             kept = dict(self.decisions.get(state.session, {}))
-            kept[(1 << 30, outcome.KIND)] = encode(outcome)  # after every turn
+            kept[(1 << 30, outcome.KIND)] = payload  # after every turn
             self.labels.keep_decisions(state.session, [(turn, kind, payload) for (turn, kind), payload in kept.items()])
             self.decisions.pop(state.session, None)  # only once kept: a refused write keeps them for the re-sent outcome
             self.last_turns[state.session] = state.turn
