@@ -8,6 +8,8 @@ policy: -> SystemAct (pi_C, pi_AL and pi_D of the agent's model)
 from __future__ import annotations
 
 import dataclasses
+from collections import OrderedDict
+from collections.abc import Callable
 
 import numpy as np
 
@@ -59,17 +61,23 @@ def understand_attributes(turn: UserTurn, attributes: list[str], synonyms: dict[
                          intent="answer")
 
 
+Probabilities = Callable[[list[int]], np.ndarray]  # images -> p_w(i), (images, attributes)
+
+
 def ground_attributes(understanding: Understanding, model: HierarchyModel, features: np.ndarray,
-                      pools: dict[str, dict[str, np.ndarray]], model_versions: dict[str, int]) -> AttributeGrounding:
+                      pools: dict[str, dict[str, np.ndarray]], model_versions: dict[str, int],
+                      probabilities: Probabilities | None = None) -> AttributeGrounding:
     """Chapter 6 (sections 6.4.2-6.4.3): on the first turn, retrieval's active test set and a
-    random active training set; then the belief over the active test images and the guess."""
+    random active training set; then the belief over the active test images and the guess.
+    `probabilities`: the net's p_w(i) of images (default: computed now)."""
     state = understanding.state
     h = state.hierarchy
     if not h.test_images:
         test, positions = active_sets(model.net, features, pools[h.split], h.described, h.active_images,
                                       h.dialog_seed)
         h = dataclasses.replace(h, test_images=[int(i) for i in test], train_positions=[int(p) for p in positions])
-    log_b = log_belief(model.net.predict_proba(features[h.test_images]), h.described, h.confirmed, h.denied)
+    probabilities = probabilities or (lambda images: model.net.predict_proba(features[images]))
+    log_b = log_belief(probabilities(h.test_images), h.described, h.confirmed, h.denied)
     return AttributeGrounding(state=dataclasses.replace(state, hierarchy=h), log_belief=log_b.tolist(),
                               guess=int(h.test_images[best_image(log_b)]), model_versions=model_versions)
 
@@ -88,14 +96,17 @@ def asked_of(queries: list[HierarchyQuery]) -> set[tuple]:
 
 
 def select_hierarchy(grounding: AttributeGrounding, model: HierarchyModel, features: np.ndarray,
-                     pools: dict[str, dict[str, np.ndarray]], neighbourhood: Neighbourhood) -> HierarchyCandidates:
+                     pools: dict[str, dict[str, np.ndarray]], neighbourhood: Neighbourhood,
+                     probabilities: Probabilities | None = None) -> HierarchyCandidates:
     """Chapter 6: what the hierarchical policy may do this turn (section 6.4.9's J, the static
-    and oracle choices, the learned levels' candidates and rows)."""
+    and oracle choices, the learned levels' candidates and rows). `probabilities`: as for
+    `ground_attributes`."""
     state = grounding.state
     h = state.hierarchy
-    train = pools[h.split]["classifier-train"][h.train_positions]
-    p_test = model.net.predict_proba(features[h.test_images])
-    inputs = TurnInputs(np.array(grounding.log_belief), p_test, model.net.predict_proba(features[train]), model.f1,
+    train = [int(i) for i in pools[h.split]["classifier-train"][h.train_positions]]
+    probabilities = probabilities or (lambda images: model.net.predict_proba(features[images]))
+    p_test = probabilities(h.test_images)
+    inputs = TurnInputs(np.array(grounding.log_belief), p_test, probabilities(train), model.f1,
                         h.described, h.confirmed, h.denied, asked_of(h.asked), model.history.usage(),
                         model.history.success(), neighbourhood.density, neighbourhood.neighbours, model.known,
                         np.array(h.train_positions))
@@ -181,14 +192,30 @@ class Understand:
 
 
 class ModelStage:
-    """A stage that acts with the agent's "<agent>.hierarchy" model."""
+    """A stage that acts with the agent's "<agent>.hierarchy" model. The net's p_w(i) of a
+    dialog's active images stay the same until a new model version: each is computed once per
+    dialog and model (the in-process dialog computes them once too), not at every turn."""
+
+    CACHED = 64  # (model, images) entries: a dialog's active test and training sets, ~350 KB each
 
     def __init__(self, service):
         self.settings = service.settings
         self.hierarchies = HierarchyModels(service, ModelStore(service.settings.run_dir / "models"))
+        self.cached: OrderedDict[tuple, np.ndarray] = OrderedDict()
 
     def take(self, announced: ModelVersion) -> bool:
         return self.hierarchies.take(announced)
+
+    def probabilities(self, model: HierarchyModel, versions: dict[str, int], features: np.ndarray) -> Probabilities:
+        def of(images: list[int]) -> np.ndarray:
+            key = (id(model), tuple(sorted(versions.items())), tuple(images))
+            if key not in self.cached:
+                self.cached[key] = model.net.predict_proba(features[images])
+                while len(self.cached) > self.CACHED:
+                    self.cached.popitem(last=False)
+            self.cached.move_to_end(key)
+            return self.cached[key]
+        return of
 
 
 class Ground(ModelStage):
@@ -197,7 +224,8 @@ class Ground(ModelStage):
     def __call__(self, understanding: Understanding) -> AttributeGrounding:
         model, versions = self.hierarchies.of(understanding.state.agent)
         _, features = world_and_features(self.settings)
-        return ground_attributes(understanding, model, features, pools_of(self.settings, understanding.state.hierarchy), versions)
+        return ground_attributes(understanding, model, features, pools_of(self.settings, understanding.state.hierarchy),
+                                 versions, self.probabilities(model, versions, features))
 
 
 class Select(ModelStage):
@@ -208,14 +236,15 @@ class Select(ModelStage):
         self.neighbourhoods: dict[tuple, Neighbourhood] = {}
 
     def __call__(self, grounding: AttributeGrounding) -> HierarchyCandidates:
-        model, _ = self.hierarchies.of(grounding.state.agent)
+        model, versions = self.hierarchies.of(grounding.state.agent)
         _, features = world_and_features(self.settings)
         h = grounding.state.hierarchy
         pools = pools_of(self.settings, h)
         place = (h.split_seed, tuple(h.split_fractions), tuple(h.sensitive), h.split)
         if place not in self.neighbourhoods:
             self.neighbourhoods[place] = Neighbourhood(features, pools[h.split]["classifier-train"])
-        return select_hierarchy(grounding, model, features, pools, self.neighbourhoods[place])
+        return select_hierarchy(grounding, model, features, pools, self.neighbourhoods[place],
+                                self.probabilities(model, versions, features))
 
 
 class Decide(ModelStage):
