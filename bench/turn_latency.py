@@ -6,7 +6,8 @@ back, with 1,000 candidate objects. Measured three ways:
   zenoh   every service its own OS process over Zenoh on loopback (recorder off, then on),
   ping    a bare Zenoh ping-pong between two processes (the transport's floor).
 overhead_ratio = (zenoh p50 - inmem p50) / (4 x one-way ping), one-way = ping RTT / 2:
-how the bus costs compare with four bare hops. Also the recorder's throughput into MCAP.
+how the bus costs compare with four bare hops. Also the recorder's throughput into MCAP, beside
+the MCAP writer's alone on the same messages (raw_mcap).
 
 Each phase runs in its own child process (no zenoh session is ever forked), so phases do
 not disturb each other; the parent only collects their JSON.
@@ -103,12 +104,18 @@ def phase_zenoh(args, settings: Settings) -> dict:
         return result
 
 
+def throughput_payloads(count: int) -> list[bytes]:
+    """The messages the recorder's throughput is measured on: Labels, as the trainer publishes them."""
+    from schemas.codec import encode
+    from schemas.messages import Label
+    return [encode(Label(label_id=f"t{i}", agent="throughput", predicate="red", object_id=i % 1000,
+                         value=bool(i % 2), session="throughput", turn=i)) for i in range(count)]
+
+
 def recorder_throughput(bus, settings: Settings, count: int = 20000) -> float:
     """Publish `count` Labels as fast as BLOCK congestion allows; time until the recorder has them all."""
     import msgpack
 
-    from schemas.codec import encode
-    from schemas.messages import Label
     from services.runtime.launch import live_services
 
     (instance,) = live_services(bus, settings.ns)["recorder"]
@@ -117,8 +124,7 @@ def recorder_throughput(bus, settings: Settings, count: int = 20000) -> float:
         replies = bus.query(f"opal/{settings.ns}/health/recorder/{instance}", timeout=5)
         return msgpack.unpackb(replies[0][1])["recorded"]
     before = recorded()
-    payloads = [encode(Label(label_id=f"t{i}", agent="throughput", predicate="red", object_id=i % 1000,
-                             value=bool(i % 2), session="throughput", turn=i)) for i in range(count)]
+    payloads = throughput_payloads(count)
     key = f"opal/{settings.ns}/bench/throughput"
     start = time.perf_counter()
     for payload in payloads:
@@ -126,6 +132,26 @@ def recorder_throughput(bus, settings: Settings, count: int = 20000) -> float:
     while recorded() < before + count:
         time.sleep(0.01)
     return count / (time.perf_counter() - start)
+
+
+def phase_raw_mcap(args, settings: Settings, count: int = 20000) -> dict:
+    """The MCAP writer alone on the same messages, with the recorder's chunk size and compression:
+    what recording could cost at best."""
+    from mcap.writer import CompressionType, Writer
+
+    from services.recorder.mcap_log import CHUNK_SIZE
+    payloads = throughput_payloads(count)
+    with open(settings.run_dir / "raw.mcap", "wb") as stream:
+        start = time.perf_counter()
+        writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        writer.start(profile="opal", library="bench")
+        channel = writer.register_channel("Label", "msgpack", writer.register_schema("Label", "jsonschema", b"{}"))
+        for sequence, payload in enumerate(payloads):
+            now = time.time_ns()
+            writer.add_message(channel, log_time=now, data=payload, publish_time=now, sequence=sequence)
+        writer.finish()
+        elapsed = time.perf_counter() - start
+    return {"raw_mcap_msgs_per_s": count / elapsed}
 
 
 def phase_ping(args, settings: Settings) -> dict:
@@ -205,7 +231,7 @@ def main() -> None:
         os.environ.setdefault("OPAL_HOME", str(args.run_dir / "home"))
         settings = Settings(ns=f"bench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
                             run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor)
-        phases = {"inmem": phase_inmem, "zenoh": phase_zenoh, "ping": phase_ping}
+        phases = {"inmem": phase_inmem, "zenoh": phase_zenoh, "ping": phase_ping, "raw_mcap": phase_raw_mcap}
         print(json.dumps(phases[args.phase](args, settings)))
         return
 
@@ -214,7 +240,7 @@ def main() -> None:
         seed_models(Settings(run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor))
         results = {"inmem": child("inmem", args), "ping": child("ping", args),
                    "zenoh": child("zenoh", args, ["--recorder", "off"]),
-                   "zenoh_recorder": child("zenoh", args, ["--recorder", "on"])}
+                   "zenoh_recorder": child("zenoh", args, ["--recorder", "on"]), "raw_mcap": child("raw_mcap", args)}
     one_way = results["ping"]["p50_ms"] / 2
     summary = {"inmem_p50_ms": results["inmem"]["p50_ms"], "inmem_p99_ms": results["inmem"]["p99_ms"],
                "zenoh_p50_ms": results["zenoh"]["p50_ms"], "zenoh_p99_ms": results["zenoh"]["p99_ms"],
@@ -224,6 +250,9 @@ def main() -> None:
                "overhead_ratio": (results["zenoh"]["p50_ms"] - results["inmem"]["p50_ms"]) / (4 * one_way),
                "recorder_on_off_ratio": results["zenoh_recorder"]["p50_ms"] / results["zenoh"]["p50_ms"],
                "recorder_msgs_per_s": results["zenoh_recorder"]["recorder_msgs_per_s"],
+               "raw_mcap_msgs_per_s": results["raw_mcap"]["raw_mcap_msgs_per_s"],
+               "recorder_over_raw_mcap": results["zenoh_recorder"]["recorder_msgs_per_s"]
+               / results["raw_mcap"]["raw_mcap_msgs_per_s"],
                "candidates": args.candidates, "turns": args.turns}
     if args.json:
         print(json.dumps(summary))
@@ -234,7 +263,9 @@ def main() -> None:
         print(f"  {name:22s} {results[key]['p50_ms']:8.3f} / {results[key]['p99_ms']:8.3f}")
     print(f"  overhead ratio (zenoh - inmem) / (4 x one-way ping): {summary['overhead_ratio']:.2f}")
     print(f"  recorder on / off, p50: {summary['recorder_on_off_ratio']:.2f}")
-    print(f"  recorder throughput: {summary['recorder_msgs_per_s']:.0f} messages/s into MCAP")
+    print(f"  recorder throughput: {summary['recorder_msgs_per_s']:.0f} messages/s into MCAP; the MCAP writer "
+          f"alone on the same messages {summary['raw_mcap_msgs_per_s']:.0f}/s "
+          f"(recorder / raw = {summary['recorder_over_raw_mcap']:.2f})")
     print(json.dumps(summary))
 
 

@@ -25,9 +25,12 @@ PROFILE = "opal"
 MAX_MIN_FREE_SHARE = 8  # the free-space minimum is at most this fraction of the disk's size
 
 
+CHUNK_SIZE = 256 * 1024  # bytes of messages compressed together
+
+
 class McapLog:
     def __init__(self, directory: Path, prefix: str = "opal", max_bytes: int = 512 * 1024 * 1024,
-                 max_duration_s: float = 3600.0, flush_interval_s: float = 1.0, chunk_size: int = 256 * 1024,
+                 max_duration_s: float = 3600.0, flush_interval_s: float = 1.0, chunk_size: int = CHUNK_SIZE,
                  metadata: dict[str, str] | None = None, min_free_bytes: int = 0):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
