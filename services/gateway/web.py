@@ -126,46 +126,74 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
     pages answer only requests that carry `admin_token` (none: the admin pages are off).
     `secure_cookies`: the pages are served over HTTPS (by a proxy in front), so the cookies
     travel only there."""
+    site = Site(dialogs, store, view, admin, admin_token, secure_cookies)
+    return Starlette(routes=site.routes(), middleware=[Middleware(Guard, allowed_hosts=frozenset(allowed_hosts))],
+                     exception_handlers=site.exception_handlers())
 
-    def session_of(request: Request) -> WebSession | None:
-        return store.get(request.cookies.get(COOKIE))
 
-    def page_response(session: WebSession, error: str | None = None, status: int = 200) -> HTMLResponse:
+class Site:
+    """The routes and error pages of one app, and what they share: the dialogs, the session store
+    and the settings create_app was given."""
+
+    def __init__(self, dialogs: WebDialogs, store: SessionStore, view: str, admin, admin_token: str,
+                 secure_cookies: bool):
+        self.dialogs, self.store, self.view, self.admin = dialogs, store, view, admin
+        self.admin_token, self.secure_cookies = admin_token, secure_cookies
+        self.png = lru_cache(maxsize=4096)(self.render_png)  # one cache per app, as its world is
+
+    def routes(self) -> list[Route]:
+        return [Route("/", self.index), Route("/opal.js", self.script),
+                Route("/answer", self.answer, methods=["POST"]), Route("/retry", self.retry, methods=["POST"]),
+                Route("/survey", self.survey, methods=["POST"]), Route("/new", self.new, methods=["POST"]),
+                Route("/image/{image_id:int}", self.image), Route("/admin", self.admin_page),
+                Route("/admin/plot.png", self.admin_plot), Route("/healthz", self.healthz)]
+
+    def exception_handlers(self) -> dict:
+        return {BadInput: self.bad_input, SessionsFull: self.busy, HTTPException: self.http_error,
+                Exception: self.server_error}
+
+    def session_of(self, request: Request) -> WebSession | None:
+        return self.store.get(request.cookies.get(COOKIE))
+
+    def page_response(self, session: WebSession, error: str | None = None, status: int = 200) -> HTMLResponse:
+        dialogs = self.dialogs
         html = render("page", page=dialogs.page(session), csrf=session.csrf, error=error, max_text=MAX_TEXT,
-                      survey=SURVEY, likert=LIKERT, chat=view == "chat" or dialogs.skill.chat,
+                      survey=SURVEY, likert=LIKERT, chat=self.view == "chat" or dialogs.skill.chat,
                       transcript=session.transcript, title=dialogs.setup, noun=dialogs.skill.noun,
                       unreported=session.unreported)
         return HTMLResponse(html, status_code=status)
 
-    def home(session: WebSession) -> RedirectResponse:
+    def home(self, session: WebSession) -> RedirectResponse:
         response = RedirectResponse("/", status_code=303)
-        response.set_cookie(COOKIE, session.id, httponly=True, samesite="strict", secure=secure_cookies)
+        response.set_cookie(COOKIE, session.id, httponly=True, samesite="strict", secure=self.secure_cookies)
         return response
 
-    async def script(request: Request) -> Response:
+    async def script(self, request: Request) -> Response:
         return Response(SCRIPT, media_type="text/javascript", headers={"Cache-Control": "no-cache"})
 
-    async def index(request: Request) -> Response:
-        if not dialogs.ready:
+    async def index(self, request: Request) -> Response:
+        if not self.dialogs.ready:
             return HTMLResponse(render("not-ready", message="The system is getting ready. Please reload in a "
                                        "minute."), status_code=503)
-        session = session_of(request)
+        session = self.session_of(request)
         if session is None:
-            return home(await run_in_threadpool(dialogs.start, store))
-        return page_response(session)
+            return self.home(await run_in_threadpool(self.dialogs.start, self.store))
+        return self.page_response(session)
 
-    async def posted(request: Request) -> tuple[WebSession, dict]:
-        session = session_of(request)
+    async def posted(self, request: Request) -> tuple[WebSession, dict]:
+        session = self.session_of(request)
         if session is None:
             raise BadInput("your session has expired: reload the page")
         form = await request.form()
         session.check_csrf(form.get("csrf"))
         return session, form
 
-    def respond(session: WebSession, form) -> None:
+    def respond(self, session: WebSession, form) -> None:
         """One answer, checked against the page it answers; a session's answers go one at a time
         (a double click cannot send a turn twice). The answer is written to the store before the
         gateway waits for the services, so a gateway killed meanwhile resumes with it."""
+        dialogs, store = self.dialogs, self.store
+
         def keep(changed: WebSession) -> None:
             changed.answered = True
             store.save(changed)
@@ -198,110 +226,100 @@ def create_app(dialogs: WebDialogs, store: SessionStore, view: str = "pages", ad
                 raise BadInput("this page takes no answer")
             keep(session)
 
-    async def answer(request: Request) -> Response:
-        session, form = await posted(request)
-        await run_in_threadpool(respond, session, form)
-        return home(session)
+    async def answer(self, request: Request) -> Response:
+        session, form = await self.posted(request)
+        await run_in_threadpool(self.respond, session, form)
+        return self.home(session)
 
-    async def retry(request: Request) -> Response:
-        session, _ = await posted(request)
+    async def retry(self, request: Request) -> Response:
+        session, _ = await self.posted(request)
 
         def again() -> None:
             with session.lock:
-                dialogs.retry(session)
-                store.save(session)
+                self.dialogs.retry(session)
+                self.store.save(session)
         await run_in_threadpool(again)
-        return home(session)
+        return self.home(session)
 
-    async def survey(request: Request) -> Response:
-        session, form = await posted(request)
+    async def survey(self, request: Request) -> Response:
+        session, form = await self.posted(request)
         comment = form.get("comment") or ""
 
         def fill() -> None:
             with session.lock:
-                if dialogs.page(session)["kind"] != "survey":
+                if self.dialogs.page(session)["kind"] != "survey":
                     raise BadInput("there is no survey to fill in now")
-                dialogs.survey(session, likert(form), clean_text(comment) if comment.strip() else "")
-                store.save(session)
+                self.dialogs.survey(session, likert(form), clean_text(comment) if comment.strip() else "")
+                self.store.save(session)
         await run_in_threadpool(fill)
-        return home(session)
+        return self.home(session)
 
-    async def new(request: Request) -> Response:
-        await posted(request)
-        return home(await run_in_threadpool(dialogs.start, store))
+    async def new(self, request: Request) -> Response:
+        await self.posted(request)
+        return self.home(await run_in_threadpool(self.dialogs.start, self.store))
 
-    @lru_cache(maxsize=4096)
-    def png(image: int) -> bytes:
+    def render_png(self, image: int) -> bytes:
         from PIL import Image
-        pixels = np.asarray(dialogs.world.render(image))
+        pixels = np.asarray(self.dialogs.world.render(image))
         buffer = io.BytesIO()
         Image.fromarray(pixels.astype(np.uint8)).save(buffer, format="PNG")
         return buffer.getvalue()
 
-    async def image(request: Request) -> Response:
-        session = session_of(request)
+    async def image(self, request: Request) -> Response:
+        session = self.session_of(request)
         image_id = request.path_params["image_id"]
-        if session is None or image_id not in dialogs.visible_images(session):
+        if session is None or image_id not in self.dialogs.visible_images(session):
             raise HTTPException(404)
-        return Response(await run_in_threadpool(png, image_id), media_type="image/png",
+        return Response(await run_in_threadpool(self.png, image_id), media_type="image/png",
                         headers={"Cache-Control": "private, max-age=3600"})
 
-    def authorised(request: Request) -> bool:
+    def authorised(self, request: Request) -> bool:
         given = request.query_params.get("token") or request.cookies.get(ADMIN_COOKIE) or ""
-        return bool(admin_token) and hmac.compare_digest(given.encode(), admin_token.encode())
+        return bool(self.admin_token) and hmac.compare_digest(given.encode(), self.admin_token.encode())
 
-    async def admin_page(request: Request) -> Response:
-        if not admin_token:
+    async def admin_page(self, request: Request) -> Response:
+        if not self.admin_token:
             return HTMLResponse(render("not-ready", message="The admin page is off: this gateway serves beyond this "
                                        "machine, and was started without --admin-token."), status_code=403)
-        if not authorised(request):
+        if not self.authorised(request):
             return HTMLResponse(render("not-ready", message="The admin page needs its token: open the admin "
                                        "address that opal web printed when it started (/admin?token=…).",
                                        link=START_PAGE), status_code=403)
         if "token" in request.query_params:  # into a cookie, out of the address bar and the history
             response = RedirectResponse("/admin", status_code=303)
-            response.set_cookie(ADMIN_COOKIE, admin_token, httponly=True, samesite="strict", path="/admin",
-                                secure=secure_cookies)
+            response.set_cookie(ADMIN_COOKIE, self.admin_token, httponly=True, samesite="strict", path="/admin",
+                                secure=self.secure_cookies)
             return response
-        return HTMLResponse(render("admin", title="admin", **admin()))
+        return HTMLResponse(render("admin", title="admin", **self.admin()))
 
-    async def admin_plot(request: Request) -> Response:
-        if not authorised(request):
+    async def admin_plot(self, request: Request) -> Response:
+        if not self.authorised(request):
             raise HTTPException(403)
-        return Response(await run_in_threadpool(plot_admin, admin()), media_type="image/png")
+        return Response(await run_in_threadpool(plot_admin, self.admin()), media_type="image/png")
 
-    async def healthz(request: Request) -> Response:
-        return JSONResponse({"ready": dialogs.ready, "setup": dialogs.setup,
-                             "sessions": len(store.all())})
+    async def healthz(self, request: Request) -> Response:
+        return JSONResponse({"ready": self.dialogs.ready, "setup": self.dialogs.setup,
+                             "sessions": len(self.store.all())})
 
-    async def bad_input(request: Request, exc: BadInput) -> Response:
-        session = session_of(request)
+    async def bad_input(self, request: Request, exc: BadInput) -> Response:
+        session = self.session_of(request)
         if session is None:
             return HTMLResponse(render("not-ready", message=str(exc)), status_code=400)
-        return page_response(session, error=str(exc), status=400)
+        return self.page_response(session, error=str(exc), status=400)
 
-    async def busy(request: Request, exc: SessionsFull) -> Response:
+    async def busy(self, request: Request, exc: SessionsFull) -> Response:
         log.warning("new session refused: %s", exc)
         return HTMLResponse(render("not-ready", message="The study is busy right now: every place is taken. Please "
                                    "try again in a few minutes."), status_code=503, headers={"Retry-After": "120"})
 
-    async def http_error(request: Request, exc: HTTPException) -> Response:
+    async def http_error(self, request: Request, exc: HTTPException) -> Response:
         return HTMLResponse(render("not-ready", message="Not found." if exc.status_code == 404 else "Not allowed.",
                                    link=START_PAGE), status_code=exc.status_code)
 
-    async def server_error(request: Request, exc: Exception) -> Response:
+    async def server_error(self, request: Request, exc: Exception) -> Response:
         log.exception("gateway error on %s", request.url.path)
         return HTMLResponse(render("not-ready", message="Something went wrong on our side. Please reload."),
                             status_code=500)
-
-    routes = [Route("/", index), Route("/opal.js", script), Route("/answer", answer, methods=["POST"]),
-              Route("/retry", retry, methods=["POST"]),
-              Route("/survey", survey, methods=["POST"]), Route("/new", new, methods=["POST"]),
-              Route("/image/{image_id:int}", image), Route("/admin", admin_page), Route("/admin/plot.png", admin_plot),
-              Route("/healthz", healthz)]
-    return Starlette(routes=routes, middleware=[Middleware(Guard, allowed_hosts=frozenset(allowed_hosts))],
-                     exception_handlers={BadInput: bad_input, SessionsFull: busy, HTTPException: http_error,
-                                         Exception: server_error})
 
 
 def admin_figure(figures: dict):
