@@ -16,7 +16,7 @@ Table 6.1's comparison and the plots.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from services.skills.hierarchy.hierarchical_learned import POLICY_KINDS, Conditi
 from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
 from services.runtime.seeding import turn_rng
 from services.skills.hierarchy.hierarchical_candidates import DescriptionHistory, Neighbourhood, TurnInputs, turn_candidates
-from services.simulator.experiments.partial import Ledger
+from services.simulator.experiments.partial import GaveUp, Ledger
 from services.simulator.noisy_answers import AnswerNoise
 from services.skills.hierarchy.attribute_updates import AttributeKnowledge, Pretrained, pretrain, update_classifier
 from services.skills.hierarchy.hierarchy_model import hierarchy_model
@@ -722,40 +722,26 @@ def protocol_config(args, human: bool) -> HierarchicalExperiment:
                                   classifier=AttributeNetSettings(epochs=10 if args.quick else 30), seed=args.seed)
 
 
-def run_cli(args) -> int:
-    import sys
-    import time
-    from functools import partial
-
-    from rich.console import Console
-    from rich.table import Table
-
-    from services.progress import progress_bar
+def cli_settings(args, human: bool):
+    """The run's Settings: the deployment's for --bus (refused for what runs in-process only), else the flags'."""
     from services.runtime.settings import Settings
-    from services.simulator.experiments.partial import GaveUp, partial_fields
-    from services.simulator.experiments.reproduce import comparison_markdown, report_directory, run_seeds, write_report
-    from services.worlds.attribute_splits import silent_attributes
-    from services.worlds.context import world_and_features
-
-    human = args.setup == "human-study"
     if args.setup == "human-study" and args.protocol == "thesis":
         raise SystemExit("error: --setup human-study --protocol thesis runs in-process only (its random candidates "
                          "are drawn with the target); over the services use --protocol current")
-    if args.bus:
-        if args.protocol == "thesis" and not human:
-            raise SystemExit("error: chapter 6's thesis protocol runs in-process; with --bus use --protocol current")
-        if args.counterfactual_guess:
-            raise SystemExit("error: --counterfactual-guess runs in-process only")
-        from services.runtime.deployment import experiment_settings
-        settings = experiment_settings(args, "hierarchical")
-    else:
-        settings = Settings.from_args(args)
-    world, features = world_and_features(settings, progress=True)
-    config = protocol_config(args, human)
-    labels = attribute_matrix(world)
-    sensitive = attribute_indices(args.sensitive, world.attributes)
-    # the world is the one of --seed; each seed draws its own split, users, and learners' initialisation
-    seeds = [config.seed] if args.bus else list(range(config.seed, config.seed + max(1, args.seeds)))
+    if not args.bus:
+        return Settings.from_args(args)
+    if args.protocol == "thesis" and not human:
+        raise SystemExit("error: chapter 6's thesis protocol runs in-process; with --bus use --protocol current")
+    if args.counterfactual_guess:
+        raise SystemExit("error: --counterfactual-guess runs in-process only")
+    from services.runtime.deployment import experiment_settings
+    return experiment_settings(args, "hierarchical")
+
+
+def seed_splits(config: HierarchicalExperiment, world, labels: np.ndarray, sensitive: list[int], seeds: list[int]
+                ) -> dict[int, dict]:
+    """Each seed's policy split: its pools, its `split_report` and its silent attributes."""
+    from services.worlds.attribute_splits import silent_attributes
     splits = {}
     for seed in seeds:
         attributes, pools = replace(config, seed=seed).split(labels, sensitive)
@@ -766,68 +752,98 @@ def run_cli(args) -> int:
                                                                config.dialog.active_images),
                         "silent": [(split, world.attributes[w]) for split, w in
                                    silent_attributes(labels, attributes, pools)]}
-    first = splits[seeds[0]]["report"]
-    print(f"split (seed {seeds[0]}): " + "; ".join(
-        f"{split} {', '.join(first[split].get('attributes', {})) or '-'}: {first[split]['candidates']} candidates"
-        for split in ("train", "val", "test")), file=sys.stderr)
+    return splits
 
+
+def cli_runs(args, human: bool) -> list[tuple[Condition, bool]]:
+    """The (condition, answer noise) pairs to run: the grid, chapter 7's static and learned with and
+    without noise, the thesis protocol's conditions, or the requested one and the static one, each
+    also without clarifications."""
     requested = requested_condition(args)
     explicit = any(getattr(args, level) is not None for level in ("decision", "clarification", "al"))
-    noisy = AnswerNoise(args.flip_rate, args.confusion_rate, parse_pairs(args.confusable, world.attributes))
     if args.grid:
-        runs = [(c, False) for c in (Condition(d, c, a) for d in POLICY_KINDS for c in POLICY_KINDS
+        return [(c, False) for c in (Condition(d, c, a) for d in POLICY_KINDS for c in POLICY_KINDS
                                      for a in POLICY_KINDS)]
-    elif human:
-        runs = [(c, noise) for noise in (False, True) for c in (Condition(), requested)]
-    elif args.protocol == "thesis" and not explicit:
+    if human:
+        return [(c, noise) for noise in (False, True) for c in (Condition(), requested)]
+    if args.protocol == "thesis" and not explicit:
         conditions = [*THESIS_CONDITIONS, *([Condition("q", "a3c", "a3c").without_clarification(),
                                               Condition("q", "q", "q").without_clarification()]
                                              if args.ablations else [])]
-        runs = [(c, False) for c in conditions]
-    else:
-        runs = list(dict.fromkeys([(requested, False), (requested.without_clarification(), False),
-                                   (Condition(), False), (Condition().without_clarification(), False)]))
-    configs = {noise: replace(config, noise=noisy if noise else AnswerNoise()) for noise in (False, True)}
-    by_run: dict[tuple[Condition, bool], dict[int, list[list[HierarchicalDialog]]]] = {run: {} for run in runs}
-    seed_results: list[dict] = []
-    started, process_started = time.monotonic(), time.process_time()
-    gave_up, progress = None, None
-    if args.bus:
-        pools = splits[seeds[0]]["pools"]
-        total = sum(configs[noise].dialogs(c) for c, noise in runs)
-        with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
-            try:
-                results, progress = run_on_services(args, settings, world, labels, pools, configs, runs, sensitive,
-                                                    lambda: bar.update(1))
-            except GaveUp as exc:  # a service stopped answering: keep and report what finished
-                gave_up, results, progress = exc, finished_testing(exc.ledger, runs), exc.ledger.progress()
-        by_run = {run: {seeds[0]: batches} for run, batches in results.items()}
-        total_ran = total if gave_up is None else sum(len(b.ended) for b in gave_up.ledger.batches)
-    else:
-        items = [(seed, c, noise) for seed in seeds for c, noise in runs]
-        shared = SeedRuns(world, features, labels, tuple(sensitive), configs,
-                          {seed: splits[seed]["pools"] for seed in seeds}, {})
-        with progress_bar(total=len(seeds), desc="pretraining (seeds)", unit="seed", file=sys.stderr) as bar:
-            pretrained = run_seeds(partial(pretrain_seed, shared), seeds, args.jobs, lambda: bar.update(1))
-        job = partial(run_seed_condition, replace(shared, pretrained=dict(zip(seeds, pretrained))))
-        with progress_bar(total=len(items), desc="runs (seed x condition)", unit="run", file=sys.stderr) as bar:
-            seed_results = run_seeds(job, items, args.jobs, lambda: bar.update(1))
-        for result in seed_results:
-            by_run[(result["condition"], result["noise"])][result["seed"]] = result["testing"]
-        total_ran = sum(configs[noise].dialogs(c) for _, c, noise in items)
-    wall_s = time.monotonic() - started
-    print(f"{'over the services' if args.bus else 'in-process'}: {total_ran} dialogs in {wall_s:.0f} s "
-          f"({time.process_time() - process_started:.0f} s of this process' CPU)", file=sys.stderr)
+        return [(c, False) for c in conditions]
+    return list(dict.fromkeys([(requested, False), (requested.without_clarification(), False),
+                               (Condition(), False), (Condition().without_clarification(), False)]))
 
+
+@dataclass
+class CliRuns:
+    """What run_cli's runs gave: each run's test batches by seed, the in-process runs' results
+    (`run_seed_condition`'s), how many dialogs ran, and over the bus its progress and whether it gave up."""
+    by_run: dict[tuple[Condition, bool], dict[int, list[list[HierarchicalDialog]]]]
+    seed_results: list[dict]
+    dialogs: int
+    gave_up: GaveUp | None = None
+    progress: list[dict] | None = None
+
+
+def run_cli_on_services(args, settings, world, labels: np.ndarray, pools: dict, configs: dict,
+                        runs: list[tuple[Condition, bool]], sensitive: list[int], seed: int) -> CliRuns:
+    """`run_on_services` with a progress bar; when it gives up, the test batches that finished."""
+    import sys
+
+    from services.progress import progress_bar
+    total = sum(configs[noise].dialogs(c) for c, noise in runs)
+    gave_up = None
+    with progress_bar(total=total, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
+        try:
+            results, progress = run_on_services(args, settings, world, labels, pools, configs, runs, sensitive,
+                                                lambda: bar.update(1))
+        except GaveUp as exc:  # a service stopped answering: keep and report what finished
+            gave_up, results, progress = exc, finished_testing(exc.ledger, runs), exc.ledger.progress()
+    by_run = {run: {seed: batches} for run, batches in results.items()}
+    ran = total if gave_up is None else sum(len(b.ended) for b in gave_up.ledger.batches)
+    return CliRuns(by_run, [], ran, gave_up, progress)
+
+
+def run_cli_in_process(args, world, features, labels: np.ndarray, splits: dict[int, dict], configs: dict,
+                       runs: list[tuple[Condition, bool]], sensitive: list[int], seeds: list[int]) -> CliRuns:
+    """Every seed's pretraining, then every (seed, condition, noise) run, in --jobs processes."""
+    import sys
+    from functools import partial
+
+    from services.progress import progress_bar
+    from services.simulator.experiments.reproduce import run_seeds
+    items = [(seed, c, noise) for seed in seeds for c, noise in runs]
+    shared = SeedRuns(world, features, labels, tuple(sensitive), configs,
+                      {seed: splits[seed]["pools"] for seed in seeds}, {})
+    with progress_bar(total=len(seeds), desc="pretraining (seeds)", unit="seed", file=sys.stderr) as bar:
+        pretrained = run_seeds(partial(pretrain_seed, shared), seeds, args.jobs, lambda: bar.update(1))
+    job = partial(run_seed_condition, replace(shared, pretrained=dict(zip(seeds, pretrained))))
+    with progress_bar(total=len(items), desc="runs (seed x condition)", unit="run", file=sys.stderr) as bar:
+        seed_results = run_seeds(job, items, args.jobs, lambda: bar.update(1))
+    by_run: dict[tuple[Condition, bool], dict[int, list[list[HierarchicalDialog]]]] = {run: {} for run in runs}
+    for result in seed_results:
+        by_run[(result["condition"], result["noise"])][result["seed"]] = result["testing"]
+    return CliRuns(by_run, seed_results, sum(configs[noise].dialogs(c) for _, c, noise in items))
+
+
+def seed_rows(by_run: dict, seeds: list[int], test_batches: int) -> tuple[list[dict], list[dict]]:
+    """`result_rows` of every seed, each row with its seed."""
     rows, per_batch = [], []
     for seed in seeds:
-        seed_rows, seed_batches = result_rows({run: b[seed] for run, b in by_run.items() if seed in b},
-                                              config.test_batches)
-        rows += [{**row, "seed": seed} for row in seed_rows]
-        per_batch += [{**row, "seed": seed} for row in seed_batches]
+        rows_of_seed, batches_of_seed = result_rows({run: b[seed] for run, b in by_run.items() if seed in b},
+                                                    test_batches)
+        rows += [{**row, "seed": seed} for row in rows_of_seed]
+        per_batch += [{**row, "seed": seed} for row in batches_of_seed]
+    return rows, per_batch
+
+
+def print_rows(rows: list[dict], args, human: bool, world_name: str) -> None:
+    from rich.console import Console
+    from rich.table import Table
     title = ("Table 7.1 analogue: static vs learned, without and with answer noise" if human else
              "Table 6.1 analogue" if args.grid else "Hierarchical policy, final test batch")
-    table = Table(title=f"{title} ({settings.world}; * = not significantly worse than the best, Welch p >= 0.05)")
+    table = Table(title=f"{title} ({world_name}; * = not significantly worse than the best, Welch p >= 0.05)")
     for column in ("seed", "decision", "clarification", "AL", *(["noise"] if human else []), "success rate",
                    "avg length", "avg return", "clar.", "label q.", "example q.", "p vs best"):
         table.add_column(column, justify="left" if column in ("decision", "clarification", "AL", "noise") else "right")
@@ -838,33 +854,47 @@ def run_cli(args) -> int:
                       f"{row['avg_dialog_length']:.2f}", f"{row['avg_return']:.1f}", f"{row['clarifications']:.2f}",
                       f"{row['label_queries']:.2f}", f"{row['example_queries']:.2f}", f"{row['p_worse_than_best']:.3f}")
     Console(width=140).print(table)
-    if gave_up is not None:
-        print(f"INCOMPLETE: gave up ({gave_up}); the table has the conditions whose test batches all finished. "
-              f"Finished:")
-        for line in gave_up.ledger.summary(lambda c: f"  D {c['decision']} / C {c['clarification']} / AL {c['al']}"
-                                                     f"{' (noise)' if c['noise'] else ''}"):
-            print(line)
-    complete_runs = {run: b for run, b in by_run.items() if b and all(len(x) == config.test_batches
-                                                                       for x in b.values())}
+
+
+def report_table_6_1(args, human: bool, done: CliRuns, config: HierarchicalExperiment, seeds: list[int], run_dir
+                     ) -> tuple[list, list[str]]:
+    """Over the runs whose test batches all finished, Table 6.1's comparison and Welch tests,
+    printed and written to the report directory; none for chapter 7's setup."""
+    import sys
+
+    from services.simulator.experiments.reproduce import comparison_markdown, report_directory, write_report
+    complete_runs = {run: b for run, b in done.by_run.items() if b and all(len(x) == config.test_batches
+                                                                            for x in b.values())}
     comparison, tests, curves = ([], [], {}) if human else table_6_1_comparison(complete_runs)
     if comparison:
         print(comparison_markdown(comparison))
         for line in tests:
             print(f"- {line}")
-        directory = report_directory(args, settings.run_dir, "hierarchical")
+        directory = report_directory(args, run_dir, "hierarchical")
         for path in write_report(directory, f"Table 6.1 ({args.protocol} protocol, {len(seeds)} seeds)", comparison,
                                  curves, tests):
             print(f"wrote {path}", file=sys.stderr)
-    if args.plots:
-        shown = {c: b[seeds[0]] for (c, n), b in by_run.items() if not n and b.get(seeds[0])}
-        if args.grid:  # the figures of the best condition and the static ones
-            best = max(shown, key=lambda c: np.mean([d.success for d in shown[c][-1]]))
-            shown = {c: shown[c] for c in dict.fromkeys([best, Condition(), Condition().without_clarification()])
-                     if c in shown}
-        for path in plot_testing(shown, args.plots):
-            print(f"wrote {path}", file=sys.stderr)
-    from dataclasses import asdict
-    document = {"experiment": "hierarchical", "protocol": args.protocol, "complete": gave_up is None,
+    return comparison, tests
+
+
+def plot_first_seed(args, by_run: dict, seed: int) -> None:
+    """`plot_testing` of the seed's runs without answer noise; of the grid, the best and the static ones."""
+    import sys
+    shown = {c: b[seed] for (c, n), b in by_run.items() if not n and b.get(seed)}
+    if args.grid:  # the figures of the best condition and the static ones
+        best = max(shown, key=lambda c: np.mean([d.success for d in shown[c][-1]]))
+        shown = {c: shown[c] for c in dict.fromkeys([best, Condition(), Condition().without_clarification()])
+                 if c in shown}
+    for path in plot_testing(shown, args.plots):
+        print(f"wrote {path}", file=sys.stderr)
+
+
+def results_document(args, settings, world, config: HierarchicalExperiment, sensitive: list[int], seeds: list[int],
+                     splits: dict[int, dict], done: CliRuns, wall_s: float, rows: list[dict], per_batch: list[dict],
+                     comparison: list, tests: list[str]) -> dict:
+    """results.json."""
+    from services.simulator.experiments.partial import partial_fields
+    document = {"experiment": "hierarchical", "protocol": args.protocol, "complete": done.gave_up is None,
                 "setup": args.setup, "world": settings.world, "seed": config.seed, "seeds": seeds, "bus": args.bus,
                 "wall_time_s": wall_s, "rows": rows, "batches": per_batch,
                 "sensitive": [world.attributes[w] for w in sensitive],
@@ -882,11 +912,60 @@ def run_cli(args) -> int:
                 "runs": [{"seed": r["seed"], "decision": r["condition"].decision,
                           "clarification": r["condition"].clarification, "al": r["condition"].al, "noise": r["noise"],
                           "reward_choice": r["reward_choice"], "learning": r["learning"], "dialogs": r["dialogs"],
-                          "wall_s": r["wall_s"], "cpu_s": r["cpu_s"]} for r in seed_results],
-                "attribute_net": {str(r["seed"]): r["attribute_net"] for r in seed_results}}
+                          "wall_s": r["wall_s"], "cpu_s": r["cpu_s"]} for r in done.seed_results],
+                "attribute_net": {str(r["seed"]): r["attribute_net"] for r in done.seed_results}}
     if args.bus:
-        document["progress"] = progress
-    if gave_up is not None:
-        document.update(partial_fields(gave_up))
+        document["progress"] = done.progress
+    if done.gave_up is not None:
+        document.update(partial_fields(done.gave_up))
+    return document
+
+
+def run_cli(args) -> int:
+    import sys
+    import time
+
     from services.simulator.experiments.partial import write_results
-    return write_results("hierarchical", document, settings.run_dir, args.bus, args.json, gave_up)
+    from services.worlds.context import world_and_features
+
+    human = args.setup == "human-study"
+    settings = cli_settings(args, human)
+    world, features = world_and_features(settings, progress=True)
+    config = protocol_config(args, human)
+    labels = attribute_matrix(world)
+    sensitive = attribute_indices(args.sensitive, world.attributes)
+    # the world is the one of --seed; each seed draws its own split, users, and learners' initialisation
+    seeds = [config.seed] if args.bus else list(range(config.seed, config.seed + max(1, args.seeds)))
+    splits = seed_splits(config, world, labels, sensitive, seeds)
+    first = splits[seeds[0]]["report"]
+    print(f"split (seed {seeds[0]}): " + "; ".join(
+        f"{split} {', '.join(first[split].get('attributes', {})) or '-'}: {first[split]['candidates']} candidates"
+        for split in ("train", "val", "test")), file=sys.stderr)
+
+    runs = cli_runs(args, human)
+    noisy = AnswerNoise(args.flip_rate, args.confusion_rate, parse_pairs(args.confusable, world.attributes))
+    configs = {noise: replace(config, noise=noisy if noise else AnswerNoise()) for noise in (False, True)}
+    started, process_started = time.monotonic(), time.process_time()
+    if args.bus:
+        done = run_cli_on_services(args, settings, world, labels, splits[seeds[0]]["pools"], configs, runs,
+                                   sensitive, seeds[0])
+    else:
+        done = run_cli_in_process(args, world, features, labels, splits, configs, runs, sensitive, seeds)
+    wall_s = time.monotonic() - started
+    print(f"{'over the services' if args.bus else 'in-process'}: {done.dialogs} dialogs in {wall_s:.0f} s "
+          f"({time.process_time() - process_started:.0f} s of this process' CPU)", file=sys.stderr)
+
+    rows, per_batch = seed_rows(done.by_run, seeds, config.test_batches)
+    print_rows(rows, args, human, settings.world)
+    if done.gave_up is not None:
+        print(f"INCOMPLETE: gave up ({done.gave_up}); the table has the conditions whose test batches all finished. "
+              f"Finished:")
+        for line in done.gave_up.ledger.summary(lambda c: f"  D {c['decision']} / C {c['clarification']} / "
+                                                          f"AL {c['al']}{' (noise)' if c['noise'] else ''}"):
+            print(line)
+    comparison, tests = report_table_6_1(args, human, done, config, seeds, settings.run_dir)
+    if args.plots:
+        plot_first_seed(args, done.by_run, seeds[0])
+    document = results_document(args, settings, world, config, sensitive, seeds, splits, done, wall_s, rows,
+                                per_batch, comparison, tests)
+    return write_results("hierarchical", document, settings.run_dir, args.bus, args.json, done.gave_up)
