@@ -665,35 +665,155 @@ def config_from_args(args) -> PolicyExperiment:
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def run_cli(args) -> int:
+def refuse(message: str) -> int:
     import sys
-    import time
+    print(f"opal experiment oal-policy: {message}", file=sys.stderr)
+    return 2
 
-    from rich.console import Console
-    from rich.table import Table
 
-    from services.progress import progress_bar
-    from services.simulator.experiments.reproduce import report_directory, run_seeds, write_report
-    from services.worlds.context import world_and_features
-
-    def refuse(message: str) -> int:
-        print(f"opal experiment oal-policy: {message}", file=sys.stderr)
-        return 2
-
+def flags_problem(args) -> str | None:
+    """What is wrong with the flags, before anything is loaded: an unknown feature or condition, or
+    for --bus one of what runs in-process only."""
     if args.ablate and args.ablate not in ("all", "guess", "query") and args.ablate not in FEATURE_NAMES:
-        return refuse(f"unknown feature {args.ablate!r}; features: {', '.join(FEATURE_NAMES)}")
+        return f"unknown feature {args.ablate!r}; features: {', '.join(FEATURE_NAMES)}"
     known = {"learned", "static", "-guess", "-query", *(f"-{name}" for name in FEATURE_NAMES)}
     unknown = [c for c in (args.conditions or "").split(",") if c and c not in known]
     if unknown:
-        return refuse(f"unknown condition(s) {', '.join(unknown)}; conditions: learned, static, -guess, -query, "
-                      f"-<feature>")
+        return f"unknown condition(s) {', '.join(unknown)}; conditions: learned, static, -guess, -query, -<feature>"
     if args.bus and (args.ablate or args.conditions or args.learner not in ("reinforce", "static")
                      or args.retrain_in_dialog or args.query_credit
                      or args.static_queries not in (None, DialogLimits.static_queries)
                      or args.protocol == "thesis" or args.select or args.learning_rate or args.rewards):
-        return refuse("--bus runs the learned (REINFORCE) and static policies of the current protocol "
-                      "(--protocol current); the thesis protocol, ablations, other learners, --retrain-in-dialog, "
-                      "--query-credit, --static-queries, --select, --learning-rate and --rewards run in-process")
+        return ("--bus runs the learned (REINFORCE) and static policies of the current protocol "
+                "(--protocol current); the thesis protocol, ablations, other learners, --retrain-in-dialog, "
+                "--query-credit, --static-queries, --select, --learning-rate and --rewards run in-process")
+    return None
+
+
+@dataclass
+class CliRuns:
+    """What run_cli's runs gave: the table's rows; in-process, each condition's results by seed
+    (`phases`) and their reported test outcomes, or with --select the grid's rows; over the bus,
+    the progress and whether it gave up."""
+    rows: list[dict]
+    phases: dict[str, list[dict]] = field(default_factory=dict)
+    reported_rows: dict[str, list[list]] = field(default_factory=dict)
+    selection: list[dict] | None = None
+    gave_up: GaveUp | None = None
+    progress: list[dict] | None = None
+
+
+def run_cli_on_services(args, settings: Settings, world, config: PolicyExperiment, seeds: list[int], stamp: str
+                        ) -> CliRuns:
+    """`run_on_services`; when it gives up, the rows of the test batches that finished."""
+    try:
+        rows, progress = run_on_services(args, settings, world, config, seeds, stamp)
+    except GaveUp as exc:  # a service stopped answering: keep and report what finished
+        return CliRuns(finished_rows(exc.ledger), gave_up=exc, progress=exc.ledger.progress())
+    return CliRuns(rows, progress=progress)
+
+
+def run_cli_in_process(args, settings: Settings, config: PolicyExperiment, seeds: list[int]) -> CliRuns:
+    """Every (condition, seed) in --jobs processes: the conditions asked for, or with --select the
+    grid of learning rates and rewards, tested on policy_val."""
+    import sys
+
+    from services.progress import progress_bar
+    from services.simulator.experiments.reproduce import run_seeds
+    learner = args.learner if args.learner != "static" else "reinforce"
+    if args.select:
+        rates = args.grid_rates or SELECT_LEARNING_RATES
+        grid = [f"grid:{rate}:{','.join(map(str, rewards))}" for rate in rates
+                for rewards in args.grid_rewards or SELECT_REWARDS]
+        conditions, job = grid, ConditionJob(settings, config, learner, test_side="policy-val")
+    else:
+        conditions = ["static"] if args.learner == "static" else \
+            args.conditions.split(",") if args.conditions else conditions_for(args.ablate)
+        job = ConditionJob(settings, config, learner)
+    items = [(condition, seed) for condition in conditions for seed in seeds]
+    print(f"{args.protocol} protocol: {len(conditions)} conditions x {len(seeds)} seed(s) in {args.jobs} "
+          f"process(es), batches {[b for _, b in config.phases]} of {config.batch_size} dialogs, "
+          f"{settings.world} world", file=sys.stderr)
+    with progress_bar(total=len(items), desc="condition x seed", unit="run", file=sys.stderr) as bar:
+        results = run_seeds(job, items, args.jobs, lambda: bar.update(1))
+    if args.select:
+        return CliRuns([], selection=selection_rows(conditions, results, seeds, config.batch_size))
+    phases: dict[str, list[dict]] = {}
+    for (condition, _), result in zip(items, results):
+        phases.setdefault(condition, []).append(result)
+    reported_rows = reported(phases, config)
+    return CliRuns(table_rows(reported_rows), phases, reported_rows)
+
+
+def selection_table(selection: list[dict], world_name: str):
+    from rich.table import Table
+    table = Table(title=f"Choosing the learning rate and rewards on policy_val (final val batch), {world_name}")
+    for column in ("learning rate", "rewards", "val success (mean [95% CI])", "val dialog length", "chosen"):
+        table.add_column(column, justify="right")
+    for row in selection:
+        low, high = row["val_success"]["ci95"]
+        table.add_row(f"{row['learning_rate']:g}", ",".join(f"{v:g}" for v in row["rewards"]),
+                      f"{row['val_success']['mean']:.3f} [{low:.3f}, {high:.3f}]",
+                      f"{row['val_dialog_length']['mean']:.2f}", "*" if row["chosen"] else "")
+    return table
+
+
+def rows_table(rows: list[dict], config: PolicyExperiment, world_name: str, bus: bool):
+    from rich.table import Table
+    batches = "final batch" if config.report_final_batch else "all batches"
+    table = Table(title=f"Learned OAL policy vs static, test phase ({batches}; Table 5.1 analogue), "
+                        f"{world_name}{', over the services' if bus else ''}")
+    for column in ("policy", "success rate", "95% CI", "seeds: mean ± t95", "avg dialog length", "dialogs",
+                   "p vs static (Welch)"):
+        table.add_column(column, justify="left" if column == "policy" else "right")
+    for row in rows:
+        low, high = row["success_ci95"]
+        by_seed = row["success_by_seed"]
+        spread = "" if len(by_seed) < 2 else \
+            f"{np.mean(by_seed):.3f} ± {stats.t.ppf(0.975, len(by_seed) - 1) * stats.sem(by_seed):.3f}"
+        table.add_row(row["policy"], f"{row['success_rate']:.3f}", f"{low:.3f}-{high:.3f}", spread,
+                      f"{row['avg_dialog_length']:.2f}", str(row["dialogs"]),
+                      "" if row["p_vs_static"] is None else f"{row['p_vs_static']:.4f}")
+    return table
+
+
+def add_report(document: dict, args, settings: Settings, config: PolicyExperiment, seeds: list[int],
+               done: CliRuns) -> None:
+    """Into results.json, Tables 5.1 and 5.2's cells, the curves, the Welch tests and the policies'
+    weights; the report written, and the tests printed."""
+    from services.simulator.experiments.reproduce import report_directory, write_report
+    phases = done.phases
+    p_values, tests = welch_lines(done.rows)
+    cells = comparisons(done.reported_rows)
+    curves = per_batch(phases, "testing", config.batch_size, config.rewards)
+    test_returns = curves.pop("return")  # in the JSON, not among the plots
+    document.update(comparison=[dataclasses.asdict(c) for c in cells], curves=curves,
+                    training_curves=per_batch(phases, "training", config.batch_size, config.rewards),
+                    test_returns=test_returns,
+                    learned_dialog_length={c: phase_lengths(seeds_, config.batch_size)
+                                           for c, seeds_ in phases.items() if c != "static"},
+                    welch_p_vs_static=p_values,
+                    policy_weights={c: [seed.get("weights", {}) for seed in seeds_] for c, seeds_ in phases.items()
+                                    if c != "static"})
+    directory = report_directory(args, settings.run_dir, "oal-policy")
+    document["report"] = [str(path) for path in write_report(
+        directory, f"Chapter 5 ({args.protocol} protocol, {settings.world}, seeds {seeds[0]}-{seeds[-1]})",
+        cells, curves, tests)]
+    for line in tests:
+        print(line)
+    print(f"report: {', '.join(document['report'])}")
+
+
+def run_cli(args) -> int:
+    import time
+
+    from rich.console import Console
+
+    from services.worlds.context import world_and_features
+
+    problem = flags_problem(args)
+    if problem:
+        return refuse(problem)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     if args.bus:
         from services.runtime.deployment import experiment_settings
@@ -706,101 +826,35 @@ def run_cli(args) -> int:
         return refuse("--select needs a policy-val split: the thesis protocol has one (val_objects)")
     seeds = list(range(args.seed, args.seed + args.seeds))
     started = time.monotonic()
-    gave_up: GaveUp | None = None
-    phases: dict[str, list[dict]] = {}
-    selection = None
     if args.bus:
-        try:
-            rows, progress = run_on_services(args, settings, world, config, seeds, stamp)
-        except GaveUp as exc:  # a service stopped answering: keep and report what finished
-            gave_up, rows, progress = exc, finished_rows(exc.ledger), exc.ledger.progress()
+        done = run_cli_on_services(args, settings, world, config, seeds, stamp)
     else:
-        learner = args.learner if args.learner != "static" else "reinforce"
-        if args.select:
-            rates = args.grid_rates or SELECT_LEARNING_RATES
-            grid = [f"grid:{rate}:{','.join(map(str, rewards))}" for rate in rates
-                    for rewards in args.grid_rewards or SELECT_REWARDS]
-            conditions, job = grid, ConditionJob(settings, config, learner, test_side="policy-val")
-        else:
-            conditions = ["static"] if args.learner == "static" else \
-                args.conditions.split(",") if args.conditions else conditions_for(args.ablate)
-            job = ConditionJob(settings, config, learner)
-        items = [(condition, seed) for condition in conditions for seed in seeds]
-        print(f"{args.protocol} protocol: {len(conditions)} conditions x {len(seeds)} seed(s) in {args.jobs} "
-              f"process(es), batches {[b for _, b in config.phases]} of {config.batch_size} dialogs, "
-              f"{settings.world} world", file=sys.stderr)
-        with progress_bar(total=len(items), desc="condition x seed", unit="run", file=sys.stderr) as bar:
-            results = run_seeds(job, items, args.jobs, lambda: bar.update(1))
-        if args.select:
-            selection = selection_rows(conditions, results, seeds, config.batch_size)
-            rows = []
-        else:
-            for (condition, _), result in zip(items, results):
-                phases.setdefault(condition, []).append(result)
-            reported_rows = reported(phases, config)
-            rows = table_rows(reported_rows)
+        done = run_cli_in_process(args, settings, config, seeds)
     wall_s = time.monotonic() - started
-    if selection is not None:
-        table = Table(title=f"Choosing the learning rate and rewards on policy_val (final val batch), {settings.world}")
-        for column in ("learning rate", "rewards", "val success (mean [95% CI])", "val dialog length", "chosen"):
-            table.add_column(column, justify="right")
-        for row in selection:
-            low, high = row["val_success"]["ci95"]
-            table.add_row(f"{row['learning_rate']:g}", ",".join(f"{v:g}" for v in row["rewards"]),
-                          f"{row['val_success']['mean']:.3f} [{low:.3f}, {high:.3f}]",
-                          f"{row['val_dialog_length']['mean']:.2f}", "*" if row["chosen"] else "")
+    if done.selection is not None:
+        table = selection_table(done.selection, settings.world)
     else:
-        batches = "final batch" if config.report_final_batch else "all batches"
-        table = Table(title=f"Learned OAL policy vs static, test phase ({batches}; Table 5.1 analogue), "
-                            f"{settings.world}{', over the services' if args.bus else ''}")
-        for column in ("policy", "success rate", "95% CI", "seeds: mean ± t95", "avg dialog length", "dialogs",
-                       "p vs static (Welch)"):
-            table.add_column(column, justify="left" if column == "policy" else "right")
-        for row in rows:
-            low, high = row["success_ci95"]
-            by_seed = row["success_by_seed"]
-            spread = "" if len(by_seed) < 2 else \
-                f"{np.mean(by_seed):.3f} ± {stats.t.ppf(0.975, len(by_seed) - 1) * stats.sem(by_seed):.3f}"
-            table.add_row(row["policy"], f"{row['success_rate']:.3f}", f"{low:.3f}-{high:.3f}", spread,
-                          f"{row['avg_dialog_length']:.2f}", str(row["dialogs"]),
-                          "" if row["p_vs_static"] is None else f"{row['p_vs_static']:.4f}")
+        table = rows_table(done.rows, config, settings.world, args.bus)
     Console(width=120).print(table)
     print(f"thesis: learned 0.44 success / 12.95 turns, static 0.29 / 16; wall time {wall_s:.0f} s")
+    gave_up = done.gave_up
     if gave_up is not None:
         print(f"INCOMPLETE: gave up ({gave_up}); the table has the test batches that finished. Finished:")
         for line in gave_up.ledger.summary(lambda labels: f"  {labels['policy']} seed {labels['seed']}"):
             print(line)
-    document = {"experiment": "oal-policy", "protocol": args.protocol, "complete": gave_up is None, "rows": rows,
-                "seeds": seeds, "world": settings.world, "learner": args.learner, "bus": args.bus,
+    document = {"experiment": "oal-policy", "protocol": args.protocol, "complete": gave_up is None,
+                "rows": done.rows, "seeds": seeds, "world": settings.world, "learner": args.learner, "bus": args.bus,
                 "wall_time_s": wall_s, "config": dataclasses.asdict(config),
                 "hyperparameters": {"learning_rate": config.learning_rate,
                                     "rewards": dataclasses.asdict(config.rewards),
                                     "chosen_on": "policy_val (--select; docs/chapter5.md)" if args.protocol == "thesis"
                                     and not (args.learning_rate or args.rewards) else "given"}}
-    if selection is not None:
-        document["selection"] = selection
-    if phases:
-        p_values, tests = welch_lines(rows)
-        cells = comparisons(reported_rows)
-        curves = per_batch(phases, "testing", config.batch_size, config.rewards)
-        test_returns = curves.pop("return")  # in the JSON, not among the plots
-        document.update(comparison=[dataclasses.asdict(c) for c in cells], curves=curves,
-                        training_curves=per_batch(phases, "training", config.batch_size, config.rewards),
-                        test_returns=test_returns,
-                        learned_dialog_length={c: phase_lengths(seeds_, config.batch_size)
-                                               for c, seeds_ in phases.items() if c != "static"},
-                        welch_p_vs_static=p_values,
-                        policy_weights={c: [seed.get("weights", {}) for seed in seeds_] for c, seeds_ in phases.items()
-                                        if c != "static"})
-        directory = report_directory(args, settings.run_dir, "oal-policy")
-        document["report"] = [str(path) for path in write_report(
-            directory, f"Chapter 5 ({args.protocol} protocol, {settings.world}, seeds {seeds[0]}-{seeds[-1]})",
-            cells, curves, tests)]
-        for line in tests:
-            print(line)
-        print(f"report: {', '.join(document['report'])}")
+    if done.selection is not None:
+        document["selection"] = done.selection
+    if done.phases:
+        add_report(document, args, settings, config, seeds, done)
     if args.bus:
-        document["progress"] = progress
+        document["progress"] = done.progress
     if gave_up is not None:
         document.update(partial_fields(gave_up))
     return write_results("oal-policy", document, settings.run_dir, args.bus, args.json, gave_up)
