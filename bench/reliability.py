@@ -411,11 +411,8 @@ def error_counters(bus, ns: str) -> dict[str, dict]:
                 "instance": i["instance"]} for s, i in instances(bus, ns).items()}
 
 
-def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args, bus_as) -> dict:
-    """bus_as(identity): a bus of that identity. Each key's junk comes from the identity the
-    deployment's access-control list lets publish there (anyone else is refused by the router)."""
-    keys = malformed_keys(ns)
-    publishers = {key: bus_as(next(i for i in IDENTITIES if allowed(i, "publish", ns, key, ns))) for key in keys}
+def malformed_payloads_per_key(keys: dict[str, tuple[str, list[str]]], per_key: int) -> dict[str, list[bytes]]:
+    """`per_key` malformed payloads for each key, none of which decodes as the key's kind."""
     samples = sample_messages()
     rng = np.random.default_rng(1234)
     progress(f"  generating {per_key} malformed payloads for each of {len(keys)} keys")
@@ -423,23 +420,14 @@ def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args, bus_a
     accepted = {key: sum(accepted_as(kind, p) for p in payloads[key]) for key, (kind, _) in keys.items()}
     if any(accepted.values()):
         raise RuntimeError(f"bench bug: some malformed payloads decode as the right type: {accepted}")
+    return payloads
 
-    before = error_counters(bus, ns)
-    restarts_before = {s: c.get("restarts", 0) for s, c in registry_children(ns).items()}
-    received: list[bytes] = []
-    undeclare = bus.subscribe(f"opal/{ns}/errors", lambda key, payload: received.append(payload))
-    time.sleep(0.5)  # the subscription reaches the router
-    progress(f"  publishing {per_key * len(keys)} malformed messages (BLOCK congestion control)")
-    t0 = time.monotonic()
-    for index in range(per_key):  # interleaved over the keys, as a noisy bus would
-        for key in keys:
-            publishers[key].publish(key, payloads[key][index], reliable=True)
-    publish_s = time.monotonic() - t0
-    progress(f"  published in {publish_s:.1f}s; waiting until the error counters stop increasing")
-    expected = per_key * sum(len(services) for _, services in keys.values())
+
+def wait_until_settled(bus, ns: str, received: list[bytes], drain_timeout: float) -> None:
+    """Until the services' error counters and the BusErrors received stop increasing, their inboxes
+    empty, for 3 s (or `drain_timeout`)."""
     stable_since, last = None, None
-    deadline = time.monotonic() + args.drain_timeout
-    counters = before
+    deadline = time.monotonic() + drain_timeout
     while time.monotonic() < deadline:
         time.sleep(0.5)
         counters = error_counters(bus, ns)
@@ -453,13 +441,10 @@ def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args, bus_a
         else:
             stable_since = None
         last = snapshot
-    drain_s = time.monotonic() - t0
-    undeclare()
 
-    after = error_counters(bus, ns)
-    restarts_after = {s: c.get("restarts", 0) for s, c in registry_children(ns).items()}
-    crashed = sorted(s for s in SERVICES if s not in after or s not in before or after[s]["pid"] != before[s]["pid"]
-                     or restarts_after.get(s, 0) != restarts_before.get(s, 0))
+
+def bus_errors_by_service_and_key(received: list[bytes], keys) -> tuple[Counter, Counter, int]:
+    """The BusErrors received about the malformed keys, per service and per key; and how many other messages."""
     per_service: Counter = Counter()
     per_key_errors: Counter = Counter()
     other = 0
@@ -474,10 +459,11 @@ def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args, bus_a
             per_key_errors[error.source_key] += 1
         else:
             other += 1
-    expected_per_service: Counter = Counter()
-    for _, services in keys.values():
-        for service in services:
-            expected_per_service[service] += per_key
+    return per_service, per_key_errors, other
+
+
+def error_counter_deltas(before: dict, after: dict) -> dict[str, int | None]:
+    """Each service's health error counter's growth (a restarted one's: since its start; None: not live)."""
     counter_delta = {}
     for service in SERVICES:
         if service in after and service in before and after[service]["instance"] == before[service]["instance"]:
@@ -486,15 +472,55 @@ def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args, bus_a
             counter_delta[service] = after[service]["errors"]  # restarted: counts since its start
         else:
             counter_delta[service] = None
+    return counter_delta
 
+
+def dialog_after_flood(client, user, plans) -> dict:
     progress("  a normal dialog after the flood")
     from services.simulator.experiments.oal_rounds import run_dialog
     try:
         outcome = run_dialog(client, user, AGENT, plans[0], "after-malformed", training=True,
                              turn_timeout=10.0, retries=3)
-        dialog_after = {"completed": True, "turns": outcome.state.turn + 1, "questions": len(outcome.state.asked)}
+        return {"completed": True, "turns": outcome.state.turn + 1, "questions": len(outcome.state.asked)}
     except Exception as exc:
-        dialog_after = {"completed": False, "error": f"{type(exc).__name__}: {exc}"}
+        return {"completed": False, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def malformed_phase(bus, ns: str, per_key: int, client, user, plans, args, bus_as) -> dict:
+    """bus_as(identity): a bus of that identity. Each key's junk comes from the identity the
+    deployment's access-control list lets publish there (anyone else is refused by the router)."""
+    keys = malformed_keys(ns)
+    publishers = {key: bus_as(next(i for i in IDENTITIES if allowed(i, "publish", ns, key, ns))) for key in keys}
+    payloads = malformed_payloads_per_key(keys, per_key)
+
+    before = error_counters(bus, ns)
+    restarts_before = {s: c.get("restarts", 0) for s, c in registry_children(ns).items()}
+    received: list[bytes] = []
+    undeclare = bus.subscribe(f"opal/{ns}/errors", lambda key, payload: received.append(payload))
+    time.sleep(0.5)  # the subscription reaches the router
+    progress(f"  publishing {per_key * len(keys)} malformed messages (BLOCK congestion control)")
+    t0 = time.monotonic()
+    for index in range(per_key):  # interleaved over the keys, as a noisy bus would
+        for key in keys:
+            publishers[key].publish(key, payloads[key][index], reliable=True)
+    publish_s = time.monotonic() - t0
+    progress(f"  published in {publish_s:.1f}s; waiting until the error counters stop increasing")
+    expected = per_key * sum(len(services) for _, services in keys.values())
+    wait_until_settled(bus, ns, received, args.drain_timeout)
+    drain_s = time.monotonic() - t0
+    undeclare()
+
+    after = error_counters(bus, ns)
+    restarts_after = {s: c.get("restarts", 0) for s, c in registry_children(ns).items()}
+    crashed = sorted(s for s in SERVICES if s not in after or s not in before or after[s]["pid"] != before[s]["pid"]
+                     or restarts_after.get(s, 0) != restarts_before.get(s, 0))
+    per_service, per_key_errors, other = bus_errors_by_service_and_key(received, keys)
+    expected_per_service: Counter = Counter()
+    for _, services in keys.values():
+        for service in services:
+            expected_per_service[service] += per_key
+    counter_delta = error_counter_deltas(before, after)
+    dialog_after = dialog_after_flood(client, user, plans)
     return {"per_key": per_key, "keys": len(keys), "published": per_key * len(keys),
             "publish_s": round(publish_s, 2), "settle_s": round(drain_s, 2), "crashes": len(crashed),
             "crashed": crashed, "bus_errors_received": sum(per_service.values()), "bus_errors_expected": expected,
@@ -559,11 +585,7 @@ def print_table(summary: dict, args) -> None:
     print(f"total {summary['elapsed_s']:.0f} s")
 
 
-class _PhaseTwoOnly(Exception):
-    """--only-recorder: leaves the phases' block once the recorder phase is done."""
-
-
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dialogs", type=int, default=8, help="dialogs completed at least per killed service (8)")
     parser.add_argument("--threads", type=int, default=3, help="concurrent simulated users (3)")
@@ -579,9 +601,93 @@ def main() -> None:
     parser.add_argument("--no-recorder-backup", action="store_true",
                         help="run without the recorder-backup service (the figure before it)")
     args = parser.parse_args()
+    args.warmup_s, args.after_s, args.drain_timeout = 1.5, 1.5, 180.0
+    return args
+
+
+def kill_summary(kills: dict[str, dict], ids: set[str]) -> dict[str, dict]:
+    """Phase 1's row per killed service, `ids` the label ids stored."""
+    rows = {}
+    for service, row in kills.items():
+        want_ids = {label.label_id for label in expected_labels(row["outcomes"])}
+        hit = Counter()  # dialogs that lost some / all of their labels
+        for outcome in row["outcomes"]:
+            mine = {label.label_id for label in expected_labels([outcome])}
+            if mine - ids:
+                hit["some"] += 1
+                hit["all"] += not (mine & ids)
+        rows[service] = {
+            "restart_s": round(row["restart_s"], 3), "dialogs_failed": row["dialogs_failed"],
+            "labels_lost": len(want_ids - ids), "labels_expected": len(want_ids), "dialogs": row["dialogs"],
+            "dialogs_with_lost_labels": hit["some"], "dialogs_with_all_labels_lost": hit["all"],
+            "token_gone_s": round(row["token_gone_s"], 3), "old_pid": row["old_pid"],
+            "new_pid": row["new_pid"], "failures": row["failures"]}
+    return rows
+
+
+def kill_phases(running, services: tuple[str, ...], user, plans, args) -> tuple[dict[str, dict], int]:
+    """Phase 1: kill -9 each service during dialogs, then wait for the trainer to store the labels;
+    the rows of `kill_summary` and how many labels were stored."""
+    bus, ns = running.bus, running.settings.ns
+    kills = {}
+    for service in KILL_ORDER:
+        progress(f"1. kill {service}")
+        wait_live(bus, ns, services, timeout=120, supervisor_pid=running.supervisor)
+        kills[service] = kill_phase(bus, ns, service, running.client, user, plans, args)
+    all_outcomes = [o for row in kills.values() for o in row["outcomes"]]
+    expected = expected_labels(all_outcomes)
+    progress(f"waiting for the trainer to store the {len(expected)} expected labels")
+
+    def trainer_idle() -> bool:
+        trainer = instances(bus, ns).get("trainer")
+        return trainer is not None and trainer["health"].get("inbox", 1) == 0
+    ids = poll_labels(running.settings.run_dir / "labels.sqlite", expected, timeout=60, trainer_idle=trainer_idle)
+    return kill_summary(kills, ids), len(ids)
+
+
+def run_phases(settings: Settings, services: tuple[str, ...], world, args, summary: dict):
+    """The phases in a deployment of `services` (--only-recorder: phase 2 alone), their figures
+    into `summary`; the recorder phase's result, counted once the deployment is stopped."""
+    from services.runtime.zenoh_bus import ZenohBus
+    from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs
+    from services.simulator.users import SimulatedUser
+    with deployment(settings, services) as running, contextlib.ExitStack() as opened:
+        supervisor, bus, client = running.supervisor, running.bus, running.client
+        buses = {"simulator": bus}
+
+        def bus_as(identity: str) -> ZenohBus:  # the deployment's credentials of that identity
+            if identity not in buses:
+                buses[identity] = opened.enter_context(ZenohBus(endpoint=settings.endpoint, identity=identity))
+            return buses[identity]
+        if args.only_recorder:
+            time.sleep(1.0)
+            return recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0)
+        user = SimulatedUser(world)
+        plans = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=200))
+
+        # 1. kill -9 each service during dialogs
+        summary["kill"], summary["labels_stored"] = kill_phases(running, services, user, plans, args)
+
+        # 2. the recorder, killed while messages flow
+        progress("2. recorder killed while publishing")
+        wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
+        time.sleep(1.0)
+        recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0,
+                                               probe_bus=bus_as("bench"))
+
+        # 3. malformed messages
+        progress("3. malformed messages")
+        wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
+        time.sleep(1.0)
+        summary["malformed"] = malformed_phase(bus, settings.ns, args.malformed, client, user, plans, args, bus_as)
+        summary["restarts"] = {s: c.get("restarts", 0) for s, c in registry_children(settings.ns).items()}
+        return recorder_phase_result
+
+
+def main() -> None:
+    args = parse_args()
     services = tuple(s for s in (("recorder", "recorder-backup") if args.only_recorder else SERVICES)
                      if not (args.no_recorder_backup and s == "recorder-backup"))
-    args.warmup_s, args.after_s, args.drain_timeout = 1.5, 1.5, 180.0
 
     started = time.monotonic()
     tmp = Path(tempfile.mkdtemp(prefix="opal-reliability-")) if args.keep is None else args.keep
@@ -593,74 +699,8 @@ def main() -> None:
     from services.worlds.context import world_and_features
     world, _ = world_and_features(settings, progress=True)
     summary: dict = {}
-    recorder_phase_result = None
     progress("waiting for every service to be live")
-    try:
-        from services.runtime.zenoh_bus import ZenohBus
-        from services.simulator.experiments.oal_rounds import RoundsConfig, plan_dialogs
-        from services.simulator.users import SimulatedUser
-        with deployment(settings, services) as running, contextlib.ExitStack() as opened:
-            supervisor, bus, client = running.supervisor, running.bus, running.client
-            buses = {"simulator": bus}
-
-            def bus_as(identity: str) -> ZenohBus:  # the deployment's credentials of that identity
-                if identity not in buses:
-                    buses[identity] = opened.enter_context(ZenohBus(endpoint=settings.endpoint, identity=identity))
-                return buses[identity]
-            if args.only_recorder:
-                time.sleep(1.0)
-                recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0,
-                                                       tail_s=2.0)
-                raise _PhaseTwoOnly
-            user = SimulatedUser(world)
-            plans = plan_dialogs(world, RoundsConfig(rounds=1, dialogs_per_round=200))
-
-            # 1. kill -9 each service during dialogs
-            kills = {}
-            for service in KILL_ORDER:
-                progress(f"1. kill {service}")
-                wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
-                kills[service] = kill_phase(bus, settings.ns, service, client, user, plans, args)
-            all_outcomes = [o for row in kills.values() for o in row["outcomes"]]
-            expected = expected_labels(all_outcomes)
-            progress(f"waiting for the trainer to store the {len(expected)} expected labels")
-            def trainer_idle() -> bool:
-                trainer = instances(bus, settings.ns).get("trainer")
-                return trainer is not None and trainer["health"].get("inbox", 1) == 0
-            ids = poll_labels(settings.run_dir / "labels.sqlite", expected, timeout=60,
-                                        trainer_idle=trainer_idle)
-            summary["kill"] = {}
-            for service, row in kills.items():
-                want_ids = {label.label_id for label in expected_labels(row["outcomes"])}
-                hit = Counter()  # dialogs that lost some / all of their labels
-                for outcome in row["outcomes"]:
-                    mine = {label.label_id for label in expected_labels([outcome])}
-                    if mine - ids:
-                        hit["some"] += 1
-                        hit["all"] += not (mine & ids)
-                summary["kill"][service] = {
-                    "restart_s": round(row["restart_s"], 3), "dialogs_failed": row["dialogs_failed"],
-                    "labels_lost": len(want_ids - ids), "labels_expected": len(want_ids), "dialogs": row["dialogs"],
-                    "dialogs_with_lost_labels": hit["some"], "dialogs_with_all_labels_lost": hit["all"],
-                    "token_gone_s": round(row["token_gone_s"], 3), "old_pid": row["old_pid"],
-                    "new_pid": row["new_pid"], "failures": row["failures"]}
-            summary["labels_stored"] = len(ids)
-
-            # 2. the recorder, killed while messages flow
-            progress("2. recorder killed while publishing")
-            wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
-            time.sleep(1.0)
-            recorder_phase_result = recorder_phase(bus, settings.ns, args.recorder_rate, kill_after_s=2.0, tail_s=2.0,
-                                                   probe_bus=bus_as("bench"))
-
-            # 3. malformed messages
-            progress("3. malformed messages")
-            wait_live(bus, settings.ns, services, timeout=120, supervisor_pid=supervisor)
-            time.sleep(1.0)
-            summary["malformed"] = malformed_phase(bus, settings.ns, args.malformed, client, user, plans, args, bus_as)
-            summary["restarts"] = {s: c.get("restarts", 0) for s, c in registry_children(settings.ns).items()}
-    except _PhaseTwoOnly:
-        pass
+    recorder_phase_result = run_phases(settings, services, world, args, summary)
     try:
         if recorder_phase_result is not None:
             progress("counting the probe messages in the MCAP files")
