@@ -1022,101 +1022,136 @@ def web_floods(root: Path, ns: str, args) -> dict:
     figures: dict = {}
     try:
         web = Web(dep)
-        # idle connections: opened, nothing sent
-        idle = []
-        for _ in range(args.idle_connections):
-            with contextlib.suppress(OSError):
-                idle.append(socket.create_connection(("127.0.0.1", web.port), timeout=5))
-        time.sleep(args.idle_wait_s)
-        held = 0
-        for s in idle:
-            s.setblocking(False)
-            try:
-                held += s.recv(1) != b""  # b"": closed by the server
-            except BlockingIOError:
-                held += 1
-            except OSError:
-                pass
-            s.close()
-        figures["idle"] = {"opened": len(idle), "held_after_s": args.idle_wait_s, "held": held}
-        # a chunked body of ~1 MB
-        cookie, page = walk_to_describe(web.port)
-        chunk = b"text=" + b"a" * (1024 * 1024) + b"&csrf=" + (page["csrf"] or "").encode()
-        body = b"".join(f"{len(chunk[i:i + 65536]):x}\r\n".encode() + chunk[i:i + 65536] + b"\r\n"
-                        for i in range(0, len(chunk), 65536)) + b"0\r\n\r\n"
-        status, _, _ = http(web.port, "POST", "/answer", {"Cookie": cookie, "Transfer-Encoding": "chunked",
-                                                          "Content-Type": "application/x-www-form-urlencoded"}, body)
-        # 400: the form was read whole, then its text refused as too long; 413: refused unread
-        figures["chunked"] = {"bytes": len(chunk), "status": status, "refused": status == 413}
-        # Host header
+        figures["idle"] = idle_connections(web.port, args.idle_connections, args.idle_wait_s)
+        figures["chunked"] = chunked_body(web.port)
         status, _, _ = http(web.port, "GET", "/healthz", {"Host": "evil.example"})
         figures["host_header"] = {"status": status, "refused": status in (400, 421)}
-        # injections through a description: ESC/BEL to the terminal, a formula to the CSV
-        cookie, page = walk_to_describe(web.port)
-        hostile = '=HYPERLINK("http://evil.example","red")\x1b]0;owned\x07\x1b[2J red mug'
-        status, _, _ = post_form(web.port, "/answer", cookie, {"csrf": page["csrf"], "text": hostile})
+        posted_status = post_hostile_description(web.port)
         time.sleep(3.0)
-        # a label whose predicate is TeX
-        bus = dep.join()
-        label = Label(label_id="adv/tex/0", agent=AGENT, predicate="$\\frac{$", object_id=1, value=True,
-                      session="adv-tex", turn=1)
-        bus.publish(label.key(ns), encode(label, source="simulator/adversary"))
-        time.sleep(3.0)
-        plot = http(web.port, "GET", f"/admin/plot.png?token={web.token}")[0]
-        plot_cookie = http(web.port, "GET", f"/admin?token={web.token}")[1]
-        figures["plot"] = {"status": plot, "admin": bool(plot_cookie)}
+        figures["plot"] = plot_of_a_tex_label(dep, web)
         # the guess page with a stopped trainer: walk a dialog to its guess and answer it
         figures["guess_stopped_trainer"] = guess_with_stopped_trainer(dep, web)
         web.stop()
         time.sleep(2.0)  # the recorder flushes
-        dialogs = opal("replay", "dialogs", str(dep.run_dir), timeout=120)
-        out = dialogs.stdout
-        export = root / "export"
-        opal("study", "export", str(dep.run_dir), "--out", str(export), timeout=120)
-        csv_cells = []
-        for path in export.glob("*.csv"):
-            import csv
-            with open(path, newline="") as f:
-                csv_cells += [cell for row in csv.reader(f) for cell in row]
-        figures["terminal"] = {"posted_status": status, "esc_in_replay_dialogs": b"\x1b" in out,
-                               "bel_in_replay_dialogs": b"\x07" in out, "description_found": b"red mug" in out}
-        figures["csv"] = {"files": sorted(p.name for p in export.glob("*.csv")),
-                          "hyperlink_cells": sum(1 for c in csv_cells if "HYPERLINK" in c),
-                          "formula_cells": sum(1 for c in csv_cells if c[:1] in ("=", "+", "-", "@") and len(c) > 1
-                                               and not c.lstrip("-+").replace(".", "", 1).isdigit())}
+        figures["terminal"], figures["csv"] = replayed_and_exported(root, dep, posted_status)
         # the session flood last (a full gateway answers every new visitor "busy"), on a gateway of its own
         # whose cap (half the flood) the flood must meet
         web = Web(dep, "--max-sessions", str(args.gets // 2))
-        pid = web.process.pid
-        rss0, sessions0 = rss_mb(pid), web.sessions()
-        t0 = time.monotonic()
-        cookies, statuses = set(), Counter()
-        for _ in range(args.gets):
-            status, headers, _ = http(web.port, "GET", "/")
-            statuses[status] += 1
-            cookies.add(cookie_of(headers))
-        rate = args.gets / (time.monotonic() - t0)
-        figures["flood"] = {"gets": args.gets, "new_sessions_per_s": round(rate, 1), "cookies": len(cookies),
-                            "statuses": dict(statuses), "sessions_before": sessions0, "sessions_after": web.sessions(),
-                            "rss_growth_mb": round((rss_mb(pid) or 0) - (rss0 or 0), 1)}
+        figures["flood"] = session_flood(web, args.gets)
         web.stop()
-        # 0.0.0.0 warns?
-        wide = Web(dep, host="0.0.0.0")
-        time.sleep(1.0)
-        said = wide.stderr.decode(errors="replace")
-        wide.stop()
-        figures["bind_all"] = {"warned": "warn" in said.lower() or "network" in said.lower(), "said": said[-200:]}
-        f = figures
-        figures["ok"] = (f["flood"]["sessions_after"] is not None and f["flood"]["sessions_after"] < args.gets
-                         and f["idle"]["held"] == 0 and f["chunked"]["refused"] and f["host_header"]["refused"]
-                         and not f["terminal"]["esc_in_replay_dialogs"] and not f["terminal"]["bel_in_replay_dialogs"]
-                         and f["csv"]["formula_cells"] == 0 and f["plot"]["status"] == 200 and f["bind_all"]["warned"]
-                         and f["guess_stopped_trainer"].get("ok", False))
+        figures["bind_all"] = bind_all_warning(dep)
+        figures["ok"] = web_ok(figures, args.gets)
         return figures
     finally:
         if web is not None:
             web.stop()
         dep.stop()
+
+
+def idle_connections(port: int, count: int, wait_s: float) -> dict:
+    """Connections opened with nothing sent: how many the gateway still holds after `wait_s`."""
+    idle = []
+    for _ in range(count):
+        with contextlib.suppress(OSError):
+            idle.append(socket.create_connection(("127.0.0.1", port), timeout=5))
+    time.sleep(wait_s)
+    held = 0
+    for s in idle:
+        s.setblocking(False)
+        try:
+            held += s.recv(1) != b""  # b"": closed by the server
+        except BlockingIOError:
+            held += 1
+        except OSError:
+            pass
+        s.close()
+    return {"opened": len(idle), "held_after_s": wait_s, "held": held}
+
+
+def chunked_body(port: int) -> dict:
+    """A chunked body of ~1 MB, answered to the describe page."""
+    cookie, page = walk_to_describe(port)
+    chunk = b"text=" + b"a" * (1024 * 1024) + b"&csrf=" + (page["csrf"] or "").encode()
+    body = b"".join(f"{len(chunk[i:i + 65536]):x}\r\n".encode() + chunk[i:i + 65536] + b"\r\n"
+                    for i in range(0, len(chunk), 65536)) + b"0\r\n\r\n"
+    status, _, _ = http(port, "POST", "/answer", {"Cookie": cookie, "Transfer-Encoding": "chunked",
+                                                  "Content-Type": "application/x-www-form-urlencoded"}, body)
+    # 400: the form was read whole, then its text refused as too long; 413: refused unread
+    return {"bytes": len(chunk), "status": status, "refused": status == 413}
+
+
+def post_hostile_description(port: int) -> int:
+    """Injections through a description: ESC/BEL to the terminal, a formula to the CSV; the POST's status."""
+    cookie, page = walk_to_describe(port)
+    hostile = '=HYPERLINK("http://evil.example","red")\x1b]0;owned\x07\x1b[2J red mug'
+    status, _, _ = post_form(port, "/answer", cookie, {"csrf": page["csrf"], "text": hostile})
+    return status
+
+
+def plot_of_a_tex_label(dep: Deployment, web: Web) -> dict:
+    """A label whose predicate is TeX, then the admin plot (status) and the admin page's cookie."""
+    bus = dep.join()
+    label = Label(label_id="adv/tex/0", agent=AGENT, predicate="$\\frac{$", object_id=1, value=True,
+                  session="adv-tex", turn=1)
+    bus.publish(label.key(dep.ns), encode(label, source="simulator/adversary"))
+    time.sleep(3.0)
+    plot = http(web.port, "GET", f"/admin/plot.png?token={web.token}")[0]
+    plot_cookie = http(web.port, "GET", f"/admin?token={web.token}")[1]
+    return {"status": plot, "admin": bool(plot_cookie)}
+
+
+def replayed_and_exported(root: Path, dep: Deployment, posted_status: int) -> tuple[dict, dict]:
+    """What of the hostile description reaches the terminal (`opal replay dialogs`) and the study
+    export's CSV cells."""
+    import csv
+    dialogs = opal("replay", "dialogs", str(dep.run_dir), timeout=120)
+    out = dialogs.stdout
+    export = root / "export"
+    opal("study", "export", str(dep.run_dir), "--out", str(export), timeout=120)
+    csv_cells = []
+    for path in export.glob("*.csv"):
+        with open(path, newline="") as f:
+            csv_cells += [cell for row in csv.reader(f) for cell in row]
+    terminal = {"posted_status": posted_status, "esc_in_replay_dialogs": b"\x1b" in out,
+                "bel_in_replay_dialogs": b"\x07" in out, "description_found": b"red mug" in out}
+    cells = {"files": sorted(p.name for p in export.glob("*.csv")),
+             "hyperlink_cells": sum(1 for c in csv_cells if "HYPERLINK" in c),
+             "formula_cells": sum(1 for c in csv_cells if c[:1] in ("=", "+", "-", "@") and len(c) > 1
+                                  and not c.lstrip("-+").replace(".", "", 1).isdigit())}
+    return terminal, cells
+
+
+def session_flood(web: Web, gets: int) -> dict:
+    """`gets` new visitors, one GET each: the rate, the sessions and the gateway's memory growth."""
+    pid = web.process.pid
+    rss0, sessions0 = rss_mb(pid), web.sessions()
+    t0 = time.monotonic()
+    cookies, statuses = set(), Counter()
+    for _ in range(gets):
+        status, headers, _ = http(web.port, "GET", "/")
+        statuses[status] += 1
+        cookies.add(cookie_of(headers))
+    rate = gets / (time.monotonic() - t0)
+    return {"gets": gets, "new_sessions_per_s": round(rate, 1), "cookies": len(cookies),
+            "statuses": dict(statuses), "sessions_before": sessions0, "sessions_after": web.sessions(),
+            "rss_growth_mb": round((rss_mb(pid) or 0) - (rss0 or 0), 1)}
+
+
+def bind_all_warning(dep: Deployment) -> dict:
+    """Does `opal web --host 0.0.0.0` warn?"""
+    wide = Web(dep, host="0.0.0.0")
+    time.sleep(1.0)
+    said = wide.stderr.decode(errors="replace")
+    wide.stop()
+    return {"warned": "warn" in said.lower() or "network" in said.lower(), "said": said[-200:]}
+
+
+def web_ok(f: dict, gets: int) -> bool:
+    return (f["flood"]["sessions_after"] is not None and f["flood"]["sessions_after"] < gets
+            and f["idle"]["held"] == 0 and f["chunked"]["refused"] and f["host_header"]["refused"]
+            and not f["terminal"]["esc_in_replay_dialogs"] and not f["terminal"]["bel_in_replay_dialogs"]
+            and f["csv"]["formula_cells"] == 0 and f["plot"]["status"] == 200 and f["bind_all"]["warned"]
+            and f["guess_stopped_trainer"].get("ok", False))
 
 
 def guess_with_stopped_trainer(dep: Deployment, web: Web) -> dict:
