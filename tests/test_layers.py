@@ -28,15 +28,9 @@ PACKAGES = ("services", "schemas", "replay")
 KNOWN_PACKAGE_CYCLES: set[tuple[str, str]] = set()
 
 MAX_FUNCTION_LINES = 80
-# Issue 17: must shrink to empty; a function split below MAX_FUNCTION_LINES leaves the list.
-KNOWN_LONG_FUNCTIONS = {
-    "bench/adversary.py::web_floods",
-    "bench/reliability.py::main",
-    "bench/reliability.py::malformed_phase",
-    "services/gateway/web.py::create_app",
-    "services/simulator/experiments/hierarchical.py::run_cli",
-    "services/simulator/experiments/oal_policy.py::run_cli",
-}
+# Each entry "path::function" is a function longer than MAX_FUNCTION_LINES; issue 17 emptied it (the last ones
+# split: the gateway's create_app, the experiments' run_cli, and the adversary and reliability benches').
+KNOWN_LONG_FUNCTIONS: set[str] = set()
 
 
 def module_files() -> dict[str, Path]:
