@@ -59,7 +59,7 @@ def main() -> int:
             local["seconds"] = time.perf_counter() - started
         in_process_dialogs = len(config.agents) * per_agent + config.imitation_dialogs
         bus_runs = []
-        with deployment(settings, meanwhile=in_process) as running:
+        with deployment(settings, meanwhile=in_process, skills="commands") as running:
             for concurrency in args.concurrency:
                 started = time.perf_counter()
                 results = run_on_services(running.client, ModelStore(settings.run_dir / "models"),

@@ -75,7 +75,7 @@ def main() -> int:
             pretrained = pretrain(features, labels, pools, config.classifier)
             measured["local"] = run_condition(world, features, labels, pools, pretrained, config, condition)["testing"]
             measured["in_process_s"] = time.perf_counter() - started
-        with deployment(settings, meanwhile=in_process) as running:
+        with deployment(settings, meanwhile=in_process, skills="hierarchy") as running:
             started = time.perf_counter()
             remote = run_condition_on_bus(running.client, world, labels, pools, config, condition, "bench", [],
                                           args.concurrency)["testing"]

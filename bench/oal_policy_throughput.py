@@ -61,7 +61,7 @@ def main() -> int:
             in_process_s["phases"] = time.perf_counter() - started
         in_process_dialogs = 2 * sum(args.batches) * args.batch_size
         bus_runs = []
-        with deployment(settings, meanwhile=in_process) as running:
+        with deployment(settings, meanwhile=in_process, skills="objects") as running:
             for concurrency in args.concurrency:
                 started = time.perf_counter()
                 run_experiment_on_bus(running.client, world, config, [0], f"c{concurrency}", concurrency)

@@ -97,7 +97,7 @@ def phase_zenoh(args, settings: Settings) -> dict:
     from services.runtime.deployment import deployment
     names = ("nlu", "grounding", "selection", "policy") + (("recorder",) if args.recorder == "on" else ())
     # not fresh: the agent's classifiers are seeded in the run dir on purpose (seed_models)
-    with deployment(settings, names, timeout=120, fresh=False) as running:
+    with deployment(settings, names, timeout=120, fresh=False, skills="objects") as running:
         result = percentiles(measure_turns(running.client, settings, args.turns, args.candidates))
         if args.recorder == "on":
             result["recorder_msgs_per_s"] = recorder_throughput(running.bus, settings)

@@ -187,14 +187,17 @@ class Running:
 @contextlib.contextmanager
 def deployment(settings: Settings, services: tuple[str, ...] = SERVICES, timeout: float = 180.0,
                trainer_timeout: float = TRAINER_TIMEOUT_S, warm: Callable[[Settings], None] | None = None,
-               meanwhile: Callable[[], None] | None = None, fresh: bool = True, attach: bool = False
-               ) -> Iterator[Running]:
+               meanwhile: Callable[[], None] | None = None, fresh: bool = True, attach: bool = False,
+               skills: str | None = None) -> Iterator[Running]:
     """A deployment of its own for the block (see `start`, also for `warm` and `meanwhile`), stopped
     when the block ends.
 
+    skills: the dialog kinds its services serve (--skills; default: the settings').
     fresh=False: the run dir may hold labels or models (a benchmark seeds them on purpose).
     attach=True: the services already running in settings.ns (their settings from its registry),
     waited for but neither started nor stopped."""
+    if skills is not None:
+        settings = dataclasses.replace(settings, skills=skills)
     if attach:
         supervisor, bus = None, edge_bus(settings)
         try:

@@ -11,7 +11,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 NAMESPACE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
-GROUPS = ("ns", "bus", "run_dir", "world", "office", "trainer", "grounding", "recorder")
+GROUPS = ("ns", "bus", "skills", "run_dir", "world", "office", "trainer", "grounding", "recorder")
+SKILLS = ("objects", "commands", "hierarchy")  # services/skills: the dialog kinds
 DEPLOYMENT = ("ns", "bus")  # which deployment, and how to reach its router
 EDGE = (*DEPLOYMENT, "world", "office")  # what `opal chat` and `opal web` take
 UNSET = object()
@@ -24,6 +25,15 @@ def namespace(text: str) -> str:
         raise argparse.ArgumentTypeError(f"{text!r} is not a namespace: use letters, digits, '.', '_' and '-' "
                                          f"(at most 64, starting with a letter or digit)")
     return text
+
+
+def skill_list(text: str) -> str:
+    """--skills: comma-separated dialog kinds, each known; refused by argparse in one line otherwise."""
+    kinds = [kind.strip() for kind in text.split(",") if kind.strip()]
+    unknown = [kind for kind in kinds if kind not in SKILLS]
+    if unknown or not kinds:
+        raise argparse.ArgumentTypeError(f"{text!r}: skills are a comma-separated list of {', '.join(SKILLS)}")
+    return ",".join(dict.fromkeys(kinds))
 
 
 def setting(group: str, default, help: str, type=str, choices=None, option_default=UNSET):
@@ -44,6 +54,10 @@ class Settings:
     config: str | None = setting("bus", None, "zenoh json5 config (default: deploy/local.json5)")
     endpoint: str | None = setting("bus", None, "zenoh endpoint replacing the config's, e.g. tcp/127.0.0.1:7447")
     # models, labels, logs; the option's default (None) stands for runs/<ns> (from_args)
+    skills: str = setting("skills", ",".join(SKILLS), "the dialog kinds the services serve, comma-separated "
+                                                     "(objects: chapters 4-5, commands: 3, hierarchy: 6-7); a "
+                                                     "dialog of another kind is refused with a BusError "
+                                                     "(default: all)", type=skill_list)
     run_dir: Path = setting("run_dir", Path("runs/default"), "models, labels and MCAP logs (default: runs/<ns>)",
                             type=Path, option_default=None)
     cache_dir: Path = setting("world", Path("runs/cache"), "feature cache (default: runs/cache)", type=Path)
@@ -112,6 +126,12 @@ class Settings:
             if f.metadata["group"] in groups and value is not None:
                 argv += [f"--{f.name.replace('_', '-')}", str(value)]
         return argv
+
+    @property
+    def served(self) -> tuple[str, ...]:
+        """The dialog kinds of --skills, in services/skills' order."""
+        chosen = self.skills.split(",")
+        return tuple(kind for kind in SKILLS if kind in chosen)
 
     def edge_argv(self) -> list[str]:
         """The options of the commands at the edge (`opal chat`, `opal web`): deployment, world, building."""

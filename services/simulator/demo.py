@@ -169,7 +169,7 @@ def over_the_bus(args, results_dir: Path, config: RoundsConfig, seeds: list[int]
         # experiments retrain after each batch and wait for it
         settings = dataclasses.replace(edge_settings(args), ns=ns, run_dir=results_dir, train_schedule="barrier")
         print(f"ns {settings.ns}; log, models, labels and results in {results_dir}", file=sys.stderr)
-    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout, warm=cache_features,
+    with deployment(settings, skills="objects", timeout=args.timeout, trainer_timeout=args.trainer_timeout, warm=cache_features,
                     attach=bool(args.attach)) as running:
         world, _ = world_and_features(settings)
         per_seed, gave_up = seeds_on_bus(running.client, world, config, seeds, stamp)

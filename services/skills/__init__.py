@@ -18,14 +18,20 @@ import importlib
 from types import ModuleType
 
 from schemas.messages import DialogState, TrainBarrier
+from services.runtime.settings import SKILLS as KINDS  # one list: --skills chooses among them
 
-KINDS = ("objects", "commands", "hierarchy")
 STAGE_NAMES = ("nlu", "grounding", "selection", "policy")
 
 
 def kind_of(state: DialogState) -> str:
     """The dialog's kind, which its state says."""
     return state.kind
+
+
+def refuse_unserved(kind: str, served: tuple[str, ...]) -> None:
+    """A dialog of a kind the deployment does not serve (--skills) fails as one BusError naming it."""
+    if kind not in served:
+        raise ValueError(f"this deployment serves {', '.join(served)} dialogs, not {kind} (--skills)")
 
 
 def barrier_kind(barrier: TrainBarrier) -> str:

@@ -32,7 +32,7 @@ from services.skills.objects.embedding_bank import EmbeddingBank, bank_loader
 from services.worlds.text_encoder import TextEncoder
 from services.recorder.sessions import QUERY, messages_of_reply
 from services.runtime.service import Service
-from services.skills import KINDS, barrier_kind, kind_of, skill_module
+from services.skills import barrier_kind, kind_of, refuse_unserved, skill_module
 from services.models.pause import WriteRefused
 from services.skills.objects.label_store import LabelStore
 from services.skills.objects.labels import labels_from_answer
@@ -104,14 +104,19 @@ class TrainerService(Service):
             # labels may have been stored after the last saved version: refit everything once
             self.changed[agent] = set(self.labels.heard(agent))
         self.on("dialog/*/nlu", Understanding, self._on_understanding)
-        self.on("dialog/*/outcome", Outcome, lambda outcome, key: self.learners[kind_of(outcome.state)].on_outcome(outcome, self.payload))
+        self.on("dialog/*/outcome", Outcome, lambda outcome, key: self.learner(kind_of(outcome.state)).on_outcome(outcome, self.payload))
         self.on("labels", Label, self._on_label)
         self.on("trainer/barrier", TrainBarrier, lambda barrier, key: self._on_barrier(barrier))
         self.on("dialog/*/candidates", Candidates, self._on_decision)
         self.on("dialog/*/system", SystemAct, self._on_decision)
         self.serve("artifacts/**", self._serve_artifact)
         # each skill's hooks: they resume their agents and register their own routes (resets, barriers)
-        self.learners = {kind: skill_module(kind, "trainer").Trainer(self) for kind in KINDS}
+        self.learners = {kind: skill_module(kind, "trainer").Trainer(self) for kind in self.settings.served}
+
+    def learner(self, kind: str):
+        """The trainer hooks of a dialog kind this deployment serves."""
+        refuse_unserved(kind, self.settings.served)
+        return self.learners[kind]
 
     def load_latest(self, name: str, load):
         """(version, model) of the newest version this trainer wrote that loads, or None; a
@@ -153,7 +158,7 @@ class TrainerService(Service):
         self._maybe_retrain(label.agent)
 
     def _on_decision(self, message: Candidates | SystemAct, key: str) -> None:
-        self.learners[kind_of(message.state)].on_decision(message, self.payload)
+        self.learner(kind_of(message.state)).on_decision(message, self.payload)
 
     def commit_outcome(self, outcome: Outcome, labels: list[Label]) -> None:
         """A finished dialog's labels, committed; then Committed, and what the dialog completes."""
@@ -192,7 +197,7 @@ class TrainerService(Service):
 
     def _serve_barrier(self, since: float, barrier: TrainBarrier) -> bool:
         """Serve one barrier if its dialogs are in; whether it must wait."""
-        return self.learners[barrier_kind(barrier)].serve_barrier(since, barrier)
+        return self.learner(barrier_kind(barrier)).serve_barrier(since, barrier)
 
     # -- what a restart missed -------------------------------------------------------
     def ask_recorder(self, sessions: list[str], then=None, force: bool = False) -> None:
@@ -228,9 +233,9 @@ class TrainerService(Service):
             except DecodeError:
                 continue
             message, state = envelope.message, getattr(envelope.message, "state", None)
-            if envelope.replayed or state is None:
+            if envelope.replayed or state is None or kind_of(state) not in self.learners:
                 continue
-            kept += self.learners[kind_of(state)].heard_again(message, payload, waiting)
+            kept += self.learner(kind_of(state)).heard_again(message, payload, waiting)
         self.recovered += kept
         log.info("the recorder had %d messages of %d dialogs; %d of them this trainer had missed",
                  len(found), len({k.split("/")[3] for k in found.values()}), kept)

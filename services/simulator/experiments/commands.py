@@ -515,7 +515,7 @@ def run_on_bus(args, settings, world: OfficeWorld, config: CommandExperiment, ti
 
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
     ledger, results = Ledger(), {}
-    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout,
+    with deployment(settings, skills="commands", timeout=args.timeout, trainer_timeout=args.trainer_timeout,
                     warm=cache_features) as running:
         try:
             run_on_services(running.client, ModelStore(settings.run_dir / "models"), CommandDomain(world), config,

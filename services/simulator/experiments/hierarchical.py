@@ -548,7 +548,7 @@ def run_on_services(args, settings, world, labels, pools, configs, runs, sensiti
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir})", file=sys.stderr)
     stamp = time.strftime("%H%M%S")
     ledger = Ledger()
-    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout,
+    with deployment(settings, skills="hierarchy", timeout=args.timeout, trainer_timeout=args.trainer_timeout,
                     warm=cache_features) as running:
         done = ledger.join([lambda c=c, noise=noise: run_condition_on_bus(
             running.client, world, labels, pools, configs[noise], c, f"h{stamp}{'n' if noise else ''}", sensitive,

@@ -876,7 +876,7 @@ def run_on_services(args, settings: Settings, world, config: PolicyExperiment, s
     print(f"over the services in ns {settings.ns} (run dir {settings.run_dir}): learned and static x "
           f"{len(seeds)} seed(s), batches {batches} of {config.batch_size} dialogs", file=sys.stderr)
     ledger = Ledger()
-    with deployment(settings, timeout=args.timeout, trainer_timeout=args.trainer_timeout,
+    with deployment(settings, skills="objects", timeout=args.timeout, trainer_timeout=args.trainer_timeout,
                     warm=cache_features) as running, \
             progress_bar(total=phases_dialogs, desc="dialogs", unit="dialog", file=sys.stderr) as bar:
         rows = run_experiment_on_bus(running.client, world, config, seeds, stamp, args.concurrency,
