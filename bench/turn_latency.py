@@ -116,6 +116,7 @@ def recorder_throughput(bus, settings: Settings, count: int = 20000) -> float:
     """Publish `count` Labels as fast as BLOCK congestion allows; time until the recorder has them all."""
     import msgpack
 
+    from services.runtime.deployment import edge_bus
     from services.runtime.launch import live_services
 
     (instance,) = live_services(bus, settings.ns)["recorder"]
@@ -126,12 +127,16 @@ def recorder_throughput(bus, settings: Settings, count: int = 20000) -> float:
     before = recorded()
     payloads = throughput_payloads(count)
     key = f"opal/{settings.ns}/bench/throughput"
-    start = time.perf_counter()
-    for payload in payloads:
-        bus.publish(key, payload)
-    while recorded() < before + count:
-        time.sleep(0.01)
-    return count / (time.perf_counter() - start)
+    with edge_bus(settings, identity="bench") as probe:  # the ACL's identity for probe messages (bench/**)
+        start = time.perf_counter()
+        for payload in payloads:
+            probe.publish(key, payload)
+        deadline = time.monotonic() + 120
+        while (done := recorded()) < before + count:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the recorder has {done - before} of {count} messages after 120 s")
+            time.sleep(0.01)
+        return count / (time.perf_counter() - start)
 
 
 def phase_raw_mcap(args, settings: Settings, count: int = 20000) -> dict:

@@ -60,3 +60,36 @@ def test_a_service_builds_only_the_stages_it_serves_and_refuses_other_dialogs(tm
         grounding.stop()
         trainer.stop()
         bus.close()
+
+
+def test_grounding_describes_a_dialogs_unchanged_predicates_once(tmp_path, monkeypatch):
+    """Over the bus as in one process, a later turn of a dialog reuses what grounding described of
+    each predicate whose model, usage and training objects did not change (issue 17: nothing
+    computed again per turn)."""
+    import dataclasses
+
+    import services.skills.objects.stages as stages
+    described = []
+    original = stages.describe_predicate
+    monkeypatch.setattr(stages, "describe_predicate",
+                        lambda predicate, *rest: described.append(predicate) or original(predicate, *rest))
+    bus = InMemoryBus()
+    grounding = GroundingService(bus, settings(tmp_path, "objects"))
+    answered = []
+    bus.subscribe("opal/t/dialog/*/grounding", lambda key, payload: answered.append(decode(payload)))
+    grounding.start()
+    try:
+        state = DialogState(session="o1", agent="baseline", round=1, training=False, test_objects=[1, 2, 3],
+                            train_objects=[4, 5], description=["red", "round"])
+        for turn, session in ((0, "o1"), (1, "o1"), (0, "o2")):
+            turned = dataclasses.replace(state, turn=turn, session=session)
+            bus.publish(f"opal/t/dialog/{session}/nlu", encode(Understanding(state=turned, intent="describe",
+                                                                             predicates=["red", "round"])))
+            wait_until(lambda: len(answered) == [(0, "o1"), (1, "o1"), (0, "o2")].index((turn, session)) + 1,
+                       timeout=30)
+        assert described == ["red", "round", "red", "round"]  # o1's second turn described nothing again
+        first, second, other = answered
+        assert first.predicates == second.predicates == other.predicates
+    finally:
+        grounding.stop()
+        bus.close()

@@ -8,6 +8,7 @@ policy: -> SystemAct (the chapter 4 agent; chapter 5's static policy or the lear
 from __future__ import annotations
 
 import dataclasses
+from collections import OrderedDict
 
 import numpy as np
 
@@ -173,11 +174,15 @@ class Understand:
 
 
 class Ground:
-    """Each agent's classifier bank ("<agent>.classifiers"), swapped in when the trainer announces one."""
+    """Each agent's classifier bank ("<agent>.classifiers"), swapped in when the trainer announces one.
+    What it described of each predicate is kept per dialog (`ground`'s `known`, as the in-process
+    dialog keeps it), so a later turn describes only the predicates whose model changed."""
 
     inputs = (("dialog/*/nlu", Understanding),)
+    DIALOGS_KEPT = 64  # dialogs whose predicate descriptions are kept (far more than run at once)
 
     def __init__(self, service):
+        self.known: OrderedDict[str, dict] = OrderedDict()
         _, self.features = world_and_features(service.settings)
         self.contexts = feature_contexts(service.settings)
         self.index = ObjectIndex(self.features)
@@ -193,7 +198,12 @@ class Ground:
 
     def __call__(self, understanding: Understanding) -> Grounding:
         bank, versions = self.classifiers.get(understanding.state.agent)
-        return ground(understanding, bank or self.empty_bank(), self.features, versions, self.index)
+        session = understanding.state.session
+        known = self.known.setdefault(session, {})
+        self.known.move_to_end(session)
+        while len(self.known) > self.DIALOGS_KEPT:
+            self.known.popitem(last=False)
+        return ground(understanding, bank or self.empty_bank(), self.features, versions, self.index, known)
 
     def empty_bank(self) -> ClassifierBank:
         """An agent the trainer has not trained yet: grounds nothing, whichever the backend."""
