@@ -1,10 +1,12 @@
 """Turn latency of the dialog chain, measured side by side in one run (a benchmark, not a test).
 
 One turn = a UserTurn in, through nlu -> grounding -> selection -> policy, to the SystemAct
-back, with 1,000 candidate objects. Measured three ways:
+back, with 1,000 candidate objects. Measured three ways, turn by turn in alternation (the same
+turn through each, so that the shared machine's load falls on all three alike):
   inmem   every service in one process on the in-memory bus,
-  zenoh   every service its own OS process over Zenoh on loopback (recorder off, then on),
-  ping    a bare Zenoh ping-pong between two processes (the transport's floor).
+  zenoh   every service its own OS process over Zenoh on loopback (recorder off; and a second
+          deployment with the recorder on),
+and, apart, ping: a bare Zenoh ping-pong between two processes (the transport's floor).
 overhead_ratio = (zenoh p50 - inmem p50) / (4 x one-way ping), one-way = ping RTT / 2:
 how the bus costs compare with four bare hops. Also the recorder's throughput into MCAP, beside
 the MCAP writer's alone on the same messages (raw_mcap).
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -60,48 +63,57 @@ def seed_models(settings: Settings) -> None:
     ModelStore(settings.run_dir / "models").save(classifiers_model(AGENT), ClassifierBank(models, features.shape[1], contexts))
 
 
-def measure_turns(client, settings: Settings, turns: int, candidates: int, warmup: int = 20) -> list[float]:
+def measure_turns(clients: dict, settings: Settings, turns: int, candidates: int, warmup: int = 20
+                  ) -> dict[str, list[float]]:
+    """Each turn's latency through every client in turn: the same turn (its candidates drawn once)
+    goes to each, one after the other, so all see the machine's load alike."""
     rng = np.random.default_rng(1)
-    samples = []
+    samples: dict[str, list[float]] = {name: [] for name in clients}
     for i in range(warmup + turns):
         objects = rng.choice(settings.n_objects, candidates + 8, replace=False).tolist()
-        state = DialogState(session=f"bench{i}", agent=AGENT, round=1, training=True,
-                            test_objects=objects[:candidates], train_objects=objects[candidates:])
-        client.open(state.session)
-        start = time.perf_counter()
-        client.say(state, DESCRIPTION)
-        client.wait_act(state.session, timeout=30)
-        elapsed = (time.perf_counter() - start) * 1000
-        client.close(state.session)
-        if i >= warmup:
-            samples.append(elapsed)
+        for name, client in clients.items():
+            state = DialogState(session=f"bench{i}-{name}", agent=AGENT, round=1, training=True,
+                                test_objects=objects[:candidates], train_objects=objects[candidates:])
+            client.open(state.session)
+            start = time.perf_counter()
+            client.say(state, DESCRIPTION)
+            client.wait_act(state.session, timeout=30)
+            elapsed = (time.perf_counter() - start) * 1000
+            client.close(state.session)
+            if i >= warmup:
+                samples[name].append(elapsed)
     return samples
 
 
-def phase_inmem(args, settings: Settings) -> dict:
+def phase_chain(args, settings: Settings) -> dict:
+    """The three paths side by side, turn by turn: every service in this process on the in-memory
+    bus; each its own process over Zenoh, recorder off; and a second deployment with the recorder."""
+    import dataclasses
+
     from services.runtime.bus import InMemoryBus
     from services.runtime.client import DialogClient
+    from services.runtime.deployment import deployment
     from services.runtime.launch import start_in_process
+    chain = ("nlu", "grounding", "selection", "policy")
     bus = InMemoryBus()
-    services = start_in_process(bus, settings, ("nlu", "grounding", "selection", "policy"))
-    client = DialogClient(bus, settings.ns)
+    services = start_in_process(bus, settings, chain)
+    inmem = DialogClient(bus, settings.ns)
+    recording = dataclasses.replace(settings, ns=f"{settings.ns}r", endpoint=f"tcp/127.0.0.1:{free_port()}",
+                                    run_dir=settings.run_dir / "recording")  # a supervisor per run dir
+    shutil.copytree(settings.run_dir / "models", recording.run_dir / "models")
     try:
-        return percentiles(measure_turns(client, settings, args.turns, args.candidates))
+        # not fresh: the agent's classifiers are seeded in the run dir on purpose (seed_models)
+        with deployment(settings, chain, timeout=120, fresh=False, skills="objects") as off, \
+                deployment(recording, (*chain, "recorder"), timeout=120, fresh=False, skills="objects") as on:
+            samples = measure_turns({"inmem": inmem, "zenoh": off.client, "zenoh_recorder": on.client}, settings,
+                                    args.turns, args.candidates)
+            result = {name: percentiles(values) for name, values in samples.items()}
+            result["recorder_msgs_per_s"] = recorder_throughput(on.bus, recording)
+            return result
     finally:
-        client.shutdown()
+        inmem.shutdown()
         for service in services:
             service.stop()
-
-
-def phase_zenoh(args, settings: Settings) -> dict:
-    from services.runtime.deployment import deployment
-    names = ("nlu", "grounding", "selection", "policy") + (("recorder",) if args.recorder == "on" else ())
-    # not fresh: the agent's classifiers are seeded in the run dir on purpose (seed_models)
-    with deployment(settings, names, timeout=120, fresh=False, skills="objects") as running:
-        result = percentiles(measure_turns(running.client, settings, args.turns, args.candidates))
-        if args.recorder == "on":
-            result["recorder_msgs_per_s"] = recorder_throughput(running.bus, settings)
-        return result
 
 
 def throughput_payloads(count: int) -> list[bytes]:
@@ -224,7 +236,6 @@ def main() -> None:
     parser.add_argument("--cache-dir", type=Path, default=Path("runs/cache"))
     parser.add_argument("--json", action="store_true", help="print only the summary JSON")
     parser.add_argument("--phase", default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--recorder", default="off", help=argparse.SUPPRESS)
     parser.add_argument("--run-dir", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--ns", default=None, help=argparse.SUPPRESS)
@@ -236,16 +247,14 @@ def main() -> None:
         os.environ.setdefault("OPAL_HOME", str(args.run_dir / "home"))
         settings = Settings(ns=f"bench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
                             run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor)
-        phases = {"inmem": phase_inmem, "zenoh": phase_zenoh, "ping": phase_ping, "raw_mcap": phase_raw_mcap}
+        phases = {"chain": phase_chain, "ping": phase_ping, "raw_mcap": phase_raw_mcap}
         print(json.dumps(phases[args.phase](args, settings)))
         return
 
     with tempfile.TemporaryDirectory(prefix="opal-bench-") as tmp:
         args.run_dir = Path(tmp)
         seed_models(Settings(run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor))
-        results = {"inmem": child("inmem", args), "ping": child("ping", args),
-                   "zenoh": child("zenoh", args, ["--recorder", "off"]),
-                   "zenoh_recorder": child("zenoh", args, ["--recorder", "on"]), "raw_mcap": child("raw_mcap", args)}
+        results = {**child("chain", args), "ping": child("ping", args), "raw_mcap": child("raw_mcap", args)}
     one_way = results["ping"]["p50_ms"] / 2
     summary = {"inmem_p50_ms": results["inmem"]["p50_ms"], "inmem_p99_ms": results["inmem"]["p99_ms"],
                "zenoh_p50_ms": results["zenoh"]["p50_ms"], "zenoh_p99_ms": results["zenoh"]["p99_ms"],
@@ -254,9 +263,9 @@ def main() -> None:
                "ping_rtt_p50_ms": results["ping"]["p50_ms"], "ping_rtt_p99_ms": results["ping"]["p99_ms"],
                "overhead_ratio": (results["zenoh"]["p50_ms"] - results["inmem"]["p50_ms"]) / (4 * one_way),
                "recorder_on_off_ratio": results["zenoh_recorder"]["p50_ms"] / results["zenoh"]["p50_ms"],
-               "recorder_msgs_per_s": results["zenoh_recorder"]["recorder_msgs_per_s"],
+               "recorder_msgs_per_s": results["recorder_msgs_per_s"],
                "raw_mcap_msgs_per_s": results["raw_mcap"]["raw_mcap_msgs_per_s"],
-               "recorder_over_raw_mcap": results["zenoh_recorder"]["recorder_msgs_per_s"]
+               "recorder_over_raw_mcap": results["recorder_msgs_per_s"]
                / results["raw_mcap"]["raw_mcap_msgs_per_s"],
                "candidates": args.candidates, "turns": args.turns}
     if args.json:

@@ -67,7 +67,10 @@ class ZenohBus(Bus):
             return publisher
 
     def publish(self, key: str, payload: bytes, reliable: bool = True) -> None:
-        self._publisher(key, reliable).put(payload)
+        # a put on the session, not a declared publisher: most keys name one dialog's stage, used
+        # for a few turns, and declaring a publisher per key cost more than the put itself
+        congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+        self.session.put(key, payload, congestion_control=congestion)
 
     def has_subscribers(self, key: str) -> bool:
         return self._publisher(key, True).matching_status.matching

@@ -29,10 +29,9 @@ from schemas.messages import Candidates, DialogState, Outcome, Query, Understand
 from services.skills.objects.classifiers import ClassifierBank, PredicateModel, Usage, fit_labels
 from services.skills.objects.stages import ground
 from services.worlds.predicates import extract_predicates
+from services.learners import make_learner
 from services.learners.actor_critic import ActorCritic
-from services.learners.ktdq import KTDQ
 from services.skills.objects.oal import LEARNING_RATE, DialogLimits, StaticPolicy
-from services.learners.q_learning import QLearning
 from services.skills.objects.reinforce import DIM, FEATURE_NAMES, Episode, ReinforcePolicy, Rewards, Step, action_features
 from services.runtime.settings import Settings
 from services.skills.objects.beam import BeamSettings, select_beam
@@ -45,7 +44,12 @@ from services.simulator.experiments.reproduce import welch_p
 from services.simulator.users import SimulatedUser
 from services.models.names import policy_model
 
-LEARNERS = ("reinforce", "q", "ktdq", "actor-critic", "a3c")
+# chapter 5's learners (--learner, l.785): REINFORCE, and the registry's others with their settings
+VALUE_LEARNERS = {"q": ("linear-q", {"learning_rate": 0.05, "gamma": 1.0}),
+                  "ktdq": ("ktdq", {"gamma": 1.0, "process_noise": 1e-4, "observation_noise": 0.1}),
+                  "actor-critic": ("linear-actor-critic", {"state_dim": DIM, "critic_rate": 0.05, "gamma": 1.0}),
+                  "a3c": ("linear-actor-critic", {"state_dim": DIM, "critic_rate": 0.05, "gamma": 1.0})}
+LEARNERS = ("reinforce", *VALUE_LEARNERS)
 
 
 @dataclass(frozen=True)
@@ -201,12 +205,10 @@ class LearnedPolicy:
         self.kind = learner
         if learner == "reinforce":
             self.learner = ReinforcePolicy(learning_rate=learning_rate, average=average_gradient)
-        elif learner == "q":
-            self.learner = QLearning(DIM, learning_rate=0.05, gamma=1.0)
-        elif learner == "ktdq":
-            self.learner = KTDQ(DIM, gamma=1.0, process_noise=1e-4, observation_noise=0.1)
-        elif learner in ("actor-critic", "a3c"):
-            self.learner = ActorCritic(DIM, DIM, actor_rate=learning_rate, critic_rate=0.05, gamma=1.0)
+        elif learner in VALUE_LEARNERS:
+            name, settings = VALUE_LEARNERS[learner]
+            actor = {"actor_rate": learning_rate} if name == "linear-actor-critic" else {}  # the actor's step is the policy's
+            self.learner = make_learner(name, DIM, **settings, **actor)
             self.workers = self.A3C_WORKERS if learner == "a3c" else 0
         else:
             raise ValueError(f"unknown learner {learner!r}; choose from {', '.join(LEARNERS)}")

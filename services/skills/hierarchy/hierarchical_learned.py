@@ -18,14 +18,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.learners.actor_critic import QActorCritic
-from services.learners.neural_q import NeuralQ
+from services.learners import make_learner
 from services.skills.hierarchy.hierarchical_static import Action, StaticHierarchySettings, static_decision
 from services.runtime.seeding import turn_rng
 from services.skills.hierarchy.hierarchical_features import (AL_FEATURES, CLARIFICATION_FEATURES, DECISION_FEATURES,
                                                       decision_features)
 
-LEARNERS = ("q", "a3c")
+# each level's learner (section 6.4.5): the registry's, with chapter 6's settings
+LEVEL_LEARNERS = {"q": ("neural-q", {"hidden": 100, "gamma": 1.0, "epsilon": 0.1}),
+                  "a3c": ("neural-actor-critic", {"actor_rate": 0.01, "gamma": 1.0, "hidden": 100})}
+LEARNERS = tuple(LEVEL_LEARNERS)
 REWARD_SCALE = 0.05  # +-20 -> +-1 keeps the networks' targets small
 
 
@@ -49,12 +51,10 @@ class LevelLearner:
     batch: list[tuple[list[Step], list[float]]] = field(default_factory=list)
 
     def __post_init__(self):
-        if self.kind == "q":
-            self.learner = NeuralQ(self.dim, hidden=100, gamma=1.0, epsilon=0.1, seed=self.seed)
-        elif self.kind == "a3c":
-            self.learner = QActorCritic(self.dim, actor_rate=0.01, gamma=1.0, hidden=100, seed=self.seed)
-        else:
+        if self.kind not in LEVEL_LEARNERS:
             raise ValueError(f"unknown learner {self.kind!r}; use one of {', '.join(LEARNERS)}")
+        name, settings = LEVEL_LEARNERS[self.kind]
+        self.learner = make_learner(name, self.dim, **settings, seed=self.seed)
 
     def choose(self, rows: np.ndarray, turn: int, rng: np.random.Generator, imitate: int | None = None) -> int:
         """The chosen row (rows: the available actions' phi(s, a)); held until `executed`."""
