@@ -190,7 +190,28 @@ def decode(data: bytes) -> Any:
     return decode_envelope(data).message
 
 
+@dataclasses.dataclass
+class Checked:
+    """A message checked as `decode_envelope` checks it, but not built (the recorder needs no more)."""
+    kind: str
+    sent_ns: int
+    source: str = ""
+    replayed: bool = False
+
+
 def decode_envelope(data: bytes) -> Envelope:
+    wire = _checked_wire(data)
+    return Envelope(msgspec.convert(wire.body, _MESSAGE_OF[type(wire)], from_attributes=True), wire.ts, wire.src,
+                    wire.replay)
+
+
+def check_envelope(data: bytes) -> Checked:
+    """Every check of `decode_envelope` (DecodeError on the first problem), without building the message."""
+    wire = _checked_wire(data)
+    return Checked(_MESSAGE_OF[type(wire)].KIND, wire.ts, wire.src, wire.replay)
+
+
+def _checked_wire(data: bytes) -> msgspec.Struct:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise DecodeError("$", f"expected bytes, got {type(data).__name__}")
     if len(data) > MAX_MESSAGE_BYTES:
@@ -201,8 +222,7 @@ def decode_envelope(data: bytes) -> Envelope:
         wire = _decode_unbounded(data)
     except _MALFORMED as exc:
         raise _not_msgpack(exc) from None
-    cls = _MESSAGE_OF[type(wire)]
-    return Envelope(msgspec.convert(wire.body, cls, from_attributes=True), wire.ts, wire.src, wire.replay)
+    return wire
 
 
 def _decode_unbounded(data: bytes) -> msgspec.Struct:

@@ -15,7 +15,7 @@ from pathlib import Path
 import msgpack
 from mcap.writer import CompressionType, Writer
 
-from schemas.codec import DecodeError, decode_envelope
+from schemas.codec import Checked, DecodeError, check_envelope
 from schemas.jsonschema import schema_text
 from schemas.messages import MESSAGE_TYPES
 
@@ -96,17 +96,23 @@ class McapLog:
             self._channels[topic] = self._writer.register_channel(topic, "msgpack", schema_id)
         return self._channels[topic]
 
-    def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> str | None:
+    def write(self, key: str, payload: bytes, log_time_ns: int | None = None,
+              checked: Checked | DecodeError | None = None) -> str | None:
         """Record one bus sample; returns the channel it went to (None: dropped while paused). A
         failed write (OSError: a full or read-only disk) raises once, abandons the file (its flushed
-        chunks stay readable), and pauses recording for `RETRY_S`; then a new file is tried."""
+        chunks stay readable), and pauses recording for `RETRY_S`; then a new file is tried.
+        `checked`: what `check_envelope` found of the payload, when the caller checked it already."""
         log_time_ns = time.time_ns() if log_time_ns is None else log_time_ns
-        try:
-            envelope = decode_envelope(payload)
-            topic, data, publish_time = type(envelope.message).KIND, bytes(payload), envelope.sent_ns
-        except DecodeError:
+        if checked is None:
+            try:
+                checked = check_envelope(payload)
+            except DecodeError as exc:
+                checked = exc
+        if isinstance(checked, DecodeError):
             topic, publish_time = INVALID_TOPIC, log_time_ns
             data = msgpack.packb({"key": key, "payload": bytes(payload)}, use_bin_type=True)
+        else:
+            topic, data, publish_time = checked.kind, bytes(payload), checked.sent_ns
         if self._writer is None:
             if time.monotonic() < self._paused_until:
                 self.dropped += 1

@@ -35,7 +35,7 @@ class RecorderService(Service):
     def _record(self, payload: bytes, key: str) -> None:
         self.sessions.add(key, payload)
         try:
-            topic = self.log.write(key, payload)
+            topic = self.log.write(key, payload, checked=self.checked)
             self.log.tick()
         except OSError as exc:
             self._failed(key, exc)

@@ -22,7 +22,7 @@ from typing import Any
 
 import msgpack
 
-from schemas.codec import DecodeError, decode_envelope, encode
+from schemas.codec import Checked, DecodeError, check_envelope, decode_envelope, encode
 from schemas.messages import BusError, Handoff, ModelVersion
 from services.runtime.bus import Bus
 from services.runtime.settings import Settings
@@ -53,6 +53,7 @@ class Service:
         self._failed_at: dict[tuple[str, str], float] = {}
         self.handled = 0
         self.payload = b""  # the wire bytes of the message being handled (a handler that keeps it keeps these)
+        self.checked: Checked | DecodeError | None = None  # a RAW route's message, as checked
         self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
         self.skipped = 0  # messages left to the other instance during a live swap
         self.replayed = 0  # messages `opal replay play --into-live` marked as replayed: never answered
@@ -67,7 +68,7 @@ class Service:
         self._next_handoff_check = 0.0
         self._routes: list[tuple[str, Any, Handler, bool]] = []
         self._queryables: list[tuple[str, Callable[[str, bytes], bytes]]] = []
-        self._inbox: queue.Queue = queue.Queue()
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # C: a put costs a tenth of queue.Queue's
         self._stop = threading.Event()
         self._undeclare: list[Callable[[], None]] = []
         self._worker = threading.Thread(target=self._work, name=f"{self.name}-worker", daemon=True)
@@ -213,8 +214,8 @@ class Service:
         if message_type is CALL:
             self._guarded(key, handler)
             return
-        try:
-            envelope = decode_envelope(payload)
+        try:  # a RAW route's handler gets the bytes: they are checked, not built into a message
+            envelope = check_envelope(payload) if message_type is RAW else decode_envelope(payload)
         except DecodeError as exc:
             envelope = exc
         published_ns = envelope.sent_ns if not isinstance(envelope, DecodeError) else received_ns
@@ -230,6 +231,7 @@ class Service:
             return
         if message_type is RAW:
             self.handled += 1
+            self.checked = envelope  # what the check found (or the DecodeError), so the handler need not check again
             self._guarded(key, lambda: handler(payload, key))
             return
         if isinstance(envelope, DecodeError):
