@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,51 @@ def run(tmp_path_factory):
 def policy_file(root: Path, version: int) -> Path:
     (folder,) = (root / "run" / "models").glob("*.policy")
     return folder / str(version) / "model.npz"
+
+
+def dialogs_of(messages) -> dict[str, list[tuple]]:
+    """Each dialog's system acts in order (the act, what it asked, the guess), by its session
+    without the run's prefix: the same dialog of two runs has the same key."""
+    acts: dict[str, list] = {}
+    for message in messages:
+        if isinstance(message, SystemAct):
+            query = message.query
+            session = re.sub(r"^.*?-(learned|static)-", r"\1-", message.state.session)
+            acts.setdefault(session, []).append(
+                (message.state.turn, message.act, query and (query.kind, query.predicate, query.object_id), message.guess))
+    return {session: sorted(turns) for session, turns in acts.items()}
+
+
+def test_the_services_in_one_process_give_the_bus_dialogs(run, tmp_path):
+    """Chapter 5's in-process turn is the skill's stages: the same experiment with every service in
+    this process on the in-memory bus plays every dialog, turn for turn, as the Zenoh services did."""
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.client import DialogClient
+    from services.runtime.launch import start_in_process
+    from services.runtime.settings import Settings
+    from services.simulator.experiments.oal_policy import PROTOCOLS, run_experiment_on_bus
+    from services.worlds.context import world_and_features
+    import dataclasses
+    settings = Settings(ns="oal-inproc", run_dir=tmp_path / "run", cache_dir=run["root"] / "cache", n_objects=240,
+                        extractor="handcrafted", train_schedule="barrier", confidence="f1", skills="objects")
+    config = dataclasses.replace(PROTOCOLS["current"], batch_size=BATCH, init_batches=1, train_batches=1,
+                                 test_batches=1)
+    world, _ = world_and_features(settings)
+    bus = InMemoryBus()
+    heard = []
+    bus.subscribe("opal/oal-inproc/dialog/*/system", lambda key, payload: heard.append(decode(payload)))
+    services = start_in_process(bus, settings, ("nlu", "grounding", "selection", "policy", "trainer"))
+    client = DialogClient(bus, settings.ns)
+    try:
+        rows = run_experiment_on_bus(client, world, config, [0], "inproc")
+    finally:
+        client.shutdown()
+        for service in services:
+            service.stop()
+    over_bus, in_process = dialogs_of(run["messages"]), dialogs_of(heard)
+    assert len(over_bus) == 4 * BATCH  # learned: three phases; static: the test batch
+    assert in_process == over_bus
+    assert rows == run["results"]["rows"]
 
 
 def test_the_table_has_the_learned_and_static_rows(run):
