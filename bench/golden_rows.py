@@ -41,9 +41,11 @@ CASES = {
     "demo-in-process": ["demo", "--quick", "--in-process", *ONE_SEED],
     "demo-bus": ["demo", "--quick", *ONE_SEED],
 }
+ONE_PROCESS = {"embedding-clarify"}  # takes no deployment, run dir or namespace
 # what differs between two runs of the same seed: times, paths, and the order in which conditions
 # running side by side on the bus report their batches
-VOLATILE = {"wall_time_s", "cpu_time_s", "wall_s", "cpu_s", "elapsed_s", "dialogs_per_s", "report", "run_dir", "log"}
+VOLATILE = {"wall_time_s", "cpu_time_s", "wall_s", "cpu_s", "elapsed_s", "dialogs_per_s", "report", "run_dir", "log",
+            "ns"}  # the namespace is this script's choice (its pid), not the experiment's
 UNORDERED = {"progress"}
 
 
@@ -67,8 +69,10 @@ def free_port() -> int:
 def run_case(name: str, argv: list[str], workdir: Path) -> dict:
     out = workdir / f"{name}.json"
     # `-m` from ROOT: this checkout's code, whichever checkout the venv was installed from
-    command = [sys.executable, "-m", "services.cli", *argv, *COMMON, "--run-dir", str(workdir / name),
-               "--json", str(out), "--ns", f"golden{os.getpid()}-{name}", "--endpoint", f"tcp/127.0.0.1:{free_port()}"]
+    # every case but the one-process ones runs in a deployment (or run dir) of its own
+    deployment = [] if name in ONE_PROCESS else ["--run-dir", str(workdir / name), "--ns", f"golden{os.getpid()}-{name}",
+                                                 "--endpoint", f"tcp/127.0.0.1:{free_port()}"]
+    command = [sys.executable, "-m", "services.cli", *argv, *COMMON, "--json", str(out), *deployment]
     # its own namespace and OPAL_HOME: two checks at once (two checkouts) never meet
     env = {**os.environ, "OPAL_HOME": str(workdir / "home")}
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env=env)
@@ -113,7 +117,7 @@ def main() -> int:
                 tqdm.write(f"{name}: no recorded rows (run with --write first)")
                 failed = True
                 continue
-            found = differences(golden[name], rows)
+            found = differences(stable(golden[name]), rows)  # a key made volatile since the recording too
             tqdm.write(f"{name}: {'identical' if not found else f'{len(found)} differences'}")
             for line in found[:20]:
                 tqdm.write(f"  {line}")
