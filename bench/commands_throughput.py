@@ -53,13 +53,14 @@ def main() -> int:
                             extractor="handcrafted", train_schedule="barrier")
         local = {}
 
-        def in_process():  # while the services warm up
+        def in_process():  # alone, before the services start: nothing else competes for the CPU
             started = time.perf_counter()
             local["results"] = run_experiment(world, config)
             local["seconds"] = time.perf_counter() - started
         in_process_dialogs = len(config.agents) * per_agent + config.imitation_dialogs
         bus_runs = []
-        with deployment(settings, meanwhile=in_process, skills="commands") as running:
+        in_process()
+        with deployment(settings, skills="commands") as running:
             for concurrency in args.concurrency:
                 started = time.perf_counter()
                 results = run_on_services(running.client, ModelStore(settings.run_dir / "models"),

@@ -32,7 +32,8 @@ from services.runtime.client import DialogClient  # noqa: E402
 from services.runtime.deployment import deployment  # noqa: E402
 from services.runtime.launch import free_port, start_in_process  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
-from services.simulator.experiments.oal_rounds import AGENTS, RoundsConfig, run_experiment  # noqa: E402
+from services.simulator.demo import AGENTS  # noqa: E402
+from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment  # noqa: E402
 from services.worlds.context import world_and_features  # noqa: E402
 
 

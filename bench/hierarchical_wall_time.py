@@ -70,12 +70,13 @@ def main() -> int:
         pools = policy_pools(labels, config.seed, config.split_fractions, [])
         measured = {}
 
-        def in_process():  # while the services warm up
+        def in_process():  # alone, before the services start: nothing else competes for the CPU
             started = time.perf_counter()
             pretrained = pretrain(features, labels, pools, config.classifier)
             measured["local"] = run_condition(world, features, labels, pools, pretrained, config, condition)["testing"]
             measured["in_process_s"] = time.perf_counter() - started
-        with deployment(settings, meanwhile=in_process, skills="hierarchy") as running:
+        in_process()
+        with deployment(settings, skills="hierarchy") as running:
             started = time.perf_counter()
             remote = run_condition_on_bus(running.client, world, labels, pools, config, condition, "bench", [],
                                           args.concurrency)["testing"]

@@ -55,13 +55,14 @@ def main() -> int:
         contexts = feature_contexts(settings)
         in_process_s = {}
 
-        def in_process():  # while the services warm up
+        def in_process():  # alone, before the services start: nothing else competes for the CPU
             started = time.perf_counter()
             run_experiment(world, features, contexts, config, ["learned", "static"], [0])
             in_process_s["phases"] = time.perf_counter() - started
         in_process_dialogs = 2 * sum(args.batches) * args.batch_size
         bus_runs = []
-        with deployment(settings, meanwhile=in_process, skills="objects") as running:
+        in_process()
+        with deployment(settings, skills="objects") as running:
             for concurrency in args.concurrency:
                 started = time.perf_counter()
                 run_experiment_on_bus(running.client, world, config, [0], f"c{concurrency}", concurrency)

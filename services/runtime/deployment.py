@@ -143,21 +143,16 @@ def _supervised_bus(settings: Settings, supervisor_pid: int, timeout: float) -> 
 
 
 def start(settings: Settings, timeout: float, services: tuple[str, ...] = SERVICES,
-          warm: Callable[[Settings], None] | None = None, meanwhile: Callable[[], None] | None = None
-          ) -> tuple[int, ZenohBus, dict[str, list[str]]]:
+          warm: Callable[[Settings], None] | None = None) -> tuple[int, ZenohBus, dict[str, list[str]]]:
     """Start a supervised deployment on an endpoint of its own (unless the settings name a config or
     endpoint) and wait until its services are live; its supervisor's pid, a bus to it and the live
     instances. `warm(settings)` runs first (e.g. cache the world's features, so that the services
-    start warm); `meanwhile()` once the supervisor is started, while its services warm up, before
-    this process opens a zenoh session (a benchmark's in-process run). If its services do not come
-    up, or Ctrl-C comes first, what was started is stopped."""
+    start warm). If its services do not come up, or Ctrl-C comes first, what was started is stopped."""
     check_run_dir(settings.run_dir)  # one line (RunDirUnusable), not a traceback of a service
     if warm is not None:
         warm(settings)
     pid = start_supervisor(settings, services)
     try:
-        if meanwhile is not None:
-            meanwhile()
         bus = _supervised_bus(settings, pid, timeout)
         try:
             with progress_bar(total=len(services), desc="services live", unit="services") as bar:
@@ -187,9 +182,9 @@ class Running:
 @contextlib.contextmanager
 def deployment(settings: Settings, services: tuple[str, ...] = SERVICES, timeout: float = 180.0,
                trainer_timeout: float = TRAINER_TIMEOUT_S, warm: Callable[[Settings], None] | None = None,
-               meanwhile: Callable[[], None] | None = None, fresh: bool = True, attach: bool = False,
+               fresh: bool = True, attach: bool = False,
                skills: str | None = None) -> Iterator[Running]:
-    """A deployment of its own for the block (see `start`, also for `warm` and `meanwhile`), stopped
+    """A deployment of its own for the block (see `start`, also for `warm`), stopped
     when the block ends.
 
     skills: the dialog kinds its services serve (--skills; default: the settings').
@@ -208,7 +203,7 @@ def deployment(settings: Settings, services: tuple[str, ...] = SERVICES, timeout
     else:
         if fresh:
             refuse_learned_state([settings.run_dir])
-        supervisor, bus, _ = start(settings, timeout, services, warm, meanwhile)
+        supervisor, bus, _ = start(settings, timeout, services, warm)
     try:
         client = DialogClient(bus, settings.ns, trainer_timeout=trainer_timeout)
         try:
