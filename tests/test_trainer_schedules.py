@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import numpy as np
@@ -223,7 +224,6 @@ def test_other_dialogs_commits_do_not_make_the_edge_resend_its_outcome(bus):
     """Every commit wakes every waiting report(); re-sending on each wake-up made an outcome
     storm (each re-sent outcome is committed again, which wakes the others)."""
     import threading
-    import time
     from schemas.messages import Committed
     client = DialogClient(bus, "t")
     sent = collect(bus, "opal/t/dialog/waiting/outcome")
@@ -337,7 +337,6 @@ def test_a_trainer_started_mid_dialog_gets_the_decisions_it_missed_from_the_reco
 
 def test_a_policy_barrier_waits_for_a_guess_that_comes_after_its_outcome(tmp_path, bus):
     """The SystemAct (from the policy service) and the Outcome (from the edge) race."""
-    import time
     trainer = started(TrainerService(bus, settings(tmp_path, "run", train_schedule="barrier")))
     versions = collect(bus, "opal/t/models/learner.policy")
     try:
@@ -463,3 +462,20 @@ def test_a_restarted_trainer_resumes_its_chapter_6_agents_from_their_checkpoints
         np.testing.assert_array_equal(testing.policy.decision.parameters()[0], learned["level.decision.0"])
     finally:
         restarted.stop()
+
+
+def test_the_trainer_takes_other_publishers_labels_and_skips_its_own_echo(tmp_path, bus):
+    """Labels it published come back on its own subscription: stored already, not stored again (a
+    transaction per echo was most of chapter 6's trainer work); anyone else's join the store."""
+    from schemas.messages import Label
+    trainer = started(TrainerService(bus, settings(tmp_path, "run")))
+    try:
+        own = Label("own-1", "baseline", "red", 4, True, "s", 0)  # as if stored when it was published
+        other = Label("other-1", "baseline", "red", 3, True, "s", 0)
+        bus.publish("opal/t/labels", encode(own, source=f"trainer/{trainer.instance}"))
+        bus.publish("opal/t/labels", encode(other, source="trainer/elsewhere"))
+        wait_until(lambda: trainer.labels.labels("baseline", "red"), timeout=10)
+        time.sleep(0.2)  # the echo, handled first, changed nothing
+        assert trainer.labels.labels("baseline", "red") == {3: True}
+    finally:
+        trainer.stop()

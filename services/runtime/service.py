@@ -53,6 +53,7 @@ class Service:
         self._failed_at: dict[tuple[str, str], float] = {}
         self.handled = 0
         self.payload = b""  # the wire bytes of the message being handled (a handler that keeps it keeps these)
+        self.source = ""  # and who published it ("<service>/<instance>", "" unknown)
         self.checked: Checked | DecodeError | None = None  # a RAW route's message, as checked
         self.models: dict[str, int] = {}  # model name -> version in use (shown by `opal status`)
         self.skipped = 0  # messages left to the other instance during a live swap
@@ -242,7 +243,7 @@ class Service:
             self.report_error(key, f"rejected: type: expected {message_type.KIND} on {key}, got {type(message).KIND}")
             return
         self.handled += 1
-        self.payload = payload
+        self.payload, self.source = payload, envelope.source
         self._guarded(key, lambda: handler(message, key))
 
     def _guarded(self, key: str, work: Callable[[], None]) -> None:

@@ -153,7 +153,10 @@ class TrainerService(Service):
         self._maybe_retrain(agent)
 
     def _on_label(self, label: Label, key: str) -> None:
-        """Labels from elsewhere (another trainer, a replay, a tool) join the store too."""
+        """Labels from elsewhere (another trainer, a replay, a tool) join the store too; this
+        trainer's own, back from the bus, are in it already."""
+        if self.source == f"{self.name}/{self.instance}":
+            return
         self._learn([label], publish=False)
         self._maybe_retrain(label.agent)
 
