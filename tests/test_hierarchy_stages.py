@@ -48,3 +48,21 @@ def test_the_cache_keeps_only_the_newest_entries():
     assert len(selection.cached) == ModelStage.CACHED
     of([0])  # evicted long ago
     assert model.net.calls == ModelStage.CACHED + 6
+
+
+def test_a_messages_policy_is_a_copy_with_the_dialogs_phase_and_the_shared_networks():
+    """decide_hierarchy chooses with `this_turns_policy`: the service's shared model keeps its flags
+    and no choice of one dialog's turn is left on it for another's."""
+    from services.skills.hierarchy.hierarchical_learned import HierarchicalPolicy, LevelLearner
+    from services.skills.hierarchy.hierarchical_static import StaticHierarchySettings
+    from services.skills.hierarchy.stages import this_turns_policy
+    shared = HierarchicalPolicy(StaticHierarchySettings(), clarification=LevelLearner("q", 4, seed=1),
+                                decision=LevelLearner("a3c", 6, seed=2))
+    shared.freeze()
+    testing, initialising = this_turns_policy(shared, "testing"), this_turns_policy(shared, "initialisation")
+    rows = np.ones((3, 4))
+    initialising.clarification.choose(rows, 0, np.random.default_rng(0))
+    assert initialising.clarification.pending is not None and shared.clarification.pending is None
+    assert initialising.imitate and initialising.clarification.training and not testing.clarification.training
+    assert not shared.imitate and not shared.clarification.training and shared.active is testing.active is None
+    assert testing.decision.learner is shared.decision.learner  # the same network, not a fresh one

@@ -7,6 +7,7 @@ policy: -> SystemAct (pi_C, pi_AL and pi_D of the agent's model)
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections import OrderedDict
 from collections.abc import Callable
@@ -18,7 +19,7 @@ from schemas.messages import (AttributeGrounding, HierarchyCandidates, Hierarchy
 from services.skills.hierarchy.attribute_belief import active_sets, description_attributes, log_belief
 from services.skills.hierarchy.attribute_belief import guess as best_image
 from services.skills.objects.answers import cannot_tell, parse_example, parse_yes_no
-from services.skills.hierarchy.hierarchical_learned import LEARNERS, choose_turn
+from services.skills.hierarchy.hierarchical_learned import LEARNERS, HierarchicalPolicy, choose_turn
 from services.skills.hierarchy.hierarchical_static import Action, StaticHierarchySettings
 from services.runtime.seeding import turn_rng
 from services.skills.hierarchy.hierarchical_candidates import Neighbourhood, TurnCandidates, TurnInputs, turn_candidates
@@ -136,17 +137,28 @@ HIERARCHY_QUESTIONS = {"clarify": "Does the property '{}' apply to the image you
                        "example": "Which of these images has the property '{}'?"}
 
 
+def this_turns_policy(shared: HierarchicalPolicy, phase: str) -> HierarchicalPolicy:
+    """The agent's policy for one message: its levels' networks, with this dialog's phase (learned
+    levels explore in the initialisation and training phases, not in testing) and a choice of its
+    own. The model the service shares between dialogs is left as it was."""
+    policy = copy.copy(shared)
+    policy.imitate = phase == "initialisation"
+    for name in ("clarification", "active", "decision"):
+        level = getattr(shared, name)
+        if level is not None:  # a shallow copy: the same network, read only while choosing
+            level = copy.copy(level)
+            level.training, level.pending = phase != "testing", None
+        setattr(policy, name, level)
+    return policy
+
+
 def decide_hierarchy(candidates: HierarchyCandidates, model: HierarchyModel, attributes: list[str]) -> SystemAct:
     """Chapter 6: pi_C, pi_AL and pi_D of the agent's model choose (learned levels explore in
     the initialisation and training phases, not in testing). The act's text names the
     attribute by its word (`attributes`: the world's), so that logs read as the dialog went."""
     state = candidates.state
     h = state.hierarchy
-    policy = model.policy
-    policy.imitate = state.phase == "initialisation"
-    for level in policy.learners:
-        level.training = state.phase != "testing"
-        level.pending = None
+    policy = this_turns_policy(model.policy, state.phase)
     offered = TurnCandidates(
         np.array(candidates.summary), np.array(candidates.gains), candidates.static_clarification,
         as_action(candidates.static_active), candidates.static_active_margin,
