@@ -52,38 +52,62 @@ class TrainingData:
     command_goals: dict[str, list[int]] = field(default_factory=dict)  # chapter 3: an agent's last reset's goals
 
 
+@dataclass
+class Found:
+    """What `collect` has found so far: (source, label) pairs and heard predicates, per agent."""
+    candidates: list[tuple[int, Label]] = field(default_factory=list)
+    heard: dict[str, set[str]] = field(default_factory=lambda: defaultdict(set))
+    dialog_messages: list = field(default_factory=list)
+    command_dialogs: dict[str, dict[str, Outcome]] = field(default_factory=lambda: defaultdict(dict))
+    command_goals: dict[str, list[int]] = field(default_factory=dict)
+
+
+def from_objects_dialog(message: Understanding | Outcome, found: Found) -> None:
+    """Chapter 4: descriptions are heard; answers, and every answered query of an outcome, labelled."""
+    state = message.state
+    if isinstance(message, Outcome):
+        found.heard[state.agent].update(state.description)
+        found.candidates += [(2, label) for label in labels_from_dialog(state)]
+    elif message.intent == "describe":
+        found.heard[state.agent].update(message.predicates)
+    elif message.intent == "answer" and message.answer is not None:
+        found.candidates += [(1, label) for label in labels_from_answer(state, message.answer)]
+
+
+def from_commands_dialog(message: Understanding | Outcome, found: Found) -> None:
+    """Chapter 3: each outcome holds its whole dialog, which the parser and the policy learn from."""
+    if isinstance(message, Outcome):
+        found.command_dialogs[message.state.agent][message.state.session] = message
+
+
+def from_hierarchy_dialog(message: Understanding | Outcome, found: Found) -> None:
+    """Chapter 6's models (the attribute net and the policy levels) are the trainer's to rebuild: its
+    dialogs make no classifier banks here."""
+
+
+FROM_DIALOGS = {"objects": from_objects_dialog, "commands": from_commands_dialog, "hierarchy": from_hierarchy_dialog}
+
+
 def collect(records: Iterable, skipped: Counter | None = None) -> TrainingData:
     """Labels and heard predicates from log records (any order)."""
     skipped = Counter() if skipped is None else skipped
-    candidates: list[tuple[int, Label]] = []
-    heard: dict[str, set[str]] = defaultdict(set)
-    dialog_messages = []
-    command_dialogs: dict[str, dict[str, Outcome]] = defaultdict(dict)
-    command_goals: dict[str, list[int]] = {}
+    found = Found()
     for item in classified(records, skipped):
         message = item.message
         if isinstance(message, (Candidates, SystemAct, Outcome)):
-            dialog_messages.append(message)
-        if isinstance(message, Outcome) and kind_of(message.state) == "commands":
-            command_dialogs[message.state.agent][message.state.session] = message
-            continue
-        if isinstance(message, CommandReset):
-            command_goals[message.agent] = message.goals
+            found.dialog_messages.append(message)
         if message is None:
             skipped["invalid"] += 1
         elif isinstance(message, Label):
-            candidates.append((0, message))
-        elif isinstance(message, Understanding):
-            if message.intent == "describe":
-                heard[message.state.agent].update(message.predicates)
-            elif message.intent == "answer" and message.answer is not None:
-                candidates += [(1, label) for label in labels_from_answer(message.state, message.answer)]
-        elif isinstance(message, Outcome):
-            heard[message.state.agent].update(message.state.description)
-            candidates += [(2, label) for label in labels_from_dialog(message.state)]
+            found.candidates.append((0, message))
+        elif isinstance(message, CommandReset):
+            found.command_goals[message.agent] = message.goals
+        elif isinstance(message, (Understanding, Outcome)):
+            FROM_DIALOGS[kind_of(message.state)](message, found)
+    candidates, heard = found.candidates, found.heard
     candidates.sort(key=lambda c: (c[1].session, c[1].turn, c[1].label_id, c[0], astuple(c[1])))
-    data = TrainingData(skipped=skipped, dialog_messages=dialog_messages, command_dialogs=dict(command_dialogs),
-                        command_goals=command_goals)
+    data = TrainingData(skipped=skipped, dialog_messages=found.dialog_messages,
+                        command_dialogs=dict(found.command_dialogs), command_goals=found.command_goals)
     ids: set[str] = set()
     for source, label in candidates:
         if label.label_id in ids:

@@ -1,11 +1,19 @@
 """Shared helpers: free loopback ports, an isolated OPAL_HOME, polling."""
 from __future__ import annotations
 
+import signal
 import time
 
 import pytest
 
 from services.runtime.launch import free_port  # noqa: F401  (tests import it from here)
+
+
+def pytest_configure(config):
+    # a shell's background job (`make test &`) starts with Ctrl-C ignored, and every process it
+    # starts inherits that: the tests of what Ctrl-C stops would see nothing. Tests run as if typed.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05, message: str = "condition"):

@@ -520,6 +520,23 @@ def test_train_recovers_labels_from_outcomes_without_the_label_channel(logs, cap
     assert train_json(capsys, no_answers)["hash"] != first["hash"]
 
 
+def test_train_makes_no_classifier_bank_of_a_chapter_6_dialog():
+    """A hierarchy dialog's described attributes and outcome are its own skill's to learn from:
+    replay makes no chapter 4 bank (nor an empty one) of its agent; a chapter 4 dialog's are heard."""
+    from schemas.messages import HierarchyState
+    objects = DialogState(session="o", agent="a", round=1, training=True, test_objects=[1, 2], train_objects=[3],
+                          description=["round"])
+    hierarchy = dataclasses.replace(objects, session="h", agent="h6", kind="hierarchy",
+                                    hierarchy=HierarchyState(dialog_seed="h", split="train", split_seed=0,
+                                                             split_fractions=[0.1, 0.1, 0.1]))
+    messages = [Understanding(state=hierarchy, intent="describe", predicates=["striped"]),
+                Outcome(state=hierarchy, target=1, guess=2, success=False),
+                Understanding(state=objects, intent="describe", predicates=["round"]),
+                Outcome(state=objects, target=1, guess=1, success=True)]
+    data = collect(record(m.KIND, i, encode(m)) for i, m in enumerate(messages))
+    assert data.heard == {"a": {"round"}} and data.labels == [] and data.command_dialogs == {}
+
+
 def test_train_needs_the_world(logs, capsys, tmp_path):
     bare = write_log(tmp_path / "bare", scenario())  # no metadata
     code, out, err = cli(capsys, "replay", "train", bare)

@@ -479,3 +479,23 @@ def test_the_trainer_takes_other_publishers_labels_and_skips_its_own_echo(tmp_pa
         assert trainer.labels.labels("baseline", "red") == {3: True}
     finally:
         trainer.stop()
+
+
+def test_a_description_is_heard_by_its_own_skill_only(tmp_path, bus):
+    """Chapter 4's description teaches the trainer a predicate to learn; chapter 6's words are its
+    attributes, learned from the dialog's outcome: the label store does not hear them."""
+    from schemas.messages import HierarchyState, Understanding
+    trainer = started(TrainerService(bus, settings(tmp_path, "run")))
+    try:
+        objects = DialogState(session="o", agent="baseline", round=1, training=True, test_objects=[1, 2],
+                              train_objects=[3])
+        hierarchy = dataclasses.replace(objects, session="h", agent="chapter6", kind="hierarchy",
+                                        hierarchy=HierarchyState(dialog_seed="h", split="train", split_seed=0,
+                                                                 split_fractions=[0.1, 0.1, 0.1]))
+        publish(bus, Understanding(state=hierarchy, intent="describe", predicates=["striped"]))
+        publish(bus, Understanding(state=objects, intent="describe", predicates=["round"]))
+        wait_until(lambda: trainer.labels.heard("baseline"), timeout=10, message="the chapter 4 description heard")
+        assert trainer.labels.heard("baseline") == ["round"] and trainer.labels.heard("chapter6") == []
+        assert trainer.errors == 0
+    finally:
+        trainer.stop()

@@ -25,8 +25,8 @@ import time
 import numpy as np
 
 from schemas.codec import DecodeError, decode_envelope
-from schemas.messages import Candidates, Committed, Label, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding, \
-    valid_model_name
+from schemas.messages import (Candidates, Committed, DialogState, Label, ModelVersion, Outcome, SystemAct, TrainBarrier,
+                              Understanding, valid_model_name)
 from services.skills.objects.classifiers import ClassifierBank, Contexts, PredicateModel, fit_labels
 from services.skills.objects.embedding_bank import EmbeddingBank, bank_loader
 from services.worlds.text_encoder import TextEncoder
@@ -113,6 +113,11 @@ class TrainerService(Service):
         # each skill's hooks: they resume their agents and register their own routes (resets, barriers)
         self.learners = {kind: skill_module(kind, "trainer").Trainer(self) for kind in self.settings.served}
 
+    def listening(self, state: DialogState):
+        """The hooks of a dialog the trainer only listens to (its answers, its decisions), or None:
+        a dialog of a kind this deployment does not serve is its stage's to refuse, once."""
+        return self.learners.get(kind_of(state))
+
     def learner(self, kind: str):
         """The trainer hooks of a dialog kind this deployment serves."""
         refuse_unserved(kind, self.settings.served)
@@ -144,7 +149,9 @@ class TrainerService(Service):
                 self.report_error(key, str(refused), quiet=not refused.first)
         super()._guarded(key, storing)
 
-    def _on_understanding(self, understanding: Understanding, key: str) -> None:
+    def hear_or_learn(self, understanding: Understanding) -> None:
+        """A description's predicates are heard (zero-shot, until labelled); an answer's labels are
+        learned at once."""
         agent = understanding.state.agent
         if understanding.intent == "describe":
             self.changed.setdefault(agent, set()).update(self.labels.hear(agent, understanding.predicates))
@@ -160,8 +167,15 @@ class TrainerService(Service):
         self._learn([label], publish=False)
         self._maybe_retrain(label.agent)
 
+    def _on_understanding(self, understanding: Understanding, key: str) -> None:
+        hooks = self.listening(understanding.state)
+        if hooks is not None:
+            hooks.on_understanding(understanding)
+
     def _on_decision(self, message: Candidates | SystemAct, key: str) -> None:
-        self.learner(kind_of(message.state)).on_decision(message, self.payload)
+        hooks = self.listening(message.state)
+        if hooks is not None:
+            hooks.on_decision(message, self.payload)
 
     def commit_outcome(self, outcome: Outcome, labels: list[Label]) -> None:
         """A finished dialog's labels, committed; then Committed, and what the dialog completes."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 import copy
 import time
 
-from schemas.messages import CommandBarrier, CommandReset, Committed, ModelVersion, Outcome, SystemAct
+from schemas.messages import CommandBarrier, CommandReset, Committed, ModelVersion, Outcome, SystemAct, Understanding
 from services.skills.commands.knowledge_base import KnowledgeBase
 from services.skills.commands.ccg.parser import SemanticParser
 from services.skills.commands.command_parser import parser_model
@@ -95,6 +95,9 @@ class Trainer:
             for announced in self._announce(state.agent, None, metrics, policy=policy_ready):
                 self.service.emit(announced)
         self._serve_barriers()
+
+    def on_understanding(self, understanding: Understanding) -> None:
+        """Chapter 3 learns its parser from whole dialogs: the outcome holds every turn."""
 
     def on_decision(self, message: SystemAct, payload: bytes) -> None:
         """The policy learns from the logged outcomes, which hold every turn."""

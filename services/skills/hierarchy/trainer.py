@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from schemas.codec import to_plain
-from schemas.messages import HierarchyCandidates, HierarchyReset, ModelVersion, Outcome, SystemAct, TrainBarrier
+from schemas.messages import HierarchyCandidates, HierarchyReset, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding
 from services.skills.hierarchy.attribute_net import AttributeNetSettings
 from services.skills.hierarchy.hierarchical_learned import Condition
 from services.skills.hierarchy.attribute_updates import pretrain
@@ -137,6 +137,10 @@ class Trainer:
         return self._announce(barrier.agent, served, barrier.batch, {
             "dialogs": float(len(dialogs)), "transitions": float(transitions),
             "mean_f1": float(np.mean(agent.f1)), "success": float(np.mean([d.outcome.success for d in dialogs]))})
+
+    def on_understanding(self, understanding: Understanding) -> None:
+        """Chapter 6's answers stay in the dialog's state (HierarchyState.labels, confirmed,
+        denied): they are learned from its outcome, not turn by turn."""
 
     def on_decision(self, message: SystemAct, payload: bytes) -> None:
         self._keep_turn(message)

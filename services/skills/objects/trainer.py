@@ -9,7 +9,7 @@ import time
 from collections import OrderedDict
 
 from schemas.codec import decode
-from schemas.messages import Candidates, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier
+from schemas.messages import Candidates, DialogState, ModelVersion, Outcome, SystemAct, TrainBarrier, Understanding
 from services.skills.objects.episodes import episodes_from_messages
 from services.skills.objects.oal import LEARNING_RATE
 from services.skills.objects.reinforce import ReinforcePolicy
@@ -31,6 +31,11 @@ class Trainer:
         self.decisions: OrderedDict[str, dict] = OrderedDict()  # open policy-learning dialogs' messages
         self.last_turns: OrderedDict[str, int] = OrderedDict()  # finished ones: the turn of their guess
         self.recovered_batches: set[str] = set()  # policy barriers whose missed decisions were asked for
+
+    def on_understanding(self, understanding: Understanding) -> None:
+        """Chapter 4: what the user described is heard, what they answered is labelled (the
+        trainer's own label store and classifier banks)."""
+        self.service.hear_or_learn(understanding)
 
     def on_decision(self, message: Candidates | SystemAct, payload: bytes) -> None:
         """Held in memory until the dialog's Outcome, then committed with it in one transaction
