@@ -163,6 +163,20 @@ def endpoint_in_use(endpoint: str) -> bool:
         return probe.connect_ex((host, int(port))) == 0
 
 
+# A stage handles one message at a time, beside the other services on the same cores: its OpenMP
+# and BLAS pools get one thread. Pools of more spin between calls, and those spinning threads took
+# the cores from the next stage's process (bench/bus_overhead.py: Zenoh p50 9.4 -> 5.9 ms a turn,
+# the in-memory path 4.4 -> 4.0 ms). The trainer's fits keep every core; an environment that sets
+# any of these chose for itself.
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+MANY_THREADS = ("trainer",)
+
+
+def child_environment(name: str) -> dict[str, str]:
+    chosen = name in MANY_THREADS or any(variable in os.environ for variable in ONE_THREAD)
+    return dict(os.environ) if chosen else {**ONE_THREAD, **os.environ}
+
+
 @dataclass
 class Child:
     name: str
@@ -179,7 +193,7 @@ class Child:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log_file:
             process = subprocess.Popen([*self.argv, *extra], stdout=log_file, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL)
+                                       stdin=subprocess.DEVNULL, env=child_environment(self.name))
         if not extra:
             self.process, self.started = process, time.time()
         return process
