@@ -7,6 +7,10 @@ it and comparing after:
     python bench/golden_rows.py                  # rerun and compare; exit 1 on any difference
     python bench/golden_rows.py --only demo-bus  # one case
 
+Rows are a machine's: another CPU's floating point (the same code, a new machine) differs in the
+eighth decimal, and chapter 5's decisions follow it. Record before the change on the machine that
+checks after it.
+
 Each case runs one opal command with --json (small presets, seed 0, the handcrafted extractor so
 no model download is needed) and keeps its results minus what varies from run to run (wall
 times, report paths).
