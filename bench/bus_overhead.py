@@ -44,7 +44,7 @@ import msgpack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.turn_latency import DESCRIPTION, measure_turns, percentiles, phase_ping, seed_models  # noqa: E402
+from bench.turn_latency import DESCRIPTION, child, measure_turns, percentiles, phase_ping, seed_models  # noqa: E402
 from schemas.codec import decode  # noqa: E402
 from schemas.messages import DialogState, UserTurn  # noqa: E402
 from services.runtime.launch import free_port  # noqa: E402
@@ -203,15 +203,6 @@ def phase_paths(args, settings: Settings) -> dict:
             service.stop()
 
 
-def child(phase: str, args) -> dict:
-    command = [sys.executable, __file__, "--phase", phase, "--turns", str(args.turns), "--candidates",
-               str(args.candidates), "--run-dir", str(args.run_dir), "--cache-dir", str(args.cache_dir)]
-    output = subprocess.run(command, capture_output=True, text=True, timeout=1800)
-    if output.returncode != 0:
-        raise RuntimeError(f"phase {phase} failed:\n{output.stderr[-3000:]}")
-    return json.loads(output.stdout.strip().splitlines()[-1])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--turns", type=int, default=200)
@@ -222,20 +213,21 @@ def main() -> None:
         parser.add_argument(hidden, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--run-dir", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--strip", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--extractor", default="handcrafted", help=argparse.SUPPRESS)  # the chain's bank is handcrafted
     args = parser.parse_args()
     if args.phase == "relay":
         return phase_relay(args)
     if args.phase:
         os.environ.setdefault("OPAL_HOME", str(args.run_dir / "home"))
         settings = Settings(ns=f"bench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
-                            run_dir=args.run_dir, cache_dir=args.cache_dir, extractor="handcrafted")
+                            run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor)
         phases = {"paths": phase_paths, "ping": phase_ping}
         print(json.dumps(phases[args.phase](args, settings)))
         return
     with tempfile.TemporaryDirectory(prefix="opal-bench-") as tmp:
         args.run_dir = Path(tmp)
         seed_models(Settings(run_dir=args.run_dir, cache_dir=args.cache_dir, extractor="handcrafted"))
-        results = {**child("paths", args), "ping": child("ping", args)}
+        results = {**child("paths", args, script=__file__), "ping": child("ping", args, script=__file__)}
     p50 = {name: result["p50_ms"] for name, result in results.items()}
     transport = p50["relay_zenoh"] - p50["relay_inmem"]
     summary = {**{f"{name}_p50_ms": value for name, value in p50.items()},

@@ -218,8 +218,9 @@ def phase_pong(args) -> None:
             bus.publish(f"opal/{args.ns}/pong", inbox.get())
 
 
-def child(phase: str, args, extra: list[str] = ()) -> dict:
-    command = [sys.executable, __file__, "--phase", phase, "--turns", str(args.turns), "--candidates",
+def child(phase: str, args, extra: list[str] = (), script: str = __file__) -> dict:
+    """A phase of `script` in a child process; its JSON result."""
+    command = [sys.executable, script, "--phase", phase, "--turns", str(args.turns), "--candidates",
                str(args.candidates), "--run-dir", str(args.run_dir), "--cache-dir", str(args.cache_dir),
                "--extractor", args.extractor, *extra]
     output = subprocess.run(command, capture_output=True, text=True, timeout=1800)
