@@ -6,7 +6,9 @@ One learned condition (default: q for every level) goes through section 6.5.2's 
   in-process  `run_condition` in this process (pretraining included);
   bus         `run_condition_on_bus`: nlu, grounding, selection, policy, trainer and recorder,
               each its own OS process over Zenoh on loopback; the trainer pretrains, and learns
-              after every batch from the logged dialogs.
+              after every batch from the logged dialogs;
+  services    the same, with the services all in this process on the in-memory bus (the skill's
+              in-process turn): like for like with the bus.
 Both start with features cached and, for the bus, the services live. The two must give
 the same test batches; the script says whether they did.
 
@@ -16,6 +18,7 @@ the same test batches; the script says whether they did.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -43,6 +46,27 @@ def outcomes(batches) -> list[list[tuple[int, int, bool]]]:
     return [[(d.target, d.turns, d.success) for d in batch] for batch in batches]
 
 
+SERVICES = ("nlu", "grounding", "selection", "policy", "trainer", "recorder")
+
+
+def services_in_one_process(settings: Settings, run) -> tuple[list, float]:
+    """`run(client)`'s result and seconds with the services in this process on the in-memory bus."""
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.client import DialogClient
+    from services.runtime.launch import start_in_process
+    local = dataclasses.replace(settings, ns=f"{settings.ns}i", run_dir=settings.run_dir.with_name("in-process"))
+    bus = InMemoryBus()
+    services = start_in_process(bus, local, SERVICES)
+    client = DialogClient(bus, local.ns)
+    try:
+        started = time.perf_counter()
+        return run(client), time.perf_counter() - started
+    finally:
+        client.shutdown()
+        for service in services:
+            service.stop()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-size", type=int, default=100)
@@ -64,7 +88,7 @@ def main() -> int:
         os.environ["OPAL_HOME"] = str(Path(tmp) / "home")  # a supervisor registry of this run only
         settings = Settings(ns=f"hbench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
                             run_dir=Path(tmp) / "run", world=args.world, extractor=args.extractor,
-                            n_objects=args.n_objects, train_schedule="barrier")
+                            n_objects=args.n_objects, train_schedule="barrier", skills="hierarchy")
         world, features = world_and_features(settings, progress=True)
         labels = attribute_matrix(world)
         pools = policy_pools(labels, config.seed, config.split_fractions, [])
@@ -76,15 +100,21 @@ def main() -> int:
             measured["local"] = run_condition(world, features, labels, pools, pretrained, config, condition)["testing"]
             measured["in_process_s"] = time.perf_counter() - started
         in_process()
-        with deployment(settings, skills="hierarchy") as running:
+
+        def on_services(client):
+            return run_condition_on_bus(client, world, labels, pools, config, condition, "bench", [],
+                                        args.concurrency)["testing"]
+        one_process, one_process_s = services_in_one_process(settings, on_services)
+        with deployment(settings) as running:
             started = time.perf_counter()
-            remote = run_condition_on_bus(running.client, world, labels, pools, config, condition, "bench", [],
-                                          args.concurrency)["testing"]
+            remote = on_services(running.client)
             bus_s = time.perf_counter() - started
     local, in_process_s = measured["local"], measured["in_process_s"]
     dialogs = config.dialogs(condition)
     result = {"condition": args.levels, "dialogs": dialogs, "in_process_s": in_process_s, "bus_s": bus_s,
-              "bus_over_in_process": bus_s / in_process_s, "same_test_batches": outcomes(local) == outcomes(remote),
+              "bus_over_in_process": bus_s / in_process_s, "services_in_one_process_s": one_process_s,
+              "bus_over_services_in_one_process": bus_s / one_process_s,
+              "same_test_batches": outcomes(local) == outcomes(remote) == outcomes(one_process),
               "test_success": {"in_process": float(np.mean([d.success for d in local[-1]])),
                                "bus": float(np.mean([d.success for d in remote[-1]]))},
               "batch_size": args.batch_size, "batches": args.batches, "active_images": args.active_images,
@@ -95,7 +125,9 @@ def main() -> int:
     print(f"one chapter 6 experiment ({dialogs} dialogs, levels {' '.join(args.levels)}, K = {args.active_images}, "
           f"{os.cpu_count()} CPUs):")
     print(f"  in-process: {in_process_s:.1f} s")
-    print(f"  bus ({args.concurrency} dialogs at once): {bus_s:.1f} s = {result['bus_over_in_process']:.2f} x in-process")
+    print(f"  the services in one process ({args.concurrency} dialogs at once): {one_process_s:.1f} s")
+    print(f"  bus ({args.concurrency} dialogs at once): {bus_s:.1f} s = {result['bus_over_in_process']:.2f} x in-process, "
+          f"{result['bus_over_services_in_one_process']:.2f} x the services in one process")
     print(f"  same test batches: {result['same_test_batches']}")
     return 0
 

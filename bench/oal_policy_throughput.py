@@ -6,7 +6,10 @@ one run (a benchmark, not a test).
               and trainer, each its own OS process over Zenoh on loopback (recorder on), the
               policy's weights and the classifiers retrained and announced at every barrier.
 
-Both count every dialog they ran (the bus skips the static policy's initialisation and
+  services    the same dialogs as the bus's through the same services, all in this process on the
+              in-memory bus (the skill's in-process turn): like for like with the bus, per concurrency.
+
+All count every dialog they ran (the bus skips the static policy's initialisation and
 training phases, which learn nothing) over the wall time of the phases alone: features are
 cached and the services live before the clock starts.
 
@@ -15,6 +18,7 @@ cached and the services live before the clock starts.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -30,6 +34,29 @@ from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.oal_policy import (PolicyExperiment, run_experiment,  # noqa: E402
                                                        run_experiment_on_bus)
 from services.worlds.context import feature_contexts, world_and_features  # noqa: E402
+
+
+SERVICES = ("nlu", "grounding", "selection", "policy", "trainer")
+
+
+def services_in_one_process(settings: Settings, world, config: PolicyExperiment, concurrency: int) -> float:
+    """Seconds for the bus's dialogs through the services in this process on the in-memory bus."""
+    from services.runtime.bus import InMemoryBus
+    from services.runtime.client import DialogClient
+    from services.runtime.launch import start_in_process
+    local = dataclasses.replace(settings, ns=f"{settings.ns}i{concurrency}",
+                                run_dir=settings.run_dir.with_name(f"in-process-{concurrency}"))
+    bus = InMemoryBus()
+    services = start_in_process(bus, local, SERVICES)
+    client = DialogClient(bus, local.ns)
+    try:
+        started = time.perf_counter()
+        run_experiment_on_bus(client, world, config, [0], f"i{concurrency}", concurrency)
+        return time.perf_counter() - started
+    finally:
+        client.shutdown()
+        for service in services:
+            service.stop()
 
 
 def main() -> int:
@@ -50,7 +77,7 @@ def main() -> int:
         os.environ["OPAL_HOME"] = str(Path(tmp) / "home")  # a supervisor registry of this run only
         settings = Settings(ns=f"oalbench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
                             run_dir=Path(tmp) / "run", world=args.world, extractor=args.extractor,
-                            n_objects=args.n_objects, train_schedule="barrier", confidence="f1")
+                            n_objects=args.n_objects, train_schedule="barrier", confidence="f1", skills="objects")
         world, features = world_and_features(settings, progress=True)
         contexts = feature_contexts(settings)
         in_process_s = {}
@@ -62,15 +89,20 @@ def main() -> int:
         in_process_dialogs = 2 * sum(args.batches) * args.batch_size
         bus_runs = []
         in_process()
+        one_process_s = {c: services_in_one_process(settings, world, config, c) for c in args.concurrency}
         with deployment(settings, skills="objects") as running:
             for concurrency in args.concurrency:
                 started = time.perf_counter()
                 run_experiment_on_bus(running.client, world, config, [0], f"c{concurrency}", concurrency)
-                bus_runs.append({"concurrency": concurrency, "seconds": time.perf_counter() - started,
-                                 "dialogs": (sum(args.batches) + args.batches[2]) * args.batch_size})
+                seconds = time.perf_counter() - started
+                bus_runs.append({"concurrency": concurrency, "seconds": seconds,
+                                 "dialogs": (sum(args.batches) + args.batches[2]) * args.batch_size,
+                                 "services_in_one_process_s": one_process_s[concurrency],
+                                 "services_in_one_process_over_bus": seconds / one_process_s[concurrency]})
     result = {**throughput(in_process_dialogs, in_process_s["phases"], bus_runs), "world": args.world,
               "batch_size": args.batch_size, "batches": args.batches}
-    report(result, args.json)
+    report(result, args.json, lambda run: f"; the services in one process / bus = "
+                                          f"{run['services_in_one_process_over_bus']:.2f}")
     return 0
 
 
