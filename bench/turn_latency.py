@@ -9,7 +9,8 @@ turn through each, so that the shared machine's load falls on all three alike):
 and, apart, ping: a bare Zenoh ping-pong between two processes (the transport's floor).
 overhead_ratio = (zenoh p50 - inmem p50) / (4 x one-way ping), one-way = ping RTT / 2:
 how the bus costs compare with four bare hops. Also the recorder's throughput into MCAP, beside
-the MCAP writer's alone on the same messages (raw_mcap).
+the MCAP writer's alone on the same messages (raw_mcap) and a bare Zenoh subscriber's that only
+counts them (bare_subscriber: the floor of taking messages off the bus in Python).
 
 Each phase runs in its own child process (no zenoh session is ever forked), so phases do
 not disturb each other; the parent only collects their JSON.
@@ -171,6 +172,48 @@ def phase_raw_mcap(args, settings: Settings, count: int = 20000) -> dict:
     return {"raw_mcap_msgs_per_s": count / elapsed}
 
 
+def phase_bare_subscriber(args, settings: Settings, count: int = 20000) -> dict:
+    """The recorder's messages into a bare Zenoh subscriber in its own process that only counts them,
+    timed as the recorder is (from the first put to the last arrival): what taking messages off the
+    bus costs in Python, before anything is done with them."""
+    from services.runtime.zenoh_bus import ZenohBus
+    router = subprocess.Popen([sys.executable, "-m", "services.runtime.router", "--endpoint", settings.endpoint])
+    counter = subprocess.Popen([sys.executable, __file__, "--phase", "count", "--endpoint", settings.endpoint,
+                                "--ns", settings.ns, "--turns", str(count)], stdout=subprocess.PIPE, text=True)
+    try:
+        with ZenohBus(endpoint=settings.endpoint) as bus:
+            payloads = throughput_payloads(count)
+            while not bus.has_subscribers(f"opal/{settings.ns}/bench/throughput"):
+                time.sleep(0.05)
+            start = time.time()  # the same machine's clock as the counter's
+            for payload in payloads:
+                bus.publish(f"opal/{settings.ns}/bench/throughput", payload)
+            out, _ = counter.communicate(timeout=120)
+            return {"bare_subscriber_msgs_per_s": count / (json.loads(out)["last"] - start)}
+    finally:
+        counter.kill()
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def phase_count(args) -> None:
+    """A child: counts `--turns` messages; prints when the last one came."""
+    import threading
+
+    from services.runtime.zenoh_bus import ZenohBus
+    done, heard = threading.Event(), [0]
+
+    def on_message(key: str, payload: bytes) -> None:
+        heard[0] += 1
+        if heard[0] == args.turns:
+            done.set()
+    with ZenohBus(endpoint=args.endpoint) as bus:
+        bus.subscribe(f"opal/{args.ns}/bench/throughput", on_message)
+        if not done.wait(120):
+            raise SystemExit(f"{heard[0]} of {args.turns} messages after 120 s")
+        print(json.dumps({"last": time.time()}))
+
+
 def phase_ping(args, settings: Settings) -> dict:
     import queue
 
@@ -242,20 +285,22 @@ def main() -> None:
     parser.add_argument("--ns", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
 
-    if args.phase == "pong":
-        return phase_pong(args)
+    if args.phase in ("pong", "count"):
+        return phase_pong(args) if args.phase == "pong" else phase_count(args)
     if args.phase:
         os.environ.setdefault("OPAL_HOME", str(args.run_dir / "home"))
         settings = Settings(ns=f"bench{os.getpid()}", endpoint=f"tcp/127.0.0.1:{free_port()}",
                             run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor)
-        phases = {"chain": phase_chain, "ping": phase_ping, "raw_mcap": phase_raw_mcap}
+        phases = {"chain": phase_chain, "ping": phase_ping, "raw_mcap": phase_raw_mcap,
+                  "bare_subscriber": phase_bare_subscriber}
         print(json.dumps(phases[args.phase](args, settings)))
         return
 
     with tempfile.TemporaryDirectory(prefix="opal-bench-") as tmp:
         args.run_dir = Path(tmp)
         seed_models(Settings(run_dir=args.run_dir, cache_dir=args.cache_dir, extractor=args.extractor))
-        results = {**child("chain", args), "ping": child("ping", args), "raw_mcap": child("raw_mcap", args)}
+        results = {**child("chain", args), "ping": child("ping", args), "raw_mcap": child("raw_mcap", args),
+                   "bare_subscriber": child("bare_subscriber", args)}
     one_way = results["ping"]["p50_ms"] / 2
     summary = {"inmem_p50_ms": results["inmem"]["p50_ms"], "inmem_p99_ms": results["inmem"]["p99_ms"],
                "zenoh_p50_ms": results["zenoh"]["p50_ms"], "zenoh_p99_ms": results["zenoh"]["p99_ms"],
@@ -268,6 +313,7 @@ def main() -> None:
                "raw_mcap_msgs_per_s": results["raw_mcap"]["raw_mcap_msgs_per_s"],
                "recorder_over_raw_mcap": results["recorder_msgs_per_s"]
                / results["raw_mcap"]["raw_mcap_msgs_per_s"],
+               "bare_subscriber_msgs_per_s": results["bare_subscriber"]["bare_subscriber_msgs_per_s"],
                "candidates": args.candidates, "turns": args.turns}
     if args.json:
         print(json.dumps(summary))
@@ -280,7 +326,8 @@ def main() -> None:
     print(f"  recorder on / off, p50: {summary['recorder_on_off_ratio']:.2f}")
     print(f"  recorder throughput: {summary['recorder_msgs_per_s']:.0f} messages/s into MCAP; the MCAP writer "
           f"alone on the same messages {summary['raw_mcap_msgs_per_s']:.0f}/s "
-          f"(recorder / raw = {summary['recorder_over_raw_mcap']:.2f})")
+          f"(recorder / raw = {summary['recorder_over_raw_mcap']:.2f}); a bare Zenoh subscriber that only counts "
+          f"them takes {summary['bare_subscriber_msgs_per_s']:.0f}/s")
     print(json.dumps(summary))
 
 
