@@ -11,6 +11,7 @@ from pathlib import Path
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.registry import SERVICE_CLASSES, SERVICES, service_class
 from services.runtime.settings import DEPLOYMENT, Settings, namespace
+from services.worlds.specs import world_spec
 
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
@@ -497,11 +498,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         from services.runtime.zenoh_bus import BusUnreachable
+        from services.worlds.datasets import DatasetError
         try:
             code = args.func(args)
             sys.stdout.flush()  # here, where a closed pipe is caught, not at exit
             return code
-        except (BusUnreachable, TimeoutError, FileNotFoundError, RuntimeError) as exc:
+        except (BusUnreachable, TimeoutError, FileNotFoundError, RuntimeError, DatasetError) as exc:
             print(f"opal {args.command}: {exc}", file=sys.stderr)
             return 2
     except KeyboardInterrupt:  # what the command started was stopped on the way out (finally blocks)
@@ -923,7 +925,8 @@ def _add_replay(sub) -> None:
     train.add_argument("--json", action="store_true", help='print {"hash": .., "models": {name: hash}}')
     train.add_argument("--seed", type=int, default=None, help="training seed (default: the deployment's seed)")
     train.add_argument("--cache-dir", type=Path, default=None, help="feature cache (default: the deployment's)")
-    train.add_argument("--world", default=None, choices=["tabletop", "emoji"], help="world (default: the deployment's)")
+    train.add_argument("--world", default=None, type=world_spec,
+                       help="tabletop, emoji, images:DIR, visual-genome:DIR or imaterialist:DIR (default: the deployment's)")
     train.add_argument("--n-objects", type=int, default=None, help="objects in the world (default: the deployment's)")
     train.add_argument("--extractor", default=None, choices=["efficientnet", "handcrafted"],
                        help="image features (default: the deployment's)")

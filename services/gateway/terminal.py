@@ -137,9 +137,12 @@ def chat_objects(client, world, agent: str, read: Callable[[str], str], write: C
     ask, finished, stamp = asker(read), 0, time.strftime("%Y%m%d-%H%M%S")
     rng = np.random.default_rng(seed)
 
+    file_of = getattr(world, "file_of", None)  # a folder world's objects are the person's photos: named by file
+
     def show(objects: list[int]) -> None:
         for o in objects:
-            write(f"  object {o}: {', '.join(a for a in world.attributes if world.has(o, a))}")
+            file = f" ({file_of(o)})" if file_of else ""
+            write(f"  object {o}{file}: {', '.join(a for a in world.attributes if world.has(o, a))}")
     while True:
         session = f"chat-{agent}-{stamp}-{finished}"
         state = object_dialog_state(world, session, agent, rng, test_size, train_size)

@@ -10,6 +10,8 @@ import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from services.worlds.specs import world_spec
+
 NAMESPACE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 GROUPS = ("ns", "bus", "skills", "run_dir", "world", "office", "trainer", "grounding", "recorder")
 SKILLS = ("objects", "commands", "hierarchy")  # services/skills: the dialog kinds
@@ -61,8 +63,11 @@ class Settings:
     run_dir: Path = setting("run_dir", Path("runs/default"), "models, labels and MCAP logs (default: runs/<ns>)",
                             type=Path, option_default=None)
     cache_dir: Path = setting("world", Path("runs/cache"), "feature cache (default: runs/cache)", type=Path)
-    world: str = setting("world", "tabletop", "world (default: tabletop)", choices=["tabletop", "emoji"])
-    n_objects: int = setting("world", 3000, "objects in the world (default: 3000)", type=int)
+    world: str = setting("world", "tabletop", "tabletop, emoji, or your data: images:DIR (a folder of images), "
+                                              "visual-genome:DIR, imaterialist:DIR (default: tabletop)",
+                         type=world_spec)
+    n_objects: int = setting("world", 3000, "objects in the world; of a folder's images, the first this many "
+                                            "(default: 3000)", type=int)
     seed: int = setting("world", 0, "world seed (default: 0)", type=int)
     extractor: str = setting("world", "efficientnet", "image features (default: efficientnet)",
                              choices=["efficientnet", "handcrafted"])

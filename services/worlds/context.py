@@ -18,12 +18,18 @@ import numpy as np
 from sklearn.decomposition import PCA
 
 from services.worlds.attribute_splits import PoolCache, attribute_matrix
+from services.worlds.datasets import IMaterialistWorld, VisualGenomeWorld
 from services.worlds.emoji import EmojiWorld
 from services.worlds.features import cache_path, load_features, save_atomic
+from services.worlds.folder import ImageFolderWorld
 from services.worlds.office import OfficeWorld
+from services.worlds.specs import parse_world
 from services.worlds.tabletop import TabletopWorld
 
 WORLDS = {"tabletop": TabletopWorld, "emoji": EmojiWorld}
+DATA_WORLDS = {"images": lambda folder, n_objects, seed: ImageFolderWorld(folder, n_objects, seed),
+               "visual-genome": lambda folder, n_objects, seed: VisualGenomeWorld(folder, seed),
+               "imaterialist": lambda folder, n_objects, seed: IMaterialistWorld(folder, seed=seed)}
 HAPTIC_DIMS = 16  # the tabletop world's; each world's own width is haptic_dims(world)
 CNN_DIMS = 64
 
@@ -44,10 +50,20 @@ def _load(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str,
     return _LOADED[key]
 
 
+def make_world(spec: str, n_objects: int, seed: int):
+    """The world `--world` names (services/worlds/specs.py); ValueError (a DatasetError for data
+    worlds) naming what is wrong."""
+    kind, folder = parse_world(spec)
+    if folder is None:
+        return WORLDS[kind](n_objects=n_objects, seed=seed)
+    return DATA_WORLDS[kind](Path(folder).expanduser(), n_objects, seed)
+
+
 def _compute(world: str, n_objects: int, seed: int, extractor: str, cache_dir: str, progress: bool):
-    if world not in WORLDS:
-        raise ValueError(f"unknown world {world!r}; choose from {sorted(WORLDS)}")
-    instance = WORLDS[world](n_objects=n_objects, seed=seed)
+    instance = make_world(world, n_objects, seed)
+    if hasattr(instance, "features"):  # a dataset's own precomputed features: no extractor runs
+        features = instance.features.astype(np.float32)
+        return instance, _zscore(features).astype(np.float32), {"visual": (0, features.shape[1])}
     raw = load_features(instance, extractor=extractor, cache_dir=cache_dir, progress=progress).astype(np.float64)
     n_haptic = haptic_dims(instance)
     # Not raw[:, -n_haptic:]: with n_haptic == 0 that would be every column.
@@ -85,7 +101,8 @@ def world_and_features(settings, progress: bool = False) -> tuple[TabletopWorld 
 def cache_features(settings) -> None:
     """Compute the world's features into the cache, saying so, before a deployment starts: its
     services then read them from the cache instead of each computing them while warming up."""
-    print(f"world {settings.world}: {settings.n_objects} objects, seed {settings.seed}, "
+    size = f"{settings.n_objects} objects" if ":" not in settings.world else f"at most {settings.n_objects} objects"
+    print(f"world {settings.world}: {size}, seed {settings.seed}, "
           f"{settings.extractor} features (cached in {settings.cache_dir})", file=sys.stderr)
     world_and_features(settings, progress=True)
 

@@ -55,7 +55,8 @@ def load_features(directory: Path) -> dict[str, np.ndarray]:
     return dict(zip(ids, np.asarray(features, dtype=np.float32)))
 
 
-def _predicates(words) -> list[str]:
+def predicates_of(words) -> list[str]:
+    """The stems of the words' tokens, without stop words, in order."""
     found = []
     for word in words:
         for token in tokenize(word):
@@ -74,7 +75,7 @@ class DatasetWorld:
         self.objects: list[DatasetObject] = []
         rows = []
         for source_id, words in entries:
-            predicates = _predicates(words)
+            predicates = predicates_of(words)
             if predicates and source_id in features:
                 self.objects.append(DatasetObject(len(self.objects), source_id, tuple(words),
                                                   {"words": " ".join(predicates)}))
@@ -95,6 +96,9 @@ class DatasetWorld:
 
     def has(self, object_id: int, attribute: str) -> bool:
         return attribute in self._predicates[object_id]
+
+    def haptic(self, object_id: int) -> np.ndarray:
+        return np.zeros(0, np.float32)  # precomputed visual features only
 
     def predicates_of(self, object_id: int) -> list[str]:
         return self.objects[object_id].attributes["words"].split()

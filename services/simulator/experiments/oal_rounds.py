@@ -89,6 +89,11 @@ class DialogPlan:
 
 def plan_dialogs(world, config: RoundsConfig) -> list[DialogPlan]:
     folds = [fold[:config.fold_size] for fold in world.folds(config.rounds + 1)]
+    needed = max(config.test_size, config.train_size)
+    if min(len(fold) for fold in folds) < needed:
+        raise RuntimeError(f"{config.rounds} rounds split the world's {world.n_objects} objects into {len(folds)} folds "
+                           f"of {min(len(fold) for fold in folds)}, and a dialog draws {needed} objects from one: "
+                           f"this protocol needs a world of at least {needed * len(folds)} objects")
     plans = []
     for r in range(1, config.rounds + 1):
         train_fold, test_fold = folds[r], folds[r - 1]
