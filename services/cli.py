@@ -11,7 +11,7 @@ from pathlib import Path
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.registry import SERVICE_CLASSES, SERVICES, service_class
 from services.runtime.settings import DEPLOYMENT, Settings, namespace
-from services.worlds.specs import world_spec
+from services.worlds.specs import extractor_spec, world_spec
 
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
@@ -928,7 +928,7 @@ def _add_replay(sub) -> None:
     train.add_argument("--world", default=None, type=world_spec,
                        help="tabletop, emoji, images:DIR, visual-genome:DIR or imaterialist:DIR (default: the deployment's)")
     train.add_argument("--n-objects", type=int, default=None, help="objects in the world (default: the deployment's)")
-    train.add_argument("--extractor", default=None, choices=["efficientnet", "handcrafted"],
+    train.add_argument("--extractor", default=None, type=extractor_spec,
                        help="image features (default: the deployment's)")
     train.add_argument("--world-seed", type=int, default=None, help="world seed (default: the deployment's seed)")
     train.add_argument("--policy", default=None, choices=["reinforce"],

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import select
 import subprocess
 import sys
@@ -163,20 +164,58 @@ def answer_until_done(chat: subprocess.Popen, description: str, limit: float = 1
         chat.stdin.flush()
 
 
-def test_a_person_chats_about_their_own_photos_over_the_services(tmp_path):
-    """`opal up --world images:DIR`, then a dialog typed into `opal chat --domain objects`: the photos
-    are listed by file, the system asks about them and guesses, and the labels reach the trainer."""
+def test_your_own_extractor_is_imported_checked_and_cached(tmp_path, monkeypatch):
     folder = photo_folder(tmp_path / "photos")
+    settings = Settings(world=f"images:{folder}", extractor="examples.colour_features:mean_colours",
+                        cache_dir=tmp_path / "cache")
+    world, features = world_and_features(settings)
+    assert features.shape == (12, 48) and np.isfinite(features).all()
+    assert list((tmp_path / "cache").glob(f"{world.name}-*-examples.colour_features-mean_colours-*.npy"))
+    from services.worlds.features import load_features
+    with pytest.raises(ValueError, match="cannot import it"):
+        load_features(world, "examples.colour_features:no_such", tmp_path / "cache2", progress=False)
+    monkeypatch.setattr("examples.colour_features.mean_colours", lambda images: np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="one row of finite numbers per image"):
+        load_features(world, "examples.colour_features:mean_colours", tmp_path / "cache3", progress=False)
+    assert Settings.from_argv(["--extractor", "mypackage.features:extract"]).extractor == "mypackage.features:extract"
+    with pytest.raises(SystemExit):
+        Settings.from_argv(["--extractor", "resnet"])
+
+
+def visual_genome_folder(directory, n_objects: int = 48):
+    """A Visual Genome copy in its file format: objects with names and attributes, and features
+    that carry their colour and kind (as a CNN's would), so classifiers can learn them."""
+    directory.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    colours, kinds = list(COLOURS), ["car", "cloud", "tree"]
+    objects, rows = [], []
+    for i in range(n_objects):
+        colour, kind = colours[i % len(colours)], kinds[i % len(kinds)]
+        objects.append({"object_id": 100 + i, "names": [kind], "attributes": [colour], "x": 0, "y": 0, "w": 1, "h": 1})
+        rows.append(np.concatenate([np.eye(len(colours))[i % len(colours)], np.eye(len(kinds))[i % len(kinds)],
+                                    rng.normal(0, 0.1, 4)]))
+    (directory / "attributes.json").write_text(json.dumps([{"image_id": 1, "attributes": objects}]))
+    np.savez(directory / "features.npz", ids=np.array([str(o["object_id"]) for o in objects]),
+             features=np.array(rows, dtype=np.float32))
+    return directory
+
+
+@pytest.mark.parametrize("kind", ["images", "visual-genome"])
+def test_a_person_chats_about_a_data_world_over_the_services(tmp_path, kind):
+    """`opal up --world KIND:DIR`, then a dialog typed into `opal chat --domain objects`: the objects
+    are listed (a folder's photos by file), the system asks and guesses, the trainer stores labels."""
+    folder = photo_folder(tmp_path / "photos") if kind == "images" else visual_genome_folder(tmp_path / "vg")
     patch = pytest.MonkeyPatch()
     patch.setenv("OPAL_HOME", str(tmp_path / "home"))
-    settings = opal_up(tmp_path, "photos", n_objects=100, world=f"images:{folder}")
+    settings = opal_up(tmp_path, kind.replace("-", ""), n_objects=100, world=f"{kind}:{folder}")
     try:
         chat = subprocess.Popen([sys.executable, "-m", "services.cli", "chat", "--ns", settings.ns, "--domain",
                                  "objects", "--timeout", "60"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE)
-        said = answer_until_done(chat, "the heavy red mug")
+        said = answer_until_done(chat, "the heavy red mug" if kind == "images" else "the red car")
         assert chat.wait(timeout=60) == 0, said
-        assert ".png): " in said and "bye (1 dialog finished)" in chat.stderr.read().decode()
+        assert "bye (1 dialog finished)" in chat.stderr.read().decode()
+        assert bool(re.search(r"object \d+ \([a-z]+_[a-z]+\.png\): [a-z]", said)) == (kind == "images")
         assert "Is it object" in said or "Would you use the word" in said or "Which of these" in said
         from services.skills.objects.label_store import LabelStore
         store = LabelStore(settings.run_dir / "labels.sqlite")

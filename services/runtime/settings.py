@@ -10,7 +10,7 @@ import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from services.worlds.specs import world_spec
+from services.worlds.specs import extractor_spec, world_spec
 
 NAMESPACE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 GROUPS = ("ns", "bus", "skills", "run_dir", "world", "office", "trainer", "grounding", "recorder")
@@ -69,8 +69,9 @@ class Settings:
     n_objects: int = setting("world", 3000, "objects in the world; of a folder's images, the first this many "
                                             "(default: 3000)", type=int)
     seed: int = setting("world", 0, "world seed (default: 0)", type=int)
-    extractor: str = setting("world", "efficientnet", "image features (default: efficientnet)",
-                             choices=["efficientnet", "handcrafted"])
+    extractor: str = setting("world", "efficientnet", "image features: efficientnet, handcrafted, or your own as "
+                                                      "package.module:function (default: efficientnet)",
+                             type=extractor_spec)
     office: Path | None = setting("office", None, "command dialogs: the building, a JSON file of people, rooms and "
                                                   "items (default: the office of Figure 3.1)", type=Path)
     train_schedule: str = setting("trainer", "continuous", "trainer: retrain as labels arrive, or only at experiment "

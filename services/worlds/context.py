@@ -69,7 +69,7 @@ def _compute(world: str, n_objects: int, seed: int, extractor: str, cache_dir: s
     # Not raw[:, -n_haptic:]: with n_haptic == 0 that would be every column.
     split = raw.shape[1] - n_haptic
     visual, haptic = raw[:, :split], raw[:, split:]
-    if extractor == "efficientnet":
+    if extractor == "efficientnet" or (":" in extractor and visual.shape[1] > CNN_DIMS):  # a CNN's, or yours
         components = min(CNN_DIMS, *visual.shape)
         # cached beside the features: the full SVD takes 5-20 s on 2 cores, in every service of a deployment
         reduced = cache_path(instance, extractor, cache_dir).with_suffix(f".pca{components}.npy")

@@ -15,6 +15,7 @@ the same way).
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import os
 import threading
@@ -28,7 +29,7 @@ from services.progress import progress_bar
 # Expected squared norm of the scaled visual block: the tabletop world's haptic width.
 _VISUAL_NORM2 = 16
 
-EXTRACTORS = ("efficientnet", "handcrafted")
+EXTRACTORS = ("efficientnet", "handcrafted")  # built in; your own is "package.module:function" (custom_extractor)
 _CACHE_VERSION = "v1"
 _BATCH = 32
 
@@ -37,13 +38,14 @@ def load_features(world, extractor: str = "efficientnet", cache_dir: str | os.Pa
                   progress: bool = True) -> np.ndarray:
     """float32 (n_objects, d) features of ``world`` (anything with ``name``, ``seed``,
     ``n_objects``, ``render(id)`` and ``haptic(id)``), computed once and cached."""
-    if extractor not in EXTRACTORS:
-        raise ValueError(f"unknown extractor {extractor!r}; valid extractors: {', '.join(EXTRACTORS)}")
+    if extractor not in EXTRACTORS and ":" not in extractor:
+        raise ValueError(f"unknown extractor {extractor!r}; valid extractors: {', '.join(EXTRACTORS)}, "
+                         "or your own as package.module:function")
     path = cache_path(world, extractor, cache_dir)
     if path.exists():
         return np.load(path, allow_pickle=False)
 
-    visual = _VISUAL_EXTRACTORS[extractor](world, progress)
+    visual = (_VISUAL_EXTRACTORS[extractor] if extractor in EXTRACTORS else _custom(extractor))(world, progress)
     haptic = np.stack([world.haptic(i) for i in range(world.n_objects)])
     visual = _standardise(visual) * np.sqrt(_VISUAL_NORM2 / visual.shape[1])
     features = np.concatenate([visual, _standardise(haptic)], axis=1).astype(np.float32)
@@ -52,6 +54,7 @@ def load_features(world, extractor: str = "efficientnet", cache_dir: str | os.Pa
 
 
 def cache_path(world, extractor: str, cache_dir: str | os.PathLike) -> Path:
+    extractor = extractor.replace(":", "-")  # yours, "package.module:function", in a file name
     return Path(cache_dir) / f"{world.name}-s{world.seed}-n{world.n_objects}-{extractor}-{_CACHE_VERSION}.npy"
 
 
@@ -263,3 +266,28 @@ def _shape(mask: np.ndarray) -> np.ndarray:
 
 
 _VISUAL_EXTRACTORS = {"efficientnet": _efficientnet, "handcrafted": _handcrafted}
+
+
+# ---------------------------------------------------------------------------- your own
+def custom_extractor(name: str):
+    """`package.module:function`, imported: a function from uint8 images (B, 128, 128, 3) to a
+    float array (B, d), one row of features per image."""
+    module, _, function = name.partition(":")
+    try:
+        return getattr(importlib.import_module(module), function)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"--extractor {name}: cannot import it ({exc}); it must be importable on every host "
+                         "that runs a service (PYTHONPATH)") from None
+
+
+def _custom(name: str):
+    def extract(world, progress: bool) -> np.ndarray:
+        function, rows = custom_extractor(name), []
+        for images in _batches(world, progress, f"{name} features"):
+            features = np.asarray(function(images), dtype=np.float64)
+            if features.ndim != 2 or len(features) != len(images) or not np.isfinite(features).all():
+                raise ValueError(f"--extractor {name}: gave an array of shape {features.shape} for {len(images)} "
+                                 "images; it must give one row of finite numbers per image")
+            rows.append(features)
+        return np.concatenate(rows)
+    return extract

@@ -1,4 +1,5 @@
-"""What `--world` names: a built-in world, or one made from your own data as KIND:DIR.
+"""What `--world` names: a built-in world, or one made from your own data as KIND:DIR; and what
+`--extractor` names: a built-in feature extractor, or your own as MODULE:FUNCTION.
 
 - `tabletop`, `emoji`: the built-in worlds (services/worlds/tabletop.py, emoji.py);
 - `images:DIR`: a folder of images, with an optional annotations file (services/worlds/folder.py);
@@ -15,6 +16,7 @@ import argparse
 BUILT_IN = ("tabletop", "emoji")
 FROM_DATA = ("images", "visual-genome", "imaterialist")
 FORMS = "tabletop, emoji, images:DIR, visual-genome:DIR or imaterialist:DIR"
+BUILT_IN_EXTRACTORS = ("efficientnet", "handcrafted")
 
 
 def parse_world(spec: str) -> tuple[str, str | None]:
@@ -36,3 +38,14 @@ def world_spec(text: str) -> str:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
+
+
+def extractor_spec(text: str) -> str:
+    """argparse's type for --extractor: a built-in one, or `package.module:function` (imported
+    when features are computed, services/worlds/features.py)."""
+    module, colon, function = text.partition(":")
+    if text in BUILT_IN_EXTRACTORS or (colon and function.isidentifier()
+                                       and all(part.isidentifier() for part in module.split("."))):
+        return text
+    raise argparse.ArgumentTypeError(f"--extractor {text!r}: expected {', '.join(BUILT_IN_EXTRACTORS)}, or your own "
+                                     "as package.module:function")
