@@ -11,7 +11,7 @@ from pathlib import Path
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.registry import SERVICE_CLASSES, SERVICES, service_class
 from services.runtime.settings import DEPLOYMENT, Settings, namespace
-from services.worlds.specs import extractor_spec, world_spec
+from services.worlds.specs import FEATURES_ONLY, extractor_spec, parse_world, world_spec
 
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
                    "($OPAL_HOME/supervisors/<ns>.json)")
@@ -331,6 +331,10 @@ def cmd_web(args) -> int:
 
     from services.runtime.deployment import reach, registry_settings, wait_services
     settings = registry_settings(args)
+    if args.setup != "commands" and parse_world(settings.world)[0] in FEATURES_ONLY:
+        print(f"opal web: --world {settings.world} has features but no images to show people; for a study with "
+              "your own objects use --world images:DIR (a folder of them)", file=sys.stderr)
+        return 2
     speaker = ""
     if args.user is not None:  # before the bus: a refused --user leaves no session open
         world, speaker = _office_and_user(settings, args.user, "web")

@@ -223,6 +223,11 @@ def test_a_person_chats_about_a_data_world_over_the_services(tmp_path, kind):
             assert store.agents()  # the dialog's answers were stored by the trainer
         finally:
             store.close()
+        if kind == "visual-genome":  # its copy has features, not images: nothing to show a person on the web
+            web = subprocess.run([sys.executable, "-m", "services.cli", "web", "--ns", settings.ns, "--setup",
+                                  "objects"], capture_output=True, text=True, timeout=60)
+            assert web.returncode == 2 and "no images to show people" in web.stderr and "images:DIR" in web.stderr
     finally:
         stop_supervisor(settings.ns)
         patch.undo()
+

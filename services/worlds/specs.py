@@ -15,6 +15,7 @@ import argparse
 
 BUILT_IN = ("tabletop", "emoji")
 FROM_DATA = ("images", "visual-genome", "imaterialist")
+FEATURES_ONLY = ("visual-genome", "imaterialist")  # their loaders read precomputed features, not the images
 FORMS = "tabletop, emoji, images:DIR, visual-genome:DIR or imaterialist:DIR"
 BUILT_IN_EXTRACTORS = ("efficientnet", "handcrafted")
 
