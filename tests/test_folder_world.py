@@ -200,11 +200,34 @@ def visual_genome_folder(directory, n_objects: int = 48):
     return directory
 
 
-@pytest.mark.parametrize("kind", ["images", "visual-genome"])
+def imaterialist_folder(directory, n_images: int = 48):
+    """An iMaterialist copy in the competition's format: images with label ids, the labels' names,
+    and features that carry them."""
+    directory.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(1)
+    names = {"1": "red", "2": "blue", "3": "green", "4": "dress", "5": "shoe", "6": "jacket"}
+    annotations, rows = [], []
+    for i in range(n_images):
+        colour, garment = 1 + i % 3, 4 + i % 3
+        annotations.append({"imageId": str(500 + i), "labelId": [str(colour), str(garment)]})
+        rows.append(np.concatenate([np.eye(3)[colour - 1], np.eye(3)[garment - 4], rng.normal(0, 0.1, 4)]))
+    (directory / "train.json").write_text(json.dumps({"images": [{"imageId": a["imageId"], "url": "http://x"}
+                                                                 for a in annotations], "annotations": annotations}))
+    (directory / "label_names.json").write_text(json.dumps(names))
+    np.savez(directory / "features.npz", ids=np.array([a["imageId"] for a in annotations]),
+             features=np.array(rows, dtype=np.float32))
+    return directory
+
+
+DATA_FOLDERS = {"images": photo_folder, "visual-genome": visual_genome_folder, "imaterialist": imaterialist_folder}
+DESCRIPTIONS = {"images": "the heavy red mug", "visual-genome": "the red car", "imaterialist": "a blue dress"}
+
+
+@pytest.mark.parametrize("kind", DATA_FOLDERS)
 def test_a_person_chats_about_a_data_world_over_the_services(tmp_path, kind):
     """`opal up --world KIND:DIR`, then a dialog typed into `opal chat --domain objects`: the objects
     are listed (a folder's photos by file), the system asks and guesses, the trainer stores labels."""
-    folder = photo_folder(tmp_path / "photos") if kind == "images" else visual_genome_folder(tmp_path / "vg")
+    folder = DATA_FOLDERS[kind](tmp_path / kind)
     patch = pytest.MonkeyPatch()
     patch.setenv("OPAL_HOME", str(tmp_path / "home"))
     settings = opal_up(tmp_path, kind.replace("-", ""), n_objects=100, world=f"{kind}:{folder}")
@@ -212,7 +235,7 @@ def test_a_person_chats_about_a_data_world_over_the_services(tmp_path, kind):
         chat = subprocess.Popen([sys.executable, "-m", "services.cli", "chat", "--ns", settings.ns, "--domain",
                                  "objects", "--timeout", "60"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE)
-        said = answer_until_done(chat, "the heavy red mug" if kind == "images" else "the red car")
+        said = answer_until_done(chat, DESCRIPTIONS[kind])
         assert chat.wait(timeout=60) == 0, said
         assert "bye (1 dialog finished)" in chat.stderr.read().decode()
         assert bool(re.search(r"object \d+ \([a-z]+_[a-z]+\.png\): [a-z]", said)) == (kind == "images")
@@ -223,7 +246,7 @@ def test_a_person_chats_about_a_data_world_over_the_services(tmp_path, kind):
             assert store.agents()  # the dialog's answers were stored by the trainer
         finally:
             store.close()
-        if kind == "visual-genome":  # its copy has features, not images: nothing to show a person on the web
+        if kind != "images":  # a dataset copy has features, not images: nothing to show a person on the web
             web = subprocess.run([sys.executable, "-m", "services.cli", "web", "--ns", settings.ns, "--setup",
                                   "objects"], capture_output=True, text=True, timeout=60)
             assert web.returncode == 2 and "no images to show people" in web.stderr and "images:DIR" in web.stderr
