@@ -599,13 +599,61 @@ class BusError:
         return f"opal/{ns}/errors"
 
 
+@dataclass
+class GroundRequest:
+    """`opal ground` (grounding as an API): rank objects for a description with an agent's current
+    models. A query to the grounding service, answered by a GroundReply."""
+
+    KIND = "GroundRequest"
+    VERSION = 1
+    description: str
+    agent: str
+    objects: list[int] = field(default_factory=list)  # the objects to rank; empty: every object of the world
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/ground"
+
+
+@dataclass
+class PredicateScore:
+    predicate: str  # the stem
+    word: str  # as the description wrote it
+    backend: str  # "classifier", "embedding", "embedding, zero-shot" (a word never labelled) or "none"
+    kappa: float  # its confidence C(p); 0: it does not count
+
+
+@dataclass
+class RankedObject:
+    object_id: int
+    name: str  # what the world calls it: a photo's file, an emoji's name, a tabletop object's attributes
+    score: float  # section 5.4.1: sum over the predicates of d(p, o) * C(p)
+    margins: list[float]  # m(p, o) in [-1, 1], per predicate of the reply
+
+
+@dataclass
+class GroundReply:
+    KIND = "GroundReply"
+    VERSION = 1
+    agent: str
+    description: str
+    predicates: list[PredicateScore]
+    ranking: list[RankedObject]  # best first
+    model_versions: dict[str, int]
+    error: str = ""  # why nothing was ranked (a bad request, an object outside the world)
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/ground"
+
+
 MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
             Committed, Handoff, BusError, AttributeGrounding, HierarchyCandidates, HierarchyReset,
             CommandGrounding, CommandCandidates, CommandReset, CommandBarrier, SurveyResponse, StudyAnswer,
-            SessionAbandoned)
+            SessionAbandoned, GroundRequest, GroundReply)
+QUERIES = (GroundRequest, GroundReply)  # a query's request and reply: served and asked for, not published
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
 NESTED = (DialogState, Query, PredicateInfo, CandidateQuery, HierarchyQuery, HierarchyLabel, HierarchyState,
-          CommandAct, CommandPartition, CommandTurn, CommandStep, CommandState, CommandParse, CommandHypothesis)
+          CommandAct, CommandPartition, CommandTurn, CommandStep, CommandState, CommandParse, CommandHypothesis,
+          PredicateScore, RankedObject)
 
 DIALOG_STAGES = {"user": UserTurn, "nlu": Understanding, "grounding": Grounding,
                  "candidates": Candidates, "system": SystemAct, "outcome": Outcome,

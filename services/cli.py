@@ -260,6 +260,84 @@ def cmd_parse(args) -> int:
     return 0
 
 
+def object_ids(text: str) -> list[int]:
+    """argparse's type for --objects: "3,17,42"."""
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--objects {text!r}: expected object ids separated by commas, "
+                                         "e.g. 3,17,42") from None
+
+
+def ground_offline(settings, request):
+    """The GroundReply of the latest "<agent>.classifiers" in the run dir's model store."""
+    from schemas.messages import GroundReply
+    from services.models.names import classifiers_model
+    from services.models.store import ModelStore
+    from services.skills.objects.embedding_bank import bank_loader
+    from services.skills.objects.ground_api import rank_objects
+    from services.worlds.context import world_and_features
+    from services.worlds.text_encoder import TextEncoder
+    world, features = world_and_features(settings, progress=True)
+    name = classifiers_model(request.agent)
+    found = ModelStore(settings.run_dir / "models").load_latest(
+        name, bank_loader(TextEncoder(settings.cache_dir), features.shape),
+        lambda error: print(f"opal ground: {error}", file=sys.stderr))
+    if found is None:
+        return GroundReply(agent=request.agent, description=request.description, predicates=[], ranking=[],
+                           model_versions={}, error=f"no {name} in {settings.run_dir / 'models'} (--run-dir, --agent)")
+    version, bank = found
+    return rank_objects(request, bank, features, world.name_of, {name: version})
+
+
+def print_ground_reply(reply, top: int) -> None:
+    versions = ", ".join(f"{name} v{version}" for name, version in reply.model_versions.items())
+    print(f"agent {reply.agent} ({versions})")
+    print("predicates: " + ", ".join(f"{p.word} ({p.backend}, C={p.kappa:.2f})" for p in reply.predicates))
+    header = "".join(f"{p.word[:8]:>9s}" for p in reply.predicates)
+    print(f"{'rank':>4s} {'object':>6s} {'score':>6s}{header}  name")
+    for rank, ranked in enumerate(reply.ranking[:top], 1):
+        margins = "".join(f"{m:+9.2f}" for m in ranked.margins)
+        print(f"{rank:4d} {ranked.object_id:6d} {ranked.score:6.2f}{margins}  {ranked.name}")
+    if len(reply.ranking) > top:
+        print(f"... {len(reply.ranking) - top} more (--top N)")
+
+
+def cmd_ground(args) -> int:
+    """Rank objects for a description with an agent's current classifiers: the running
+    deployment's grounding service, or with --offline the latest models on disk."""
+    from schemas.codec import DecodeError, decode, encode
+    from schemas.messages import GroundReply, GroundRequest
+    from services.runtime.deployment import edge_settings, reach, registry_settings
+    from services.runtime.launch import running_supervisor
+    request = GroundRequest(description=args.text, agent=args.agent, objects=args.objects or [])
+    if args.offline:  # the deployment's world and run dir when it runs here, else the options'
+        settings = registry_settings(args) if running_supervisor(args.ns) else edge_settings(args)
+        reply = ground_offline(settings, request)
+    else:
+        settings = registry_settings(args)
+        with reach(settings) as bus:
+            replies = bus.query(request.key(settings.ns), encode(request), timeout=args.timeout)
+        if not replies:
+            raise RuntimeError(f"no grounding service of ns {settings.ns} answered within {args.timeout:g} s "
+                               f"(see `opal status --ns {settings.ns}`; --offline uses the models on disk)")
+        try:
+            reply = decode(replies[0][1])
+        except DecodeError as exc:
+            raise RuntimeError(f"the grounding service's reply is not a GroundReply: {exc}") from None
+        if not isinstance(reply, GroundReply):
+            raise RuntimeError(f"the grounding service replied with a {type(reply).KIND}, not a GroundReply")
+    if reply.error:
+        print(f"opal ground: {reply.error}", file=sys.stderr)
+        return 2
+    if args.json:
+        from schemas.codec import to_plain
+        print(json.dumps(to_plain(reply), ensure_ascii=False))
+    else:
+        print_ground_reply(reply, args.top)
+    return 0
+
+
 def _office_and_user(settings, user: str | None, command: str):
     """The building and the person `--user` names (None: not given), or (None, None) after
     saying why not."""
@@ -793,6 +871,22 @@ def _add_parse_and_chat(sub) -> None:
     parse.add_argument("--json", action="store_true",
                        help='print {"beam": [{"logical_form", "score", "action", "args"}, ...]}')
     parse.set_defaults(func=cmd_parse)
+
+    ground = sub.add_parser("ground", help="rank objects for a description with an agent's current classifiers")
+    ground.add_argument("text", help='a description, e.g. "the heavy red mug"')
+    ground.add_argument("--objects", type=object_ids, default=None, help="the objects to rank, e.g. 3,17,42 "
+                                                                         "(default: every object of the world)")
+    ground.add_argument("--agent", default="inquisitive-chat",
+                        help="whose classifiers (default: inquisitive-chat, `opal chat --domain objects`'s)")
+    ground.add_argument("--offline", action="store_true",
+                        help="the latest models in the run dir instead of asking the running grounding service")
+    ground.add_argument("--top", type=int, default=10, help="objects to print (default: 10; --json has all)")
+    ground.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the reply (default: 10)")
+    ground.add_argument("--json", action="store_true",
+                        help='print {"predicates": [{"predicate", "word", "backend", "kappa"}], '
+                             '"ranking": [{"object_id", "name", "score", "margins"}], ...}')
+    Settings.add_arguments(ground, (*DEPLOYMENT, "run_dir", "world"))
+    ground.set_defaults(func=cmd_ground)
 
     chat = sub.add_parser("chat", help="talk to the running services from a terminal (every turn is recorded)")
     chat.add_argument("--domain", default="commands", choices=["commands", "objects"],

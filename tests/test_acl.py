@@ -12,7 +12,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from schemas.messages import MESSAGES
+from schemas.messages import MESSAGES, QUERIES
 from services.runtime.acl import IDENTITIES, TABLE, allowed, table_text, zenoh_acl
 from services.runtime.bus import Bus, InMemoryBus
 from services.runtime.settings import Settings
@@ -101,7 +101,11 @@ def _key_of(cls) -> str:
 
 
 def test_every_message_kind_has_a_publisher_and_only_the_trainer_announces_models():
-    for cls in MESSAGES:
+    for cls in QUERIES:  # a query's request and reply: one identity serves its key, another asks
+        key = _key_of(cls)
+        assert [i for i in IDENTITIES if allowed(i, "serve", "t", key, "t")] == ["grounding"]
+        assert "simulator" in [i for i in IDENTITIES if allowed(i, "query", "t", key, "t")]
+    for cls in set(MESSAGES) - set(QUERIES):
         key = _key_of(cls)
         publishers = [i for i in IDENTITIES if allowed(i, "publish", "t", key, "t")]
         assert publishers, f"no identity may publish {cls.KIND} on {key}"

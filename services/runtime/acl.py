@@ -60,6 +60,7 @@ TABLE: dict[str, Grants] = {
         doc="user turns -> understandings (chapter 3 parsers from models/**)"),
     "grounding": _service(
         "grounding", publish=("dialog/*/grounding", "dialog/*/attributes", "dialog/*/command-grounding"),
+        serve=("ground",),
         subscribe=("dialog/*/nlu", "models/**"), query=("artifacts/**",),
         doc="understandings -> groundings (chapters 4/5/8), attributes (6), command groundings (3)"),
     "selection": _service(
@@ -79,8 +80,8 @@ TABLE: dict[str, Grants] = {
         doc="answers, outcomes, episodes, barriers -> labels, models, commits; the only model source"),
     "simulator": Grants(
         publish=("errors", *_EDGE_PUBLISH, "trainer/command-reset", "trainer/command-barrier"),
-        subscribe=_EDGE_SUBSCRIBE, query=("health/**",), watch=("alive/**",),
-        doc="simulated users and the `opal` commands (chat, demo, experiments, status, up)"),
+        subscribe=_EDGE_SUBSCRIBE, query=("health/**", "ground"), watch=("alive/**",),
+        doc="simulated users and the `opal` commands (chat, demo, experiments, status, up, ground)"),
     "gateway": _service(
         "gateway", publish=(*_EDGE_PUBLISH, "gateway/answer/*", "gateway/survey/*", "gateway/abandoned/*"),
         subscribe=_EDGE_SUBSCRIBE, query=("health/**",), watch=("alive/**",),

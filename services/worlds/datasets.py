@@ -97,6 +97,11 @@ class DatasetWorld:
     def has(self, object_id: int, attribute: str) -> bool:
         return attribute in self._predicates[object_id]
 
+    def name_of(self, object_id: int) -> str:
+        """Its words, and the dataset's own id."""
+        obj = self.objects[object_id]
+        return f"{' '.join(obj.words)} ({obj.source_id})"
+
     def haptic(self, object_id: int) -> np.ndarray:
         return np.zeros(0, np.float32)  # precomputed visual features only
 

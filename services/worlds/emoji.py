@@ -177,6 +177,11 @@ class EmojiWorld:
             raise ValueError(f"unknown attribute {attribute!r}")
         return attribute in self._predicate_sets[obj.emoji]
 
+    def name_of(self, object_id: int) -> str:
+        """The emoji and its CLDR name, "🍎 red apple"."""
+        obj = self._object(object_id)
+        return f"{obj.emoji} {obj.names[0]}"
+
     def attributes_for_word(self, word: str, stem: Callable[[str], str]) -> set[str]:
         target = stem(word.lower())
         return {a for a, words in self.synonyms.items() if any(stem(w) == target for w in words)}

@@ -150,6 +150,10 @@ class ImageFolderWorld:
         """The image's file name in the folder."""
         return self._object(object_id).file
 
+    def name_of(self, object_id: int) -> str:
+        """The photo: its file name."""
+        return self.file_of(object_id)
+
     def predicates(self, object_id: int) -> list[str]:
         return list(self._object(object_id).attributes["words"])
 

@@ -277,6 +277,11 @@ class TabletopWorld:
             raise ValueError(f"unknown attribute {attribute!r}")
         return self._object(object_id).attributes[family] == attribute
 
+    def name_of(self, object_id: int) -> str:
+        """What it is called: its visible attributes, "large red striped mug"."""
+        attributes = self._object(object_id).attributes
+        return " ".join(attributes[f] for f in ("size", "colour", "pattern", "category") if f in attributes)
+
     def attributes_for_word(self, word: str, stem: Callable[[str], str]) -> set[str]:
         target = stem(word.lower())
         return {a for a, words in self.synonyms.items() if any(stem(w) == target for w in words)}

@@ -12,8 +12,10 @@ from collections import OrderedDict
 
 import numpy as np
 
-from schemas.messages import (CandidateQuery, Candidates, DialogState, Grounding, ModelVersion, PredicateInfo,
-                              SystemAct, Understanding, UserTurn)
+from schemas.codec import DecodeError, decode_envelope, encode
+from schemas.messages import (CandidateQuery, Candidates, DialogState, GroundReply, GroundRequest, Grounding,
+                              ModelVersion, PredicateInfo, SystemAct, Understanding, UserTurn)
+from services.skills.objects.ground_api import rank_objects
 from services.skills.objects.classifiers import ClassifierBank, Usage
 from services.skills.objects.embedding_bank import bank_loader
 from services.worlds.text_encoder import TextEncoder
@@ -183,13 +185,14 @@ class Ground:
 
     def __init__(self, service):
         self.known: OrderedDict[str, dict] = OrderedDict()
-        _, self.features = world_and_features(service.settings)
+        self.world, self.features = world_and_features(service.settings)
         self.contexts = feature_contexts(service.settings)
         self.index = ObjectIndex(self.features)
         # MiniLM loads at its first use; a bank must fit this world's features
         load_bank = bank_loader(TextEncoder(service.settings.cache_dir), self.features.shape)
         self.classifiers = AnnouncedModels(service, ModelStore(service.settings.run_dir / "models"), ".classifiers",
                                            load_bank, warm_start=True)
+        service.serve("ground", self.answer_ground)  # `opal ground`: grounding as an API
 
     @property
     def banks(self) -> dict[str, ClassifierBank]:
@@ -204,6 +207,24 @@ class Ground:
         while len(self.known) > self.DIALOGS_KEPT:
             self.known.popitem(last=False)
         return ground(understanding, bank or self.empty_bank(), self.features, versions, self.index, known)
+
+    def answer_ground(self, key: str, payload: bytes) -> bytes:
+        """A GroundRequest's GroundReply: the objects ranked by the agent's bank in use. On the
+        transport's thread: it reads the banks, never swaps them."""
+        try:
+            request = decode_envelope(payload).message
+            if not isinstance(request, GroundRequest):
+                raise DecodeError("$", f"expected a GroundRequest, got {type(request).KIND}")
+        except DecodeError as exc:
+            return encode(GroundReply(agent="", description="", predicates=[], ranking=[], model_versions={},
+                                      error=f"rejected: {exc}"))
+        bank, versions = self.classifiers.get(request.agent)
+        if bank is None:
+            agents = ", ".join(sorted(self.banks)) or "none yet"
+            return encode(GroundReply(agent=request.agent, description=request.description, predicates=[], ranking=[],
+                                      model_versions={}, error=f"agent {request.agent!r} has no classifiers yet "
+                                                               f"(agents with classifiers: {agents})"))
+        return encode(rank_objects(request, bank, self.features, self.world.name_of, versions))
 
     def empty_bank(self) -> ClassifierBank:
         """An agent the trainer has not trained yet: grounds nothing, whichever the backend."""
