@@ -356,6 +356,35 @@ class SystemAct:
 
 
 @dataclass
+class Action:
+    """Actions out: a command dialog's executed goal, for an executor (a robot's action server, a
+    simulator) to perform; it answers with an ActionResult."""
+
+    KIND = "Action"
+    VERSION = 1
+    session: str  # the dialog
+    action: str  # the goal's action: "navigate" | "bring"
+    args: dict[str, str]  # its arguments, knowledge-base ids: {"location": ..} | {"item": .., "recipient": ..}
+    speaker: str = ""  # who asked, a person id ("" unknown)
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/actions/{self.session}"
+
+
+@dataclass
+class ActionResult:
+    KIND = "ActionResult"
+    VERSION = 1
+    session: str
+    success: bool
+    reason: str = ""  # why it failed, in words a person reads ("the kitchen door is locked")
+    executor: str = ""  # which executor answered ("" none did: the edge's timeout)
+
+    def key(self, ns: str) -> str:
+        return f"opal/{ns}/actions/{self.session}/result"
+
+
+@dataclass
 class Outcome:
     KIND = "Outcome"
     VERSION = 1
@@ -364,6 +393,7 @@ class Outcome:
     guess: int
     success: bool
     gave_up: bool = False  # chapter 3: the user gave up (no action was executed)
+    action_result: Optional[ActionResult] = None  # chapter 3: what the executor did with the executed goal
 
     def key(self, ns: str) -> str:
         return dialog_key(ns, self.state.session, "outcome")
@@ -648,7 +678,7 @@ class GroundReply:
 MESSAGES = (UserTurn, Understanding, Grounding, Candidates, SystemAct, Outcome, Label, ModelVersion, TrainBarrier,
             Committed, Handoff, BusError, AttributeGrounding, HierarchyCandidates, HierarchyReset,
             CommandGrounding, CommandCandidates, CommandReset, CommandBarrier, SurveyResponse, StudyAnswer,
-            SessionAbandoned, GroundRequest, GroundReply)
+            SessionAbandoned, GroundRequest, GroundReply, Action, ActionResult)
 QUERIES = (GroundRequest, GroundReply)  # a query's request and reply: served and asked for, not published
 MESSAGE_TYPES = {cls.KIND: cls for cls in MESSAGES}
 NESTED = (DialogState, Query, PredicateInfo, CandidateQuery, HierarchyQuery, HierarchyLabel, HierarchyState,

@@ -384,8 +384,14 @@ def cmd_chat(args) -> int:
                 return 2
         client = DialogClient(bus, settings.ns)
         try:
-            if args.domain == "commands":
-                finished = chat_commands(client, agent, args.policy, read, write, args.timeout, world, speaker)
+            if args.domain == "commands":  # an executed goal goes to the executor, when one is live
+                from services.runtime.actions import Actions
+                actions = Actions(bus, settings.ns, args.executor_timeout)
+                try:
+                    finished = chat_commands(client, agent, args.policy, read, write, args.timeout, world, speaker,
+                                             actions)
+                finally:
+                    actions.close()
             else:
                 from services.worlds.context import world_and_features
                 world, _ = world_and_features(settings)
@@ -889,6 +895,8 @@ def _add_parse_and_chat(sub) -> None:
     ground.set_defaults(func=cmd_ground)
 
     chat = sub.add_parser("chat", help="talk to the running services from a terminal (every turn is recorded)")
+    chat.add_argument("--executor-timeout", type=float, default=30.0,
+                      help="commands: seconds to wait for a live executor's result of an executed goal (default: 30)")
     chat.add_argument("--domain", default="commands", choices=["commands", "objects"],
                       help="chapter 3's commands, or chapters 4-5's object descriptions (default: commands)")
     _add_edge_arguments(chat)

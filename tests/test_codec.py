@@ -15,7 +15,7 @@ from schemas.codec import (MAX_LIST_LEN, MAX_MESSAGE_BYTES, MAX_STR_LEN, DecodeE
                            mark_replayed)
 from schemas.jsonschema import SCHEMA_DIR, message_schema, write_all
 from schemas.messages import (
-    MESSAGES, AttributeGrounding, GroundReply, GroundRequest, PredicateScore, RankedObject, BusError, CandidateQuery, Candidates, CommandAct, CommandBarrier, CommandCandidates,
+    MESSAGES, Action, ActionResult, AttributeGrounding, GroundReply, GroundRequest, PredicateScore, RankedObject, BusError, CandidateQuery, Candidates, CommandAct, CommandBarrier, CommandCandidates,
     CommandGrounding, CommandHypothesis, CommandParse, CommandPartition, CommandReset, CommandState, CommandStep,
     CommandTurn, Committed, DialogState, Grounding, Handoff, HierarchyCandidates, HierarchyLabel, HierarchyQuery,
     HierarchyReset, HierarchyState, Label, ModelVersion, Outcome, PredicateInfo, Query, SystemAct, TrainBarrier,
@@ -104,6 +104,8 @@ def instances() -> list:
         StudyAnswer(session="web-1a2b", agent="web", turn=2, act="label_query", question="Does 'striped' apply?",
                     property="striped", images=[12, 40], answer="can't tell"),
         SessionAbandoned(session="web-1a2b", agent="web", turns=3, idle_s=1800.5, finished=False),
+        Action(session="chat-commands-1", action="navigate", args={"location": "kitchen"}, speaker="bob"),
+        ActionResult(session="chat-commands-1", success=False, reason="the kitchen door is locked", executor="h-1"),
         GroundRequest(description="the heavy red mug", agent="inquisitive-chat", objects=[3, 17]),
         GroundReply(agent="inquisitive-chat", description="the heavy red mug",
                     predicates=[PredicateScore("red", "red", "classifier", 0.8),

@@ -20,7 +20,9 @@ import numpy as np
 from schemas.messages import Outcome
 from services.skills.objects.answers import parse_example, parse_yes_no
 from services.skills.commands.ccg.lexicon import person_named
+from services.runtime.actions import Actions
 from services.runtime.client import DialogFailed, DialogTimeout
+from services.skills.commands.command_wire import failure_text
 from services.skills.commands import command_dialog_state
 from services.skills.objects import object_dialog_state
 
@@ -81,9 +83,10 @@ def ask_speaker(world, ask: Callable[[str], str], write: Callable[[str], None]) 
 
 
 def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], write: Callable[[str], None],
-                  timeout: float = 60.0, world=None, speaker: str | None = None) -> int:
+                  timeout: float = 60.0, world=None, speaker: str | None = None, actions: Actions | None = None) -> int:
     """Command dialogs until the person quits; returns how many were finished. `speaker`: who is
-    talking (a person id of `world`), or None to ask once."""
+    talking (a person id of `world`), or None to ask once. `actions`: where an executed goal is
+    acted out (services/runtime/actions.py); what the executor did is said and kept in the Outcome."""
     ask, finished, stamp = asker(read), 0, time.strftime("%Y%m%d-%H%M%S")
     if speaker is None:
         try:
@@ -111,10 +114,15 @@ def chat_commands(client, agent: str, policy: str, read: Callable[[str], str], w
                 state = act.state
                 write(f"robot> {act.text}")
                 if act.command.kind == "execute":
+                    done = actions.perform(session, act.command, speaker or "") if actions is not None else None
+                    if done is not None:
+                        write("robot> Done." if done.success else
+                              f"robot> {failure_text(world, act.command.action, act.command.args, done.reason)}")
                     right = parse_yes_no(ask_until(ask, "robot> Did I get it right? [yes/no] ",
                                                    "robot> Please answer yes or no: did I get it right? [yes/no] ",
                                                    lambda answer: parse_yes_no(answer) is not None))
-                    client.report(Outcome(state=state, target=-1, guess=-1, success=right), timeout=timeout)
+                    client.report(Outcome(state=state, target=-1, guess=-1, success=right, action_result=done),
+                                  timeout=timeout)
                     finished += 1
                     write("robot> Thanks! What else can I do?" if right else "robot> Sorry. What should I do?")
                     break

@@ -47,8 +47,8 @@ def _service(name: str, **grants) -> Grants:
     return base.merged(Grants(**grants))
 
 
-_EDGE_PUBLISH = ("dialog/*/user", "dialog/*/outcome", "trainer/barrier", "trainer/hierarchy-reset")
-_EDGE_SUBSCRIBE = ("dialog/*/system", "models/**", "trainer/committed/*", "errors")  # DialogClient
+_EDGE_PUBLISH = ("dialog/*/user", "dialog/*/outcome", "trainer/barrier", "trainer/hierarchy-reset", "actions/*")
+_EDGE_SUBSCRIBE = ("dialog/*/system", "models/**", "trainer/committed/*", "errors", "actions/*/result")  # DialogClient
 
 TABLE: dict[str, Grants] = {
     # recorder-backup joins as the recorder: the same rights, its own token, and it watches the recorder's
@@ -86,6 +86,8 @@ TABLE: dict[str, Grants] = {
         "gateway", publish=(*_EDGE_PUBLISH, "gateway/answer/*", "gateway/survey/*", "gateway/abandoned/*"),
         subscribe=_EDGE_SUBSCRIBE, query=("health/**",), watch=("alive/**",),
         doc="`opal web`: people's dialogs, answers, surveys"),
+    "executor": Grants(publish=("actions/*/result", "errors"), subscribe=("actions/*",), token=("alive/executor/*",),
+                       doc="acts out executed command goals (a robot's action server, examples/office_executor.py)"),
     "swap": Grants(publish=("control/**",), query=("health/**",), watch=("alive/**",),
                    doc="`opal swap`: the only publisher of Handoffs"),
 }

@@ -33,18 +33,32 @@ def hypotheses_of(message: list[CommandHypothesis]) -> list[Hypothesis]:
     return [Hypothesis(h.kind, frozenset(h.goals), h.probability) for h in message]
 
 
+def entity_name(world, entity: str) -> str:
+    """How a person names a knowledge-base entity: "Carol Clark's office", "the kitchen"."""
+    if entity in world.people:
+        person = world.people[entity]
+        return f"{person.first} {person.last}"
+    if entity in world.places:
+        place = world.places[entity]
+        owner = world.people.get(place.owner) if place.owner else None
+        # a person says "Carol Clark's office" and "the kitchen", not "carol's office" and "kitchen"
+        return f"{entity_name(world, owner.id)}'s office" if owner else f"the {place.names[0]}"
+    return f"the {world.items[entity].names[0]}"
+
+
+def failure_text(world, action: str, args: dict[str, str], reason: str) -> str:
+    """What the robot says when its executor could not act: "I could not reach the kitchen: ..."."""
+    if action == "navigate":
+        goal = f"reach {entity_name(world, args['location'])}"
+    else:
+        goal = f"bring {entity_name(world, args['item'])} to {entity_name(world, args['recipient'])}"
+    return f"I could not {goal}: {reason}." if reason else f"I could not {goal}."
+
+
 def act_text(act: Act, world) -> str:
     """What the robot says."""
     def name(entity: str) -> str:
-        if entity in world.people:
-            person = world.people[entity]
-            return f"{person.first} {person.last}"
-        if entity in world.places:
-            place = world.places[entity]
-            owner = world.people.get(place.owner) if place.owner else None
-            # a person says "Carol Clark's office" and "the kitchen", not "carol's office" and "kitchen"
-            return f"{name(owner.id)}'s office" if owner else f"the {place.names[0]}"
-        return f"the {world.items[entity].names[0]}"
+        return entity_name(world, entity)
 
     def goal_text(goal: Goal) -> str:
         args = goal.arguments
