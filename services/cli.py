@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shlex
@@ -11,6 +12,7 @@ from pathlib import Path
 from services.gateway.limits import MAX_CONNECTIONS as MAX_WEB_CONNECTIONS, MAX_SESSIONS as MAX_WEB_SESSIONS
 from services.runtime.registry import SERVICE_CLASSES, SERVICES, service_class
 from services.runtime.settings import DEPLOYMENT, Settings, namespace
+from services.runtime.profile import ProfileError, add_profile_option, apply_profile, profile_in
 from services.worlds.specs import FEATURES_ONLY, extractor_spec, parse_world, world_spec
 
 WORLD_ELSEWHERE = ("for services on other hosts; a deployment of this machine is read from its registry "
@@ -584,7 +586,15 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     signal.signal(signal.SIGTERM, _terminated)
     try:
-        args = build_parser().parse_args(argv)
+        parser = build_parser()
+        words = sys.argv[1:] if argv is None else list(argv)
+        if (path := profile_in(words)) is not None:  # its settings become the command's defaults
+            try:
+                apply_profile(parser, words, path)
+            except ProfileError as exc:
+                print(f"opal: {exc}", file=sys.stderr)
+                return 2
+        args = parser.parse_args(words)
         from services.runtime.zenoh_bus import BusUnreachable
         from services.worlds.datasets import DatasetError
         try:
@@ -1065,9 +1075,35 @@ def build_parser() -> argparse.ArgumentParser:
     experiments = experiment.add_subparsers(dest="experiment", required=True)
     for add in (_add_oal_policy, _add_hierarchical, _add_embedding_clarify, _add_commands_experiment):
         add(experiments)
-    for add in (_add_parse_and_chat, _add_web, _add_study_and_demo, _add_replay):
+    for add in (_add_parse_and_chat, _add_web, _add_study_and_demo, _add_replay, _add_config):
         add(sub)
+    add_profile_option(parser)
     return parser
+
+
+def _add_config(sub) -> None:
+    config = sub.add_parser("config", help="the effective settings of a deployment file and flags")
+    commands = config.add_subparsers(dest="config_command", required=True)
+    show = commands.add_parser("show", help="print the settings that --profile FILE and these flags give")
+    Settings.add_arguments(show)
+    show.add_argument("--services", "--only", type=_service_list, default=SERVICES,
+                      help="the services opal up would start on this host (default: all)")
+    show.add_argument("--json", action="store_true", help="print them as JSON")
+    show.set_defaults(func=cmd_config_show)
+
+
+def cmd_config_show(args) -> int:
+    """The effective settings: the profile's, overridden by the flags, else the defaults."""
+    settings = Settings.from_args(args)
+    values = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)}
+    values["services"] = list(args.services)
+    if args.json:
+        print(json.dumps(values, default=str, indent=2))
+        return 0
+    for name, value in values.items():
+        shown = ", ".join(value) if isinstance(value, list) else "" if value is None else value
+        print(f"{name:18s} {shown}")
+    return 0
 
 
 if __name__ == "__main__":
