@@ -6,12 +6,15 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from services.cli import build_parser
 from services.runtime.launch import free_port
 from services.runtime.profile import ProfileError, apply_profile, read_profile
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def opal(*argv: str, env=None, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -83,3 +86,25 @@ def test_opal_up_starts_what_the_profile_says(tmp_path):
         assert given["--skills"] == "objects" and given["--n-objects"] == "200"
     finally:
         opal("down", "--ns", ns, env=env)
+
+
+def test_the_office_file_format_has_a_json_schema_that_agrees_with_the_loader(tmp_path):
+    """docs/commands.md's `--office FILE` format: the built-in building validates; what the loader
+    refuses, the schema refuses too."""
+    import jsonschema
+
+    from services.worlds.office import DEFAULT_PATH, OfficeError, OfficeWorld
+    schema = json.loads((ROOT / "schemas" / "office.schema.json").read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    validator = jsonschema.Draft202012Validator(schema)
+    building = json.loads(DEFAULT_PATH.read_text())
+    assert list(validator.iter_errors(building)) == []
+    broken = [{**building, "rooms": []}, {**building, "items": [{"id": "Coffee", "names": ["coffee"]}]},
+              {**building, "people": [{"id": "zed", "first": "Zed"}]}, {k: v for k, v in building.items() if k != "items"},
+              {**building, "rooms": [{"id": "lab", "names": []}]}]
+    for n, data in enumerate(broken):
+        path = tmp_path / f"office{n}.json"
+        path.write_text(json.dumps(data))
+        assert list(validator.iter_errors(data)), data
+        with pytest.raises(OfficeError, match=str(path)):
+            OfficeWorld.load(path)
