@@ -56,24 +56,15 @@ CHAIN = ("nlu", "grounding", "selection", "policy")
 
 def record_turn(settings: Settings, candidates: int) -> list[bytes]:
     """One turn through the real services in this process: the UserTurn and the four answers."""
-    from services.runtime.bus import InMemoryBus
-    from services.runtime.client import DialogClient
-    from services.runtime.launch import start_in_process
-    bus = InMemoryBus()
-    services = start_in_process(bus, settings, CHAIN)
+    from services.runtime.deployment import in_process_deployment
     heard: list[bytes] = []
-    bus.subscribe(f"opal/{settings.ns}/dialog/**", lambda key, payload: heard.append(payload))
-    client = DialogClient(bus, settings.ns)
     state = DialogState(session="recorded", agent="inquisitive-bench", round=1, training=True,
                         test_objects=list(range(candidates)), train_objects=list(range(candidates, candidates + 8)))
-    try:
-        client.open(state.session)
-        client.say(state, DESCRIPTION)
-        client.wait_act(state.session, timeout=60)
-    finally:
-        client.shutdown()
-        for service in services:
-            service.stop()
+    with in_process_deployment(settings, CHAIN) as running:
+        running.bus.subscribe(f"opal/{settings.ns}/dialog/**", lambda key, payload: heard.append(payload))
+        running.client.open(state.session)
+        running.client.say(state, DESCRIPTION)
+        running.client.wait_act(state.session, timeout=60)
     kinds = [type(decode(payload)).__name__ for payload in heard]
     wanted = ["UserTurn", "Understanding", "Grounding", "Candidates", "SystemAct"]
     return [heard[kinds.index(kind)] for kind in wanted]

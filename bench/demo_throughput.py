@@ -27,10 +27,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.throughput_report import report  # noqa: E402
-from services.runtime.bus import InMemoryBus  # noqa: E402
-from services.runtime.client import DialogClient  # noqa: E402
-from services.runtime.deployment import deployment  # noqa: E402
-from services.runtime.launch import free_port, start_in_process  # noqa: E402
+from services.runtime.deployment import deployment, in_process_deployment  # noqa: E402
+from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.demo import AGENTS  # noqa: E402
 from services.simulator.experiments.oal_rounds import RoundsConfig, run_experiment  # noqa: E402
@@ -40,17 +38,10 @@ from services.worlds.context import world_and_features  # noqa: E402
 def dialogs_in_process(settings: Settings, world, config: RoundsConfig, run_id: str) -> float:
     """Seconds for the experiment with every service on one in-memory bus (a run dir of its own)."""
     settings = dataclasses.replace(settings, run_dir=settings.run_dir / run_id)
-    bus = InMemoryBus()
-    services = start_in_process(bus, settings, ("nlu", "grounding", "selection", "policy", "trainer"))
-    client = DialogClient(bus, settings.ns)
-    try:
+    with in_process_deployment(settings, ("nlu", "grounding", "selection", "policy", "trainer")) as running:
         started = time.perf_counter()
-        run_experiment(client, world, {kind: f"{kind}-{run_id}" for kind in AGENTS}, config, run_id)
+        run_experiment(running.client, world, {kind: f"{kind}-{run_id}" for kind in AGENTS}, config, run_id)
         return time.perf_counter() - started
-    finally:
-        client.shutdown()
-        for service in services:
-            service.stop()
 
 
 def main() -> int:

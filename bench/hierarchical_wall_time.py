@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from services.skills.hierarchy.attribute_net import AttributeNetSettings  # noqa: E402
 from services.skills.hierarchy.hierarchical_learned import Condition  # noqa: E402
-from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.deployment import deployment, in_process_deployment  # noqa: E402
 from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.hierarchical import (DialogSettings, HierarchicalExperiment,  # noqa: E402
@@ -51,20 +51,10 @@ SERVICES = ("nlu", "grounding", "selection", "policy", "trainer", "recorder")
 
 def services_in_one_process(settings: Settings, run) -> tuple[list, float]:
     """`run(client)`'s result and seconds with the services in this process on the in-memory bus."""
-    from services.runtime.bus import InMemoryBus
-    from services.runtime.client import DialogClient
-    from services.runtime.launch import start_in_process
     local = dataclasses.replace(settings, ns=f"{settings.ns}i", run_dir=settings.run_dir.with_name("in-process"))
-    bus = InMemoryBus()
-    services = start_in_process(bus, local, SERVICES)
-    client = DialogClient(bus, local.ns)
-    try:
+    with in_process_deployment(local, SERVICES) as running:
         started = time.perf_counter()
-        return run(client), time.perf_counter() - started
-    finally:
-        client.shutdown()
-        for service in services:
-            service.stop()
+        return run(running.client), time.perf_counter() - started
 
 
 def main() -> int:

@@ -28,7 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.throughput_report import report, throughput  # noqa: E402
-from services.runtime.deployment import deployment  # noqa: E402
+from services.runtime.deployment import deployment, in_process_deployment  # noqa: E402
 from services.runtime.launch import free_port  # noqa: E402
 from services.runtime.settings import Settings  # noqa: E402
 from services.simulator.experiments.oal_policy import (PolicyExperiment, run_experiment,  # noqa: E402
@@ -41,22 +41,12 @@ SERVICES = ("nlu", "grounding", "selection", "policy", "trainer")
 
 def services_in_one_process(settings: Settings, world, config: PolicyExperiment, concurrency: int) -> float:
     """Seconds for the bus's dialogs through the services in this process on the in-memory bus."""
-    from services.runtime.bus import InMemoryBus
-    from services.runtime.client import DialogClient
-    from services.runtime.launch import start_in_process
     local = dataclasses.replace(settings, ns=f"{settings.ns}i{concurrency}",
                                 run_dir=settings.run_dir.with_name(f"in-process-{concurrency}"))
-    bus = InMemoryBus()
-    services = start_in_process(bus, local, SERVICES)
-    client = DialogClient(bus, local.ns)
-    try:
+    with in_process_deployment(local, SERVICES) as running:
         started = time.perf_counter()
-        run_experiment_on_bus(client, world, config, [0], f"i{concurrency}", concurrency)
+        run_experiment_on_bus(running.client, world, config, [0], f"i{concurrency}", concurrency)
         return time.perf_counter() - started
-    finally:
-        client.shutdown()
-        for service in services:
-            service.stop()
 
 
 def main() -> int:

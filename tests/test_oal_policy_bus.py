@@ -62,9 +62,7 @@ def dialogs_of(messages) -> dict[str, list[tuple]]:
 def test_the_services_in_one_process_give_the_bus_dialogs(run, tmp_path):
     """Chapter 5's in-process turn is the skill's stages: the same experiment with every service in
     this process on the in-memory bus plays every dialog, turn for turn, as the Zenoh services did."""
-    from services.runtime.bus import InMemoryBus
-    from services.runtime.client import DialogClient
-    from services.runtime.launch import start_in_process
+    from services.runtime.deployment import in_process_deployment
     from services.runtime.settings import Settings
     from services.simulator.experiments.oal_policy import PROTOCOLS, run_experiment_on_bus
     from services.worlds.context import world_and_features
@@ -74,17 +72,10 @@ def test_the_services_in_one_process_give_the_bus_dialogs(run, tmp_path):
     config = dataclasses.replace(PROTOCOLS["current"], batch_size=BATCH, init_batches=1, train_batches=1,
                                  test_batches=1)
     world, _ = world_and_features(settings)
-    bus = InMemoryBus()
     heard = []
-    bus.subscribe("opal/oal-inproc/dialog/*/system", lambda key, payload: heard.append(decode(payload)))
-    services = start_in_process(bus, settings, ("nlu", "grounding", "selection", "policy", "trainer"))
-    client = DialogClient(bus, settings.ns)
-    try:
-        rows = run_experiment_on_bus(client, world, config, [0], "inproc")
-    finally:
-        client.shutdown()
-        for service in services:
-            service.stop()
+    with in_process_deployment(settings, ("nlu", "grounding", "selection", "policy", "trainer")) as running:
+        running.bus.subscribe("opal/oal-inproc/dialog/*/system", lambda key, payload: heard.append(decode(payload)))
+        rows = run_experiment_on_bus(running.client, world, config, [0], "inproc")
     over_bus, in_process = dialogs_of(run["messages"]), dialogs_of(heard)
     assert len(over_bus) == 4 * BATCH  # learned: three phases; static: the test batch
     assert in_process == over_bus

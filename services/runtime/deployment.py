@@ -5,6 +5,7 @@ experiments, the benchmarks) reach a deployment.
 supervised deployment (its run dir checked, holding nothing an earlier run learned), wait until
 its services are live, open a bus and an edge client, and stop every process it started when the
 block ends, however it ends (an exception, Ctrl-C, or SIGTERM turned into KeyboardInterrupt).
+`in_process_deployment(...)` is the same for the services in this process on one in-memory bus.
 """
 from __future__ import annotations
 
@@ -20,8 +21,9 @@ import msgpack
 from services.progress import progress_bar
 from services.runtime.client import TRAINER_TIMEOUT_S, DialogClient
 from services.runtime.config import local_hub_endpoint
+from services.runtime.bus import Bus, InMemoryBus
 from services.runtime.launch import (last_line, live_services, running_deployments, running_supervisor,
-                                     start_supervisor, stop_supervisor, wait_live)
+                                     start_in_process, start_supervisor, stop_supervisor, wait_live)
 from services.runtime.registry import REQUIRED_SERVICES, SERVICES
 from services.runtime.settings import Settings
 from services.runtime.supervisor import check_run_dir, pid_alive
@@ -174,9 +176,24 @@ class Running:
     supervisor (None when attached to one that runs anyway)."""
 
     settings: Settings
-    bus: ZenohBus
+    bus: Bus
     client: DialogClient
     supervisor: int | None
+
+
+@contextlib.contextmanager
+def in_process_deployment(settings: Settings, services: tuple[str, ...] = SERVICES) -> Iterator[Running]:
+    """The services in this process on one in-memory bus, and a client on it, for the block: the
+    in-process path of the demo, the tests and the benchmarks (the same service code as over Zenoh)."""
+    bus = InMemoryBus()
+    started = start_in_process(bus, settings, services)
+    client = DialogClient(bus, settings.ns)
+    try:
+        yield Running(settings, bus, client, None)
+    finally:
+        client.shutdown()
+        for service in started:
+            service.stop()
 
 
 @contextlib.contextmanager

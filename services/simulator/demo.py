@@ -16,7 +16,8 @@ from rich.console import Console
 from rich.table import Table
 
 from services.progress import progress_bar
-from services.runtime.deployment import NoServices, deployment, edge_settings, health, refuse_learned_state
+from services.runtime.deployment import (NoServices, deployment, edge_settings, health, in_process_deployment,
+                                         refuse_learned_state)
 from services.runtime.launch import running_supervisor
 from services.runtime.settings import Settings
 from services.simulator.experiments.oal_rounds import (Incomplete, RoundsConfig, protocol_config, run_experiment,
@@ -48,21 +49,11 @@ def seed_directory(run_dir: Path, seed: int) -> Path:
 
 def in_process_seed(settings: Settings, config: RoundsConfig, seed: int) -> dict:
     """One seed on an in-memory bus, every service in this process, in a run dir of its own."""
-    from services.runtime.bus import InMemoryBus
-    from services.runtime.client import DialogClient
-    from services.runtime.launch import start_in_process
     settings = dataclasses.replace(settings, run_dir=seed_directory(settings.run_dir, seed))
     world, _ = world_and_features(settings, progress=False)
-    bus = InMemoryBus()
-    services = start_in_process(bus, settings)
-    client = DialogClient(bus, settings.ns)
-    try:
-        results = run_experiment(client, world, {kind: kind for kind in AGENTS}, dataclasses.replace(config, seed=seed),
-                                 run_id=f"s{seed}")
-    finally:
-        client.shutdown()
-        for service in services:
-            service.stop()
+    with in_process_deployment(settings) as running:
+        results = run_experiment(running.client, world, {kind: kind for kind in AGENTS},
+                                 dataclasses.replace(config, seed=seed), run_id=f"s{seed}")
     return {"seed": seed, "rows": summarize(results, config.rounds)}
 
 
