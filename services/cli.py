@@ -273,11 +273,10 @@ def object_ids(text: str) -> list[int]:
 
 def ground_offline(settings, request):
     """The GroundReply of the latest "<agent>.classifiers" in the run dir's model store."""
-    from schemas.messages import GroundReply
     from services.models.names import classifiers_model
     from services.models.store import ModelStore
     from services.skills.objects.embedding_bank import bank_loader
-    from services.skills.objects.ground_api import rank_objects
+    from services.skills.objects.ground_api import rank_objects, refusal
     from services.worlds.context import world_and_features
     from services.worlds.text_encoder import TextEncoder
     world, features = world_and_features(settings, progress=True)
@@ -286,8 +285,7 @@ def ground_offline(settings, request):
         name, bank_loader(TextEncoder(settings.cache_dir), features.shape),
         lambda error: print(f"opal ground: {error}", file=sys.stderr))
     if found is None:
-        return GroundReply(agent=request.agent, description=request.description, predicates=[], ranking=[],
-                           model_versions={}, error=f"no {name} in {settings.run_dir / 'models'} (--run-dir, --agent)")
+        return refusal(request, f"no {name} in {settings.run_dir / 'models'} (--run-dir, --agent)")
     version, bank = found
     return rank_objects(request, bank, features, world.name_of, {name: version})
 
@@ -652,8 +650,7 @@ def _add_deployment_commands(sub) -> None:
     up = sub.add_parser("up", help="start every service as its own process under a supervisor")
     Settings.add_arguments(up)  # every group: the services get them all
     up.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for all services to be live")
-    up.add_argument("--services", "--only", type=_service_list, default=SERVICES,
-                    help=f"comma-separated services to run on this host (default: {','.join(SERVICES)})")
+    _add_services_option(up)
     up.set_defaults(func=cmd_up)
 
     st = sub.add_parser("status", help="list live services (from liveliness) with their health")
@@ -1081,13 +1078,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_services_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--services", "--only", type=_service_list, default=SERVICES,
+                        help=f"comma-separated services to run on this host (default: {','.join(SERVICES)})")
+
+
 def _add_config(sub) -> None:
     config = sub.add_parser("config", help="the effective settings of a deployment file and flags")
     commands = config.add_subparsers(dest="config_command", required=True)
     show = commands.add_parser("show", help="print the settings that --profile FILE and these flags give")
     Settings.add_arguments(show)
-    show.add_argument("--services", "--only", type=_service_list, default=SERVICES,
-                      help="the services opal up would start on this host (default: all)")
+    _add_services_option(show)  # as `opal up` takes it
     show.add_argument("--json", action="store_true", help="print them as JSON")
     show.set_defaults(func=cmd_config_show)
 

@@ -9,6 +9,7 @@ import re
 import select
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,8 @@ from services.worlds.folder import ImageFolderWorld
 from services.worlds.specs import parse_world
 from tests.conftest import opal_up
 from tests.test_datasets import write_vg
+
+ROOT = Path(__file__).resolve().parents[1]
 
 COLOURS = {"red": (220, 30, 30), "blue": (30, 60, 220), "green": (40, 180, 60), "yellow": (230, 210, 40)}
 SHAPES = ("mug", "ball", "box")
@@ -138,30 +141,47 @@ def test_every_world_kind_gives_features_through_the_one_entry_point(tmp_path):
 PROMPT_ENDS = ("> ", "] ")  # "you> ", "you [yes / no / can't tell]> ", "Which object was it? [9, 1] "
 
 
-def answer_until_done(chat: subprocess.Popen, description: str, limit: float = 120.0) -> str:
-    """Be the person at the terminal: describe once, answer every question as unhelpfully as allowed
-    ("none of these", "no"), say which it was, and quit when opal asks for the next description."""
-    seen, out, described = "", b"", False
+def converse(command: list[str], answer, env: dict | None = None, limit: float = 120.0,
+             turns: int = 100) -> tuple[str, str]:
+    """`opal chat` with a person at the terminal: read up to each prompt and type `answer(said so far,
+    prompt)`; (stdout, stderr) once it exits, which it must do with 0 within `turns` replies."""
+    chat = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                            cwd=ROOT)
+    said, pending, replies = "", b"", 0
     while True:
         ready, _, _ = select.select([chat.stdout], [], [], limit)
         chunk = os.read(chat.stdout.fileno(), 4096) if ready else b""
         if not chunk:
-            return seen + out.decode(errors="replace")
-        out += chunk
-        text = out.decode(errors="replace")
+            break
+        pending += chunk
+        text = pending.decode(errors="replace")
         if not text.endswith(PROMPT_ENDS):
             continue
-        seen, out = seen + text, b""
-        prompt = text.rsplit("\n", 1)[-1]
-        if prompt.startswith("you> "):
-            reply = "quit" if described else description
-            described = True
-        elif "Which object was it?" in prompt:
-            reply = prompt.rsplit("[", 1)[1].split(",")[0].strip(" ]")
-        else:
-            reply = "none of these" if "number" in prompt else "no"
-        chat.stdin.write(f"{reply}\n".encode())
+        said, pending, replies = said + text, b"", replies + 1
+        if replies > turns:  # far longer than any dialog: a loop, with its transcript
+            chat.kill()
+            raise AssertionError(f"the chat went on and on:\n{said[-4000:]}")
+        chat.stdin.write(f"{answer(said, text.rsplit(chr(10), 1)[-1])}\n".encode())
         chat.stdin.flush()
+    code = chat.wait(timeout=60)
+    errors = chat.stderr.read().decode()
+    assert code == 0, said + errors[-2000:]
+    return said + pending.decode(errors="replace"), errors
+
+
+def unhelpful(description: str):
+    """A person who describes once, answers every question as unhelpfully as allowed ("none of
+    these", "no"), says which it was, and quits when opal asks for the next description."""
+    described = []
+
+    def answer(said: str, prompt: str) -> str:
+        if prompt.startswith("you> "):
+            described.append(True)
+            return description if len(described) == 1 else "quit"
+        if "Which object was it?" in prompt:
+            return prompt.rsplit("[", 1)[1].split(",")[0].strip(" ]")
+        return "none of these" if "number" in prompt else "no"
+    return answer
 
 
 def test_your_own_extractor_is_imported_checked_and_cached(tmp_path, monkeypatch):
@@ -232,12 +252,9 @@ def test_a_person_chats_about_a_data_world_over_the_services(tmp_path, kind):
     patch.setenv("OPAL_HOME", str(tmp_path / "home"))
     settings = opal_up(tmp_path, kind.replace("-", ""), n_objects=100, world=f"{kind}:{folder}")
     try:
-        chat = subprocess.Popen([sys.executable, "-m", "services.cli", "chat", "--ns", settings.ns, "--domain",
-                                 "objects", "--timeout", "60"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE)
-        said = answer_until_done(chat, DESCRIPTIONS[kind])
-        assert chat.wait(timeout=60) == 0, said
-        assert "bye (1 dialog finished)" in chat.stderr.read().decode()
+        said, errors = converse([sys.executable, "-m", "services.cli", "chat", "--ns", settings.ns, "--domain",
+                                 "objects", "--timeout", "60"], unhelpful(DESCRIPTIONS[kind]))
+        assert "bye (1 dialog finished)" in errors
         assert bool(re.search(r"object \d+ \([a-z]+_[a-z]+\.png\): [a-z]", said)) == (kind == "images")
         assert "Is it object" in said or "Would you use the word" in said or "Which of these" in said
         from services.skills.objects.label_store import LabelStore

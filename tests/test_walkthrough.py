@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-import select
 import shlex
 import subprocess
 import sys
@@ -12,7 +11,7 @@ import time
 from pathlib import Path
 
 from tests.conftest import free_port
-from tests.test_folder_world import photo_folder
+from tests.test_folder_world import converse, photo_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 WALKTHROUGH = ROOT / "docs" / "walkthrough.md"
@@ -61,29 +60,6 @@ class Person:
         return "yes" if number and self.applies(word, number[0]) else "no"
 
 
-def converse(command: list[str], person: Person, env: dict, limit: float = 120.0) -> str:
-    chat = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
-                            cwd=ROOT)
-    said, pending = "", b""
-    for _ in range(100):  # a dialog far longer than any: a loop, with its transcript
-        ready, _, _ = select.select([chat.stdout], [], [], limit)
-        chunk = os.read(chat.stdout.fileno(), 4096) if ready else b""
-        if not chunk:
-            break
-        pending += chunk
-        text = pending.decode(errors="replace")
-        if not text.endswith(("> ", "] ")):
-            continue
-        said, pending = said + text, b""
-        chat.stdin.write((person.answer(said, text.rsplit("\n", 1)[-1]) + "\n").encode())
-        chat.stdin.flush()
-    else:
-        chat.kill()
-        raise AssertionError(f"the chat went on and on:\n{said[-4000:]}")
-    assert chat.wait(timeout=60) == 0, said + chat.stderr.read().decode()[-2000:]
-    return said + pending.decode(errors="replace")
-
-
 def test_the_walkthrough_runs_as_written(tmp_path):
     photos = photo_folder(tmp_path / "photos", annotated=())
     env = {**os.environ, "OPAL_HOME": str(tmp_path / "home")}
@@ -112,11 +88,11 @@ def test_the_walkthrough_runs_as_written(tmp_path):
                 time.sleep(0.5)
             elif "chat" in words and "objects" in words:
                 objects_chat = words
-                said["objects"] = converse(words, Person(wanted="red_mug.png"), env)
+                said["objects"], _ = converse(words, Person(wanted="red_mug.png").answer, env)
             elif "chat" in words:
-                said["commands"] = converse(words, Person(command="go to the kitchen"), env)
+                said["commands"], _ = converse(words, Person(command="go to the kitchen").answer, env)
             elif "ground" in words:
-                converse(objects_chat, Person(wanted="red_mug.png"), env)  # a second dialog first
+                converse(objects_chat, Person(wanted="red_mug.png").answer, env)  # a second dialog first
                 done = subprocess.run(words, capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
                 assert done.returncode == 0, done.stderr
                 said["ground"] = done.stdout

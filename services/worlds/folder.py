@@ -24,13 +24,11 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from services.worlds.datasets import DatasetError as WorldDataError
-from services.worlds.datasets import predicates_of
+from services.worlds.datasets import DatasetError, predicates_of
 from services.worlds.predicates import stem, tokenize
 from services.worlds.tabletop import seeded_folds
 
@@ -48,11 +46,6 @@ class FolderObject:
     descriptions: tuple[str, ...]
     attributes: dict[str, tuple[str, ...]]  # {"words": predicate stems}
 
-    @property
-    def name(self) -> str:
-        """What the object is called in the world: its words, or its file's name."""
-        return " ".join(self.words) or Path(self.file).stem
-
 
 def words_of_file_name(name: str) -> list[str]:
     """`red_mug-2.jpg` -> ["red", "mug"]."""
@@ -60,12 +53,12 @@ def words_of_file_name(name: str) -> list[str]:
 
 
 def read_annotations(path: Path, files: set[str]) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
-    """file name -> (words, descriptions), from a JSON Lines file; WorldDataError names file and line."""
+    """file name -> (words, descriptions), from a JSON Lines file; DatasetError names file and line."""
     found: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {}
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
-        raise WorldDataError(f"{path}: cannot read it: {exc}") from None
+        raise DatasetError(f"{path}: cannot read it: {exc}") from None
     for number, line in enumerate(lines, 1):
         where = f"{path} line {number}"
         if not line.strip():
@@ -73,38 +66,38 @@ def read_annotations(path: Path, files: set[str]) -> dict[str, tuple[tuple[str, 
         try:
             entry = json.loads(line)
         except json.JSONDecodeError as exc:
-            raise WorldDataError(f"{where}: not JSON ({exc.msg}); each line is one object like "
+            raise DatasetError(f"{where}: not JSON ({exc.msg}); each line is one object like "
                                  '{"image": "mug.jpg", "words": ["red", "mug"]}') from None
         if not isinstance(entry, dict) or not isinstance(entry.get("image"), str):
-            raise WorldDataError(f'{where}: needs "image", the name of an image file in {path.parent}')
+            raise DatasetError(f'{where}: needs "image", the name of an image file in {path.parent}')
         image = entry["image"]
         if image not in files:
-            raise WorldDataError(f"{where}: no image {image!r} in {path.parent}")
+            raise DatasetError(f"{where}: no image {image!r} in {path.parent}")
         if image in found:
-            raise WorldDataError(f"{where}: {image!r} is annotated twice")
+            raise DatasetError(f"{where}: {image!r} is annotated twice")
         unknown = sorted(set(entry) - {"image", "words", "description"})
         if unknown:
-            raise WorldDataError(f'{where}: unknown field {unknown[0]!r} (fields: "image", "words", "description")')
+            raise DatasetError(f'{where}: unknown field {unknown[0]!r} (fields: "image", "words", "description")')
         words = entry.get("words", [])
         if not isinstance(words, list) or not all(isinstance(w, str) for w in words):
-            raise WorldDataError(f'{where}: "words" must be a list of strings')
+            raise DatasetError(f'{where}: "words" must be a list of strings')
         descriptions = entry.get("description", [])
         descriptions = [descriptions] if isinstance(descriptions, str) else descriptions
         if not isinstance(descriptions, list) or not all(isinstance(d, str) and d.strip() for d in descriptions):
-            raise WorldDataError(f'{where}: "description" must be a string or a list of strings')
+            raise DatasetError(f'{where}: "description" must be a string or a list of strings')
         found[image] = (tuple(words), tuple(descriptions))
     return found
 
 
 def load_image(path: Path) -> np.ndarray:
-    """uint8 (IMAGE_SIZE, IMAGE_SIZE, 3): the image centre-cropped to a square; WorldDataError if
+    """uint8 (IMAGE_SIZE, IMAGE_SIZE, 3): the image centre-cropped to a square; DatasetError if
     it is no image."""
     try:
         with Image.open(path) as image:
             image = ImageOps.exif_transpose(image).convert("RGB")  # as the camera held it
             return np.asarray(ImageOps.fit(image, (IMAGE_SIZE, IMAGE_SIZE), Image.BILINEAR), np.uint8)
     except (OSError, UnidentifiedImageError, Image.DecompressionBombError, SyntaxError) as exc:
-        raise WorldDataError(f"{path}: not an image opal can read ({exc})") from None
+        raise DatasetError(f"{path}: not an image opal can read ({exc})") from None
 
 
 class ImageFolderWorld:
@@ -113,11 +106,11 @@ class ImageFolderWorld:
     def __init__(self, directory: str | Path, n_objects: int | None = None, seed: int = 0):
         self.directory = Path(directory)
         if not self.directory.is_dir():
-            raise WorldDataError(f"{self.directory}: no such folder (--world images:DIR takes a folder of images)")
+            raise DatasetError(f"{self.directory}: no such folder (--world images:DIR takes a folder of images)")
         files = sorted(p.name for p in self.directory.iterdir()
                        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)[:n_objects]
         if not files:
-            raise WorldDataError(f"{self.directory}: no images ({', '.join(IMAGE_SUFFIXES)})")
+            raise DatasetError(f"{self.directory}: no images ({', '.join(IMAGE_SUFFIXES)})")
         annotations_file = self.directory / ANNOTATIONS
         annotated = read_annotations(annotations_file, set(files)) if annotations_file.exists() else {}
         self.seed = seed
@@ -161,10 +154,6 @@ class ImageFolderWorld:
         if attribute not in self._attribute_set:
             raise ValueError(f"unknown attribute {attribute!r}")
         return attribute in self._predicate_sets[self._object(object_id).id]
-
-    def attributes_for_word(self, word: str, stem: Callable[[str], str]) -> set[str]:
-        target = stem(word.lower())
-        return {a for a, words in self.synonyms.items() if any(stem(w) == target for w in words)}
 
     def describe(self, object_id: int, rng: np.random.Generator) -> str:
         """One of its descriptions, else "the" and some of its words (its file name's words at least)."""

@@ -25,6 +25,12 @@ def backend_of(bank: ClassifierBank, predicate: str) -> str:
     return "classifier"
 
 
+def refusal(request: GroundRequest | None, error: str, model_versions: dict[str, int] | None = None) -> GroundReply:
+    """A reply that ranks nothing and says why (`request`: None when it could not be read)."""
+    return GroundReply(agent=request.agent if request else "", description=request.description if request else "",
+                       predicates=[], ranking=[], model_versions=model_versions or {}, error=error)
+
+
 def rank_objects(request: GroundRequest, bank: ClassifierBank, features: np.ndarray,
                  name_of: Callable[[int], str], model_versions: dict[str, int]) -> GroundReply:
     """Every requested object (default: all), best first; ties keep the objects' order."""
@@ -34,8 +40,7 @@ def rank_objects(request: GroundRequest, bank: ClassifierBank, features: np.ndar
     if outside or not words:
         error = (f"object {outside[0]} is not in this world of {len(features)} objects" if outside else
                  f"no predicate in {request.description!r}: describe the object with words such as 'red mug'")
-        return GroundReply(agent=request.agent, description=request.description, predicates=[], ranking=[],
-                           model_versions=model_versions, error=error)
+        return refusal(request, error, model_versions)
     predicates = list(words)
     X = features[objects]
     margins = np.stack([bank.decision_function(p, X) for p in predicates], axis=1)

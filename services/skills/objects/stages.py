@@ -13,9 +13,9 @@ from collections import OrderedDict
 import numpy as np
 
 from schemas.codec import DecodeError, decode_envelope, encode
-from schemas.messages import (CandidateQuery, Candidates, DialogState, GroundReply, GroundRequest, Grounding,
-                              ModelVersion, PredicateInfo, SystemAct, Understanding, UserTurn)
-from services.skills.objects.ground_api import rank_objects
+from schemas.messages import (CandidateQuery, Candidates, DialogState, GroundRequest, Grounding, ModelVersion,
+                              PredicateInfo, SystemAct, Understanding, UserTurn)
+from services.skills.objects.ground_api import rank_objects, refusal
 from services.skills.objects.classifiers import ClassifierBank, Usage
 from services.skills.objects.embedding_bank import bank_loader
 from services.worlds.text_encoder import TextEncoder
@@ -216,14 +216,12 @@ class Ground:
             if not isinstance(request, GroundRequest):
                 raise DecodeError("$", f"expected a GroundRequest, got {type(request).KIND}")
         except DecodeError as exc:
-            return encode(GroundReply(agent="", description="", predicates=[], ranking=[], model_versions={},
-                                      error=f"rejected: {exc}"))
+            return encode(refusal(None, f"rejected: {exc}"))
         bank, versions = self.classifiers.get(request.agent)
         if bank is None:
             agents = ", ".join(sorted(self.banks)) or "none yet"
-            return encode(GroundReply(agent=request.agent, description=request.description, predicates=[], ranking=[],
-                                      model_versions={}, error=f"agent {request.agent!r} has no classifiers yet "
-                                                               f"(agents with classifiers: {agents})"))
+            return encode(refusal(request, f"agent {request.agent!r} has no classifiers yet "
+                                           f"(agents with classifiers: {agents})"))
         return encode(rank_objects(request, bank, self.features, self.world.name_of, versions))
 
     def empty_bank(self) -> ClassifierBank:
